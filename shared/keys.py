@@ -1,0 +1,133 @@
+"""Zenoh key expressions: the one place they are spelled. See docs/protocol.md.
+
+Everything lives under `flextrack/<robot>/...`, so several robots (or several emulator
+instances, each with its own robot id) share one Zenoh network without crosstalk.
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "flextrack"
+DEFAULT_ROBOT = "baxter"
+_ID = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+def check_id(value: str, what: str = "robot id") -> str:
+    """Ids become key-expression chunks: no '/', '*', '$', '?', '#' or spaces."""
+    if not _ID.match(value):
+        raise ValueError(f"{what} {value!r} must match [A-Za-z0-9_-]+")
+    return value
+
+
+def _k(robot: str, *parts: str) -> str:
+    return "/".join((PREFIX, check_id(robot), *parts))
+
+
+# robot endpoint ------------------------------------------------------------------------------
+def robot_command(robot: str) -> str:
+    """Pub/sub, client -> robot, 100 Hz, JointCommand (real-time mode)."""
+    return _k(robot, "robot", "command")
+
+
+def robot_state(robot: str) -> str:
+    """Pub/sub, robot -> clients, 100 Hz, JointState."""
+    return _k(robot, "robot", "state")
+
+
+def robot_step(robot: str) -> str:
+    """Queryable, JointCommand -> JointState one tick later (lockstep step mode)."""
+    return _k(robot, "robot", "step")
+
+
+def robot_trajectory(robot: str) -> str:
+    """Queryable, TrajectoryRequest -> TrajectoryResponse (lockstep trajectory mode)."""
+    return _k(robot, "robot", "trajectory")
+
+
+def robot_reset(robot: str) -> str:
+    """Queryable, ResetRequest -> JointState."""
+    return _k(robot, "robot", "reset")
+
+
+def robot_info(robot: str) -> str:
+    """Queryable, InfoRequest -> RobotInfo."""
+    return _k(robot, "robot", "info")
+
+
+# inference service ----------------------------------------------------------------------------
+def inference_filter(robot: str) -> str:
+    """Queryable, FilterRequest -> FeedforwardResponse (BRNN over a whole trajectory)."""
+    return _k(robot, "inference", "filter")
+
+
+def inference_ilc(robot: str) -> str:
+    """Queryable, IlcRequest -> FeedforwardResponse (RNN + ILC)."""
+    return _k(robot, "inference", "ilc")
+
+
+def inference_gradient(robot: str) -> str:
+    """Queryable, GradientRequest -> FeedforwardResponse (adjoint of the forward model)."""
+    return _k(robot, "inference", "gradient")
+
+
+def ilc_progress(robot: str, request_id: str) -> str:
+    """Pub/sub, inference -> client, per ILC iteration, IlcProgress."""
+    return _k(robot, "inference", "ilc", "progress", check_id(request_id, "request id"))
+
+
+def inference_reload(robot: str) -> str:
+    """Queryable, ReloadRequest -> ModelInfo."""
+    return _k(robot, "inference", "reload")
+
+
+def inference_info(robot: str) -> str:
+    """Queryable, InfoRequest -> ModelInfo."""
+    return _k(robot, "inference", "info")
+
+
+def stream_desired(robot: str, session: str) -> str:
+    """Pub/sub, client -> inference, 100 Hz, StreamSample (q_d(t))."""
+    return _k(robot, "inference", "stream", check_id(session, "stream session"), "desired")
+
+
+def stream_feedforward(robot: str, session: str) -> str:
+    """Pub/sub, inference -> client, 100 Hz, FeedforwardSample (q_f(t - T/2 + 1))."""
+    return _k(robot, "inference", "stream", check_id(session, "stream session"), "feedforward")
+
+
+def stream_desired_any(robot: str) -> str:
+    return _k(robot, "inference", "stream", "*", "desired")
+
+
+# teleop service -------------------------------------------------------------------------------
+def teleop_twist(robot: str) -> str:
+    """Pub/sub, input device -> teleop, 100 Hz, Twist."""
+    return _k(robot, "teleop", "twist")
+
+
+def teleop_desired(robot: str) -> str:
+    """Pub/sub, teleop -> inference/coordinator, 100 Hz, DesiredSetpoint (q_d)."""
+    return _k(robot, "teleop", "desired")
+
+
+# discovery ------------------------------------------------------------------------------------
+def alive(robot: str, service: str, instance: str) -> str:
+    """Liveliness token of one running service instance."""
+    return _k(robot, "alive", check_id(service, "service"), check_id(instance, "instance"))
+
+
+def alive_any(service: str = "*", robot: str = "*") -> str:
+    robot_part = robot if robot == "*" else check_id(robot)
+    return "/".join((PREFIX, robot_part, "alive", service, "*"))
+
+
+def parse_alive(key: str) -> tuple[str, str, str]:
+    """(robot, service, instance) of a liveliness key."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != PREFIX or parts[2] != "alive":
+        raise ValueError(f"not a flextrack liveliness key: {key!r}")
+    return parts[1], parts[3], parts[4]
+
+
+ALL = f"{PREFIX}/**"

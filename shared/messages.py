@@ -1,0 +1,262 @@
+"""Every message that crosses a process boundary, as a versioned dataclass.
+
+Symbols in array shapes: J = joints (7 for Baxter's arm), N = samples of a trajectory.
+Every message carries `seq` (sender's sequence number) and `stamp` (sender's wall clock,
+seconds since the epoch). Bump a message's version whenever its fields change meaning;
+receivers refuse versions they do not speak (see `shared.codec.decode`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared.codec import array_field, message
+
+# Bits of JointState.flags / TrajectoryResponse.flags: what the robot's safety layer did.
+FLAG_CLAMPED = 1  # a commanded position was outside the joint limits and was clamped
+FLAG_RATE_LIMITED = 2  # a per-tick setpoint jump exceeded the velocity limit and was limited
+FLAG_WATCHDOG_HOLD = 4  # no command within the timeout: holding the last position
+FLAG_STALE_DROPPED = 8  # a command with an old sequence number was dropped
+
+
+def now() -> float:
+    return time.time()
+
+
+# --- robot endpoint (emulator or a real-robot bridge) -------------------------------------
+
+
+@message("JointCommand", 1)
+@dataclass
+class JointCommand:
+    """Joint position setpoint q_c (rad). Real-time stream and lockstep step request."""
+
+    seq: int
+    stamp: float
+    position: np.ndarray = array_field(("J",))
+
+
+@message("JointState", 1)
+@dataclass
+class JointState:
+    """Measured link-side state, and the command the robot actually applied after safety."""
+
+    seq: int
+    stamp: float
+    tick: int  # robot's own 100 Hz tick counter since start/reset
+    position: np.ndarray = array_field(("J",))  # measured link positions q, rad
+    velocity: np.ndarray = array_field(("J",))  # measured link velocities, rad/s
+    applied: np.ndarray = array_field(("J",))  # setpoint after clamping and rate limiting, rad
+    flags: int = 0  # FLAG_* bits for the command applied at this tick
+    command_seq: int = -1  # seq of the command applied at this tick (-1: none yet)
+
+
+@message("TrajectoryRequest", 1)
+@dataclass
+class TrajectoryRequest:
+    """Lockstep trajectory: play q_c (N x J, one row per 100 Hz tick) as fast as possible.
+
+    With `reset` the robot first rests at `start` (default: its home pose) with motor and
+    link settled; otherwise it continues from its current state.
+    """
+
+    seq: int
+    stamp: float
+    command: np.ndarray = array_field(("N", "J"))
+    start: np.ndarray | None = array_field(("J",), optional=True)
+    reset: bool = True
+
+
+@message("TrajectoryResponse", 1)
+@dataclass
+class TrajectoryResponse:
+    """Row i is the state one tick after command row i was sent."""
+
+    seq: int
+    stamp: float
+    position: np.ndarray = array_field(("N", "J"))
+    velocity: np.ndarray = array_field(("N", "J"))
+    applied: np.ndarray = array_field(("N", "J"))
+    flags: np.ndarray = array_field(("N",), dtype="<i8")
+    sim_seconds: float = 0.0  # wall time the robot spent simulating, s
+
+
+@message("ResetRequest", 1)
+@dataclass
+class ResetRequest:
+    """Bring the robot to rest at `position` (default home). Replies with a JointState."""
+
+    seq: int
+    stamp: float
+    position: np.ndarray | None = array_field(("J",), optional=True)
+
+
+@message("InfoRequest", 1)
+@dataclass
+class InfoRequest:
+    seq: int = 0
+    stamp: float = 0.0
+
+
+@message("RobotInfo", 1)
+@dataclass
+class RobotInfo:
+    """What a client needs to command a robot safely."""
+
+    seq: int
+    stamp: float
+    robot_id: str
+    model: str  # e.g. "baxter_left_arm"
+    kind: str  # "emulator" or "bridge"
+    joint_names: list[str]
+    lower: np.ndarray = array_field(("J",))  # rad
+    upper: np.ndarray = array_field(("J",))  # rad
+    velocity_limit: np.ndarray = array_field(("J",))  # rad/s
+    rate_hz: float = 100.0  # command/measurement rate
+    fingerprint: str = ""  # ArmDescription.fingerprint() of the arm it drives
+    modes: list[str] = field(default_factory=list)  # "realtime", "step", "trajectory"
+    parameters: dict = field(default_factory=dict)  # model parameters, str -> number/str/list
+
+
+@message("ErrorReply", 1)
+@dataclass
+class ErrorReply:
+    """Sent with `reply_err` when a request is refused. `code` is a short machine word."""
+
+    seq: int
+    stamp: float
+    code: str  # "bad_request", "decode_error", "unknown_model", "busy", "internal"
+    message: str
+
+
+# --- inference service ---------------------------------------------------------------------
+
+
+@message("FilterRequest", 1)
+@dataclass
+class FilterRequest:
+    """q_f = BRNN(q_d) over a whole trajectory (N >= T)."""
+
+    seq: int
+    stamp: float
+    desired: np.ndarray = array_field(("N", "J"))
+    model: str = "inverse"
+
+
+@message("FeedforwardResponse", 1)
+@dataclass
+class FeedforwardResponse:
+    seq: int
+    stamp: float
+    feedforward: np.ndarray = array_field(("N", "J"))  # q_f, rad
+    error_history: list[float] = field(
+        default_factory=list
+    )  # ILC: model-predicted error per iteration
+    seconds: float = 0.0
+    model_fingerprint: str = ""
+
+
+@message("IlcRequest", 1)
+@dataclass
+class IlcRequest:
+    """RNN + ILC: refine u from u0 (default q_d) on the forward model."""
+
+    seq: int
+    stamp: float
+    desired: np.ndarray = array_field(("N", "J"))
+    initial: np.ndarray | None = array_field(("N", "J"), optional=True)
+    max_iterations: int = 50
+    tolerance: float = 1e-4  # stop when the relative error decrease is below this
+    request_id: str = ""  # progress is published on keys.ilc_progress(robot, request_id)
+
+
+@message("GradientRequest", 1)
+@dataclass
+class GradientRequest:
+    """Model-based ILC direction for an error measured elsewhere (e.g. on the robot):
+    the adjoint of the forward model at `command`, applied to `error` (N x J)."""
+
+    seq: int
+    stamp: float
+    command: np.ndarray = array_field(("N", "J"))
+    error: np.ndarray = array_field(("N", "J"))
+
+
+@message("IlcProgress", 1)
+@dataclass
+class IlcProgress:
+    seq: int
+    stamp: float
+    request_id: str
+    iteration: int
+    max_iterations: int
+    error: float  # model-predicted l2 tracking error, rad
+
+
+@message("StreamSample", 1)
+@dataclass
+class StreamSample:
+    """One desired setpoint q_d(t) of a real-time stream (client -> inference)."""
+
+    seq: int  # index t of the sample in the stream; a gap is a jump in seq
+    stamp: float
+    position: np.ndarray = array_field(("J",))
+    end: bool = False  # last sample: flush the stream's tail
+    reset: bool = False  # start a new stream at this sample
+
+
+@message("FeedforwardSample", 1)
+@dataclass
+class FeedforwardSample:
+    """q_f(t) for the stream sample with seq == index (inference -> client)."""
+
+    seq: int
+    stamp: float
+    index: int
+    feedforward: np.ndarray = array_field(("J",))
+    latency_s: float = 0.0  # from the arrival of the newest needed q_d to publication
+
+
+@message("ReloadRequest", 1)
+@dataclass
+class ReloadRequest:
+    seq: int
+    stamp: float
+    models_dir: str = ""  # empty: reload from the directory the service started with
+
+
+@message("ModelInfo", 1)
+@dataclass
+class ModelInfo:
+    seq: int
+    stamp: float
+    models: dict = field(default_factory=dict)  # name -> {fingerprint, window, params, test_mse}
+
+
+# --- teleop service ------------------------------------------------------------------------
+
+
+@message("Twist", 1)
+@dataclass
+class Twist:
+    """Commanded end-effector velocity v_d: angular (rad/s) then linear (m/s), base frame."""
+
+    seq: int
+    stamp: float
+    twist: np.ndarray = array_field((6,))
+    deadman: bool = True
+
+
+@message("DesiredSetpoint", 1)
+@dataclass
+class DesiredSetpoint:
+    """q_d(t) produced by the teleop QP at 100 Hz, with why velocity was zeroed, if it was."""
+
+    seq: int
+    stamp: float
+    position: np.ndarray = array_field(("J",))
+    joint_velocity: np.ndarray = array_field(("J",))
+    status: str = "ok"  # "ok", "deadman_released", "input_lost", "infeasible", "solver_error"

@@ -1,0 +1,434 @@
+"""Zenoh configuration and the small service toolkit every flextrack process uses.
+
+Topology by default: one router on loopback (`tcp/127.0.0.1:7447`, an embedded Python
+session in router mode, see `Router`), every service a client of it, multicast scouting
+off. Override per process with flags or environment (read once at the CLI edge, see
+`ZenohSettings.from_env`), or hand over a full zenoh JSON5 file for multi-host setups
+(`zenohd` routers on several hosts, TLS, access control).
+
+    settings = ZenohSettings.from_env()              # FLEXTRACK_ZENOH_* variables
+    with Node(settings, robot="baxter", service="robot_emulator", instance="0") as node:
+        node.serve(keys.robot_info("baxter"), InfoRequest, lambda req: info)
+        node.wait_for_shutdown()                     # SIGINT / SIGTERM
+
+Callbacks never run user code: each queryable and subscriber has a FIFO channel drained by
+a worker thread of its own, so a slow handler never stalls Zenoh's threads.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import zenoh
+
+from shared import keys
+from shared.codec import DecodeError, decode, encode
+from shared.messages import ErrorReply, now
+
+log = logging.getLogger("flextrack.transport")
+M = TypeVar("M")
+R = TypeVar("R")
+
+DEFAULT_ROUTER_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How this process joins the Zenoh network."""
+
+    mode: str = "client"  # services are clients of one router; "peer" for a mesh
+    connect: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    listen: tuple[str, ...] = ()  # clients listen nowhere; routers on their endpoint
+    config_file: str | None = None  # a full zenoh JSON5 config; the fields above then only
+    # override what is set explicitly via env/flags
+    extra: Mapping[str, Any] = field(default_factory=dict)  # json5 path -> value overrides
+
+    @classmethod
+    def from_env(cls, environ: Mapping[str, str] | None = None, **overrides: Any) -> ZenohSettings:
+        """FLEXTRACK_ZENOH_CONNECT (comma list), _LISTEN, _MODE, _CONFIG; then overrides."""
+        env = os.environ if environ is None else environ
+        kwargs: dict[str, Any] = {}
+        if env.get("FLEXTRACK_ZENOH_CONNECT"):
+            kwargs["connect"] = tuple(
+                e.strip() for e in env["FLEXTRACK_ZENOH_CONNECT"].split(",") if e.strip()
+            )
+        if env.get("FLEXTRACK_ZENOH_LISTEN"):
+            kwargs["listen"] = tuple(
+                e.strip() for e in env["FLEXTRACK_ZENOH_LISTEN"].split(",") if e.strip()
+            )
+        if env.get("FLEXTRACK_ZENOH_MODE"):
+            kwargs["mode"] = env["FLEXTRACK_ZENOH_MODE"]
+        if env.get("FLEXTRACK_ZENOH_CONFIG"):
+            kwargs["config_file"] = env["FLEXTRACK_ZENOH_CONFIG"]
+        kwargs.update({k: v for k, v in overrides.items() if v is not None})
+        for k in ("connect", "listen"):
+            if isinstance(kwargs.get(k), str):
+                kwargs[k] = tuple(e for e in kwargs[k].split(",") if e)
+        return cls(**kwargs)
+
+    @property
+    def router_endpoint(self) -> str:
+        return self.connect[0] if self.connect else DEFAULT_ENDPOINT
+
+    def as_env(self) -> dict[str, str]:
+        """Environment that makes a child process join the same network."""
+        env = {"FLEXTRACK_ZENOH_CONNECT": ",".join(self.connect), "FLEXTRACK_ZENOH_MODE": self.mode}
+        if self.config_file:
+            env["FLEXTRACK_ZENOH_CONFIG"] = self.config_file
+        return env
+
+
+def build_config(settings: ZenohSettings) -> zenoh.Config:
+    if settings.config_file:
+        try:
+            config = zenoh.Config.from_file(settings.config_file)
+        except Exception as exc:
+            raise RuntimeError(f"cannot load zenoh config {settings.config_file}: {exc}") from exc
+    else:
+        config = zenoh.Config()
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
+    config.insert_json5("mode", json.dumps(settings.mode))
+    config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+    config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    for path, value in settings.extra.items():
+        config.insert_json5(path, json.dumps(value))
+    return config
+
+
+def _endpoint_host_port(endpoint: str) -> tuple[str, int]:
+    proto, _, addr = endpoint.partition("/")
+    host, _, port = addr.rpartition(":")
+    if not proto or not host or not port.isdigit():
+        raise ValueError(f"endpoint {endpoint!r} is not like tcp/127.0.0.1:7447")
+    return host.strip("[]"), int(port)
+
+
+def endpoint_reachable(endpoint: str, timeout: float = 0.3) -> bool:
+    """True if something accepts TCP connections at a tcp/host:port endpoint."""
+    try:
+        host, port = _endpoint_host_port(endpoint)
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def open_session(settings: ZenohSettings, retries: float = 5.0) -> zenoh.Session:
+    """Open a session; clients retry for `retries` s so services can start before the router."""
+    deadline = time.monotonic() + retries
+    while True:
+        try:
+            return zenoh.open(build_config(settings))
+        except Exception as exc:  # zenoh raises ZError; message says what failed
+            if time.monotonic() >= deadline:
+                raise RuntimeError(
+                    f"cannot join zenoh network via {list(settings.connect)} "
+                    f"as {settings.mode}: {exc}. "
+                    "Is a router running? (`flextrack up` starts one)"
+                ) from exc
+            time.sleep(0.2)
+
+
+class Router:
+    """An embedded Zenoh router (a Python session in router mode): no separate install."""
+
+    def __init__(self, endpoint: str = DEFAULT_ENDPOINT, config_file: str | None = None):
+        self.endpoint = endpoint
+        settings = ZenohSettings(
+            mode="router", connect=(), listen=(endpoint,), config_file=config_file
+        )
+        self.session = zenoh.open(build_config(settings))
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> Router:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RemoteError(RuntimeError):
+    """A service refused a request; `code` is ErrorReply.code."""
+
+    def __init__(self, key: str, code: str, message: str):
+        super().__init__(f"{key}: {code}: {message}")
+        self.key, self.code, self.message = key, code, message
+
+
+class NoReply(TimeoutError):
+    pass
+
+
+class RequestRejected(ValueError):
+    """Raise from a handler to reply_err with code 'bad_request' and this message."""
+
+    def __init__(self, message: str, code: str = "bad_request"):
+        super().__init__(message)
+        self.code = code
+
+
+class Node:
+    """One Zenoh session with a liveliness token, worker-thread handlers and clean shutdown."""
+
+    def __init__(
+        self, settings: ZenohSettings, robot: str, service: str, instance: str | None = None
+    ):
+        self.robot = keys.check_id(robot)
+        self.service = service
+        self.instance = instance or uuid.uuid4().hex[:8]
+        self.session = open_session(settings)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._entities: list[Any] = []
+        self._seq = 0
+        self._seq_lock = threading.Lock()
+        self.token = None
+
+    # lifecycle ---------------------------------------------------------------------------
+    def announce(self) -> None:
+        """Declare the liveliness token: call once every endpoint is declared."""
+        self.token = self.session.liveliness().declare_token(
+            keys.alive(self.robot, self.service, self.instance)
+        )
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT/SIGTERM set the stop flag; the main thread then closes the session."""
+
+        def handler(signum: int, _frame: Any) -> None:
+            log.info("signal %s: shutting down %s", signum, self.service)
+            self._stop.set()
+
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def wait_for_shutdown(self, poll: float = 0.2) -> None:
+        while not self._stop.wait(poll):
+            pass
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.token is not None:
+            self.token.undeclare()
+            self.token = None
+        for entity in reversed(self._entities):
+            with contextlib.suppress(Exception):  # already gone with the session
+                entity.undeclare()
+        self._entities.clear()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.session.close()
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def next_seq(self) -> int:
+        with self._seq_lock:
+            self._seq += 1
+            return self._seq
+
+    def _spawn(self, target: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    # endpoints ---------------------------------------------------------------------------
+    def publisher(self, key: str, realtime: bool = True) -> zenoh.Publisher:
+        """Command/state streams: real-time priority, express, drop rather than queue."""
+        if realtime:
+            pub = self.session.declare_publisher(
+                key, priority=zenoh.Priority.REAL_TIME, express=True,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )  # fmt: skip
+        else:
+            pub = self.session.declare_publisher(key)
+        self._entities.append(pub)
+        return pub
+
+    def serve(
+        self,
+        key: str,
+        request_cls: type[M],
+        handler: Callable[[M], Any],
+        dims: Mapping[str, int] | None = None,
+        realtime: bool = False,
+    ) -> None:
+        """Queryable on `key`: decode -> handler -> encode reply. Any failure becomes an
+        ErrorReply (reply_err) and a log line; the worker keeps serving."""
+        queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256))
+        self._entities.append(queryable)
+        reply_opts: dict[str, Any] = {}
+        if realtime:
+            reply_opts = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+
+        def worker() -> None:
+            for query in queryable:
+                with query:
+                    self._answer(query, key, request_cls, handler, dims, reply_opts)
+
+        self._spawn(worker, f"serve:{key}")
+
+    def _answer(
+        self,
+        query: zenoh.Query,
+        key: str,
+        request_cls: type,
+        handler: Callable,
+        dims: Mapping[str, int] | None,
+        reply_opts: dict[str, Any],
+    ) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            request = decode(payload, request_cls, dict(dims or {}))
+            reply = handler(request)
+            query.reply(query.key_expr, encode(reply), **reply_opts)
+        except DecodeError as exc:
+            self._reply_error(query, key, "decode_error", str(exc))
+        except RequestRejected as exc:
+            self._reply_error(query, key, exc.code, str(exc))
+        except Exception as exc:  # a bug must not take the service down
+            log.exception("handler for %s failed", key)
+            self._reply_error(query, key, "internal", f"{type(exc).__name__}: {exc}")
+
+    def _reply_error(self, query: zenoh.Query, key: str, code: str, message: str) -> None:
+        log.warning("%s: refused request: %s: %s", key, code, message)
+        try:
+            query.reply_err(
+                encode(ErrorReply(seq=self.next_seq(), stamp=now(), code=code, message=message))
+            )
+        except Exception:
+            log.exception("could not send error reply on %s", key)
+
+    def subscribe(
+        self,
+        key: str,
+        msg_cls: type[M],
+        handler: Callable[[M, str], None],
+        dims: Mapping[str, int] | None = None,
+        latest_only: bool = False,
+    ) -> None:
+        """Subscriber drained by a worker thread; bad samples are logged and skipped.
+
+        `latest_only` uses a ring of one: a slow consumer sees the newest sample, never a
+        backlog (right for state streams; commands keep FIFO so none is silently lost).
+        """
+        channel = zenoh.handlers.RingChannel(1) if latest_only else zenoh.handlers.FifoChannel(1024)
+        sub = self.session.declare_subscriber(key, channel)
+        self._entities.append(sub)
+
+        def worker() -> None:
+            for sample in sub:
+                try:
+                    msg = decode(sample.payload.to_bytes(), msg_cls, dict(dims or {}))
+                except DecodeError as exc:
+                    log.warning("%s: dropped bad sample: %s", sample.key_expr, exc)
+                    continue
+                try:
+                    handler(msg, str(sample.key_expr))
+                except Exception:
+                    log.exception("subscriber handler for %s failed", key)
+
+        self._spawn(worker, f"sub:{key}")
+
+    def request(
+        self,
+        key: str,
+        msg: Any,
+        reply_cls: type[R],
+        timeout: float = 10.0,
+        dims: Mapping[str, int] | None = None,
+    ) -> R:
+        return request(self.session, key, msg, reply_cls, timeout, dims)
+
+
+def request(
+    session: zenoh.Session,
+    key: str,
+    msg: Any,
+    reply_cls: type[R],
+    timeout: float = 10.0,
+    dims: Mapping[str, int] | None = None,
+    realtime: bool = False,
+) -> R:
+    """One query, one decoded reply. Raises RemoteError (refused) or NoReply (nobody answered)."""
+    opts: dict[str, Any] = {}
+    if realtime:
+        opts = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+    replies = session.get(key, payload=encode(msg), timeout=timeout, **opts)
+    for reply in replies:
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), reply_cls, dict(dims or {}))
+        raw = reply.err.payload.to_bytes()
+        try:
+            err = decode(raw, ErrorReply)
+        except DecodeError:
+            raise RemoteError(key, "error", raw.decode(errors="replace")) from None
+        raise RemoteError(key, err.code, err.message)
+    raise NoReply(f"no reply from {key} within {timeout} s (is the service running?)")
+
+
+@dataclass(frozen=True)
+class ServiceInstance:
+    robot: str
+    service: str
+    instance: str
+
+
+def discover(
+    session: zenoh.Session, service: str = "*", robot: str = "*", timeout: float = 1.0
+) -> list[ServiceInstance]:
+    """Services currently announced by liveliness tokens."""
+    found = []
+    for reply in session.liveliness().get(keys.alive_any(service, robot), timeout=timeout):
+        if reply.ok is not None:
+            try:
+                found.append(ServiceInstance(*keys.parse_alive(str(reply.ok.key_expr))))
+            except ValueError:
+                continue
+    return sorted(set(found), key=lambda s: (s.robot, s.service, s.instance))
+
+
+def wait_for_service(
+    session: zenoh.Session, service: str, robot: str = "*", timeout: float = 20.0, count: int = 1
+) -> list[ServiceInstance]:
+    """Block until at least `count` instances of `service` are announced."""
+    deadline = time.monotonic() + timeout
+    while True:
+        found = discover(session, service, robot, timeout=0.5)
+        if len(found) >= count:
+            return found
+        if time.monotonic() > deadline:
+            raise TimeoutError(
+                f"{service} on robot {robot!r} did not announce itself within {timeout} s"
+            )
+        time.sleep(0.1)
