@@ -432,3 +432,23 @@ def wait_for_service(
                 f"{service} on robot {robot!r} did not announce itself within {timeout} s"
             )
         time.sleep(0.1)
+
+
+def add_zenoh_arguments(parser: Any) -> None:
+    """The flags every service's __main__ accepts (argparse), mirrored by FLEXTRACK_ZENOH_*."""
+    parser.add_argument(
+        "--connect", help=f"comma-separated zenoh endpoints (default: env or {DEFAULT_ENDPOINT})"
+    )
+    parser.add_argument("--mode", choices=["client", "peer"], help="zenoh session mode")
+    parser.add_argument("--zenoh-config", help="a zenoh JSON5 config file (multi-host, TLS, ACL)")
+    parser.add_argument("--log-level", default=os.environ.get("FLEXTRACK_LOG_LEVEL", "INFO"))
+
+
+def settings_from_args(args: Any) -> ZenohSettings:
+    logging.basicConfig(
+        level=getattr(logging, str(args.log_level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    return ZenohSettings.from_env(
+        connect=args.connect, mode=args.mode, config_file=args.zenoh_config
+    )
