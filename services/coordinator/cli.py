@@ -1,0 +1,70 @@
+"""flextrack: the coordinator CLI (the paper's MATLAB script, as a command line).
+
+    flextrack demo                     # the whole pipeline, reduced scale
+    flextrack coupling                 # Fig. 2: move joint 4 only, watch the others
+    flextrack bench emulator --json    # realtime factor, step round trip, tick jitter
+
+Each command uses the services already running on the Zenoh network (found by liveliness)
+or starts an embedded set for its own duration.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from services.coordinator.context import CliContext
+from shared.keys import DEFAULT_ROBOT
+from shared.transport import ZenohSettings
+
+app = typer.Typer(
+    help=__doc__, no_args_is_help=True, add_completion=False, pretty_exceptions_show_locals=False
+)
+bench = typer.Typer(
+    help="Benchmarks: human tables, or one JSON object with --json.", no_args_is_help=True
+)
+app.add_typer(bench, name="bench")
+
+
+@app.callback()
+def _global(
+    ctx: typer.Context,
+    robot: str = typer.Option(
+        DEFAULT_ROBOT,
+        "--robot",
+        envvar="FLEXTRACK_ROBOT",
+        help="robot id (key prefix flextrack/<robot>/)",
+    ),
+    connect: str = typer.Option(
+        None, "--connect", help="zenoh router endpoint(s), comma-separated"
+    ),
+    zenoh_config: Path = typer.Option(None, "--zenoh-config", help="zenoh JSON5 config file"),
+    workdir: Path = typer.Option(
+        Path(os.environ.get("FLEXTRACK_WORKDIR", "runs")),
+        "--workdir",
+        help="where datasets, models, reports and logs go",
+    ),
+    no_embedded: bool = typer.Option(
+        False, "--no-embedded", help="fail instead of starting services that are not running"
+    ),
+) -> None:
+    settings = ZenohSettings.from_env(
+        connect=connect, config_file=str(zenoh_config) if zenoh_config else None
+    )
+    ctx.obj = CliContext(settings=settings, robot=robot, workdir=workdir, embedded=not no_embedded)
+
+
+def _mount(module_app: typer.Typer, target: typer.Typer) -> None:
+    """Flatten a command module's commands into `target` (no extra sub-group level)."""
+    target.registered_commands.extend(module_app.registered_commands)
+    target.registered_groups.extend(module_app.registered_groups)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
