@@ -1,0 +1,172 @@
+"""Client side of the robot endpoint contract (docs/protocol.md), for the emulator or a bridge.
+
+    with RobotClient(session, "baxter") as robot:
+        info = robot.info()
+        robot.reset(info_home)                    # rest at a pose
+        state = robot.step(q_c)                   # lockstep: state one tick later
+        resp = robot.run_trajectory(q_c_array)    # lockstep: the whole response at once
+
+Every call validates replies against the arm's joint count and raises RemoteError when the
+robot refuses a request (the robot's ErrorReply message is in the exception).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from shared import keys
+from shared.codec import encode
+from shared.messages import (
+    InfoRequest,
+    JointCommand,
+    JointState,
+    ResetRequest,
+    RobotInfo,
+    TrajectoryRequest,
+    TrajectoryResponse,
+    now,
+)
+from shared.robot_description import load_arm
+from shared.transport import Node, discover, request
+
+
+class RobotMismatch(RuntimeError):
+    """The endpoint drives a different arm than this build was made for."""
+
+
+@dataclass
+class RobotClient:
+    """Talks to one robot id. Thread-safe for one caller at a time per method."""
+
+    session: zenoh.Session
+    robot: str
+    timeout: float = 10.0  # s, for single-tick requests
+    trajectory_timeout: float = 600.0  # s, a whole 2500-tick trajectory on a slow host
+
+    def __post_init__(self) -> None:
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._info: RobotInfo | None = None
+        self._publisher: zenoh.Publisher | None = None
+
+    def _next_seq(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    @property
+    def dims(self) -> dict[str, int]:
+        return {"J": len(self.info().joint_names)}
+
+    def info(self, refresh: bool = False) -> RobotInfo:
+        if self._info is None or refresh:
+            self._info = request(
+                self.session,
+                keys.robot_info(self.robot),
+                InfoRequest(seq=self._next_seq(), stamp=now()),
+                RobotInfo,
+                self.timeout,
+            )
+        return self._info
+
+    def check_arm(self) -> RobotInfo:
+        """Refuse to drive an endpoint whose arm differs from the local robot description."""
+        info = self.info()
+        arm = load_arm()
+        if tuple(info.joint_names) != arm.joint_names or (
+            info.fingerprint and info.fingerprint != arm.fingerprint()
+        ):
+            raise RobotMismatch(
+                f"robot {self.robot!r} drives {info.model} {info.joint_names} "
+                f"(fingerprint {info.fingerprint}); this build expects {arm.joint_names} "
+                f"(fingerprint {arm.fingerprint()})"
+            )
+        return info
+
+    def reset(self, position: np.ndarray | None = None) -> JointState:
+        msg = ResetRequest(
+            seq=self._next_seq(),
+            stamp=now(),
+            position=None if position is None else np.asarray(position, float),
+        )
+        return request(
+            self.session, keys.robot_reset(self.robot), msg, JointState, self.timeout, self.dims
+        )
+
+    def step(self, command: np.ndarray) -> JointState:
+        """Lockstep: apply one setpoint, get the state one 100 Hz tick later."""
+        msg = JointCommand(seq=self._next_seq(), stamp=now(), position=np.asarray(command, float))
+        return request(
+            self.session,
+            keys.robot_step(self.robot),
+            msg,
+            JointState,
+            self.timeout,
+            self.dims,
+            realtime=True,
+        )
+
+    def run_trajectory(
+        self, command: np.ndarray, start: np.ndarray | None = None, reset: bool = True
+    ) -> TrajectoryResponse:
+        """Lockstep trajectory: row i of the reply is the state one tick after command row i."""
+        msg = TrajectoryRequest(
+            seq=self._next_seq(), stamp=now(), command=np.asarray(command, float),
+            start=None if start is None else np.asarray(start, float), reset=reset,
+        )  # fmt: skip
+        return request(
+            self.session,
+            keys.robot_trajectory(self.robot),
+            msg,
+            TrajectoryResponse,
+            self.trajectory_timeout,
+            self.dims,
+        )
+
+    def send_command(self, command: np.ndarray) -> int:
+        """Real-time mode: publish one setpoint; returns its sequence number."""
+        if self._publisher is None:
+            self._publisher = self.session.declare_publisher(
+                keys.robot_command(self.robot), priority=zenoh.Priority.REAL_TIME, express=True,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )  # fmt: skip
+        seq = self._next_seq()
+        self._publisher.put(
+            encode(JointCommand(seq=seq, stamp=now(), position=np.asarray(command, float)))
+        )
+        return seq
+
+    def close(self) -> None:
+        if self._publisher is not None:
+            self._publisher.undeclare()
+            self._publisher = None
+
+    def __enter__(self) -> RobotClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def robot_ids(session: zenoh.Session, timeout: float = 1.0) -> list[str]:
+    """Robot ids with a live emulator or bridge, in stable order."""
+    found = discover(session, "robot_emulator", timeout=timeout) + discover(
+        session, "rr_bridge", timeout=timeout
+    )
+    return sorted({s.robot for s in found})
+
+
+@contextmanager
+def coordinator_node(ctx_obj, name: str = "coordinator") -> Iterator[Node]:
+    """A client session for coordinator commands (no liveliness token: it serves nothing)."""
+    node = Node(ctx_obj.settings, robot=ctx_obj.robot, service=name)
+    try:
+        yield node
+    finally:
+        node.close()
