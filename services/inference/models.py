@@ -1,0 +1,385 @@
+"""The two learned models of the paper, their checkpoints and whole-trajectory window helpers.
+
+    >>> cfg = ModelConfig(kind="forward", joints=7, window=50, hidden=32, layers=4, dropout=0.5)
+    >>> model = ForwardGRU(cfg)
+    >>> model.fit_normalisation(inputs, targets)    # windows (M, T, J), targets (M, J), rad
+    >>> q_next = model(windows)                     # (B, T, J) rad -> (B, J) rad
+    >>> q_pred = model(forward_windows(u, cfg.window))   # whole trajectory (N, J) -> (N, J)
+    >>> save_checkpoint("fwd.pt", model, meta)
+    >>> model, meta = load_checkpoint("fwd.pt", expect_arm_fingerprint=load_arm().fingerprint())
+
+Both models take and return RAW joint angles in rad; the per-joint normalisation lives inside
+the module as buffers (saved with the weights), so no caller can forget or mismatch it.
+
+Both models predict a *residual* around an anchor sample of their input window (the forward
+model around the last commanded setpoint u(t+T-1), the inverse model around the window centre
+q(t)), i.e. output = anchor + out_mean + out_std * net(normalised window). A flexible joint's
+response is the command plus a small lag/overshoot; learning only that small difference puts the
+network's precision where the tracking error is (without it a small GRU spends its capacity
+reproducing the absolute angle and cannot beat "output = input"). `ModelConfig.residual=False`
+gives the plain formulation for comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+CHECKPOINT_FORMAT = "flextrack-checkpoint"
+CHECKPOINT_VERSION = 1
+MODEL_KINDS = ("forward", "inverse")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is unreadable, of an unknown version, or for another robot."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of one model; stored in the checkpoint so it can be rebuilt exactly."""
+
+    kind: str = "forward"  # "forward" (causal GRU, q_d window -> q) or "inverse" (BiGRU)
+    joints: int = 7  # J: joints in and out (the paper models all 7 jointly for coupling)
+    window: int = 50  # T: samples per input window (paper: 50 at 100 Hz = 0.5 s)
+    hidden: int = 32  # GRU hidden units per layer (per direction for the BiGRU)
+    layers: int = 4  # stacked GRU layers (paper: 4 forward, 2 inverse)
+    dropout: float = 0.5  # between GRU layers, training only (paper: 0.5, forward model)
+    residual: bool = True  # predict output - anchor sample (see module docstring)
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+        for name in ("joints", "window", "hidden", "layers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.kind == "inverse" and self.window < 2:
+            raise ValueError(f"the inverse model needs window >= 2, got {self.window}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @staticmethod
+    def default(kind: str, joints: int = 7) -> ModelConfig:
+        """The defaults of the paper's architectures (hidden sizes chosen by measured test
+        error, see services/inference/train.py)."""
+        if kind == "forward":
+            return ModelConfig("forward", joints, 50, hidden=32, layers=4, dropout=0.5)
+        if kind == "inverse":
+            return ModelConfig("inverse", joints, 50, hidden=32, layers=2, dropout=0.0)
+        raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {kind!r}")
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Per-joint affine maps: x_n = (x - in_mean) / in_std, y = anchor + out_mean + out_std * y_n
+    (rad; without residual the anchor is 0)."""
+
+    in_mean: tuple[float, ...]
+    in_std: tuple[float, ...]
+    out_mean: tuple[float, ...]
+    out_std: tuple[float, ...]
+
+    @staticmethod
+    def identity(joints: int) -> Normalisation:
+        return Normalisation((0.0,) * joints, (1.0,) * joints, (0.0,) * joints, (1.0,) * joints)
+
+
+class _WindowModel(nn.Module):
+    """Shared plumbing: shape checks, normalisation buffers, residual anchor."""
+
+    config: ModelConfig
+
+    def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
+        super().__init__()
+        self.config = config
+        J = config.joints
+        for name in ("in_mean", "in_std", "out_mean", "out_std"):
+            self.register_buffer(name, torch.zeros(J))
+        self.set_normalisation(normalisation or Normalisation.identity(J))
+
+    def anchor_index(self) -> int:
+        """Which sample of the window the residual is taken around."""
+        raise NotImplementedError
+
+    def _core(self, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def set_normalisation(self, n: Normalisation) -> None:
+        J = self.config.joints
+        for name in ("in_mean", "in_std", "out_mean", "out_std"):
+            v = torch.as_tensor(getattr(n, name), dtype=torch.float32)
+            if v.shape != (J,):
+                raise ValueError(f"normalisation {name} must have {J} values, got {tuple(v.shape)}")
+            if name.endswith("std") and not bool((v > 0).all()):
+                raise ValueError(f"normalisation {name} must be > 0, got {v.tolist()}")
+            getattr(self, name).copy_(v)
+
+    def normalisation(self) -> Normalisation:
+        keys = ("in_mean", "in_std", "out_mean", "out_std")
+        return Normalisation(*(tuple(float(x) for x in getattr(self, k)) for k in keys))
+
+    @torch.no_grad()
+    def fit_normalisation(self, windows: Tensor, targets: Tensor, min_std: float = 1e-4) -> None:
+        """Set the buffers from training data: windows (M, T, J), targets (M, J), rad.
+
+        `min_std` (rad) keeps a joint that barely moves in the data from being amplified."""
+        windows = torch.as_tensor(windows, dtype=torch.float32)
+        targets = torch.as_tensor(targets, dtype=torch.float32)
+        self._check(windows)
+        if targets.shape != (windows.shape[0], self.config.joints):
+            raise ValueError(
+                f"targets must be (M={windows.shape[0]}, J={self.config.joints}), "
+                f"got {tuple(targets.shape)}"
+            )
+        flat = windows.reshape(-1, self.config.joints)
+        y = targets - self._anchor(windows)
+        self.set_normalisation(
+            Normalisation(
+                tuple(flat.mean(0).tolist()),
+                tuple(flat.std(0).clamp_min(min_std).tolist()),
+                tuple(y.mean(0).tolist()),
+                tuple(y.std(0).clamp_min(min_std).tolist()),
+            )
+        )
+
+    def _anchor(self, window: Tensor) -> Tensor:
+        if not self.config.residual:
+            return torch.zeros_like(window[:, 0, :])
+        return window[:, self.anchor_index(), :]
+
+    def _check(self, window: Tensor) -> None:
+        T, J = self.config.window, self.config.joints
+        if window.ndim != 3 or window.shape[1] != T or window.shape[2] != J:
+            raise ValueError(
+                f"{type(self).__name__} expects a window (B, T={T}, J={J}) in rad, "
+                f"got {tuple(window.shape)}"
+            )
+
+    def forward(self, window: Tensor) -> Tensor:
+        """window (B, T, J) rad -> (B, J) rad. Differentiable w.r.t. the window."""
+        self._check(window)
+        x = (window - self.in_mean) / self.in_std
+        return self._anchor(window) + self.out_mean + self.out_std * self._core(x)
+
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+
+class ForwardGRU(_WindowModel):
+    """Forward dynamics (paper Fig. 3a): q_d(t .. t+T-1) -> q(t+T), a causal stacked GRU whose
+    last hidden state feeds a linear head."""
+
+    def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
+        if config.kind != "forward":
+            raise ValueError(
+                f"ForwardGRU needs a ModelConfig with kind='forward', got {config.kind!r}"
+            )
+        super().__init__(config, normalisation)
+        self.gru = nn.GRU(
+            config.joints,
+            config.hidden,
+            num_layers=config.layers,
+            batch_first=True,
+            dropout=config.dropout if config.layers > 1 else 0.0,
+        )
+        self.head = nn.Linear(config.hidden, config.joints)
+
+    def anchor_index(self) -> int:
+        return self.config.window - 1  # the most recent command
+
+    def _core(self, x: Tensor) -> Tensor:
+        out, _ = self.gru(x)
+        return self.head(out[:, -1, :])
+
+
+class InverseBiGRU(_WindowModel):
+    """Inverse dynamics (paper Fig. 3b): q(t-T/2 .. t+T/2-1) -> q_d(t), a bidirectional GRU;
+    the head reads the forward direction's last state and the backward direction's first
+    state, each of which has seen the whole window."""
+
+    def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
+        if config.kind != "inverse":
+            raise ValueError(
+                f"InverseBiGRU needs a ModelConfig with kind='inverse', got {config.kind!r}"
+            )
+        super().__init__(config, normalisation)
+        self.gru = nn.GRU(
+            config.joints,
+            config.hidden,
+            num_layers=config.layers,
+            batch_first=True,
+            bidirectional=True,
+            dropout=config.dropout if config.layers > 1 else 0.0,
+        )
+        self.head = nn.Linear(2 * config.hidden, config.joints)
+
+    def anchor_index(self) -> int:
+        return self.config.window // 2  # sample t of the window t-T/2 .. t+T/2-1
+
+    def _core(self, x: Tensor) -> Tensor:
+        out, _ = self.gru(x)
+        H = self.config.hidden
+        return self.head(torch.cat([out[:, -1, :H], out[:, 0, H:]], dim=-1))
+
+
+def build_model(config: ModelConfig, normalisation: Normalisation | None = None) -> _WindowModel:
+    return (ForwardGRU if config.kind == "forward" else InverseBiGRU)(config, normalisation)
+
+
+# ---------------------------------------------------------------- whole-trajectory helpers
+
+
+def forward_windows(u: Tensor, T: int) -> Tensor:
+    """Causal windows of a command trajectory for the forward model.
+
+    u (..., N, J) rad -> (..., N, T, J) where row t is u(t-T .. t-1), so `model(row t)`
+    predicts q(t) (the paper's q_d(t'..t'+T-1) -> q(t'+T) with t' = t - T). Samples before the
+    start are u[0]: trajectories start at rest, so the robot sat at u[0] before t = 0. Built
+    with pad + unfold, hence differentiable w.r.t. u (ILC backpropagates through it)."""
+    _check_traj(u, T)
+    pad = u[..., :1, :].expand(*u.shape[:-2], T, u.shape[-1])
+    padded = torch.cat([pad, u], dim=-2)  # (..., N+T, J)
+    w = padded.unfold(-2, T, 1)  # (..., N+1, J, T)
+    return w[..., : u.shape[-2], :, :].transpose(-1, -2)
+
+
+def centered_windows(x: Tensor, T: int) -> Tensor:
+    """Centred windows for the bidirectional inverse model.
+
+    x (..., N, J) rad -> (..., N, T, J) where row t is x(t-T//2 .. t-T//2+T-1) (for even T:
+    t-T/2 .. t+T/2-1, the paper's BRNN window), so `model(row t)` estimates q_d(t). Samples
+    outside the trajectory repeat the first/last sample: trajectories start and end at rest.
+    Differentiable w.r.t. x."""
+    _check_traj(x, T)
+    h = T // 2
+    lead = x[..., :1, :].expand(*x.shape[:-2], h, x.shape[-1])
+    tail = x[..., -1:, :].expand(*x.shape[:-2], T - h - 1, x.shape[-1])
+    padded = torch.cat([lead, x, tail], dim=-2)  # (..., N+T-1, J)
+    return padded.unfold(-2, T, 1).transpose(-1, -2)
+
+
+def _check_traj(x: Tensor, T: int) -> None:
+    if x.ndim < 2 or x.shape[-2] < 1:
+        raise ValueError(f"expected a trajectory (..., N, J) with N >= 1, got {tuple(x.shape)}")
+    if T < 1:
+        raise ValueError(f"window length T must be >= 1, got {T}")
+
+
+def predict_trajectory(model: _WindowModel, x: Tensor, chunk: int = 4096) -> Tensor:
+    """Run a model over a whole trajectory x (N, J) rad -> (N, J) rad.
+
+    Forward model: x is the command u, row t of the result is the predicted q(t).
+    Inverse model: x is the desired q_d, row t is the feedforward q_f(t) = BRNN(q_d window).
+    Chunked to bound memory; keeps the autograd graph (wrap in torch.no_grad() if unneeded)."""
+    T = model.config.window
+    windows = (forward_windows if model.config.kind == "forward" else centered_windows)(x, T)
+    return torch.cat([model(windows[i : i + chunk]) for i in range(0, len(windows), chunk)])
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """Everything needed to use a trained model and trace it back to its data."""
+
+    config: ModelConfig  # architecture, rebuilt on load
+    joint_names: tuple[str, ...]  # column order of inputs and outputs
+    arm_fingerprint: str  # shared.robot_description ArmDescription.fingerprint()
+    dataset_fingerprint: str  # shared.dataset Dataset.fingerprint() of the training data
+    train_mse: float  # rad^2, final, on training windows
+    test_mse: float  # rad^2, final, on windows of held-out trajectories
+    iterations: int  # optimiser steps taken
+    rate_hz: float = 100.0  # sample rate the windows assume
+    robot_model: str = ""  # human-readable robot name
+    dataset_path: str = ""  # where the training data was (informational)
+    normalisation: Normalisation | None = None  # filled from the model by save_checkpoint
+    created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    torch_version: str = str(torch.__version__)
+
+
+def save_checkpoint(path: str | Path, model: _WindowModel, meta: CheckpointMeta) -> Path:
+    """Write weights + meta atomically (tmp file in the same directory, then os.replace), so a
+    reader never sees half a checkpoint."""
+    path = Path(path)
+    if meta.config != model.config:
+        raise ValueError(f"meta.config {meta.config} does not match the model's {model.config}")
+    if len(meta.joint_names) != model.config.joints:
+        raise ValueError(
+            f"{len(meta.joint_names)} joint names for a {model.config.joints}-joint model"
+        )
+    meta = dataclasses.replace(meta, normalisation=model.normalisation())
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "meta": _meta_to_dict(meta),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(
+    path: str | Path, expect_arm_fingerprint: str | None = None
+) -> tuple[_WindowModel, CheckpointMeta]:
+    """Rebuild the model (in eval mode) and its meta. Raises CheckpointError for a missing,
+    corrupted or unknown-version file, or (with `expect_arm_fingerprint`) another robot's."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several unrelated types for a damaged file
+        raise CheckpointError(f"checkpoint {path} is corrupted or not a torch file: {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path} is not a flextrack checkpoint (no '{CHECKPOINT_FORMAT}')")
+    if payload.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path} has version {payload.get('version')!r}; "
+            f"this code reads version {CHECKPOINT_VERSION}"
+        )
+    try:
+        meta = _meta_from_dict(payload["meta"])
+        model = build_model(meta.config)
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"checkpoint {path} is damaged: {e}") from e
+    if expect_arm_fingerprint is not None and meta.arm_fingerprint != expect_arm_fingerprint:
+        raise CheckpointError(
+            f"checkpoint {path} was trained for robot {meta.robot_model!r} with arm fingerprint "
+            f"{meta.arm_fingerprint}, but this robot's fingerprint is {expect_arm_fingerprint} "
+            f"(joints {meta.joint_names}); retrain on data from this robot"
+        )
+    model.eval()
+    return model, meta
+
+
+def _meta_to_dict(meta: CheckpointMeta) -> dict:
+    d = asdict(meta)
+    d["joint_names"] = list(meta.joint_names)
+    return d
+
+
+def _meta_from_dict(d: dict) -> CheckpointMeta:
+    d = dict(d)
+    d["config"] = ModelConfig(**d["config"])
+    n = d.get("normalisation")
+    d["normalisation"] = None if n is None else Normalisation(**{k: tuple(v) for k, v in n.items()})
+    d["joint_names"] = tuple(d["joint_names"])
+    return CheckpointMeta(**d)
