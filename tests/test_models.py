@@ -72,7 +72,8 @@ def test_forward_windows_are_causal_and_padded_with_first_sample() -> None:
     w = forward_windows(u, 3)
     assert w.shape == (6, 3, 2)
     assert w[0, :, 0].tolist() == [0, 0, 0]  # before t=0 the robot rested at u[0]
-    assert w[4, :, 0].tolist() == [1, 2, 3]  # row t = u(t-3 .. t-1)
+    assert w[1, :, 0].tolist() == [0, 0, 1]
+    assert w[4, :, 0].tolist() == [2, 3, 4]  # row t = u(t-2 .. t): response row t
     assert forward_windows(torch.randn(2, 6, 2), 3).shape == (2, 6, 3, 2)
 
 
@@ -95,9 +96,9 @@ def test_whole_trajectory_is_differentiable(kind: str) -> None:
     (g,) = torch.autograd.grad(y.pow(2).sum(), u, retain_graph=True)
     assert torch.isfinite(g).all() and g.abs().sum() > 0
     if kind == "forward":
-        # causality: q(t) must not depend on u(t) or later
-        (g_last,) = torch.autograd.grad(y[10].sum(), u, retain_graph=False)
-        assert g_last[10:].abs().sum() == 0 and g_last[:10].abs().sum() > 0
+        # causality: response row t depends on command rows up to t, never later ones
+        (g_row,) = torch.autograd.grad(y[10].sum(), u, retain_graph=False)
+        assert g_row[11:].abs().sum() == 0 and g_row[10].abs().sum() > 0
 
 
 @pytest.mark.parametrize("kind", ["forward", "inverse"])

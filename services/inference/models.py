@@ -173,7 +173,8 @@ class _WindowModel(nn.Module):
 
 class ForwardGRU(_WindowModel):
     """Forward dynamics (paper Fig. 3a): q_d(t .. t+T-1) -> q(t+T), a causal stacked GRU whose
-    last hidden state feeds a linear head."""
+    last hidden state feeds a linear head. In array rows: command rows t-T+1..t -> response
+    row t (see `forward_windows`)."""
 
     def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
         if config.kind != "forward":
@@ -238,22 +239,30 @@ def build_model(config: ModelConfig, normalisation: Normalisation | None = None)
 def forward_windows(u: Tensor, T: int) -> Tensor:
     """Causal windows of a command trajectory for the forward model.
 
-    u (..., N, J) rad -> (..., N, T, J) where row t is u(t-T .. t-1), so `model(row t)`
-    predicts q(t) (the paper's q_d(t'..t'+T-1) -> q(t'+T) with t' = t - T). Samples before the
-    start are u[0]: trajectories start at rest, so the robot sat at u[0] before t = 0. Built
-    with pad + unfold, hence differentiable w.r.t. u (ILC backpropagates through it)."""
+    u (..., N, J) rad -> (..., N, T, J) where row t is u(t-T+1 .. t), so `model(row t)`
+    predicts response row t. Row convention (docs/protocol.md, the dataset, control.track and
+    metrics.tracking_error all use it): response row t is the state one tick after command row t
+    was sent, and the tracking error compares response row t with q_d row t. In the paper's
+    time notation this is exactly q_d(t'..t'+T-1) -> q(t'+T) with t' = t-T+1: the paper's q(t)
+    is measured when q_d(t) is sent, i.e. response row t-1. So ILC compares
+    `model(forward_windows(u, T))` row t directly with q_d row t.
+
+    Samples before the start are u[0]: trajectories start at rest, and collection resets the
+    robot at rest at u[0] first, so the padding is what physically happened. Built with
+    pad + unfold, hence differentiable w.r.t. u (ILC backpropagates through it)."""
     _check_traj(u, T)
-    pad = u[..., :1, :].expand(*u.shape[:-2], T, u.shape[-1])
-    padded = torch.cat([pad, u], dim=-2)  # (..., N+T, J)
-    w = padded.unfold(-2, T, 1)  # (..., N+1, J, T)
-    return w[..., : u.shape[-2], :, :].transpose(-1, -2)
+    pad = u[..., :1, :].expand(*u.shape[:-2], T - 1, u.shape[-1])
+    padded = torch.cat([pad, u], dim=-2)  # (..., N+T-1, J)
+    return padded.unfold(-2, T, 1).transpose(-1, -2)
 
 
 def centered_windows(x: Tensor, T: int) -> Tensor:
     """Centred windows for the bidirectional inverse model.
 
     x (..., N, J) rad -> (..., N, T, J) where row t is x(t-T//2 .. t-T//2+T-1) (for even T:
-    t-T/2 .. t+T/2-1, the paper's BRNN window), so `model(row t)` estimates q_d(t). Samples
+    t-T/2 .. t+T/2-1, the paper's BRNN window), so `model(row t)` estimates q_d(t): in training
+    x is the response (rows as in `forward_windows`) and the target the command row t; in use
+    x is the desired trajectory and the output the feedforward command row t. Samples
     outside the trajectory repeat the first/last sample: trajectories start and end at rest.
     Differentiable w.r.t. x."""
     _check_traj(x, T)
