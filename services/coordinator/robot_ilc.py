@@ -1,0 +1,124 @@
+"""Gradient ILC run on the robot itself (the paper's last remark of Section V-C).
+
+Each trial plays an input u open loop (lockstep trajectory mode) and measures q. The update
+is u <- u - alpha * g, where g approximates the gradient of ||q(u) - q_d||^2 / 2 w.r.t. u:
+
+- `model-free` (default; RPI's RobotStudio_EGM_ILC): one extra trial with the time-reversed
+  error added to the input; the time-reversed output difference approximates G* e, the
+  adjoint of the (linearised) robot applied to the error. For a coupled MIMO arm this is
+  G evaluated in reversed time, which equals G* exactly only when the impulse response is
+  symmetric; it is close here because the joint coupling is weak compared with each joint's
+  own response.
+- `model`: the exact adjoint of the learned forward model at u (inference service's
+  gradient queryable), applied to the error measured on the robot.
+
+alpha comes from a bounded line search: a few trials at candidate step sizes, keep the best,
+shrink the candidates when none improves. Starting from u = q_d and iterating until the
+error stops improving gives the best feedforward the robot allows (the "limit" column).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+Plant = Callable[[np.ndarray], np.ndarray]  # u (N x J) -> measured q (N x J), one trial
+Gradient = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (u, e) -> G* e (N x J)
+
+
+@dataclass(frozen=True)
+class RobotIlcConfig:
+    iterations: int = 8  # each costs 1 gradient trial (model-free) + len(alphas) trials
+    alphas: tuple[float, ...] = (0.5, 1.0, 1.5)  # line-search candidates, x the gradient
+    epsilon: float = 1.0  # scale of the reversed-error probe: large enough to beat sensor noise
+    tolerance: float = 1e-3  # stop when the relative improvement of an iteration is below this
+    max_step: float = 0.2  # rad: no sample of u moves more than this in one iteration
+
+
+@dataclass
+class RobotIlcResult:
+    input: np.ndarray  # best u found, N x J
+    output: np.ndarray  # q measured with it
+    errors: list[float] = field(default_factory=list)  # l2 error of the best u per iteration, rad
+    trials: int = 0  # robot runs used
+
+
+def error_norm(q: np.ndarray, q_d: np.ndarray) -> float:
+    return float(np.sqrt(np.sum((q - q_d) ** 2)))
+
+
+def model_free_gradient(
+    plant: Plant,
+    u: np.ndarray,
+    y: np.ndarray,
+    e: np.ndarray,
+    epsilon: float,
+    clamp: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> np.ndarray:
+    """G* e from one extra trial: flip(G(u + eps flip(e)) - G(u)) / eps."""
+    probe_input = u + epsilon * e[::-1]
+    if clamp is not None:
+        probe_input = clamp(probe_input)
+    return (plant(probe_input) - y)[::-1] / epsilon
+
+
+def robot_ilc(
+    plant: Plant,
+    desired: np.ndarray,
+    initial: np.ndarray | None = None,
+    gradient: Gradient | None = None,
+    config: RobotIlcConfig | None = None,
+    progress: Callable[[int, float], None] | None = None,
+    clamp: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> RobotIlcResult:
+    """Iterate on the robot; `gradient=None` uses the model-free reversed-error trial.
+    `clamp` keeps candidate inputs inside the joint limits before they are sent."""
+    cfg = config or RobotIlcConfig()
+    clamp = clamp or (lambda v: v)
+    q_d = np.asarray(desired, float)
+    u = clamp(q_d.copy() if initial is None else np.asarray(initial, float).copy())
+    y = plant(u)
+    trials = 1
+    best = error_norm(y, q_d)
+    result = RobotIlcResult(input=u, output=y, errors=[best])
+    if progress:
+        progress(0, best)
+    alphas = np.array(cfg.alphas, float)
+    failures = 0  # consecutive iterations where no candidate step improved
+    for it in range(1, cfg.iterations + 1):
+        e = y - q_d
+        if gradient is None:
+            g = model_free_gradient(plant, u, y, e, cfg.epsilon, clamp)
+            trials += 1
+        else:
+            g = gradient(u, e)
+        scale = np.max(np.abs(g))
+        if not np.isfinite(scale) or scale == 0:
+            break
+        cap = cfg.max_step / scale  # alpha beyond this moves some sample by more than max_step
+        candidates = []
+        for a in np.minimum(alphas, cap):
+            u_try = clamp(u - a * g)
+            y_try = plant(u_try)
+            trials += 1
+            candidates.append((error_norm(y_try, q_d), a, u_try, y_try))
+        err, a_best, u_best, y_best = min(candidates, key=lambda c: c[0])
+        accepted = err < best
+        if accepted:
+            improvement = (best - err) / best
+            u, y, best = u_best, y_best, err
+            # Recentre the candidates on the step that worked.
+            alphas = a_best * np.array(cfg.alphas, float) / np.median(cfg.alphas)
+            failures = 0
+        else:
+            alphas = alphas * 0.3
+            failures += 1
+        result.errors.append(best)
+        if progress:
+            progress(it, best)
+        if (accepted and improvement < cfg.tolerance) or failures >= 3:
+            break
+    result.input, result.output, result.trials = u, y, trials
+    return result

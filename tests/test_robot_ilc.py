@@ -1,0 +1,83 @@
+"""Robot-side ILC on a numpy plant: the measured error goes down, limits are respected."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.coordinator.robot_ilc import RobotIlcConfig, error_norm, robot_ilc
+
+
+def lagging_plant(u: np.ndarray) -> np.ndarray:
+    """Two coupled joints, first-order lag + one tick of delay: a strictly proper MIMO LTI."""
+    y = np.zeros_like(u)
+    state = u[0].copy()
+    coupling = np.array([[0.2, 0.02], [0.03, 0.15]])
+    for t in range(1, len(u)):
+        state = state + coupling @ (u[t - 1] - state)
+        y[t] = state
+    y[0] = u[0]
+    return y
+
+
+def _desired(n: int = 300) -> np.ndarray:
+    t = np.arange(n) / 100.0
+    s = 0.5 * (1 - np.cos(2 * np.pi * t / t[-1]))
+    return np.stack([0.4 * s, -0.3 * s], axis=1)
+
+
+def test_model_free_ilc_reduces_measured_error() -> None:
+    q_d = _desired()
+    errors = []
+    result = robot_ilc(
+        lagging_plant,
+        q_d,
+        config=RobotIlcConfig(iterations=6),
+        progress=lambda it, e: errors.append(e),
+    )
+    assert result.errors[0] == error_norm(lagging_plant(q_d), q_d)
+    assert result.errors[-1] < 0.3 * result.errors[0]
+    assert all(b <= a for a, b in zip(result.errors, result.errors[1:], strict=False))
+    assert result.trials >= 1 + 6  # initial run + a gradient trial and line search per iteration
+    assert errors == result.errors
+
+
+def test_exact_adjoint_gradient_also_converges() -> None:
+    """Supplying the gradient skips the probe trial (as the learned-model direction does)."""
+    q_d = _desired()
+
+    def finite_difference_adjoint(u: np.ndarray, e: np.ndarray) -> np.ndarray:
+        # Linear plant: G* e = J^T e with J the (N J x N J) input-output map.
+        n, j = u.shape
+        base = lagging_plant(np.zeros_like(u))
+        g = np.zeros_like(u)
+        for k in range(n):
+            for i in range(j):
+                du = np.zeros_like(u)
+                du[k, i] = 1.0
+                g[k, i] = np.sum((lagging_plant(du) - base) * e)
+        return g
+
+    q_d = q_d[:80]
+    result = robot_ilc(
+        lagging_plant, q_d, gradient=finite_difference_adjoint, config=RobotIlcConfig(iterations=4)
+    )
+    assert result.errors[-1] < 0.5 * result.errors[0]
+    assert result.trials == 1 + 3 * (len(result.errors) - 1)  # line search only, no probes
+
+
+def test_clamp_is_applied_to_every_candidate() -> None:
+    q_d = _desired()
+    sent = []
+
+    def recording_plant(u: np.ndarray) -> np.ndarray:
+        sent.append(u.copy())
+        return lagging_plant(u)
+
+    robot_ilc(
+        recording_plant,
+        q_d,
+        config=RobotIlcConfig(iterations=3),
+        clamp=lambda u: np.clip(u, -0.35, 0.35),
+    )
+    assert len(sent) > 4
+    assert all(np.max(np.abs(u)) <= 0.35 + 1e-12 for u in sent)
