@@ -1,0 +1,196 @@
+"""Tables (markdown + JSON) and figures for the tracking studies, like the paper's.
+
+    write_report(studies, out_dir, provenance)   # tables.md, tables.json, fig7/8/9 PNGs, runs.npz
+
+Percent improvement is the paper's: per joint (axis), 100 (baseline l2 - method l2) /
+baseline l2; the one-number summary is its mean over joints (axes).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from services.coordinator.cartesian import tool_positions
+from services.coordinator.experiments import METHOD_TITLES, StudyResult
+from services.coordinator.metrics import mean_improvement, percent_improvement
+from shared.robot_description import ArmDescription
+
+COLORS = {
+    "baseline": "tab:red",
+    "rnn_ilc": "tab:blue",
+    "brnn": "tab:green",
+    "rnn_ilc+robot_ilc": "tab:cyan",
+    "brnn+robot_ilc": "tab:olive",
+    "limit": "tab:gray",
+    "brnn_realtime": "tab:green",
+}
+
+
+def study_table(study: StudyResult) -> dict:
+    base = study.runs.get("baseline")
+    methods = {}
+    for name, run in study.runs.items():
+        entry = {
+            "title": METHOD_TITLES.get(name, name),
+            **run.error.to_dict(),
+            "mean_l2": run.error.mean_l2,
+            "feedforward_seconds": run.seconds,
+        }
+        if base is not None:
+            entry["improvement_pct"] = [
+                float(v) for v in percent_improvement(base.error.l2, run.error.l2)
+            ]
+            entry["mean_improvement_pct"] = mean_improvement(base.error, run.error)
+        methods[name] = entry
+    return {
+        "title": study.title,
+        "units": study.units,
+        "axes": study.axes,
+        "samples": len(study.desired),
+        "methods": methods,
+        "provenance": study.provenance,
+    }
+
+
+def markdown_table(study: StudyResult) -> str:
+    table = study_table(study)
+    names = list(table["methods"])
+    u = study.units
+    head = (
+        "| "
+        + ("Joint" if u == "rad" else "Axis")
+        + " | "
+        + " | ".join(f"{table['methods'][m]['title']} l2 ({u}) | l-inf ({u})" for m in names)
+        + " |"
+    )
+    sep = "|---|" + "---|---|" * len(names)
+    rows = []
+    for i, axis in enumerate(study.axes):
+        cells = [
+            f"{table['methods'][m]['l2'][i]:.4f} | {table['methods'][m]['linf'][i]:.4f}"
+            for m in names
+        ]
+        rows.append(f"| {axis} | " + " | ".join(cells) + " |")
+    if "baseline" in names:
+        cells = [f"{table['methods'][m]['mean_improvement_pct']:+.1f} % | " for m in names]
+        rows.append("| mean l2 improvement | " + " | ".join(cells) + " |")
+    return f"### {study.title}\n\n{head}\n{sep}\n" + "\n".join(rows) + "\n"
+
+
+def plot_joint_study(study: StudyResult, path: Path, methods: list[str] | None = None) -> Path:
+    """Desired vs actual per joint, one colour per method (paper Fig. 7 / Fig. 9)."""
+    methods = methods or list(study.runs)
+    t = np.arange(len(study.desired)) / 100.0
+    n = study.desired.shape[1]
+    fig, axes = plt.subplots((n + 1) // 2, 2, figsize=(13, 2.3 * ((n + 1) // 2)), sharex=True)
+    axes = axes.ravel()
+    for j in range(n):
+        ax = axes[j]
+        ax.plot(t, study.desired[:, j], "k--", lw=1.2, label="desired")
+        for m in methods:
+            ax.plot(
+                t,
+                study.runs[m].result.actual[:, j],
+                color=COLORS.get(m),
+                lw=0.9,
+                label=METHOD_TITLES.get(m, m),
+            )
+        ax.set_ylabel(f"{study.axes[j]} (rad)")
+        ax.grid(alpha=0.3)
+    for ax in axes[n:]:
+        ax.axis("off")
+    for ax in axes[max(n - 2, 0) : n]:
+        ax.set_xlabel("time (s)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=9)
+    fig.suptitle(study.title, y=0.995)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_cartesian_study(study: StudyResult, arm: ArmDescription, path: Path) -> Path:
+    """x, y, z of desired and actual tool paths, plus the x-y trace (paper Fig. 8)."""
+    desired = tool_positions(arm, study.desired)
+    t = np.arange(len(desired)) / 100.0
+    fig = plt.figure(figsize=(13, 6))
+    grid = fig.add_gridspec(3, 2)
+    trace = fig.add_subplot(grid[:, 1])
+    trace.plot(desired[:, 0], desired[:, 1], "k--", lw=1.5, label="desired")
+    actual = {m: tool_positions(arm, run.result.actual) for m, run in study.runs.items()}
+    for i, axis in enumerate("xyz"):
+        ax = fig.add_subplot(grid[i, 0])
+        ax.plot(t, desired[:, i], "k--", lw=1.2, label="desired")
+        for m, xyz in actual.items():
+            ax.plot(t, xyz[:, i], color=COLORS.get(m), lw=0.9, label=METHOD_TITLES.get(m, m))
+            if i == 0:
+                trace.plot(
+                    xyz[:, 0], xyz[:, 1], color=COLORS.get(m), lw=0.9, label=METHOD_TITLES.get(m, m)
+                )
+        ax.set_ylabel(f"{axis} (m)")
+        ax.grid(alpha=0.3)
+        if i == 2:
+            ax.set_xlabel("time (s)")
+    trace.set_xlabel("x (m)")
+    trace.set_ylabel("y (m)")
+    trace.set_aspect("equal")
+    trace.grid(alpha=0.3)
+    trace.legend(fontsize=8)
+    fig.suptitle(study.title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def save_runs(studies: list[StudyResult], path: Path) -> Path:
+    """Every signal of every run, so figures can be redrawn without re-running."""
+    arrays = {}
+    for s in studies:
+        arrays[f"{s.name}/desired"] = s.desired
+        for m, run in s.runs.items():
+            for sig in ("feedforward", "command", "actual"):
+                arrays[f"{s.name}/{m}/{sig}"] = getattr(run.result, sig)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def write_report(
+    studies: list[StudyResult], out_dir: Path, arm: ArmDescription, provenance: dict
+) -> dict:
+    """Write tables.md, tables.json, figures and raw runs; returns the JSON document."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = {}
+    for s in studies:
+        if s.units == "m":
+            figures[s.name] = plot_cartesian_study(s, arm, out_dir / f"fig8_{s.name}.png").name
+        else:
+            number = "9" if s.name == "teleop" else "7"
+            figures[s.name] = plot_joint_study(s, out_dir / f"fig{number}_{s.name}.png").name
+    doc = {
+        "provenance": provenance,
+        "studies": {s.name: study_table(s) for s in studies},
+        "figures": figures,
+    }
+    (out_dir / "tables.json").write_text(json.dumps(doc, indent=2))
+    md = [
+        "# flextrack tracking report",
+        "",
+        "Provenance: " + ", ".join(f"{k}: {v}" for k, v in provenance.items()),
+        "",
+    ]
+    for s in studies:
+        md += [markdown_table(s), f"![{s.title}]({figures[s.name]})", ""]
+    (out_dir / "tables.md").write_text("\n".join(md))
+    save_runs(studies, out_dir / "runs.npz")
+    return doc
