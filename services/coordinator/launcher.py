@@ -1,0 +1,422 @@
+"""Start the services of compose.yaml as local processes (no Docker needed).
+
+compose.yaml is the one source of truth: each service's command, environment, dependencies
+and healthcheck are read from it (`load_compose`); `local_argv` turns a container command
+into a local one. `ensure_services` is what every coordinator command uses:
+
+    with ensure_services(ctx, ["robot_emulator", "inference"]) as running:
+        ...  # running.robots: the robot ids of the emulator instances
+
+It reuses whatever is already announced on the router at ctx.settings, starts only what is
+missing (router first), waits until each process announces its liveliness token, and stops
+everything it started on exit, also on exceptions and Ctrl-C. With `emulators=2` there are
+two emulator processes, robot ids "<robot>" and "<robot>-2": every emulator instance is a
+robot of its own, with its own key prefix flextrack/<robot>/.
+
+Compose healthchecks call this module, so a container is healthy once it is announced:
+
+    python -m services.coordinator.launcher --alive robot_emulator
+    python -m services.coordinator.launcher --router tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import re
+import sys
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from services.coordinator.context import CliContext
+from services.coordinator.procs import (
+    ProcessHandle,
+    ServiceStartError,
+    probe_router,
+    start_process,
+    stop_processes,
+    wait_ready,
+)
+from shared import transport
+from shared.transport import ZenohSettings
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+COMPOSE_FILE = REPO_ROOT / "compose.yaml"
+ROUTER = "router"
+EMULATOR = "robot_emulator"
+_DURATION = re.compile(r"(\d+(?:\.\d+)?)(ms|s|m|h)")
+_UNIT_S = {"ms": 1e-3, "s": 1.0, "m": 60.0, "h": 3600.0}
+
+__all__ = [
+    "ComposeFile",
+    "EmbeddedServices",
+    "Instance",
+    "ServiceSpec",
+    "ServiceStartError",
+    "ensure_services",
+    "load_compose",
+    "local_argv",
+    "local_env",
+    "plan",
+]
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    """One compose service as the launcher sees it."""
+
+    name: str  # compose service name; also the log file name
+    command: tuple[str, ...]  # container argv ("python -m services.X ...")
+    environment: Mapping[str, str]  # compose `environment`, verbatim
+    depends_on: tuple[str, ...]  # started (and healthy) before this one
+    liveliness: str | None  # service name of its liveliness token; None for the router
+    is_router: bool  # health = a zenoh session can be opened at its endpoint
+    start_timeout: float  # s, the healthcheck's start_period: how long start-up may take
+    args: Mapping[str, str] = field(default_factory=dict)  # x-flextrack.args: local flag values
+    oneoff: bool = False  # `docker compose run` only (the coordinator): never started here
+
+
+@dataclass(frozen=True)
+class ComposeFile:
+    path: Path  # the compose.yaml it came from
+    services: Mapping[str, ServiceSpec]  # by compose service name
+    paths: Mapping[str, str]  # container path prefix -> local template ("{workdir}")
+
+    def get(self, name: str) -> ServiceSpec:
+        if name not in self.services:
+            raise KeyError(
+                f"no service {name!r} in {self.path}; services are {sorted(self.services)}"
+            )
+        return self.services[name]
+
+    @property
+    def long_running(self) -> list[str]:
+        """Every service `flextrack up` starts by default, dependencies first."""
+        return [n for n in self.order(list(self.services)) if not self.services[n].oneoff]
+
+    def order(self, names: Sequence[str]) -> list[str]:
+        """`names` plus their dependencies, each after everything it depends on."""
+        out: list[str] = []
+
+        def visit(name: str, trail: tuple[str, ...]) -> None:
+            if name in trail:
+                raise ValueError(f"{self.path}: dependency cycle {' -> '.join((*trail, name))}")
+            if name not in out:
+                for dep in self.get(name).depends_on:
+                    visit(dep, (*trail, name))
+                out.append(name)
+
+        for n in names:
+            visit(n, ())
+        return out
+
+
+def parse_duration(text: str | int | float) -> float:
+    """Compose duration ("1m30s", "500ms", "20s") in seconds."""
+    if isinstance(text, int | float):
+        return float(text)
+    parts = _DURATION.findall(str(text))
+    if not parts or "".join(a + u for a, u in parts) != str(text).replace(" ", ""):
+        raise ValueError(f"duration {text!r} is not like '20s', '1m30s' or '500ms'")
+    return sum(float(a) * _UNIT_S[u] for a, u in parts)
+
+
+def _health(name: str, service: Mapping[str, Any]) -> tuple[str | None, bool]:
+    test = list((service.get("healthcheck") or {}).get("test") or [])
+    for flag, is_router in (("--alive", False), ("--router", True)):
+        if flag in test and test.index(flag) + 1 < len(test):
+            return (None if is_router else str(test[test.index(flag) + 1])), is_router
+    if service.get("x-flextrack", {}).get("oneoff"):
+        return None, False
+    raise ValueError(
+        f"compose service {name!r}: healthcheck.test must call "
+        "'services.coordinator.launcher --alive SERVICE' or '--router ENDPOINT', "
+        f"got {test!r}"
+    )
+
+
+def load_compose(path: Path | None = None) -> ComposeFile:
+    """Parse compose.yaml into ServiceSpecs (YAML anchors and merge keys resolved)."""
+    path = Path(path or COMPOSE_FILE)
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ValueError(f"cannot read compose file {path}: {exc}") from exc
+    services: dict[str, ServiceSpec] = {}
+    for name, svc in (doc.get("services") or {}).items():
+        command = svc.get("command")
+        extra = svc.get("x-flextrack") or {}
+        if svc.get("entrypoint"):
+            command = list(svc["entrypoint"]) + list(command or [])
+        if not isinstance(command, list) or not command:
+            raise ValueError(f"compose service {name!r}: command must be a non-empty list")
+        env = svc.get("environment") or {}
+        if isinstance(env, list):  # ["KEY=value", ...] form
+            env = dict(item.split("=", 1) for item in env)
+        deps = svc.get("depends_on") or []
+        liveliness, is_router = _health(name, svc)
+        start_period = (svc.get("healthcheck") or {}).get("start_period", "30s")
+        services[name] = ServiceSpec(
+            name=name,
+            command=tuple(str(c) for c in command),
+            environment={str(k): str(v) for k, v in env.items()},
+            depends_on=tuple(deps if isinstance(deps, list) else deps.keys()),
+            liveliness=liveliness,
+            is_router=is_router,
+            start_timeout=parse_duration(start_period),
+            args={str(k): str(v) for k, v in (extra.get("args") or {}).items()},
+            oneoff=bool(extra.get("oneoff", False)),
+        )
+    routers = [s.name for s in services.values() if s.is_router]
+    if routers != [ROUTER]:
+        raise ValueError(f"{path}: expected exactly one router service {ROUTER!r}, got {routers}")
+    paths = dict((doc.get("x-flextrack") or {}).get("paths") or {})
+    compose = ComposeFile(path=path, services=services, paths=paths)
+    compose.order(list(services))  # unknown dependencies / cycles fail here, not at start
+    return compose
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One process to run: a compose service for one robot id."""
+
+    name: str  # local name: log file, state file ("robot_emulator-2")
+    spec: ServiceSpec
+    robot: str  # robot id it serves (its --robot)
+
+
+def _set_flag(argv: list[str], flag: str, value: str) -> None:
+    if flag in argv:
+        i = argv.index(flag)
+        argv[i + 1 : i + 2] = [value]
+    else:
+        argv += [flag, value]
+
+
+def local_argv(
+    spec: ServiceSpec,
+    compose: ComposeFile,
+    *,
+    robot: str,
+    settings: ZenohSettings,
+    workdir: Path,
+    models_dir: Path | None = None,
+) -> list[str]:
+    """The container command rewritten for this machine (see the module docstring)."""
+    workdir = workdir.resolve()
+    values = {
+        "workdir": str(workdir),
+        "endpoint": settings.router_endpoint,
+        "models_dir": str((models_dir or workdir / "models").resolve()),
+    }
+    argv = [sys.executable if spec.command[0] == "python" else spec.command[0]]
+    for arg in spec.command[1:]:
+        for prefix, local in compose.paths.items():
+            if arg == prefix or arg.startswith(prefix.rstrip("/") + "/"):
+                arg = local.format(**values) + arg[len(prefix.rstrip("/")) :]
+        argv.append(arg)
+    for flag, template in spec.args.items():
+        _set_flag(argv, flag, template.format(**values))
+    if "--robot" in argv:
+        _set_flag(argv, "--robot", robot)
+    if not spec.is_router:
+        _set_flag(argv, "--connect", ",".join(settings.connect))
+    if settings.config_file:
+        _set_flag(argv, "--zenoh-config", str(Path(settings.config_file).resolve()))
+    return argv
+
+
+def local_env(spec: ServiceSpec, settings: ZenohSettings) -> dict[str, str]:
+    """compose `environment`, with the Zenoh variables pointing at the local network."""
+    env = {k: v for k, v in spec.environment.items() if not k.startswith("FLEXTRACK_ZENOH_")}
+    env.update(settings.as_env())
+    return env
+
+
+def plan(
+    compose: ComposeFile, needed: Sequence[str], robot: str, emulators: int = 1
+) -> list[Instance]:
+    """Processes for `needed` (+ dependencies, router first); emulators get ids robot, robot-2."""
+    if emulators < 1:
+        raise ValueError(f"emulators must be >= 1, got {emulators}")
+    out: list[Instance] = []
+    for name in compose.order([ROUTER, *needed]):
+        spec = compose.get(name)
+        if spec.oneoff:
+            raise ValueError(f"{name!r} is a one-off `docker compose run` service, not started")
+        copies = emulators if name == EMULATOR else 1
+        for k in range(copies):
+            suffix = "" if k == 0 else f"-{k + 1}"
+            out.append(Instance(f"{name}{suffix}", spec, f"{robot}{suffix}"))
+    return out
+
+
+def _is_local(endpoint: str) -> bool:
+    host = endpoint.partition("/")[2].rpartition(":")[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1", "0.0.0.0")
+
+
+class EmbeddedServices:
+    """The services a command needs: reused if announced, else started until `stop()`."""
+
+    def __init__(
+        self,
+        ctx: CliContext,
+        needed: Sequence[str],
+        emulators: int = 1,
+        models_dir: Path | None = None,
+        compose: ComposeFile | None = None,
+        detach: bool = False,
+    ):
+        self.ctx = ctx
+        self.compose = compose or load_compose()
+        self.instances = plan(self.compose, needed, ctx.robot, emulators)
+        self.models_dir = models_dir
+        self.detach = detach  # True for `flextrack up`: children outlive this process
+        self.settings = ctx.settings
+        self.robots = [i.robot for i in self.instances if i.spec.name == EMULATOR]
+        self.started: list[ProcessHandle] = []  # what stop() terminates, in start order
+        self.reused: list[str] = []  # instance names already running on the network
+
+    @property
+    def endpoint(self) -> str:
+        return self.settings.router_endpoint
+
+    def start(self) -> EmbeddedServices:
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def _start(self) -> None:
+        state = probe_router(self.endpoint, self.settings.config_file)
+        if state == "foreign":
+            raise ServiceStartError(
+                ROUTER,
+                f"port of {self.endpoint} is in use by something that is not a zenoh router; "
+                "stop it or choose another endpoint with --connect tcp/127.0.0.1:PORT",
+            )
+        router = self.instances[0]
+        if state == "zenoh":
+            self.reused.append(router.name)
+        else:
+            self._require_embedded([router.name])
+            if not _is_local(self.endpoint):
+                raise ServiceStartError(
+                    ROUTER, f"no router at {self.endpoint}, and it is not a local address"
+                )
+            self._launch([router])
+        with transport.open_session(replace(self.settings, mode="client"), retries=5.0) as s:
+            missing: list[Instance] = []
+            for inst in self.instances[1:]:
+                if transport.discover(s, inst.spec.liveliness or "*", inst.robot, 1.0):
+                    self.reused.append(inst.name)
+                else:
+                    missing.append(inst)
+            if missing:
+                self._require_embedded([i.name for i in missing])
+                self._launch(missing, s)
+
+    def _require_embedded(self, names: list[str]) -> None:
+        if not self.ctx.embedded:
+            raise ServiceStartError(
+                names[0],
+                f"not running on {self.endpoint}: {', '.join(names)} "
+                "(embedded start disabled by --no-embedded; run `flextrack up`)",
+            )
+
+    def _launch(self, instances: Sequence[Instance], session: Any = None) -> None:
+        """Start in dependency waves: a process starts once everything it needs is ready."""
+        ready = set(self.reused)
+        todo = list(instances)
+        while todo:
+            wave = [
+                i
+                for i in todo
+                if all(
+                    d in ready or d not in {t.spec.name for t in todo} for d in i.spec.depends_on
+                )
+            ]
+            if not wave:  # load_compose rejects cycles; this is only a guard
+                raise ServiceStartError(todo[0].name, "dependencies can never be satisfied")
+            handles = [self._spawn(i) for i in wave]
+            self.started += handles
+            wait_ready(handles, session, self.settings)
+            ready |= {i.spec.name for i in wave}
+            todo = [i for i in todo if i not in wave]
+
+    def _spawn(self, inst: Instance) -> ProcessHandle:
+        workdir = self.ctx.workdir.resolve()
+        argv = local_argv(
+            inst.spec,
+            self.compose,
+            robot=inst.robot,
+            settings=self.settings,
+            workdir=workdir,
+            models_dir=self.models_dir,
+        )
+        return start_process(
+            name=inst.name,
+            service=inst.spec.name,
+            robot=inst.robot,
+            liveliness=inst.spec.liveliness,
+            argv=argv,
+            env=local_env(inst.spec, self.settings),
+            log=workdir / "logs" / f"{inst.name}.log",
+            cwd=REPO_ROOT,
+            start_timeout=inst.spec.start_timeout,
+            endpoint=self.endpoint if inst.spec.is_router else None,
+            detach=self.detach,
+        )
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM everything started (reverse order), SIGKILL what is left after `timeout` s."""
+        stop_processes(list(reversed(self.started)), timeout)
+        self.started.clear()
+
+    def __enter__(self) -> EmbeddedServices:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+@contextlib.contextmanager
+def ensure_services(
+    ctx: CliContext,
+    needed: list[str],
+    emulators: int = 1,
+    models_dir: Path | None = None,
+) -> Iterator[EmbeddedServices]:
+    """Use the running services in `needed` or start the missing ones for the `with` body."""
+    services = EmbeddedServices(ctx, needed, emulators, models_dir)
+    with services:
+        yield services
+
+
+def _healthcheck(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.coordinator.launcher")
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--alive", metavar="SERVICE", help="exit 0 once SERVICE is announced")
+    group.add_argument("--router", metavar="ENDPOINT", help="exit 0 if a zenoh router answers")
+    parser.add_argument("--robot", default="*", help="robot id the service must serve")
+    args = parser.parse_args(argv)
+    settings = ZenohSettings.from_env()
+    if args.router:
+        state = probe_router(args.router, settings.config_file)
+        print(f"{args.router}: {state}")
+        return 0 if state == "zenoh" else 1
+    with transport.open_session(settings, retries=1.0) as session:
+        found = transport.discover(session, args.alive, args.robot, timeout=1.0)
+    print("\n".join(f"{s.robot}/{s.service}/{s.instance}" for s in found) or "not announced")
+    return 0 if found else 1
+
+
+if __name__ == "__main__":
+    sys.exit(_healthcheck())

@@ -1,0 +1,305 @@
+"""compose.yaml <-> local launcher, and up/status/down with real processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from services.coordinator.cmd_deploy import commands
+from services.coordinator.context import CliContext
+from services.coordinator.launcher import (
+    REPO_ROOT,
+    EmbeddedServices,
+    ServiceStartError,
+    load_compose,
+    local_argv,
+    local_env,
+    parse_duration,
+    plan,
+)
+from services.coordinator.procs import load_state, probe_router
+from shared import transport
+from shared.transport import ZenohSettings, free_port
+
+FAKE_COMPOSE = """
+name: fake
+x-flextrack:
+  paths:
+    /data: "{workdir}"
+services:
+  router:
+    command: ["python", "-m", "services.router", "--listen", "tcp/0.0.0.0:7447"]
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.coordinator.launcher", "--router", "x"]
+      start_period: 20s
+    x-flextrack:
+      args: {--listen: "{endpoint}"}
+  robot_emulator:
+    command: ["python", "tests/fake_service.py", "--robot", "baxter",
+              "--service", "robot_emulator", "--models", "/data/models"]
+    depends_on: {router: {condition: service_healthy}}
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.coordinator.launcher", "--alive", "robot_emulator"]
+      start_period: 20s
+  broken:
+    command: ["python", "tests/fake_service.py", "--service", "broken", "--fail"]
+    depends_on: [router]
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.coordinator.launcher", "--alive", "broken"]
+      start_period: 20s
+  silent:
+    command: ["python", "tests/fake_service.py", "--service", "silent", "--delay", "60"]
+    depends_on: [router]
+    healthcheck:
+      test: ["CMD", "python", "-m", "services.coordinator.launcher", "--alive", "silent"]
+      start_period: 1500ms
+"""
+
+
+@pytest.fixture
+def fake_compose(tmp_path: Path):
+    path = tmp_path / "compose.yaml"
+    path.write_text(FAKE_COMPOSE)
+    return load_compose(path)
+
+
+@pytest.fixture
+def ctx(tmp_path: Path) -> CliContext:
+    settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{free_port()}",))
+    return CliContext(settings=settings, robot="baxter", workdir=tmp_path / "runs")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return stat[stat.rindex(")") + 2] == "Z"
+
+
+# --- compose.yaml itself ---------------------------------------------------------------------
+def test_compose_services_match_the_launchers_view():
+    raw = yaml.safe_load((REPO_ROOT / "compose.yaml").read_text())
+    compose = load_compose()
+    assert set(compose.services) == {
+        "router",
+        "robot_emulator",
+        "inference",
+        "teleop",
+        "coordinator",
+    }
+    assert compose.long_running == ["router", "robot_emulator", "inference", "teleop"]
+    for name, spec in compose.services.items():
+        svc = raw["services"][name]
+        assert svc["build"] == "." and svc["image"] == "flextrack:latest", name
+        assert "restart" in svc, name
+        module = spec.command[2]
+        assert spec.command[:2] == ("python", "-m") and module.startswith("services."), name
+        assert (REPO_ROOT / module.replace(".", "/")).is_dir(), f"{name}: no package {module}"
+        if spec.oneoff:
+            assert svc["profiles"] and "--no-embedded" in spec.command
+            continue
+        assert spec.liveliness in (None, name), "healthcheck must wait for this service's token"
+        assert spec.depends_on == (() if name == "router" else ("router",))
+        if name != "router":
+            assert "--robot" in spec.command and "data" not in str(svc.get("ports"))
+            assert {v.split(":")[1] for v in svc["volumes"]} == {
+                "/data/datasets",
+                "/data/models",
+                "/data/reports",
+            }
+    # the router is published on the host's loopback only
+    assert raw["services"]["router"]["ports"] == ["127.0.0.1:7447:7447"]
+    assert set(raw["volumes"]) == {"datasets", "models", "reports"}
+
+
+def test_local_argv_rewrites_container_commands(tmp_path: Path):
+    compose = load_compose()
+    settings = ZenohSettings(connect=("tcp/127.0.0.1:9999",), config_file=str(tmp_path / "z.json5"))
+    instances = plan(compose, ["inference", "robot_emulator"], "arm1", emulators=2)
+    assert [i.name for i in instances] == [
+        "router",
+        "inference",
+        "robot_emulator",
+        "robot_emulator-2",
+    ]
+    argv = {
+        i.name: local_argv(i.spec, compose, robot=i.robot, settings=settings, workdir=tmp_path)
+        for i in instances
+    }
+    assert argv["router"][0] == sys.executable
+    assert argv["router"][argv["router"].index("--listen") + 1] == "tcp/127.0.0.1:9999"
+    assert "--connect" not in argv["router"]
+    inf = argv["inference"]
+    assert inf[inf.index("--models") + 1] == str(tmp_path / "models")
+    assert inf[inf.index("--robot") + 1] == "arm1"
+    assert inf[inf.index("--connect") + 1] == "tcp/127.0.0.1:9999"
+    assert inf[inf.index("--zenoh-config") + 1] == str(tmp_path / "z.json5")
+    emu2 = argv["robot_emulator-2"]
+    assert emu2[emu2.index("--robot") + 1] == "arm1-2" and emu2.count("--robot") == 1
+    other = tmp_path / "m2"
+    inf2 = local_argv(
+        instances[1].spec, compose, robot="a", settings=settings, workdir=tmp_path, models_dir=other
+    )
+    assert inf2[inf2.index("--models") + 1] == str(other)
+    env = local_env(instances[1].spec, settings)
+    assert env["FLEXTRACK_ZENOH_CONNECT"] == "tcp/127.0.0.1:9999"  # not the container's router
+    assert env["FLEXTRACK_LOG_LEVEL"] == "INFO"
+
+
+def test_compose_errors_are_explicit(tmp_path: Path):
+    assert parse_duration("1m30s") == 90.0 and parse_duration("500ms") == 0.5
+    with pytest.raises(ValueError, match="duration"):
+        parse_duration("soon")
+    bad = tmp_path / "c.yaml"
+    bad.write_text(FAKE_COMPOSE.replace("depends_on: [router]", "depends_on: [nope]", 1))
+    with pytest.raises(KeyError, match="nope"):
+        load_compose(bad)
+    with pytest.raises(KeyError, match="services are"):
+        plan(load_compose(), ["inferense"], "baxter")
+    with pytest.raises(ValueError, match="one-off"):
+        plan(load_compose(), ["coordinator"], "baxter")
+
+
+def _has_docker_compose() -> bool:
+    if shutil.which("docker") is None:
+        return False
+    return subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _has_docker_compose(), reason="docker compose is not installed")
+def test_docker_compose_config_accepts_the_file():
+    out = subprocess.run(
+        ["docker", "compose", "-f", str(REPO_ROOT / "compose.yaml"), "config", "--quiet"],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+
+
+# --- embedded services -----------------------------------------------------------------------
+@pytest.mark.integration
+def test_embedded_starts_missing_waits_and_stops(ctx, fake_compose):
+    with EmbeddedServices(ctx, ["robot_emulator"], emulators=2, compose=fake_compose) as running:
+        assert [h.name for h in running.started] == ["router", "robot_emulator", "robot_emulator-2"]
+        assert running.robots == ["baxter", "baxter-2"]
+        pids = [h.pid for h in running.started]
+        with transport.open_session(ctx.settings) as s:
+            found = {(i.robot, i.service) for i in transport.discover(s)}
+        assert found == {("baxter", "robot_emulator"), ("baxter-2", "robot_emulator")}
+        log = (ctx.workdir / "logs" / "robot_emulator-2.log").read_text()
+        assert "--robot baxter-2" in log and f"models={ctx.workdir.resolve()}/models" in log
+        # a second user of the same network reuses everything and starts nothing
+        with EmbeddedServices(ctx, ["robot_emulator"], emulators=2, compose=fake_compose) as again:
+            assert again.started == [] and len(again.reused) == 3
+    assert all(_gone(p) for p in pids)
+    assert "stopped cleanly" in (ctx.workdir / "logs" / "robot_emulator.log").read_text()
+    assert probe_router(ctx.settings.router_endpoint) == "absent"
+
+
+@pytest.mark.integration
+def test_embedded_stops_everything_on_exceptions(ctx, fake_compose):
+    pids: list[int] = []
+    with (
+        pytest.raises(RuntimeError, match="boom"),
+        EmbeddedServices(ctx, ["robot_emulator"], compose=fake_compose) as running,
+    ):
+        pids += [h.pid for h in running.started]
+        raise RuntimeError("boom")
+    assert len(pids) == 2 and all(_gone(p) for p in pids)
+
+
+@pytest.mark.integration
+def test_failed_start_shows_log_tail_and_cleans_up(ctx, fake_compose):
+    services = EmbeddedServices(ctx, ["robot_emulator", "broken"], compose=fake_compose)
+    with pytest.raises(
+        ServiceStartError, match=r"(?s)broken: exited \(code 3\).*failing on purpose"
+    ):
+        services.start()
+    assert services.started == []
+    assert probe_router(ctx.settings.router_endpoint) == "absent"
+    silent = EmbeddedServices(ctx, ["silent"], compose=fake_compose)
+    with pytest.raises(ServiceStartError, match=r"(?s)not announced as 'silent'.*within 2 s"):
+        silent.start()
+
+
+@pytest.mark.integration
+def test_no_embedded_and_foreign_port_errors(ctx, fake_compose):
+    ctx.embedded = False
+    with pytest.raises(ServiceStartError, match="--no-embedded"):
+        EmbeddedServices(ctx, ["robot_emulator"], compose=fake_compose).start()
+    ctx.embedded = True
+    with socket.socket() as s:  # something that is not zenoh holds the port
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        ctx.settings = ZenohSettings(connect=(f"tcp/127.0.0.1:{port}",))
+        with pytest.raises(ServiceStartError, match="not a zenoh router"):
+            EmbeddedServices(ctx, ["robot_emulator"], compose=fake_compose).start()
+
+
+# --- flextrack up / status / down ------------------------------------------------------------
+@pytest.mark.integration
+def test_up_status_down_with_real_processes(ctx, fake_compose):
+    runner = CliRunner()
+    bystander = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        res = runner.invoke(
+            commands,
+            ["up", "--compose", str(fake_compose.path), "--services", "robot_emulator"],
+            obj=ctx,
+        )
+        assert res.exit_code == 0, res.output
+        handles = load_state(ctx.workdir / "services.json")
+        assert [h.name for h in handles] == ["router", "robot_emulator"]
+        assert all(h.alive() for h in handles)
+        res = runner.invoke(commands, ["status"], obj=ctx)
+        assert res.exit_code == 0 and res.output.count("alive") == 2, res.output
+        assert "robot_emulator │ 0" in res.output.replace("  ", " ")  # on the network too
+        # a recycled pid in the state file is never signalled: point an entry at the bystander
+        state = ctx.workdir / "services.json"
+        body = json.loads(state.read_text())
+        body["services"][1]["pid"] = bystander.pid
+        state.write_text(json.dumps(body))
+        res = runner.invoke(commands, ["down"], obj=ctx)
+        assert res.exit_code == 0, res.output
+        assert "gone already" in res.output
+        assert bystander.poll() is None, "down must not kill a process it did not start"
+        assert _gone(handles[0].pid)
+        # the emulator's real pid was not in the state file any more: stop it ourselves
+        os.kill(handles[1].pid, signal.SIGTERM)
+        deadline = time.monotonic() + 5
+        while not _gone(handles[1].pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not state.exists()
+    finally:
+        bystander.kill()
+        bystander.wait()
+        for h in load_state(ctx.workdir / "services.json"):
+            if h.alive():
+                os.kill(h.pid, signal.SIGKILL)
+
+
+@pytest.mark.integration
+def test_up_down_router_from_the_real_compose_file(ctx):
+    runner = CliRunner()
+    res = runner.invoke(commands, ["up", "--services", "router"], obj=ctx)
+    try:
+        assert res.exit_code == 0, res.output
+        assert probe_router(ctx.settings.router_endpoint) == "zenoh"
+    finally:
+        res = runner.invoke(commands, ["down"], obj=ctx)
+    assert res.exit_code == 0 and "router" in res.output
+    assert probe_router(ctx.settings.router_endpoint) == "absent"
