@@ -111,6 +111,11 @@ def teleop_desired(robot: str) -> str:
     return _k(robot, "teleop", "desired")
 
 
+def teleop_reset(robot: str) -> str:
+    """Queryable, ResetRequest -> DesiredSetpoint: restart teleop at a pose (default home)."""
+    return _k(robot, "teleop", "reset")
+
+
 # discovery ------------------------------------------------------------------------------------
 def alive(robot: str, service: str, instance: str) -> str:
     """Liveliness token of one running service instance."""
