@@ -1,0 +1,134 @@
+"""Teleop service: resolved-velocity QP at 100 Hz, twist in, q_d (DesiredSetpoint) out.
+
+# twists from the network (keys.teleop_twist), publish q_d on keys.teleop_desired
+python -m services.teleop --robot baxter --connect tcp/127.0.0.1:7447
+
+# headless, reproducible: play the shipped random-user session, exit when it ends
+python -m services.teleop --script services/teleop/sessions/random_user.json --exit-at-end
+
+# an Xbox-style gamepad on this machine (needs `pip install pygame`; hold LB to move)
+python -m services.teleop --gamepad --hold-orientation
+
+# terminal keyboard fallback (w/s a/d r/f linear, i/k j/l u/o angular, space stops)
+python -m services.teleop --keyboard
+
+# start somewhere else than arm.home (7 joint angles, rad)
+python -m services.teleop --script s.csv --start 0.1,-0.6,0,1.3,0,0.3,0
+
+# regenerate the shipped random-user session (seeded, deterministic)
+python -m services.teleop --write-random-user services/teleop/sessions/random_user.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import numpy as np
+
+from services.teleop.config import ConfigError, TeleopConfig
+from services.teleop.inputs import GamepadSource, InputUnavailable, KeyboardSource, ScriptSource
+from services.teleop.script import (
+    RANDOM_USER_SEED,
+    ScriptError,
+    load_script,
+    random_user_script,
+    save_script,
+)
+from services.teleop.service import TeleopService
+from shared import keys
+from shared.robot_description import load_arm
+from shared.transport import Node, add_zenoh_arguments, settings_from_args
+
+log = logging.getLogger("flextrack.teleop")
+
+
+def _joint_vector(text: str) -> np.ndarray:
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected 7 comma-separated rad values: {exc}") from exc
+    if values.shape != (7,):
+        raise argparse.ArgumentTypeError(f"expected 7 comma-separated numbers, got {values.size}")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m services.teleop",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (key prefix)")
+    parser.add_argument("--instance", default=None, help="instance id (default: random)")
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--script", help="play a .json/.csv twist script instead of subscribing")
+    src.add_argument("--gamepad", action="store_true", help="read a local gamepad (pygame)")
+    src.add_argument("--keyboard", action="store_true", help="read keys from this terminal")
+    parser.add_argument("--exit-at-end", action="store_true", help="exit when --script ends")
+    parser.add_argument("--start", type=_joint_vector, help="start pose, 7 rad (default home)")
+    parser.add_argument("--hold-orientation", action="store_true", help="h_E: hold tool attitude")
+    d = TeleopConfig()
+    parser.add_argument("--eps-r", type=float, default=d.eps_r, help="angular scaling price")
+    parser.add_argument("--eps-p", type=float, default=d.eps_p, help="linear scaling price")
+    parser.add_argument("--rate", type=float, default=d.rate_hz, help="tick rate, Hz")
+    parser.add_argument("--input-timeout", type=float, default=d.input_timeout_s, help="s")
+    parser.add_argument("--velocity-scale", type=float, default=d.velocity_scale)
+    parser.add_argument("--duration", type=float, help="stop after this many s")
+    parser.add_argument(
+        "--write-random-user", metavar="OUT", help="write the seeded random-user script, exit"
+    )
+    parser.add_argument("--seed", type=int, default=RANDOM_USER_SEED, help="random-user seed")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.write_random_user:
+        path = save_script(random_user_script(args.seed), args.write_random_user)
+        print(f"wrote {path}")
+        return 0
+    settings = settings_from_args(args)
+    try:
+        config = TeleopConfig(
+            eps_r=args.eps_r, eps_p=args.eps_p, rate_hz=args.rate,
+            input_timeout_s=args.input_timeout, velocity_scale=args.velocity_scale,
+            hold_orientation=args.hold_orientation,
+        )  # fmt: skip
+        source = None
+        if args.script:
+            source = ScriptSource(load_script(args.script))
+        elif args.gamepad:
+            source = GamepadSource()
+        elif args.keyboard:
+            source = KeyboardSource()
+    except (ConfigError, ScriptError, InputUnavailable) as exc:
+        print(f"teleop: {exc}", file=sys.stderr)
+        return 2
+    arm = load_arm()
+    try:
+        with Node(settings, robot=args.robot, service="teleop", instance=args.instance) as node:
+            node.install_signal_handlers()
+            try:
+                service = TeleopService(node, arm, config, source, args.start, args.exit_at_end)
+            except ValueError as exc:  # a --start outside the joint limits
+                print(f"teleop: {exc}", file=sys.stderr)
+                return 2
+            service.declare()
+            log.info(
+                "teleop ready: %s -> %s at %.0f Hz",
+                args.script or ("gamepad" if args.gamepad else "keyboard" if args.keyboard
+                                else keys.teleop_twist(args.robot)),
+                keys.teleop_desired(args.robot), config.rate_hz,
+            )  # fmt: skip
+            service.run(args.duration)
+    finally:
+        if source is not None:
+            source.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""A drift-free periodic loop (no Zenoh): tick k is due at t0 + k * period.
+
+Sleeping "period after the previous tick" accumulates every tick's jitter; scheduling each
+deadline from t0 keeps the long-run rate exact. A tick *misses* when its work finishes after
+the next tick's due time (it did not fit its 10 ms slot). After a stall longer than
+`max_catch_up` periods the loop skips the lost ticks rather than bursting through them,
+since stale setpoints are worse than a gap; skipped ticks count as missed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class LoopStats:
+    """What the loop did. Durations are in s."""
+
+    ticks: int = 0  # ticks whose work ran
+    missed: int = 0  # ticks that finished after their slot ended, plus skipped ones
+    skipped: int = 0  # ticks dropped after a stall
+    max_late_s: float = 0.0  # worst start delay behind schedule
+    work_s: list[float] = field(default_factory=list)  # work time of each tick
+
+    @property
+    def miss_share(self) -> float:
+        """Share of scheduled ticks that missed their deadline, 0..1."""
+        total = self.ticks + self.skipped
+        return self.missed / total if total else 0.0
+
+    def summary(self) -> dict:
+        work = np.array(self.work_s) if self.work_s else np.zeros(1)
+        return {
+            "ticks": self.ticks,
+            "missed": self.missed,
+            "skipped": self.skipped,
+            "miss_share": self.miss_share,
+            "max_late_ms": 1e3 * self.max_late_s,
+            "work_p50_ms": 1e3 * float(np.percentile(work, 50)),
+            "work_p99_ms": 1e3 * float(np.percentile(work, 99)),
+        }
+
+
+def sleep_until(deadline_s: float, should_stop: Callable[[], bool]) -> None:
+    """Sleep until time.monotonic() >= deadline_s, checking should_stop every 50 ms."""
+    while True:
+        remaining = deadline_s - time.monotonic()
+        if remaining <= 0 or should_stop():
+            return
+        time.sleep(min(remaining, 0.05))
+
+
+def run_periodic(
+    work: Callable[[int, float], bool | None],
+    period_s: float,
+    should_stop: Callable[[], bool],
+    duration_s: float | None = None,
+    max_catch_up: int = 5,
+    record_work: bool = True,
+) -> LoopStats:
+    """Call work(tick_index, now_s) every period_s (monotonic clock) until should_stop(),
+    duration_s elapses, or work returns True (done). `record_work=False` keeps memory flat
+    for services that run for hours (work_s then stays empty)."""
+    stats = LoopStats()
+    t0 = time.monotonic()
+    k = 0
+    while not should_stop():
+        due = t0 + k * period_s
+        if duration_s is not None and due - t0 >= duration_s:
+            break
+        sleep_until(due, should_stop)
+        if should_stop():
+            break
+        start = time.monotonic()
+        late = start - due
+        if late > max_catch_up * period_s:
+            lost = int(late // period_s)
+            stats.skipped += lost
+            stats.missed += lost
+            k += lost
+            due = t0 + k * period_s
+            late = start - due
+        stats.max_late_s = max(stats.max_late_s, late)
+        done = work(k, start)
+        end = time.monotonic()
+        stats.ticks += 1
+        if record_work:
+            stats.work_s.append(end - start)
+        if end > due + period_s:
+            stats.missed += 1
+        k += 1
+        if done:
+            break
+    return stats

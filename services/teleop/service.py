@@ -1,0 +1,113 @@
+"""The teleop service: a thin Zenoh adapter around `TeleopController`.
+
+Every 10 ms (drift-free, `loop.run_periodic`) it reads the newest twist (a subscription to
+keys.teleop_twist, or a local input source), solves the QP, integrates q_d and publishes a
+DesiredSetpoint on keys.teleop_desired (with the tick's status). keys.teleop_reset
+(ResetRequest -> DesiredSetpoint) restarts it at a pose, e.g. the robot's measured one.
+Malformed Twist samples (bad bytes, NaN, wrong size) are logged and dropped by the
+subscription; the loop never stops for them.
+
+`run_script` (offline, deterministic q_d of a scripted session) lives in
+`services.teleop.controller` and is re-exported here for the experiments.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from services.teleop.config import TeleopConfig
+from services.teleop.controller import ScriptRun, TeleopController, run_script
+from services.teleop.inputs import InputSource, LatestTwist, ScriptSource
+from services.teleop.loop import LoopStats, run_periodic
+from shared import keys
+from shared.codec import encode
+from shared.messages import DesiredSetpoint, ResetRequest, Twist, now
+from shared.robot_description import ArmDescription
+from shared.transport import Node, RequestRejected
+
+__all__ = ["ScriptRun", "TeleopService", "run_script"]
+log = logging.getLogger("flextrack.teleop")
+
+
+class TeleopService:
+    """Wires a TeleopController to a Node: input in, q_d out, reset queryable."""
+
+    def __init__(
+        self,
+        node: Node,
+        arm: ArmDescription,
+        config: TeleopConfig,
+        source: InputSource | None = None,
+        start: np.ndarray | None = None,
+        exit_at_end: bool = False,
+    ):
+        self.node = node
+        self.arm = arm
+        self.config = config
+        self.controller = TeleopController(arm, config, start)
+        self._lock = threading.Lock()  # the reset queryable and the tick share the controller
+        self.latest = LatestTwist()
+        self.source: InputSource = source if source is not None else self.latest
+        self.exit_at_end = exit_at_end
+        self._pub = None
+        self._statuses: dict[str, int] = {}
+        self._last_status = ""
+
+    def declare(self) -> None:
+        """Declare every endpoint, then announce liveliness (service name 'teleop')."""
+        robot = self.node.robot
+        self._pub = self.node.publisher(keys.teleop_desired(robot))
+        if self.source is self.latest:
+            self.node.subscribe(
+                keys.teleop_twist(robot), Twist, self._on_twist, dims=None, latest_only=True
+            )
+        self.node.serve(keys.teleop_reset(robot), ResetRequest, self._on_reset, dims={"J": 7})
+        self.node.announce()
+
+    def _on_twist(self, msg: Twist, _key: str) -> None:
+        self.latest.put(msg.twist, msg.deadman)
+
+    def _on_reset(self, req: ResetRequest) -> DesiredSetpoint:
+        try:
+            with self._lock:
+                q = self.controller.reset(req.position)
+        except ValueError as exc:
+            raise RequestRejected(str(exc)) from exc
+        log.info("reset to %s", np.round(q, 4))
+        return DesiredSetpoint(
+            seq=self.node.next_seq(), stamp=now(), position=q,
+            joint_velocity=np.zeros(self.arm.dof), status="ok",
+        )  # fmt: skip
+
+    def tick(self, index: int, now_s: float) -> bool:
+        """One 100 Hz tick: returns True when a finished script should end the service."""
+        sample = self.source.read(now_s)
+        with self._lock:
+            tick = self.controller.step(sample, now_s)
+        msg = DesiredSetpoint(
+            seq=index, stamp=now(), position=tick.q_d, joint_velocity=tick.qdot,
+            status=tick.status,
+        )  # fmt: skip
+        if self._pub is not None:
+            self._pub.put(encode(msg))
+        self._statuses[tick.status] = self._statuses.get(tick.status, 0) + 1
+        if tick.status != self._last_status:
+            log.info("tick %d: status %s %s", index, tick.status, tick.detail)
+            self._last_status = tick.status
+        return (
+            self.exit_at_end
+            and isinstance(self.source, ScriptSource)
+            and self.source.finished(now_s)
+        )
+
+    def run(self, duration_s: float | None = None) -> LoopStats:
+        """Tick until SIGINT/SIGTERM (node.stop), duration_s, or the end of a script with
+        exit_at_end. Returns the loop's deadline statistics."""
+        stats = run_periodic(
+            self.tick, self.config.dt, lambda: self.node.stopping, duration_s, record_work=False
+        )
+        log.info("teleop stopped: %s statuses %s", stats.summary(), self._statuses)
+        return stats
