@@ -30,8 +30,12 @@ def benchmark_trajectory(
 
 def _percentiles(values: list[float]) -> dict[str, float]:
     a = np.asarray(values) * 1e3
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max()), "n": len(a)}  # fmt: skip
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+        "n": len(a),
+    }
 
 
 def bench_trajectory_mode(robot: RobotClient, arm: ArmDescription, repeats: int = 3) -> dict:
@@ -43,9 +47,14 @@ def bench_trajectory_mode(robot: RobotClient, arm: ArmDescription, repeats: int 
         wall.append(time.perf_counter() - t0)
         sim.append(resp.sim_seconds)
     simulated = len(q_c) / robot.info().rate_hz
-    return {"steps": len(q_c), "simulated_s": simulated, "round_trip_s": float(np.median(wall)),
-            "sim_s": float(np.median(sim)), "realtime_factor": simulated / float(np.median(wall)),
-            "realtime_factor_sim_only": simulated / max(float(np.median(sim)), 1e-9)}  # fmt: skip
+    return {
+        "steps": len(q_c),
+        "simulated_s": simulated,
+        "round_trip_s": float(np.median(wall)),
+        "sim_s": float(np.median(sim)),
+        "realtime_factor": simulated / float(np.median(wall)),
+        "realtime_factor_sim_only": simulated / max(float(np.median(sim)), 1e-9),
+    }
 
 
 def bench_step_mode(robot: RobotClient, arm: ArmDescription, steps: int = 500) -> dict:
@@ -106,7 +115,10 @@ def bench_realtime_jitter(
     send_jitter = np.abs(np.diff(stamps_a) - period)
     recv_jitter = np.abs(np.diff(arrivals_a) - period)
     rate = (len(stamps_a) - 1) / (stamps_a[-1] - stamps_a[0])
-    return {"samples": len(stamps_a), "rate_hz": float(rate),
-            "publish_jitter_p99_ms": float(np.percentile(send_jitter, 99) * 1e3),
-            "arrival_jitter_p99_ms": float(np.percentile(recv_jitter, 99) * 1e3),
-            "late_ticks_pct": float(100.0 * np.mean(send_jitter > 1e-3))}  # fmt: skip
+    return {
+        "samples": len(stamps_a),
+        "rate_hz": float(rate),
+        "publish_jitter_p99_ms": float(np.percentile(send_jitter, 99) * 1e3),
+        "arrival_jitter_p99_ms": float(np.percentile(recv_jitter, 99) * 1e3),
+        "late_ticks_pct": float(100.0 * np.mean(send_jitter > 1e-3)),
+    }

@@ -46,7 +46,7 @@ def square_path(arm: ArmDescription, spec: SquareSpec | None = None) -> Cartesia
     cx, cy = spec.center_xy
     h = spec.side / 2
     corners = np.array([[cx - h, cy - h], [cx + h, cy - h], [cx + h, cy + h], [cx - h, cy + h]])
-    n_edge = int(round(spec.edge_seconds * spec.rate_hz))
+    n_edge = round(spec.edge_seconds * spec.rate_hz)
     s = _smoothstep(np.linspace(0.0, 1.0, n_edge, endpoint=False))[:, None]
     edges = []
     for _ in range(spec.laps):
@@ -72,9 +72,14 @@ def _orientation_error(R: np.ndarray, R_target: np.ndarray) -> np.ndarray:
 
 
 def solve_pose(
-    arm: ArmDescription, position: np.ndarray, orientation: np.ndarray, q0: np.ndarray,
-    iterations: int = 200, damping: float = 1e-3, tolerance_m: float = 1e-4,
-) -> np.ndarray:  # fmt: skip
+    arm: ArmDescription,
+    position: np.ndarray,
+    orientation: np.ndarray,
+    q0: np.ndarray,
+    iterations: int = 200,
+    damping: float = 1e-3,
+    tolerance_m: float = 1e-4,
+) -> np.ndarray:
     """Damped least-squares IK for one pose, staying inside the joint limits."""
     q = np.clip(np.asarray(q0, float), arm.lower, arm.upper)
     for _ in range(iterations):
@@ -87,7 +92,8 @@ def solve_pose(
         q = np.clip(q + np.clip(dq, -0.2, 0.2), arm.lower + 1e-3, arm.upper - 1e-3)
     R, p = arm.forward_kinematics(q)
     raise ValueError(
-        f"IK did not reach {np.round(position, 3)} (m): best miss {np.linalg.norm(position - p):.4f} m; "
+        f"IK did not reach {np.round(position, 3)} (m): "
+        f"best miss {np.linalg.norm(position - p):.4f} m; "
         "the pose is probably outside the left arm's workspace"
     )
 

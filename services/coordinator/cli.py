@@ -62,6 +62,16 @@ def _mount(module_app: typer.Typer, target: typer.Typer) -> None:
     target.registered_groups.extend(module_app.registered_groups)
 
 
+def _register() -> None:
+    from services.coordinator import cmd_bench, cmd_experiments
+
+    _mount(cmd_experiments.commands, app)
+    _mount(cmd_bench.commands, bench)
+
+
+_register()
+
+
 def main() -> None:
     app()
 

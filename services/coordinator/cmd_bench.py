@@ -38,6 +38,13 @@ def bench_emulator(
         console.print(f"[bold]real-time mode[/] {jitter_seconds:.0f} s ...")
         jitter = bench_realtime_jitter(env.node.session, env.robot, arm, jitter_seconds)
         params = env.robot.info().parameters
-    emit({"trajectory_mode": traj, "step_mode": step, "realtime_mode": jitter,
-          "emulator": {k: params.get(k) for k in ("physics_hz", "rate_hz") if k in params}},
-         json_output, "bench emulator")  # fmt: skip
+    emit(
+        {
+            "trajectory_mode": traj,
+            "step_mode": step,
+            "realtime_mode": jitter,
+            "emulator": {k: params.get(k) for k in ("physics_hz", "rate_hz") if k in params},
+        },
+        json_output,
+        "bench emulator",
+    )

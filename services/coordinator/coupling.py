@@ -54,8 +54,9 @@ def plot_coupling(actual: np.ndarray, desired: np.ndarray, arm: ArmDescription, 
     """Dashed desired and solid actual, one colour per joint; offsets removed so the
     small motions of the 'fixed' joints are visible next to the moving one."""
     t = np.arange(len(desired)) / 100.0
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(10, 7), sharex=True,
-                                      gridspec_kw={"height_ratios": [1, 1.3]})  # fmt: skip
+    fig, (top, bottom) = plt.subplots(
+        2, 1, figsize=(10, 7), sharex=True, gridspec_kw={"height_ratios": [1, 1.3]}
+    )
     colors = plt.cm.tab10(np.arange(arm.dof))
     j = MOVING_JOINT
     top.plot(t, desired[:, j], "--", color=colors[j], label=f"{arm.joint_names[j]} desired")

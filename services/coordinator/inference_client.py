@@ -104,10 +104,14 @@ class InferenceClient:
             worker.start()
         try:
             msg = IlcRequest(
-                seq=self._next_seq(), stamp=now(), desired=np.asarray(desired, float),
+                seq=self._next_seq(),
+                stamp=now(),
+                desired=np.asarray(desired, float),
                 initial=None if initial is None else np.asarray(initial, float),
-                max_iterations=max_iterations, tolerance=tolerance, request_id=request_id,
-            )  # fmt: skip
+                max_iterations=max_iterations,
+                tolerance=tolerance,
+                request_id=request_id,
+            )
             return request(
                 self.session, keys.inference_ilc(self.robot), msg, FeedforwardResponse, self.timeout
             )

@@ -117,9 +117,12 @@ class RobotClient:
     ) -> TrajectoryResponse:
         """Lockstep trajectory: row i of the reply is the state one tick after command row i."""
         msg = TrajectoryRequest(
-            seq=self._next_seq(), stamp=now(), command=np.asarray(command, float),
-            start=None if start is None else np.asarray(start, float), reset=reset,
-        )  # fmt: skip
+            seq=self._next_seq(),
+            stamp=now(),
+            command=np.asarray(command, float),
+            start=None if start is None else np.asarray(start, float),
+            reset=reset,
+        )
         return request(
             self.session,
             keys.robot_trajectory(self.robot),
@@ -133,9 +136,11 @@ class RobotClient:
         """Real-time mode: publish one setpoint; returns its sequence number."""
         if self._publisher is None:
             self._publisher = self.session.declare_publisher(
-                keys.robot_command(self.robot), priority=zenoh.Priority.REAL_TIME, express=True,
+                keys.robot_command(self.robot),
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
                 congestion_control=zenoh.CongestionControl.DROP,
-            )  # fmt: skip
+            )
         seq = self._next_seq()
         self._publisher.put(
             encode(JointCommand(seq=seq, stamp=now(), position=np.asarray(command, float)))

@@ -1,0 +1,256 @@
+"""Experiment commands: coupling (Fig. 2), the tracking studies, `track` and `report`.
+
+flextrack coupling                              # Fig. 2 + peak deviation per joint
+flextrack study sinusoid                        # Table I + Fig. 7 data
+flextrack track --trajectory my.csv --json      # any trajectory, every method
+flextrack report --out runs/report              # all studies: tables.md/json + figures
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from services.coordinator import trajectories
+from services.coordinator.cartesian import joint_path, square_path
+from services.coordinator.context import CliContext
+from services.coordinator.coupling import coupling_trajectory, peak_deviation, plot_coupling
+from services.coordinator.experiments import (
+    METHOD_TITLES,
+    METHODS,
+    ExperimentConfig,
+    StudyResult,
+    run_study,
+)
+from services.coordinator.live import Live, live
+from services.coordinator.output import console
+from services.coordinator.report import study_table, write_report
+from services.coordinator.study_store import load_study, save_study
+from shared.robot_description import load_arm
+
+commands = typer.Typer()
+
+STUDIES = {
+    "sinusoid": "Unseen multi-joint sinusoid (Table I)",
+    "random": "Unseen random joint trajectory (Table II)",
+    "cartesian": "Cartesian square, x-y plane at z = 0.2 m (Table III)",
+    "teleop": "Teleoperated trajectory, real-time BRNN (Table IV)",
+}
+
+
+def models_dir(ctx: CliContext, override: Path | None = None) -> Path:
+    return (override or ctx.workdir / "models").resolve()
+
+
+def use_models(env: Live, directory: Path) -> dict:
+    """Point the inference service at `directory` and say which checkpoints it loaded."""
+    info = env.inference.reload(str(directory))
+    if not info.models:
+        raise typer.BadParameter(
+            f"no trained models in {directory}: run `flextrack train` or `flextrack demo`"
+        )
+    for name, m in info.models.items():
+        console.print(f"model [bold]{name}[/]: {m}")
+    return {"models_dir": str(directory), "models": info.models}
+
+
+def study_trajectory(name: str) -> np.ndarray:
+    arm = load_arm()
+    if name == "sinusoid":
+        return trajectories.test_sinusoid(arm)
+    if name == "random":
+        return trajectories.test_random(arm)
+    if name == "cartesian":
+        return joint_path(arm, square_path(arm))
+    raise typer.BadParameter(f"unknown study {name!r}; choose from {', '.join(STUDIES)}")
+
+
+def print_study(study: StudyResult) -> None:
+    table = study_table(study)
+    t = Table(title=study.title)
+    t.add_column("joint" if study.units == "rad" else "axis")
+    for m in table["methods"]:
+        t.add_column(f"{METHOD_TITLES.get(m, m)}\nl2 / l-inf ({study.units})", justify="right")
+    for i, axis in enumerate(study.axes):
+        t.add_row(
+            axis, *(f"{e['l2'][i]:.4f} / {e['linf'][i]:.4f}" for e in table["methods"].values())
+        )
+    if "baseline" in table["methods"]:
+        t.add_row(
+            "mean l2 gain",
+            *(f"{e['mean_improvement_pct']:+.1f} %" for e in table["methods"].values()),
+        )
+    console.print(t)
+
+
+def run_named_study(
+    ctx: CliContext, env: Live, name: str, cfg: ExperimentConfig, provenance: dict
+) -> StudyResult:
+    if name == "teleop":
+        from services.coordinator.teleop_loop import run_teleop_study
+
+        study = run_teleop_study(ctx, env, cfg.gain, log=console.print)
+    else:
+        q_d = study_trajectory(name)
+        study = run_study(
+            name,
+            STUDIES[name],
+            q_d,
+            env.robot,
+            env.inference,
+            load_arm(),
+            cfg,
+            cartesian=name == "cartesian",
+            log=console.print,
+        )
+    study.provenance.update(provenance)
+    save_study(study, ctx.workdir / "studies")
+    return study
+
+
+def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> ExperimentConfig:
+    chosen = tuple(m.strip() for m in methods.split(",")) if methods else METHODS
+    unknown = set(chosen) - set(METHODS)
+    if unknown:
+        raise typer.BadParameter(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
+    return ExperimentConfig(
+        gain=gain, methods=chosen, robot_ilc_iterations=robot_ilc, limit_iterations=limit
+    )
+
+
+GAIN = typer.Option(
+    ExperimentConfig.gain, "--gain", "-k", help="feedback gain k (default chosen by measurement)"
+)
+METHODS_OPT = typer.Option(
+    "", "--methods", help=f"comma list of {', '.join(METHODS)} (default all)"
+)
+ROBOT_ILC = typer.Option(
+    ExperimentConfig.robot_ilc_iterations, help="extra robot ILC iterations after a learned q_f"
+)
+LIMIT = typer.Option(
+    ExperimentConfig.limit_iterations, help="robot ILC iterations for the limit column"
+)
+MODELS = typer.Option(
+    None, "--models", help="model directory (default: WORKDIR/models, what train/demo wrote)"
+)
+
+
+@commands.command()
+def coupling(ctx: typer.Context, out: Path = typer.Option(None, help="figure path (PNG)")) -> None:
+    """Fig. 2: command only joint 4 (left_e1); every other joint held. Prints peak deviations."""
+    arm = load_arm()
+    q_d = coupling_trajectory(arm)
+    with live(ctx.obj, ["robot_emulator"]) as env:
+        resp = env.robot.run_trajectory(q_d, start=q_d[0])
+    path = out or ctx.obj.workdir / "reports" / "fig2_coupling.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    plot_coupling(resp.position, q_d, arm, path)
+    t = Table(title="Peak deviation |q - q_d| with only left_e1 commanded to move")
+    t.add_column("joint")
+    t.add_column("commanded", justify="center")
+    t.add_column("peak deviation (rad)", justify="right")
+    for name, dev, moving in zip(
+        arm.joint_names, peak_deviation(resp.position, q_d), np.ptp(q_d, axis=0) > 0, strict=True
+    ):
+        t.add_row(name, "moves" if moving else "fixed", f"{dev:.4f}")
+    console.print(t)
+    console.print(f"figure: {path}")
+
+
+@commands.command()
+def study(
+    ctx: typer.Context,
+    name: str = typer.Argument(..., help=f"one of {', '.join(STUDIES)}"),
+    gain: float = GAIN,
+    methods: str = METHODS_OPT,
+    robot_ilc: int = ROBOT_ILC,
+    limit: int = LIMIT,
+    models: Path = MODELS,
+    json_output: bool = typer.Option(False, "--json"),
+) -> None:
+    """Run one of the paper's studies through live services and save it for `report`."""
+    if name not in STUDIES:
+        raise typer.BadParameter(f"unknown study {name!r}; choose from {', '.join(STUDIES)}")
+    cfg = _config(gain, methods, robot_ilc, limit)
+    with live(
+        ctx.obj,
+        ["robot_emulator", "inference", "teleop"]
+        if name == "teleop"
+        else ["robot_emulator", "inference"],
+        models_dir=models_dir(ctx.obj, models),
+    ) as env:
+        provenance = use_models(env, models_dir(ctx.obj, models))
+        result = run_named_study(ctx.obj, env, name, cfg, provenance)
+    print(json.dumps(study_table(result))) if json_output else print_study(result)
+
+
+@commands.command()
+def track(
+    ctx: typer.Context,
+    trajectory: Path = typer.Option(
+        ..., "--trajectory", "-t", exists=True, help=".npy (N x 7) or CSV with joint-name header"
+    ),
+    gain: float = GAIN,
+    methods: str = METHODS_OPT,
+    robot_ilc: int = ROBOT_ILC,
+    limit: int = LIMIT,
+    models: Path = MODELS,
+    json_output: bool = typer.Option(False, "--json"),
+) -> None:
+    """Run any joint trajectory through every method and print the paper's table."""
+    arm = load_arm()
+    q_d = trajectories.load_trajectory(trajectory, arm)
+    cfg = _config(gain, methods, robot_ilc, limit)
+    with live(
+        ctx.obj, ["robot_emulator", "inference"], models_dir=models_dir(ctx.obj, models)
+    ) as env:
+        provenance = use_models(env, models_dir(ctx.obj, models))
+        result = run_study(
+            trajectory.stem,
+            f"Trajectory {trajectory.name}",
+            q_d,
+            env.robot,
+            env.inference,
+            arm,
+            cfg,
+            log=console.print,
+        )
+    result.provenance.update(provenance, trajectory=str(trajectory))
+    print(json.dumps(study_table(result))) if json_output else print_study(result)
+
+
+@commands.command()
+def report(
+    ctx: typer.Context,
+    out: Path = typer.Option(None, help="report directory (default WORKDIR/report)"),
+    studies: str = typer.Option(",".join(STUDIES), help="comma list of studies to include"),
+    rerun: bool = typer.Option(False, help="run every study again instead of reusing saved ones"),
+    gain: float = GAIN,
+    robot_ilc: int = ROBOT_ILC,
+    limit: int = LIMIT,
+    models: Path = MODELS,
+) -> None:
+    """All studies in one report: tables.md, tables.json, figures; prints the tables."""
+    names = [s.strip() for s in studies.split(",") if s.strip()]
+    out = out or ctx.obj.workdir / "report"
+    done = {n: None if rerun else load_study(ctx.obj.workdir / "studies", n) for n in names}
+    missing = [n for n, s in done.items() if s is None]
+    if missing:
+        cfg = _config(gain, "", robot_ilc, limit)
+        needed = ["robot_emulator", "inference"] + (["teleop"] if "teleop" in missing else [])
+        with live(ctx.obj, needed, models_dir=models_dir(ctx.obj, models)) as env:
+            provenance = use_models(env, models_dir(ctx.obj, models))
+            for n in missing:
+                done[n] = run_named_study(ctx.obj, env, n, cfg, provenance)
+    results = [done[n] for n in names]
+    doc = write_report(
+        results, out, load_arm(), {"workdir": str(ctx.obj.workdir), "studies": names}
+    )
+    for s in results:
+        print_study(s)
+    figures = ", ".join(sorted(doc["figures"].values()))
+    console.print(f"report: {out / 'tables.md'}, {out / 'tables.json'}, figures: {figures}")
