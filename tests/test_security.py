@@ -1,0 +1,157 @@
+"""config/zenoh-secure.json5: who may command the robot, with authentication on and off.
+
+The robot side is a real flextrack Node (subscriber on robot/command, queryable on
+robot/step) logged in as "robot"; clients try to command it with JointCommand messages.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from shared import keys
+from shared.codec import encode
+from shared.messages import JointCommand, JointState
+from shared.transport import (
+    Node,
+    NoReply,
+    Router,
+    ZenohSettings,
+    free_port,
+    open_session,
+    request,
+)
+
+CONFIG = Path(__file__).resolve().parents[1] / "config"
+ROBOT = "baxter"
+USERS = {
+    "operator": "change-me-operator",
+    "robot": "change-me-robot",
+    "observer": "change-me-observer",
+}
+
+
+def test_shipped_configs_parse_as_zenoh_configs():
+    for name in ("zenoh-secure.json5", "zenoh-secure-client.json5"):
+        zenoh.Config.from_file(str(CONFIG / name))  # raises on bad syntax or unknown fields
+    users = dict(line.split(":", 1) for line in (CONFIG / "zenoh-users.txt").read_text().split())
+    assert users == USERS  # the docs and this test use these example passwords
+
+
+def _router_config(tmp: Path) -> str:
+    """The shipped router config, with its users file made absolute (tests run anywhere)."""
+    text = (CONFIG / "zenoh-secure.json5").read_text()
+    text = text.replace('"config/zenoh-users.txt"', f'"{CONFIG / "zenoh-users.txt"}"')
+    path = tmp / "router.json5"
+    path.write_text(text)
+    return str(path)
+
+
+def _client_config(tmp: Path, user: str, password: str) -> str:
+    text = (CONFIG / "zenoh-secure-client.json5").read_text()
+    text = text.replace(
+        'user: "operator", password: "change-me-operator"',
+        f'user: "{user}", password: "{password}"',
+    )
+    path = tmp / f"client-{user}-{password}.json5"
+    path.write_text(text)
+    return str(path)
+
+
+class FakeRobot:
+    """A robot endpoint reduced to what the test needs: record commands, answer steps."""
+
+    def __init__(self, settings: ZenohSettings):
+        self.node = Node(settings, robot=ROBOT, service="robot_emulator", instance="0")
+        self.commands: list[float] = []
+        self.arrived = threading.Event()
+        self.node.subscribe(keys.robot_command(ROBOT), JointCommand, self._on_command)
+        self.node.serve(keys.robot_step(ROBOT), JointCommand, self._on_step)
+        self.state = self.node.publisher(keys.robot_state(ROBOT))
+        self.node.announce()
+
+    def _on_command(self, msg: JointCommand, _key: str) -> None:
+        self.commands.append(float(msg.position[0]))
+        self.arrived.set()
+
+    def _on_step(self, msg: JointCommand) -> JointState:
+        q = msg.position
+        return JointState(seq=1, stamp=0.0, tick=1, position=q, velocity=0 * q, applied=q)
+
+    def close(self) -> None:
+        self.node.close()
+
+
+def _command(session: zenoh.Session, value: float) -> None:
+    cmd = JointCommand(seq=1, stamp=time.time(), position=np.full(7, value))
+    session.put(keys.robot_command(ROBOT), encode(cmd))
+
+
+def _can_command(robot: FakeRobot, session: zenoh.Session, value: float) -> tuple[bool, bool]:
+    """(did the real-time command reach the robot, did a step query get a reply)."""
+    robot.arrived.clear()
+    time.sleep(0.3)  # let the new session's declarations settle at the router
+    _command(session, value)
+    streamed = robot.arrived.wait(1.0) and value in robot.commands
+    cmd = JointCommand(seq=2, stamp=time.time(), position=np.full(7, value))
+    try:
+        reply = request(session, keys.robot_step(ROBOT), cmd, JointState, timeout=1.0)
+        stepped = bool(np.allclose(reply.position, value))
+    except NoReply:
+        stepped = False
+    return streamed, stepped
+
+
+@pytest.mark.integration
+def test_only_authenticated_operators_can_command_the_robot(tmp_path: Path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Router(endpoint, config_file=_router_config(tmp_path)):
+
+        def settings(user: str | None, password: str = "") -> ZenohSettings:
+            cfg = _client_config(tmp_path, user, password or USERS[user]) if user else None
+            return ZenohSettings(connect=(endpoint,), config_file=cfg)
+
+        robot = FakeRobot(settings("robot"))
+        try:
+            # no credentials, or a wrong password: no session at all
+            for bad in (settings(None), settings("operator", "wrong")):
+                with pytest.raises(RuntimeError, match="cannot join zenoh network"):
+                    open_session(replace_timeout(bad), retries=0.0)
+            # an observer is logged in and sees the robot's state, but cannot command it
+            with open_session(settings("observer")) as observer:
+                seen = threading.Event()
+                sub = observer.declare_subscriber(keys.robot_state(ROBOT), lambda s: seen.set())
+                time.sleep(0.3)
+                q = np.zeros(7)
+                robot.state.put(encode(JointState(1, 0.0, 1, position=q, velocity=q, applied=q)))
+                assert seen.wait(2.0), "observer must still receive the robot's state"
+                sub.undeclare()
+                assert _can_command(robot, observer, 0.25) == (False, False)
+            with open_session(settings("operator")) as operator:
+                assert _can_command(robot, operator, 0.5) == (True, True)
+            assert robot.commands == [0.5]  # the observer's command never arrived
+        finally:
+            robot.close()
+
+
+def replace_timeout(settings: ZenohSettings) -> ZenohSettings:
+    """Fail fast instead of waiting zenoh's default 10 s handshake timeout."""
+    extra = {"connect/timeout_ms": 1000, "transport/unicast/open_timeout": 1000}
+    return ZenohSettings(connect=settings.connect, config_file=settings.config_file, extra=extra)
+
+
+@pytest.mark.integration
+def test_without_protection_any_client_can_command(tmp_path: Path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Router(endpoint):
+        robot = FakeRobot(ZenohSettings(connect=(endpoint,)))
+        try:
+            with open_session(ZenohSettings(connect=(endpoint,))) as anyone:
+                assert _can_command(robot, anyone, 0.75) == (True, True)
+        finally:
+            robot.close()
