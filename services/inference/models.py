@@ -308,6 +308,9 @@ class CheckpointMeta:
     rate_hz: float = 100.0  # sample rate the windows assume
     robot_model: str = ""  # human-readable robot name
     dataset_path: str = ""  # where the training data was (informational)
+    baseline_test_mse: float = float("nan")  # rad^2 of "output = input" on the same test set
+    test_trajectories: tuple[str, ...] = ()  # held-out trajectory ids (split by trajectory)
+    parameters: int = 0  # trainable parameter count
     normalisation: Normalisation | None = None  # filled from the model by save_checkpoint
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     torch_version: str = str(torch.__version__)
@@ -382,6 +385,7 @@ def load_checkpoint(
 def _meta_to_dict(meta: CheckpointMeta) -> dict:
     d = asdict(meta)
     d["joint_names"] = list(meta.joint_names)
+    d["test_trajectories"] = list(meta.test_trajectories)
     return d
 
 
@@ -391,4 +395,5 @@ def _meta_from_dict(d: dict) -> CheckpointMeta:
     n = d.get("normalisation")
     d["normalisation"] = None if n is None else Normalisation(**{k: tuple(v) for k, v in n.items()})
     d["joint_names"] = tuple(d["joint_names"])
+    d["test_trajectories"] = tuple(d.get("test_trajectories", ()))
     return CheckpointMeta(**d)

@@ -1,0 +1,219 @@
+"""Open-loop data collection (q_c = q_d) fanned out over robot endpoints. No Zenoh in here.
+
+    ds = Dataset.open_or_create(...)
+    report = collect(ds, lambda tid: q_d_by_id[tid], [RobotEndpoint(c) for c in clients])
+    report.written, report.failed, report.interrupted
+
+One worker thread per endpoint pulls trajectory ids from a shared queue, so N emulators give
+about N times the throughput (each emulator is its own process; the threads here only wait on
+replies). Every finished trajectory is written atomically by `Dataset.write`; ids already on
+disk are skipped, so rerunning after a crash or Ctrl-C continues where it stopped without
+duplicates or losses. A trajectory whose endpoint fails is put back on the queue for another
+endpoint; an endpoint that fails `max_endpoint_failures` times in a row is retired.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from shared.dataset import Dataset
+
+
+class Endpoint(Protocol):
+    """Anything that plays a command trajectory in lockstep from rest at `start` and returns
+    the response: an (N, J) position array, or an object with `.position` (N, J) and
+    optionally `.applied` (N, J) and `.flags` (N,) like shared.messages.TrajectoryResponse."""
+
+    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> object: ...
+
+
+@dataclass
+class RobotEndpoint:
+    """Adapter for services.coordinator.robot_client.RobotClient (reset to rest at `start`)."""
+
+    client: object  # a RobotClient: run_trajectory(command, start=None, reset=True)
+    name: str = ""  # shown in reports; defaults to the client's robot id
+
+    def __post_init__(self) -> None:
+        self.name = self.name or str(getattr(self.client, "robot", "robot"))
+
+    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> object:
+        client = self.client
+        return client.run_trajectory(command, start=start, reset=True)  # type: ignore[attr-defined]
+
+
+@dataclass
+class Failure:
+    endpoint: str  # which endpoint failed
+    trajectory: str  # on which trajectory id
+    error: str  # the exception, as text
+
+
+@dataclass
+class CollectReport:
+    total: int  # planned trajectories
+    skipped: int  # already on disk before this run
+    written: list[str] = field(default_factory=list)  # ids written by this run
+    failures: list[Failure] = field(default_factory=list)  # every failed attempt
+    failed: list[str] = field(default_factory=list)  # ids given up on (max_attempts reached)
+    retired: list[str] = field(default_factory=list)  # endpoints that stopped being used
+    per_endpoint: dict[str, int] = field(default_factory=dict)  # trajectories per endpoint
+    interrupted: bool = False  # Ctrl-C (or KeyboardInterrupt from an endpoint)
+    seconds: float = 0.0  # wall time of this run
+
+    @property
+    def remaining(self) -> int:
+        return self.total - self.skipped - len(self.written)
+
+    @property
+    def per_minute(self) -> float:
+        return 60.0 * len(self.written) / self.seconds if self.seconds > 0 else 0.0
+
+
+def _response_arrays(
+    resp: object, n: int, J: int
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    if hasattr(resp, "position"):
+        q = np.asarray(resp.position, float)  # type: ignore[attr-defined]
+        applied = getattr(resp, "applied", None)
+        flags = getattr(resp, "flags", None)
+    else:
+        q, applied, flags = np.asarray(resp, float), None, None
+    if q.shape != (n, J):
+        raise ValueError(f"endpoint returned a {q.shape} response for a ({n}, {J}) command")
+    return q, applied, flags
+
+
+def collect(
+    dataset: Dataset,
+    trajectories: Mapping[str, np.ndarray] | Callable[[str], np.ndarray],
+    endpoints: list[Endpoint],
+    progress: bool | Callable[[int, int], None] = True,
+    max_attempts: int = 3,
+    max_endpoint_failures: int = 2,
+) -> CollectReport:
+    """Collect every planned trajectory of `dataset` that is not on disk yet.
+
+    `trajectories` gives q_d (N, J) rad for an id. `progress`: True for a rich progress bar,
+    or a callback(done, total) (done counts trajectories on disk). Returns a CollectReport;
+    Ctrl-C returns with `interrupted=True` after the trajectories in flight are finished
+    (a second Ctrl-C abandons them; they are then simply not written)."""
+    if not endpoints:
+        raise ValueError("collect needs at least one endpoint (is an emulator running?)")
+    get = trajectories.__getitem__ if isinstance(trajectories, Mapping) else trajectories
+    dataset.clean_temporaries()
+    todo = dataset.missing()
+    report = CollectReport(total=len(dataset.items), skipped=len(dataset.items) - len(todo))
+    J = len(dataset.robot.joint_names)
+    work: queue.Queue[str] = queue.Queue()
+    for tid in todo:
+        work.put(tid)
+    attempts: dict[str, int] = {}
+    lock = threading.Lock()
+    stop = threading.Event()
+    names = [getattr(e, "name", "") or f"endpoint-{i}" for i, e in enumerate(endpoints)]
+    report.per_endpoint = dict.fromkeys(names, 0)
+
+    def unfinished() -> bool:
+        return len(report.written) + len(report.failed) < len(todo)
+
+    def worker(k: int) -> None:
+        ep, name, strikes = endpoints[k], names[k], 0
+        while not stop.is_set() and unfinished():
+            try:
+                tid = work.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                q_d = np.asarray(get(tid), float)
+                resp = ep.run_trajectory(q_d, start=q_d[0])
+                q, applied, flags = _response_arrays(resp, len(q_d), J)
+                dataset.write(tid, q_d=q_d, q=q, applied=applied, flags=flags)
+            except KeyboardInterrupt:
+                work.put(tid)
+                report.interrupted = True
+                stop.set()
+                return
+            except Exception as e:
+                strikes += 1
+                with lock:
+                    report.failures.append(Failure(name, tid, f"{type(e).__name__}: {e}"))
+                    attempts[tid] = attempts.get(tid, 0) + 1
+                    if attempts[tid] >= max_attempts:
+                        report.failed.append(tid)
+                    else:
+                        work.put(tid)  # another endpoint (or this one) retries it
+                    if strikes >= max_endpoint_failures:
+                        report.retired.append(name)  # its work stays queued for the others
+                        return
+                continue
+            strikes = 0
+            with lock:
+                report.written.append(tid)
+                report.per_endpoint[name] += 1
+
+    t0 = time.monotonic()
+    threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(len(names))]
+    bar = _Bar(progress, report.total, report.skipped)
+    try:
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads):
+            for t in threads:
+                t.join(timeout=0.2)
+            bar.update(report.skipped + len(report.written))
+    except KeyboardInterrupt:
+        report.interrupted = True
+        stop.set()
+        try:
+            for t in threads:
+                t.join()
+        except KeyboardInterrupt:
+            pass  # abandon in-flight trajectories: they are not written
+    finally:
+        bar.update(report.skipped + len(report.written))
+        bar.close()
+        report.seconds = time.monotonic() - t0
+    return report
+
+
+class _Bar:
+    """rich progress bar, a callback, or nothing."""
+
+    def __init__(self, progress: bool | Callable[[int, int], None], total: int, done: int) -> None:
+        self.callback = progress if callable(progress) else None
+        self.total = total
+        self.rich = None
+        if progress is True:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.rich = Progress(
+                TextColumn("collect"), BarColumn(), MofNCompleteColumn(),
+                TimeElapsedColumn(), TimeRemainingColumn(),
+            )  # fmt: skip
+            self.task = self.rich.add_task("collect", total=total, completed=done)
+            self.rich.start()
+
+    def update(self, done: int) -> None:
+        if self.callback is not None:
+            self.callback(done, self.total)
+        if self.rich is not None:
+            self.rich.update(self.task, completed=done)
+
+    def close(self) -> None:
+        if self.rich is not None:
+            self.rich.stop()

@@ -1,0 +1,339 @@
+"""Train the forward GRU or the inverse BiGRU on a collected dataset (paper Sec. III-B, III-C).
+
+    python -m services.inference.train forward --dataset runs/data/train --out fwd.pt
+    python -m services.inference.train inverse --dataset runs/data/train --hidden 32
+    python -m services.inference.train bench --json   # seconds per 1000 iterations, both
+
+Paper settings by default: Adam lr 1e-3, batch 256 windows drawn at random each iteration,
+MSE, 80/20 train/test split, 10000 iterations, T = 50, dropout 0.5 in the forward model.
+The split is by TRAJECTORY (whole trajectories are held out), so every test window comes from
+motion the network never saw; a split by window would leak, since neighbouring windows overlap
+in 49 of 50 samples. Windows are cut on the fly from the stored trajectories (the paper-scale
+set would be 1.75 GB as materialised float32 windows). The loss is the MSE of the normalised
+residual (each joint weighted by its own residual variance so that the wrist, which moves
+little, counts as much as the shoulder); every MSE reported is in rad^2 of the raw output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.inference.models import (
+    CheckpointMeta,
+    ModelConfig,
+    build_model,
+    save_checkpoint,
+)
+from shared.dataset import Dataset, TrajectoryData
+from shared.robot_description import load_arm
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser and data settings (model architecture is in ModelConfig)."""
+
+    iterations: int = 10000  # paper: converges after 10000
+    batch_size: int = 256  # paper: 256 random windows per iteration
+    lr: float = 1e-3  # paper: Adam, initial learning rate 1e-3
+    test_fraction: float = 0.2  # paper: 80/20 (here by trajectory)
+    seed: int = 0  # split, initialisation and batch sampling
+    eval_every: int = 100  # iterations between progress-bar MSE evaluations
+    eval_windows: int = 2048  # fixed random windows per split for the progress-bar MSE
+    final_train_windows: int = 20000  # train-set windows for the final train MSE (subset)
+    threads: int = 2  # torch CPU threads (this machine has 2 cores)
+
+
+@dataclass
+class TrainResult:
+    model: torch.nn.Module
+    meta: CheckpointMeta
+    history: list[tuple[int, float, float]] = field(default_factory=list)  # (it, train, test)
+    seconds: float = 0.0
+
+
+class WindowSet:
+    """All windows of a list of trajectories without materialising them: one flat padded input
+    buffer and, per window, where it starts and which target row it predicts."""
+
+    def __init__(self, trajs: list[TrajectoryData], kind: str, T: int) -> None:
+        if not trajs:
+            raise ValueError("no trajectories to cut windows from")
+        xs, ys, starts = [], [], []
+        offset = 0
+        for tr in trajs:
+            # forward: command rows t-T+1..t -> response row t; inverse: response rows
+            # t-T/2..t+T/2-1 -> command row t (models.forward_windows / centered_windows)
+            x, y = (tr.q_d, tr.q) if kind == "forward" else (tr.q, tr.q_d)
+            lead = T - 1 if kind == "forward" else T // 2
+            tail = 0 if kind == "forward" else T - T // 2 - 1
+            padded = np.concatenate([np.repeat(x[:1], lead, 0), x, np.repeat(x[-1:], tail, 0)])
+            xs.append(padded)
+            ys.append(y)
+            starts.append(offset + np.arange(len(x)))
+            offset += len(padded)
+        self.x = torch.as_tensor(np.concatenate(xs), dtype=torch.float32)
+        self.y = torch.as_tensor(np.concatenate(ys), dtype=torch.float32)
+        self.start = torch.as_tensor(np.concatenate(starts))
+        self.T = T
+        self._steps = torch.arange(T)
+
+    def __len__(self) -> int:
+        return len(self.y)
+
+    def batch(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Windows (B, T, J) and targets (B, J) for window indices idx."""
+        return self.x[self.start[idx, None] + self._steps], self.y[idx]
+
+    def baseline_mse(self, idx: torch.Tensor, kind: str) -> float:
+        """MSE (rad^2) of "output = input": the current sample of the window as prediction."""
+        w, y = self.batch(idx)
+        anchor = w[:, -1] if kind == "forward" else w[:, self.T // 2]
+        return float(((anchor - y) ** 2).mean())
+
+
+def split_by_trajectory(ids: list[str], test_fraction: float, seed: int) -> tuple[list, list]:
+    """(train ids, test ids): a seeded shuffle, at least one trajectory on each side."""
+    if len(ids) < 2:
+        raise ValueError(f"need at least 2 trajectories to hold one out, have {len(ids)}")
+    order = np.random.default_rng(seed).permutation(len(ids))
+    n_test = min(len(ids) - 1, max(1, round(test_fraction * len(ids))))
+    test = sorted(ids[i] for i in order[:n_test])
+    return [i for i in ids if i not in set(test)], test
+
+
+@torch.no_grad()
+def evaluate(
+    model: torch.nn.Module, data: WindowSet, idx: torch.Tensor, chunk: int = 4096
+) -> float:
+    """MSE (rad^2) of the model in eval mode over the windows idx."""
+    was_training = model.training
+    model.eval()
+    total = 0.0
+    for i in range(0, len(idx), chunk):
+        w, y = data.batch(idx[i : i + chunk])
+        total += float(((model(w) - y) ** 2).sum())
+    model.train(was_training)
+    return total / (len(idx) * data.y.shape[1])
+
+
+def train(
+    dataset: Dataset,
+    model_config: ModelConfig,
+    config: TrainConfig = TrainConfig(),
+    progress: bool = True,
+) -> TrainResult:
+    """Train one model on `dataset`; returns the model (eval mode) and its checkpoint meta."""
+    torch.set_num_threads(max(1, config.threads))
+    torch.manual_seed(config.seed)
+    trajs = dataset.load_arrays()
+    ids = [t.id for t in trajs]
+    train_ids, test_ids = split_by_trajectory(ids, config.test_fraction, config.seed)
+    by_id = {t.id: t for t in trajs}
+    T, kind = model_config.window, model_config.kind
+    train_set = WindowSet([by_id[i] for i in train_ids], kind, T)
+    test_set = WindowSet([by_id[i] for i in test_ids], kind, T)
+    gen = torch.Generator().manual_seed(config.seed)
+
+    def sample(ws: WindowSet, n: int) -> torch.Tensor:
+        return torch.randperm(len(ws), generator=gen)[: min(n, len(ws))]
+
+    model = build_model(model_config)
+    norm_idx = sample(train_set, 50000)
+    model.fit_normalisation(*train_set.batch(norm_idx))
+    eval_train, eval_test = (
+        sample(train_set, config.eval_windows),
+        sample(test_set, config.eval_windows),
+    )
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    out_std = model.out_std
+    history: list[tuple[int, float, float]] = []
+    bar = _Progress(progress, config.iterations, kind)
+    t0 = time.monotonic()
+    model.train()
+    try:
+        for it in range(1, config.iterations + 1):
+            idx = torch.randint(len(train_set), (config.batch_size,), generator=gen)
+            w, y = train_set.batch(idx)
+            loss = (((model(w) - y) / out_std) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if it % config.eval_every == 0 or it == config.iterations:
+                history.append(
+                    (
+                        it,
+                        evaluate(model, train_set, eval_train),
+                        evaluate(model, test_set, eval_test),
+                    )
+                )
+            bar.update(it, history[-1] if history else None)
+    finally:
+        bar.close()
+    seconds = time.monotonic() - t0
+    model.eval()
+    all_test = torch.arange(len(test_set))
+    test_mse = evaluate(model, test_set, all_test)
+    train_mse = evaluate(model, train_set, sample(train_set, config.final_train_windows))
+    arm_fp = dataset.robot.arm_fingerprint
+    meta = CheckpointMeta(
+        config=model_config,
+        joint_names=dataset.robot.joint_names,
+        arm_fingerprint=arm_fp,
+        dataset_fingerprint=dataset.fingerprint(),
+        train_mse=train_mse,
+        test_mse=test_mse,
+        iterations=config.iterations,
+        rate_hz=float(dataset.meta["rate_hz"]),
+        robot_model=dataset.robot.robot_model,
+        dataset_path=str(dataset.root),
+        baseline_test_mse=test_set.baseline_mse(all_test, kind),
+        test_trajectories=tuple(test_ids),
+        parameters=model.parameter_count(),
+    )
+    return TrainResult(model=model, meta=meta, history=history, seconds=seconds)
+
+
+def benchmark_training(
+    kinds: tuple[str, ...] = ("forward", "inverse"),
+    iterations: int = 30,
+    batch_size: int = 256,
+    threads: int = 2,
+    configs: dict[str, ModelConfig] | None = None,
+) -> dict[str, float]:
+    """Seconds per 1000 training iterations for each model kind on this CPU (random data of
+    the real shape: the cost does not depend on the values). Paper scale (10000 iterations)
+    is 10x the figure."""
+    torch.set_num_threads(max(1, threads))
+    out = {}
+    for kind in kinds:
+        cfg = (configs or {}).get(kind) or ModelConfig.default(kind)
+        model = build_model(cfg).train()
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        w = torch.randn(batch_size, cfg.window, cfg.joints)
+        y = torch.randn(batch_size, cfg.joints)
+        for i in range(iterations + 3):  # 3 warm-up iterations (allocator, thread pool)
+            if i == 3:
+                t0 = time.perf_counter()
+            loss = ((model(w) - y) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        out[kind] = (time.perf_counter() - t0) / iterations * 1000.0
+    return out
+
+
+class _Progress:
+    def __init__(self, enabled: bool, total: int, kind: str) -> None:
+        self.rich = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.rich = Progress(
+                TextColumn(f"train {kind}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("{task.fields[mse]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+            )  # fmt: skip
+            self.task = self.rich.add_task(kind, total=total, mse="")
+            self.rich.start()
+
+    def update(self, it: int, last: tuple[int, float, float] | None) -> None:
+        if self.rich is not None and (it % 10 == 0 or (last and last[0] == it)):
+            mse = f"train MSE {last[1]:.3e}  test MSE {last[2]:.3e} rad²" if last else ""
+            self.rich.update(self.task, completed=it, mse=mse)
+
+    def close(self) -> None:
+        if self.rich is not None:
+            self.rich.stop()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.inference.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("kind", choices=["forward", "inverse", "bench"])
+    p.add_argument("--dataset", type=Path, help="dataset directory (flextrack collect)")
+    p.add_argument("--out", type=Path, help="checkpoint path (default runs/models/<kind>.pt)")
+    p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
+    p.add_argument("--batch-size", type=int, default=TrainConfig.batch_size)
+    p.add_argument("--lr", type=float, default=TrainConfig.lr)
+    p.add_argument("--hidden", type=int, help="GRU hidden units (default per model kind)")
+    p.add_argument("--layers", type=int, help="GRU layers (default 4 forward, 2 inverse)")
+    p.add_argument("--dropout", type=float, help="between GRU layers (default 0.5 forward)")
+    p.add_argument("--window", type=int, default=50, help="T, samples per window")
+    p.add_argument("--seed", type=int, default=TrainConfig.seed)
+    p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--test-fraction", type=float, default=TrainConfig.test_fraction)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print one JSON object with the result")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.kind == "bench":
+        res = benchmark_training(threads=args.threads)
+        if args.json:
+            print(json.dumps({"seconds_per_1000_iterations": res}))
+        else:
+            for k, s in res.items():
+                print(f"{k:8s} {s:8.1f} s / 1000 iterations   (10000: {10 * s / 60:.1f} min)")
+        return 0
+    if args.dataset is None:
+        print("error: --dataset DIR is required (a directory written by `flextrack collect`)")
+        return 2
+    arm = load_arm()
+    dataset = Dataset.open(args.dataset, expect_arm_fingerprint=arm.fingerprint())
+    cfg = ModelConfig.default(args.kind, len(dataset.robot.joint_names))
+    overrides = {
+        k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None
+    }
+    cfg = replace(cfg, window=args.window, **overrides)
+    tc = TrainConfig(
+        iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
+        threads=args.threads, test_fraction=args.test_fraction,
+    )  # fmt: skip
+    print(
+        f"{args.kind} model {cfg}: {build_model(cfg).parameter_count()} parameters", file=sys.stderr
+    )
+    result = train(dataset, cfg, tc, progress=not args.quiet)
+    out = args.out or Path("runs/models") / f"{args.kind}.pt"
+    save_checkpoint(out, result.model, result.meta)
+    m = result.meta
+    summary = {
+        "kind": args.kind, "checkpoint": str(out), "parameters": m.parameters,
+        "iterations": m.iterations, "seconds": round(result.seconds, 2),
+        "train_mse": m.train_mse, "test_mse": m.test_mse,
+        "baseline_test_mse": m.baseline_test_mse, "test_trajectories": len(m.test_trajectories),
+        "dataset_fingerprint": m.dataset_fingerprint,
+    }  # fmt: skip
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"saved {out}: {m.parameters} parameters, {m.iterations} iterations in "
+            f"{result.seconds:.1f} s; test MSE {m.test_mse:.3e} rad² (output = input: "
+            f"{m.baseline_test_mse:.3e}), train MSE {m.train_mse:.3e} rad²"
+        )
+    return 0 if math.isfinite(m.test_mse) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
