@@ -305,6 +305,12 @@ def write_reduced_urdf(arm: ArmDescription, out_dir: str | Path) -> Path:
         inertial = src.find("inertial")
         if inertial is not None and name != BASE_LINK:
             link.append(inertial)
+        elif name == BASE_LINK:  # fixed base: a token inertial silences PyBullet's warning
+            tiny = ET.SubElement(link, "inertial")
+            ET.SubElement(tiny, "mass", value="0.001")
+            inertia = {k: "1e-6" if k in ("ixx", "iyy", "izz") else "0"
+                       for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}  # fmt: skip
+            ET.SubElement(tiny, "inertia", **inertia)
         if name.startswith("left_") and inertial is not None:
             visual = ET.SubElement(link, "visual")
             ET.SubElement(visual, "origin", xyz="0 0 0", rpy="0 0 0")
