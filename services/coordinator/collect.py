@@ -14,6 +14,7 @@ endpoint; an endpoint that fails `max_endpoint_failures` times in a row is retir
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -116,6 +117,7 @@ def collect(
     for tid in todo:
         work.put(tid)
     attempts: dict[str, int] = {}
+    fatal: list[BaseException] = []  # non-Exception raised in a worker, re-raised here
     lock = threading.Lock()
     stop = threading.Event()
     names = [getattr(e, "name", "") or f"endpoint-{i}" for i, e in enumerate(endpoints)]
@@ -136,11 +138,6 @@ def collect(
                 resp = ep.run_trajectory(q_d, start=q_d[0])
                 q, applied, flags = _response_arrays(resp, len(q_d), J)
                 dataset.write(tid, q_d=q_d, q=q, applied=applied, flags=flags)
-            except KeyboardInterrupt:
-                work.put(tid)
-                report.interrupted = True
-                stop.set()
-                return
             except Exception as e:
                 strikes += 1
                 with lock:
@@ -154,33 +151,52 @@ def collect(
                         report.retired.append(name)  # its work stays queued for the others
                         return
                 continue
+            except BaseException as e:  # Ctrl-C, SystemExit: stop everyone, keep what is done
+                work.put(tid)
+                fatal.append(e)
+                stop.set()
+                return
             strikes = 0
             with lock:
                 report.written.append(tid)
                 report.per_endpoint[name] += 1
 
+    running = [len(names)]
+
+    def run(k: int) -> None:
+        try:
+            worker(k)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    def wait_workers() -> None:
+        # Poll with sleep rather than Thread.join: a KeyboardInterrupt delivered during
+        # join() leaves the thread looking finished on CPython 3.11 (join then returns early).
+        while running[0] > 0:
+            time.sleep(0.1)
+            bar.update(report.skipped + len(report.written))
+
     t0 = time.monotonic()
-    threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(len(names))]
     bar = _Bar(progress, report.total, report.skipped)
     try:
-        for t in threads:
-            t.start()
-        while any(t.is_alive() for t in threads):
-            for t in threads:
-                t.join(timeout=0.2)
-            bar.update(report.skipped + len(report.written))
+        for k in range(len(names)):
+            threading.Thread(target=run, args=(k,), daemon=True, name=f"collect-{k}").start()
+        wait_workers()
     except KeyboardInterrupt:
         report.interrupted = True
-        stop.set()
-        try:
-            for t in threads:
-                t.join()
-        except KeyboardInterrupt:
-            pass  # abandon in-flight trajectories: they are not written
+        stop.set()  # workers finish (and write) the trajectory in flight, then stop
+        # a second Ctrl-C abandons the in-flight trajectories: they are not written
+        with contextlib.suppress(KeyboardInterrupt):
+            wait_workers()
     finally:
         bar.update(report.skipped + len(report.written))
         bar.close()
         report.seconds = time.monotonic() - t0
+    if any(isinstance(e, KeyboardInterrupt) for e in fatal):
+        report.interrupted = True
+    elif fatal:
+        raise fatal[0]
     return report
 
 

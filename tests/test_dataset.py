@@ -1,0 +1,206 @@
+"""Dataset store and collection: atomic writes, resume without duplicates or losses, retries."""
+
+from __future__ import annotations
+
+import json
+import threading
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+
+from services.coordinator.collect import RobotEndpoint, collect
+from services.coordinator.trajectories import GeneratorParams, TrainingSetSpec, generate
+from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
+from shared.robot_description import load_arm
+
+ARM = load_arm()
+PARAMS = GeneratorParams(n_samples=300, hold_s=0.1, ramp_s=0.5)
+SPEC = TrainingSetSpec(n_random=4, n_sinusoid=8, seed=7, params=PARAMS)
+
+
+def _plan():
+    items = [TrajectoryRecord(i.id, i.kind, i.seed) for i in SPEC.items()]
+    q_d = {i.id: generate(i, ARM, PARAMS) for i in SPEC.items()}
+    return items, q_d
+
+
+def _create(root):
+    items, q_d = _plan()
+    ds = Dataset.open_or_create(root, RobotRecord.from_arm(ARM), 100.0, asdict(PARAMS), items)
+    return ds, q_d
+
+
+def _response(command: np.ndarray) -> np.ndarray:
+    """A deterministic 'robot': first-order lag of the command (what was played is checkable)."""
+    q = np.empty_like(command)
+    x = command[0].copy()
+    for i, u in enumerate(command):
+        x += 0.2 * (u - x)
+        q[i] = x
+    return q
+
+
+class FakeEndpoint:
+    """Plays trajectories with `_response`; can raise after `fail_after` calls."""
+
+    def __init__(self, name: str, fail_after: int | None = None, exc: type = RuntimeError):
+        self.name, self.fail_after, self.exc = name, fail_after, exc
+        self.calls: list[np.ndarray] = []
+        self.lock = threading.Lock()
+
+    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+        with self.lock:
+            self.calls.append(command)
+            n = len(self.calls)
+        assert start is not None and np.array_equal(start, command[0])
+        if self.fail_after is not None and n > self.fail_after:
+            raise self.exc(f"{self.name} broke")
+        return _response(command)
+
+
+def _check_complete(ds: Dataset, q_d: dict) -> None:
+    assert ds.missing() == []
+    data = ds.load_arrays()
+    assert [d.id for d in data] == [t.id for t in ds.items]  # each exactly once, in order
+    for d in data:
+        assert np.array_equal(d.q_d, q_d[d.id])
+        assert np.allclose(d.q, _response(q_d[d.id]))
+    files = sorted(p.name for p in (ds.root / "trajectories").iterdir())
+    assert files == sorted(f"{t.id}.npz" for t in ds.items)  # no duplicates, no temporaries
+
+
+def test_meta_is_self_describing(tmp_path) -> None:
+    ds, _ = _create(tmp_path / "ds")
+    meta = json.loads((tmp_path / "ds" / "meta.json").read_text())
+    assert meta["robot"]["arm_fingerprint"] == ARM.fingerprint()
+    assert meta["robot"]["joint_names"] == list(ARM.joint_names)
+    assert meta["rate_hz"] == 100.0 and meta["generator"]["n_samples"] == 300
+    assert meta["trajectories"][0] == {"id": "random-0000", "kind": "random", "seed": 700000}
+    reopened = Dataset.open(tmp_path / "ds", expect_arm_fingerprint=ARM.fingerprint())
+    assert reopened.items == ds.items and reopened.robot == ds.robot
+    with pytest.raises(DatasetError, match="fingerprint"):
+        Dataset.open(tmp_path / "ds", expect_arm_fingerprint="ffff")
+
+
+def test_collect_two_endpoints_share_the_work(tmp_path) -> None:
+    ds, q_d = _create(tmp_path / "ds")
+    a, b = FakeEndpoint("a"), FakeEndpoint("b")
+    seen: list[tuple[int, int]] = []
+    report = collect(ds, q_d, [a, b], progress=lambda done, total: seen.append((done, total)))
+    assert not report.interrupted and report.failed == [] and report.remaining == 0
+    assert sorted(report.written) == sorted(q_d) and len(a.calls) + len(b.calls) == 12
+    assert report.per_endpoint["a"] + report.per_endpoint["b"] == 12
+    assert seen[-1] == (12, 12)
+    _check_complete(ds, q_d)
+    fp = ds.fingerprint()
+    assert fp == Dataset.open(tmp_path / "ds").fingerprint()
+    # nothing left to do: a rerun plays no trajectory
+    again = collect(ds, q_d, [FakeEndpoint("c")], progress=False)
+    assert again.written == [] and again.skipped == 12 and ds.fingerprint() == fp
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt, SystemExit])
+def test_resume_after_interruption_neither_duplicates_nor_loses(tmp_path, exc) -> None:
+    ds, q_d = _create(tmp_path / "ds")
+    # a "crash" while a write was in flight leaves a temporary file behind
+    (tmp_path / "ds" / "trajectories" / "sinusoid-0003.npz.abc.tmp").write_bytes(b"partial")
+    crashing = FakeEndpoint("crashing", fail_after=5, exc=exc)
+    if exc is KeyboardInterrupt:
+        report = collect(ds, q_d, [crashing], progress=False)
+        assert report.interrupted
+    else:  # an unexpected process-level exit propagates, finished trajectories stay
+        with pytest.raises(SystemExit):
+            collect(ds, q_d, [crashing], progress=False)
+    done_first = ds.completed()
+    assert len(done_first) == 5  # the 6th was in flight: not written
+    first_bytes = {t: (ds.root / "trajectories" / f"{t}.npz").read_bytes() for t in done_first}
+    ds2, _ = _create(tmp_path / "ds")  # resume = open the same plan again
+    healthy = FakeEndpoint("healthy")
+    report2 = collect(ds2, q_d, [healthy], progress=False)
+    assert report2.skipped == 5 and len(report2.written) == 7 and len(healthy.calls) == 7
+    assert not set(report2.written) & set(done_first)
+    for t, b in first_bytes.items():  # finished trajectories were not rewritten
+        assert (ds2.root / "trajectories" / f"{t}.npz").read_bytes() == b
+    _check_complete(ds2, q_d)
+
+
+def test_failing_endpoint_is_retired_and_its_work_retried_elsewhere(tmp_path) -> None:
+    ds, q_d = _create(tmp_path / "ds")
+    broken, good = FakeEndpoint("broken", fail_after=0), FakeEndpoint("good")
+    report = collect(ds, q_d, [broken, good], progress=False)
+    assert "broken" in report.retired and report.failed == []
+    assert report.failures and all(f.endpoint == "broken" for f in report.failures)
+    assert report.per_endpoint["good"] == 12
+    _check_complete(ds, q_d)
+
+
+def test_all_endpoints_failing_leaves_the_rest_missing(tmp_path) -> None:
+    ds, q_d = _create(tmp_path / "ds")
+    report = collect(ds, q_d, [FakeEndpoint("x", fail_after=2)], progress=False)
+    assert report.retired == ["x"] and len(report.written) == 2 and report.remaining == 10
+    assert len(ds.missing()) == 10
+
+
+def test_mismatched_plans_and_bad_writes_are_refused(tmp_path) -> None:
+    ds, q_d = _create(tmp_path / "ds")
+    items, _ = _plan()
+    robot = RobotRecord.from_arm(ARM)
+    with pytest.raises(DatasetError, match="different ones"):
+        Dataset.open_or_create(tmp_path / "ds", robot, 100.0, asdict(PARAMS), items[:-1])
+    with pytest.raises(DatasetError, match="different rate_hz"):
+        Dataset.open_or_create(tmp_path / "ds", robot, 50.0, asdict(PARAMS), items)
+    with pytest.raises(DatasetError, match="already holds"):
+        Dataset.create(tmp_path / "ds", robot, 100.0, {}, items)
+    with pytest.raises(DatasetError, match="not planned"):
+        ds.write("other", q_d["random-0000"], q_d["random-0000"])
+    with pytest.raises(DatasetError, match="must be"):
+        ds.write("random-0000", q_d["random-0000"], q_d["random-0000"][:, :6])
+    bad = q_d["random-0000"].copy()
+    bad[3, 3] = np.nan
+    with pytest.raises(DatasetError, match="NaN"):
+        ds.write("random-0000", q_d["random-0000"], bad)
+    assert ds.completed() == []
+    with pytest.raises(DatasetError, match="not a dataset"):
+        Dataset.open(tmp_path / "nowhere")
+
+
+def test_robot_endpoint_adapts_a_trajectory_response() -> None:
+    class Resp:
+        def __init__(self, command):
+            self.position = _response(command)
+            self.applied = command
+            self.flags = np.zeros(len(command), np.int64)
+
+    class Client:
+        robot = "baxter"
+
+        def run_trajectory(self, command, start=None, reset=True):
+            assert reset and start is not None
+            return Resp(command)
+
+    ep = RobotEndpoint(Client())
+    assert ep.name == "baxter"
+    q = generate(SPEC.items()[0], ARM, PARAMS)
+    assert np.allclose(ep.run_trajectory(q, start=q[0]).position, _response(q))
+
+
+def test_ctrl_c_in_the_main_thread_keeps_finished_work(tmp_path) -> None:
+    import _thread
+    import time
+
+    ds, q_d = _create(tmp_path / "ds")
+
+    class CtrlC(FakeEndpoint):
+        def run_trajectory(self, command, start=None):
+            q = super().run_trajectory(command, start)
+            if len(self.calls) == 3:
+                _thread.interrupt_main()  # what Ctrl-C does: KeyboardInterrupt in main
+                time.sleep(0.3)  # this trajectory is still in flight when it arrives
+            return q
+
+    report = collect(ds, q_d, [CtrlC("a")], progress=False)
+    assert report.interrupted and len(report.written) == 3  # the in-flight one finished
+    assert len(ds.completed()) == 3
+    collect(ds, q_d, [FakeEndpoint("b")], progress=False)
+    _check_complete(ds, q_d)
