@@ -91,14 +91,14 @@ def test_scales_infeasible_command_keeping_direction(qp: TeleopQp) -> None:
 @pytest.mark.parametrize("joint", range(7))
 @pytest.mark.parametrize("side", [-1, 1])
 def test_never_leaves_joint_limits(joint: int, side: int) -> None:
-    """Start 0.1 rad from a limit and push that joint into it for 1 s."""
+    """Start 0.1 rad from a limit and push that joint into it for 1.5 s."""
     controller = TeleopController(ARM, CFG)
     q0 = ARM.home.copy()
     q0[joint] = ARM.lower[joint] + 0.1 if side < 0 else ARM.upper[joint] - 0.1
     controller.reset(q0)
     lower, upper = ARM.lower + CFG.limit_margin, ARM.upper - CFG.limit_margin
     reached = []
-    for k in range(100):
+    for k in range(150):
         J = ARM.jacobian(controller.q_d)
         v = side * J[:, joint] * 0.5  # the twist this joint alone would make, scaled
         tick = controller.step(TwistSample(v, True, k * CFG.dt), k * CFG.dt)
@@ -119,7 +119,7 @@ def test_pushed_back_from_inside_margin() -> None:
     q0 = ARM.home.copy()
     q0[3] = ARM.lower[3] + 0.005  # inside the 0.02 rad margin
     controller.reset(q0)
-    for k in range(100):
+    for k in range(150):
         controller.step(TwistSample(np.zeros(6), True, k * CFG.dt), k * CFG.dt)
     assert controller.q_d[3] >= ARM.lower[3] + CFG.limit_margin - 1e-3
 
