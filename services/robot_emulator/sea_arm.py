@@ -317,8 +317,10 @@ class SeaArm:
         self._q, self._qd = s[2 * nj : 3 * nj].copy(), s[3 * nj : 4 * nj].copy()
 
     def _advance_exact(self, u_sub: np.ndarray, I_eff: np.ndarray, g_now: np.ndarray) -> None:
-        """Elementwise path with the joint-limit stops (stiff spring-dampers inside the
-        margin, also implicit)."""
+        """Elementwise path with the joint-limit stops: stiff spring-dampers inside the
+        margin (also implicit) and, should the servo overpower them, a hard end stop that
+        puts the joint back on its limit with zero velocity. PyBullet's own limit
+        constraint is soft under a sustained push, so it is not relied upon."""
         c, dt = self.config, self.dt
         K, D, B_l, Kp, Kd = self.K, self.D, self.B_l, self.Kp, self.Kd
         KdtD, dtI, _ = self._local_coefficients(I_eff)
@@ -326,6 +328,7 @@ class SeaArm:
         B_m, F_c, inv_vs = self.B_m, self.F_c, 1.0 / c.coulomb_velocity_scale
         tau_max, tau_min = self.tau_max, -self.tau_max
         lo, hi = self._stop_lo, self._stop_hi
+        lower, upper = self.arm.lower, self.arm.upper
         K_stop, C_stop = c.limit_stop_stiffness, c.limit_stop_stiffness * dt + c.limit_stop_damping
         body, joints, client = self._body, self._joints, self._client
         th, thd, q, qd = self._th, self._thd, self._q, self._qd
@@ -347,7 +350,21 @@ class SeaArm:
                 *pb.getJointStates(body, joints, physicsClientId=client), strict=True
             )
             q, qd = np.array(pos), np.array(vel)
+            outside = (q < lower) | (q > upper)
+            if outside.any():  # the stop was overpowered: hard, inelastic end stop
+                q, qd = self._clamp_to_limits(q, qd, outside)
         self._th, self._thd, self._q, self._qd = th, thd, q, qd
+
+    def _clamp_to_limits(
+        self, q: np.ndarray, qd: np.ndarray, outside: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        q = np.clip(q, self.arm.lower, self.arm.upper)
+        qd = np.where(outside, 0.0, qd)
+        for i in np.flatnonzero(outside):
+            pb.resetJointState(
+                self._body, self._joints[i], float(q[i]), 0.0, physicsClientId=self._client
+            )
+        return q, qd
 
     # lifecycle ---------------------------------------------------------------------------
     def close(self) -> None:

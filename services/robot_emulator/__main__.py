@@ -1,0 +1,98 @@
+"""Run the series-elastic Baxter left-arm emulator as a Zenoh service.
+
+    python -m services.router &                                  # the hub (tcp/127.0.0.1:7447)
+    python -m services.robot_emulator --robot baxter             # defaults: 500 Hz physics, seed 0
+    python -m services.robot_emulator --robot baxter --gui       # watch it (needs a display)
+    python -m services.robot_emulator --robot arm2 --instance b --connect tcp/127.0.0.1:7447 \\
+        --seed 3 --noise 5e-4 --payload 1.0 --command-delay 2 --measurement-delay 1
+    python -m services.robot_emulator --robot baxter --physics-hz 1000 --watchdog 0.5
+
+Modes, endpoints and the safety layer are described in services/robot_emulator/service.py;
+every model parameter is in services/robot_emulator/config.py and is reported by the
+info queryable. Stop with Ctrl-C (SIGINT) or SIGTERM: the session is closed cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import replace
+
+from services.robot_emulator.config import EmulatorConfig
+from services.robot_emulator.sea_arm import SeaArm
+from services.robot_emulator.service import EmulatorCore, EmulatorService
+from shared import keys
+from shared.transport import Node, add_zenoh_arguments, settings_from_args
+
+log = logging.getLogger("flextrack.robot_emulator")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    d = EmulatorConfig()
+    parser = argparse.ArgumentParser(
+        prog="python -m services.robot_emulator",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (key namespace)")
+    parser.add_argument("--instance", default=None, help="instance id (default: random)")
+    parser.add_argument("--gui", action="store_true", help="PyBullet GUI instead of DIRECT")
+    parser.add_argument("--seed", type=int, default=d.seed, help="sensor-noise seed")
+    parser.add_argument("--physics-hz", type=float, default=d.physics_hz, help=">= 500")
+    parser.add_argument("--command-delay", type=int, default=d.command_delay_ticks, help="ticks")
+    parser.add_argument(
+        "--measurement-delay", type=int, default=d.measurement_delay_ticks, help="ticks"
+    )
+    parser.add_argument("--noise", type=float, default=d.noise_std, help="encoder noise, rad")
+    parser.add_argument("--payload", type=float, default=d.payload_kg, help="kg at the gripper")
+    parser.add_argument(
+        "--watchdog", type=float, default=d.watchdog_timeout_s, help="command timeout, s"
+    )
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
+    return replace(
+        EmulatorConfig(),
+        robot_id=keys.check_id(args.robot),
+        gui=args.gui,
+        seed=args.seed,
+        physics_hz=args.physics_hz,
+        command_delay_ticks=args.command_delay,
+        measurement_delay_ticks=args.measurement_delay,
+        noise_std=args.noise,
+        payload_kg=args.payload,
+        watchdog_timeout_s=args.watchdog,
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    settings = settings_from_args(args)
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        parser.error(str(exc))
+    sim = SeaArm(config)
+    try:
+        core = EmulatorCore(sim)
+        with Node(settings, config.robot_id, "robot_emulator", args.instance) as node:
+            node.install_signal_handlers()
+            service = EmulatorService(core, node)
+            log.info(
+                "robot_emulator %s/%s ready: %.0f Hz physics, %.0f Hz commands",
+                config.robot_id, node.instance, config.physics_hz, config.rate_hz,
+            )  # fmt: skip
+            try:
+                node.wait_for_shutdown()
+            finally:
+                service.close()
+    finally:
+        sim.close()
+    log.info("robot_emulator stopped")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,244 @@
+"""The emulator as a Zenoh service: a thin adapter around `SeaArm` + `CommandFilter`.
+
+Endpoints (keys in shared/keys.py, messages in shared/messages.py; J = 7 joints):
+
+    robot_command     sub        JointCommand          real-time setpoints (any rate, newest wins)
+    robot_state       pub 100 Hz JointState            measured q, q', applied setpoint, flags
+    robot_step        queryable  JointCommand -> JointState          one tick, lockstep
+    robot_trajectory  queryable  TrajectoryRequest -> TrajectoryResponse  N ticks, lockstep
+    robot_reset       queryable  ResetRequest -> JointState          rest at a pose
+    robot_info        queryable  InfoRequest -> RobotInfo            names, limits, parameters
+
+Modes. The simulation is one object guarded by one lock. It starts in mode "realtime": a
+drift-free 100 Hz wall-clock loop steps it and publishes `robot_state`; the newest
+command received is the target, and with no command for the watchdog timeout the arm
+holds its last setpoint (FLAG_WATCHDOG_HOLD). Any step or trajectory request switches to
+mode "lockstep": the wall-clock loop stops stepping and publishing, and the robot only
+moves when asked, as fast as it can. The next real-time command switches back to
+"realtime". Every command, including every trajectory row, passes the same safety filter;
+bad requests get an ErrorReply and change nothing, and the service keeps running.
+
+`EmulatorCore` holds the logic with no transport (unit-testable); `EmulatorService` wires
+it to a `shared.transport.Node`. See `__main__.py` for the command line.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from services.robot_emulator.config import EmulatorConfig
+from services.robot_emulator.safety import CommandFilter, CommandRejected
+from services.robot_emulator.sea_arm import SeaArm
+from shared import keys
+from shared.codec import encode
+from shared.messages import (
+    InfoRequest,
+    JointCommand,
+    JointState,
+    ResetRequest,
+    RobotInfo,
+    TrajectoryRequest,
+    TrajectoryResponse,
+    now,
+)
+from shared.transport import Node, RequestRejected
+
+log = logging.getLogger("flextrack.robot_emulator")
+
+MAX_TRAJECTORY_TICKS = 360_000  # one hour at 100 Hz: longer requests are refused
+MODES = ["realtime", "step", "trajectory"]
+
+
+class EmulatorCore:
+    """Request handlers and the real-time tick, with no Zenoh in them. Thread-safe."""
+
+    def __init__(self, sim: SeaArm):
+        self.sim = sim
+        self.config: EmulatorConfig = sim.config
+        self.arm = sim.arm
+        c = self.config
+        self.filter = CommandFilter(
+            self.arm.lower, self.arm.upper, self.arm.velocity_limit, c.rate_hz,
+            c.watchdog_timeout_s,
+        )  # fmt: skip
+        self.lock = threading.Lock()
+        self.mode = "realtime"
+        self._seq = 0
+        self._stats_lock = threading.Lock()  # seq and jitter: never wait for a long trajectory
+        self._parameters = sim.parameters()
+        self._jitter_s: deque[float] = deque(maxlen=30_000)  # lateness of real-time ticks
+        self._reset_locked(self.arm.home)
+
+    # helpers -----------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        with self._stats_lock:
+            self._seq += 1
+            return self._seq
+
+    def _check_pose(self, q: np.ndarray, what: str) -> np.ndarray:
+        try:
+            q = self.filter.validate(q)
+        except CommandRejected as exc:
+            raise RequestRejected(f"{what}: {exc}") from exc
+        if np.any(q < self.arm.lower) or np.any(q > self.arm.upper):
+            raise RequestRejected(
+                f"{what} {np.round(q, 4).tolist()} is outside the joint limits "
+                f"lower={self.arm.lower.tolist()} upper={self.arm.upper.tolist()}"
+            )
+        return q
+
+    def _reset_locked(self, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q, qd = self.sim.reset(q0)
+        self.filter.reset(q0)
+        return q, qd
+
+    def _state(self, q: np.ndarray, qd: np.ndarray, applied, flags: int, cseq: int) -> JointState:
+        return JointState(
+            seq=self._next_seq(), stamp=now(), tick=self.sim.tick_count, position=q,
+            velocity=qd, applied=np.asarray(applied, dtype=float), flags=int(flags),
+            command_seq=int(cseq),
+        )  # fmt: skip
+
+    # handlers ----------------------------------------------------------------------------
+    def info(self, _req: InfoRequest) -> RobotInfo:
+        params = dict(self._parameters)
+        params["mode"] = self.mode
+        params.update(self.jitter_stats())
+        return RobotInfo(
+            seq=self._next_seq(), stamp=now(), robot_id=self.config.robot_id,
+            model=self.arm.robot_model, kind="emulator", joint_names=list(self.arm.joint_names),
+            lower=self.arm.lower, upper=self.arm.upper, velocity_limit=self.arm.velocity_limit,
+            rate_hz=self.config.rate_hz, fingerprint=self.arm.fingerprint(), modes=list(MODES),
+            parameters=params,
+        )  # fmt: skip
+
+    def reset(self, req: ResetRequest) -> JointState:
+        q0 = self.arm.home if req.position is None else self._check_pose(req.position, "reset pose")
+        with self.lock:
+            q, qd = self._reset_locked(q0)
+            return self._state(q, qd, q0, 0, -1)
+
+    def step(self, cmd: JointCommand) -> JointState:
+        """Lockstep: apply one command, advance one tick, return the measurement."""
+        with self.lock:
+            self.mode = "lockstep"
+            try:
+                self.filter.submit(cmd.position, cmd.seq)
+            except CommandRejected as exc:
+                raise RequestRejected(str(exc)) from exc
+            applied = self.filter.step()
+            q, qd = self.sim.tick(applied.position)
+            return self._state(q, qd, applied.position, applied.flags, applied.command_seq)
+
+    def trajectory(self, req: TrajectoryRequest) -> TrajectoryResponse:
+        """Lockstep: play req.command row by row through the safety filter."""
+        n = len(req.command)
+        if not 1 <= n <= MAX_TRAJECTORY_TICKS:
+            raise RequestRejected(f"trajectory needs 1..{MAX_TRAJECTORY_TICKS} rows, got {n}")
+        start = None
+        if req.reset:
+            start = self.arm.home if req.start is None else self._check_pose(req.start, "start")
+        elif req.start is not None:
+            raise RequestRejected("start given with reset=False: set reset=True to use it")
+        with self.lock:
+            self.mode = "lockstep"
+            t0 = time.perf_counter()
+            if start is not None:
+                self._reset_locked(start)
+            Q, QD, A = (np.empty((n, self.arm.dof)) for _ in range(3))
+            flags = np.zeros(n, dtype=np.int64)
+            for i in range(n):
+                self.filter.submit(req.command[i])
+                applied = self.filter.step()
+                A[i], flags[i] = applied.position, applied.flags
+                Q[i], QD[i] = self.sim.tick(applied.position)
+            seconds = time.perf_counter() - t0
+        return TrajectoryResponse(
+            seq=self._next_seq(), stamp=now(), position=Q, velocity=QD, applied=A, flags=flags,
+            sim_seconds=seconds,
+        )  # fmt: skip
+
+    def command(self, cmd: JointCommand, _key: str = "") -> None:
+        """Real-time command (subscriber): becomes the target of the next ticks."""
+        with self.lock:
+            try:
+                accepted = self.filter.submit(cmd.position, cmd.seq, now=time.monotonic())
+            except CommandRejected as exc:
+                log.warning("dropped real-time command seq %s: %s", cmd.seq, exc)
+                return
+            if self.mode != "realtime":
+                log.info("real-time command received: mode lockstep -> realtime")
+                self.mode = "realtime"
+            if not accepted:
+                log.debug("dropped stale command seq %s (last %s)", cmd.seq, self.filter.last_seq)
+
+    def realtime_tick(self, lateness_s: float = 0.0) -> JointState | None:
+        """One wall-clock tick; None (nothing done) while in lockstep mode."""
+        with self.lock:
+            if self.mode != "realtime":
+                return None
+            applied = self.filter.step(now=time.monotonic())
+            q, qd = self.sim.tick(applied.position)
+            with self._stats_lock:
+                self._jitter_s.append(lateness_s)
+            return self._state(q, qd, applied.position, applied.flags, applied.command_seq)
+
+    def jitter_stats(self) -> dict:
+        """Lateness of real-time ticks against their drift-free schedule, ms."""
+        with self._stats_lock:
+            lateness = np.array(self._jitter_s)
+        if len(lateness) == 0:
+            return {"realtime_ticks": 0}
+        return {
+            "realtime_ticks": len(lateness),
+            "tick_jitter_p50_ms": float(np.percentile(lateness, 50) * 1e3),
+            "tick_jitter_p99_ms": float(np.percentile(lateness, 99) * 1e3),
+            "tick_jitter_max_ms": float(lateness.max() * 1e3),
+        }
+
+
+class EmulatorService:
+    """EmulatorCore on Zenoh: declares every endpoint, runs the 100 Hz loop, announces."""
+
+    def __init__(self, core: EmulatorCore, node: Node):
+        self.core, self.node = core, node
+        robot = core.config.robot_id
+        dims = {"J": core.arm.dof}
+        self._state_pub = node.publisher(keys.robot_state(robot))
+        node.subscribe(keys.robot_command(robot), JointCommand, core.command, dims=dims)
+        node.serve(keys.robot_step(robot), JointCommand, core.step, dims=dims, realtime=True)
+        node.serve(keys.robot_trajectory(robot), TrajectoryRequest, core.trajectory, dims=dims)
+        node.serve(keys.robot_reset(robot), ResetRequest, core.reset, dims=dims)
+        node.serve(keys.robot_info(robot), InfoRequest, core.info, dims=dims)
+        self._stop = threading.Event()
+        self._loop = threading.Thread(target=self._run_loop, name="realtime-100Hz", daemon=True)
+        self._loop.start()
+        node.announce()  # only now is every endpoint declared
+
+    def _run_loop(self) -> None:
+        """Drift-free schedule: tick k is due at t0 + k / rate; a late loop re-anchors
+        instead of bursting to catch up (a missed tick is gone, as on a real robot)."""
+        period = 1.0 / self.core.config.rate_hz
+        due = time.monotonic() + period
+        while not self._stop.is_set():
+            delay = due - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+                if self._stop.is_set():
+                    break
+            lateness = time.monotonic() - due
+            state = self.core.realtime_tick(lateness)
+            if state is not None:
+                self._state_pub.put(encode(state))
+            due += period
+            if time.monotonic() - due > period:  # fell behind (or lockstep held the lock)
+                due = time.monotonic() + period
+
+    def close(self) -> None:
+        self._stop.set()
+        self._loop.join(timeout=2.0)

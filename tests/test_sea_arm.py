@@ -1,0 +1,160 @@
+"""Unit tests of the series-elastic arm model (no Zenoh)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.robot_emulator.calibration import (
+    baseline_tracking,
+    peak_deviation,
+    single_joint_sinusoid,
+    sinusoid,
+    tracking_errors,
+)
+from services.robot_emulator.config import EmulatorConfig
+from services.robot_emulator.sea_arm import SeaArm
+
+E1 = 3  # left_e1
+QUIET = EmulatorConfig(noise_std=0.0, velocity_noise_std=0.0)
+
+
+@pytest.fixture(scope="module")
+def quiet_arm():
+    with SeaArm(QUIET) as sim:
+        yield sim
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="physics_hz must be >= 500"):
+        EmulatorConfig(physics_hz=200)
+    with pytest.raises(ValueError, match="integer multiple"):
+        EmulatorConfig(physics_hz=750)
+    with pytest.raises(ValueError, match="7 values"):
+        EmulatorConfig(spring_stiffness=(1.0, 2.0))
+    with pytest.raises(ValueError, match="command_delay_ticks"):
+        EmulatorConfig(command_delay_ticks=-1)
+
+
+def test_reset_is_at_rest_without_transient(quiet_arm):
+    sim = quiet_arm
+    q_rest, qd = sim.reset(sim.arm.home)
+    assert np.all(qd == 0)
+    # Imperfect gravity compensation: the shoulder sags, but only by a static error.
+    assert 0.005 < abs(q_rest[1] - sim.arm.home[1]) < 0.1
+    Q, QD = sim.run(np.tile(sim.arm.home, (150, 1)))
+    assert np.max(np.abs(Q - q_rest)) < 1e-4
+    assert np.max(np.abs(QD)) < 1e-3
+
+
+def test_step_command_lags_and_settles(quiet_arm):
+    sim = quiet_arm
+    q_rest, _ = sim.reset(sim.arm.home)
+    target = sim.arm.home.copy()
+    target[E1] += 0.2
+    Q, _ = sim.run(np.tile(target, (300, 1)))
+    rise = Q[:, E1] - q_rest[E1]
+    # Two ticks of pure delay (command + measurement), then a smooth, slow rise.
+    assert np.all(np.abs(rise[:2]) < 1e-6)
+    t10 = np.argmax(rise > 0.02) / 100
+    t90 = np.argmax(rise > 0.18) / 100
+    assert 0.05 < t90 - t10 < 0.6, (t10, t90)
+    assert rise.max() < 0.2 * 1.2  # at most 20 % overshoot
+    final = rise[-50:]
+    assert np.ptp(final) < 2e-3  # settled
+    assert abs(final[-1] - 0.2) < 0.02  # static error from gravity comp and friction
+
+
+def test_joints_are_dynamically_coupled(quiet_arm):
+    """Paper Fig. 2: commanding only left_e1 visibly moves joints told to stay still."""
+    sim = quiet_arm
+    q_c = single_joint_sinusoid(sim.arm, joint=E1, n=600)
+    sim.reset(q_c[0])
+    Q, _ = sim.run(q_c)
+    dev = peak_deviation(Q - Q[0], q_c - q_c[0])
+    others = np.delete(dev, E1)
+    assert others.max() > 0.005, dev  # visible: several mrad on the shoulder or wrist
+    assert dev[E1] > 0.05  # and the commanded joint lags its command
+
+
+def test_limits_hold_under_aggressive_commands():
+    """Bang-bang between (and beyond) the joint limits, with a payload, never leaves them."""
+    with SeaArm(replace(QUIET, payload_kg=2.0)) as sim:
+        arm = sim.arm
+        sim.reset(arm.home)
+        span = arm.upper - arm.lower
+        for target in (arm.upper + 0.5 * span, arm.lower - 0.5 * span, arm.upper, arm.lower):
+            for _ in range(200):
+                q_meas, _ = sim.tick(target)
+                q, _ = sim.true_state
+                assert np.all(q >= arm.lower) and np.all(q <= arm.upper), q
+                assert np.all(q_meas >= arm.lower) and np.all(q_meas <= arm.upper)
+        # It did get close to the limits (the test is not vacuous).
+        assert np.min(np.minimum(q - arm.lower, arm.upper - q)) < 0.1
+
+
+def test_same_seed_same_inputs_bit_identical():
+    cfg = EmulatorConfig(seed=7)
+    with SeaArm(cfg) as a, SeaArm(cfg) as b:
+        q_c = sinusoid(a.arm, n=200)
+        a.reset(q_c[0])
+        Qa, QDa = a.run(q_c)
+        b.run(q_c[::-1])  # different history first: reset must erase it
+        b.reset(q_c[0])
+        Qb, QDb = b.run(q_c)
+        assert np.array_equal(Qa, Qb) and np.array_equal(QDa, QDb)
+    with SeaArm(replace(cfg, seed=8)) as c:
+        c.reset(q_c[0])
+        Qc, _ = c.run(q_c)
+        assert not np.array_equal(Qa, Qc)
+
+
+@pytest.mark.parametrize("delays,first_affected", [((1, 1), 2), ((0, 0), 0), ((2, 1), 3)])
+def test_delays_make_the_plant_strictly_causal(delays, first_affected):
+    cfg = replace(QUIET, command_delay_ticks=delays[0], measurement_delay_ticks=delays[1])
+    with SeaArm(cfg) as sim:
+        base = np.tile(sim.arm.home, (6, 1))
+        kicked = base.copy()
+        kicked[0, E1] += 0.3
+        sim.reset(sim.arm.home)
+        Q0, _ = sim.run(base)
+        sim.reset(sim.arm.home)
+        Q1, _ = sim.run(kicked)
+    changed = np.any(Q0 != Q1, axis=1)
+    assert not changed[:first_affected].any()
+    assert changed[first_affected]
+
+
+def test_payload_loads_the_shoulder():
+    with SeaArm(QUIET) as light, SeaArm(replace(QUIET, payload_kg=2.0)) as heavy:
+        home = light.arm.home
+        assert abs(heavy.gravity(home)[1]) > abs(light.gravity(home)[1]) + 5.0
+        # The servo's gravity model does not know the payload: it sags further.
+        sag_light = light.reset(home)[0] - home
+        sag_heavy = heavy.reset(home)[0] - home
+        assert abs(sag_heavy[1]) > abs(sag_light[1]) + 0.01
+
+
+def test_baseline_tracking_matches_paper_table1(quiet_arm):
+    """Shoulder/elbow l-inf errors of the paper's baseline controller: ~0.05-0.2 rad."""
+    sim = quiet_arm
+    q_d = sinusoid(sim.arm)  # 2500 samples, all joints
+    l2_fb, linf_fb = tracking_errors(baseline_tracking(sim, q_d, k=0.4), q_d)
+    assert np.all((linf_fb[:4] > 0.05) & (linf_fb[:4] < 0.2)), linf_fb
+    assert np.all((l2_fb[:4] > 1.5) & (l2_fb[:4] < 6.0)), l2_fb
+    _, linf_open = tracking_errors(baseline_tracking(sim, q_d, k=0.0), q_d)
+    assert np.all(linf_fb < linf_open)  # the feedback term helps on every joint
+
+
+def test_bad_inputs_raise(quiet_arm):
+    sim = quiet_arm
+    with pytest.raises(ValueError, match="7 finite"):
+        sim.tick(np.zeros(6))
+    with pytest.raises(ValueError, match="7 finite"):
+        sim.tick(np.full(7, np.nan))
+    with pytest.raises(ValueError, match="N x 7"):
+        sim.run(np.zeros(7))
+    with pytest.raises(ValueError, match="outside the joint limits"):
+        sim.reset(sim.arm.upper + 0.1)
