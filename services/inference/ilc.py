@@ -1,0 +1,389 @@
+"""Gradient-based MIMO ILC on the learned forward model (paper Sec. III-B, eq. ILC).
+
+    u^{k+1} = u^k - alpha_k * d_k,   d_k = G*(e_k),   e_k = y(u^k) - q_d
+
+`y(u)` is the forward GRU run over the whole trajectory at once: the N causal windows of u
+(N, T, J) go through the model in one batched pass, row t of y predicting response row t (the
+row convention of `models.forward_windows`: row t of the window ends with u row t, the response
+row t is the state one tick after command row t was sent, compared with q_d row t).
+Minimised: L(u) = 1/2 sum_t w_t |y_t(u) - q_d(t)|^2 (rad^2).
+
+Direction (`IlcConfig.adjoint`):
+- "exact" (default): d = dL/du, the vector-Jacobian product of the error through the model
+  by autograd, i.e. the exact adjoint of the learned (nonlinear, time-varying) model linearised
+  at the current u. It is the true gradient, so every line-search step along it is a descent
+  step, with no LTI approximation of a GRU whose gain depends on the pose.
+- "lti": the paper's variant. G is approximated by the model's impulse response h(0..T)
+  (J x J each), identified once by finite differences at rest; G* e is the time-reversed
+  convolution sum_k h(k)^T e(t+k). Forward passes only (no backprop); the
+  direction is approximate, so the line search may stop earlier.
+
+Line search: alpha_k minimises L(u - alpha d) along d by a safeguarded parabola through
+L(0), L'(0) (= -<g, d>, exact variant) or a second probe (LTI variant), and a trial step
+(the previous alpha; 1 at first, since a residual model is near identity), then backtracking.
+Only steps that decrease L are taken, so the error history is monotone by construction.
+
+Start of the trajectory: for t < T-1 the window of row t reaches before t = 0. The model is told
+the robot rested at a fixed command `rest` (default u^0(0), i.e. q_d(0)) before the trajectory:
+the coordinator resets the robot there (TrajectoryRequest start = rest) before playing u. The
+padding is a constant, not part of u: had it been u(0) itself (forward_windows' default), u(0)
+would appear in T padded rows, get a T times larger gradient and make steepest descent zig-zag.
+Rows t < T get weight `IlcConfig.start_weight` (default 1: with a settled start they are as
+valid as the rest, and the training windows are padded the same way; 0 ignores them).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from services.inference.models import forward_windows
+
+ADJOINTS = ("exact", "lti")
+DIRECTIONS = ("steepest", "conjugate")
+ProgressFn = Callable[[int, float], None]  # (iteration, l2 error in rad)
+
+
+@dataclass(frozen=True)
+class IlcConfig:
+    """Knobs of the offline ILC loop."""
+
+    max_iterations: int = 50  # cap: the loop also stops when it no longer improves
+    tolerance: float = 1e-4  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad)
+    adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
+    direction: str = "steepest"  # "steepest" (the paper's u - alpha G* e) or "conjugate"
+    # (Polak-Ribiere+ conjugate gradient: same cost per iteration, fewer iterations when the
+    # model's gain differs a lot between frequencies)
+    floor: float = 1e-6  # rad RMS: stop below this, the float32 resolution of the model output
+    start_weight: float = 1.0  # weight of outputs t < T whose windows are padded with u(0)
+    initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
+    max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
+    chunk: int = 4096  # windows per batched pass; bounds autograd memory for long trajectories
+
+    def __post_init__(self) -> None:
+        if self.adjoint not in ADJOINTS:
+            raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
+        if self.direction not in DIRECTIONS:
+            raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
+        if self.max_iterations < 0 or self.tolerance < 0 or self.chunk < 1:
+            raise ValueError(
+                "need max_iterations >= 0, tolerance >= 0, chunk >= 1, got "
+                f"{self.max_iterations}, {self.tolerance}, {self.chunk}"
+            )
+        if not 0.0 <= self.start_weight <= 1.0:
+            raise ValueError(f"start_weight must be in [0, 1], got {self.start_weight}")
+
+
+@dataclass
+class IlcResult:
+    """Outcome of `run_ilc`. Error values are weighted l2 norms over all samples and joints."""
+
+    u: np.ndarray  # (N, J) rad, the refined input (feedforward q_f)
+    error_history: list[float]  # rad, [0] at u^0, then one per accepted iteration
+    step_history: list[float] = field(default_factory=list)  # alpha_k of each iteration
+    iterations: int = 0  # accepted iterations
+    seconds: float = 0.0  # wall time of the whole loop
+    converged: bool = False  # relative decrease fell below tolerance (or no descent left)
+    reason: str = ""  # why the loop stopped
+
+
+def _check_model(model: torch.nn.Module) -> tuple[int, int]:
+    cfg = getattr(model, "config", None)
+    if cfg is None or getattr(cfg, "kind", None) != "forward":
+        raise ValueError(f"ILC needs the forward model (kind 'forward'), got {cfg}")
+    return int(cfg.window), int(cfg.joints)
+
+
+def _as_traj(x: np.ndarray | Tensor, J: int, T: int, name: str) -> np.ndarray:
+    a = np.asarray(x.detach().cpu() if isinstance(x, Tensor) else x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != J:
+        raise ValueError(f"{name} must be (N, J={J}) rad, got shape {a.shape}")
+    if a.shape[0] < T:
+        raise ValueError(f"{name} has N={a.shape[0]} samples; the model needs N >= T={T}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+def error_weights(N: int, T: int, start_weight: float = 1.0) -> np.ndarray:
+    """(N,) weight per output sample: `start_weight` for t < T (padded windows), else 1."""
+    w = np.ones(N)
+    w[: min(T, N)] = start_weight
+    return w
+
+
+def _dtype(model: torch.nn.Module) -> torch.dtype:
+    return next(model.parameters()).dtype
+
+
+def rest_windows(u: Tensor, rest: Tensor, T: int) -> Tensor:
+    """(N, T, J) causal windows of u (N, J) whose samples before t = 0 are the constant `rest`
+    (J,): `models.forward_windows` of [rest, u] without its first row, so row t predicts
+    response row t. Differentiable w.r.t. u only."""
+    return forward_windows(torch.cat([rest[None].to(u.dtype), u]), T)[1:]
+
+
+def predict(
+    model: torch.nn.Module, u: np.ndarray, rest: np.ndarray | None = None, chunk: int = 4096
+) -> np.ndarray:
+    """y(u): the forward model over a whole command trajectory (N, J) rad -> (N, J) rad, the
+    robot resting at command `rest` (J,) rad (default u(0)) before t = 0."""
+    T, J = _check_model(model)
+    u_t = torch.as_tensor(_as_traj(u, J, T, "u"), dtype=_dtype(model))
+    r = u_t[0] if rest is None else torch.as_tensor(rest, dtype=u_t.dtype)
+    with torch.inference_mode():
+        w = rest_windows(u_t, r, T)
+        y = torch.cat([model(w[i : i + chunk]) for i in range(0, len(w), chunk)])
+    return y.double().numpy()
+
+
+class _Objective:
+    """L(u) = 1/2 sum w_t |y_t(u) - q_d(t)|^2 and its exact gradient, batched and chunked."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        q_d: np.ndarray,
+        weights: np.ndarray,
+        rest: np.ndarray,
+        chunk: int,
+    ):
+        self.model, self.chunk = model, chunk
+        self.T = int(model.config.window)
+        dt = _dtype(model)
+        self.q_d = torch.as_tensor(q_d, dtype=dt)
+        self.w = torch.as_tensor(weights, dtype=dt)[:, None]
+        self.rest = torch.as_tensor(rest, dtype=dt)
+        self.evaluations = 0
+
+    def _run(self, windows: Tensor) -> Tensor:
+        c = self.chunk
+        return torch.cat([self.model(windows[i : i + c]) for i in range(0, len(windows), c)])
+
+    def error(self, u: Tensor) -> tuple[float, Tensor]:
+        """(L, e) without autograd; e = y(u) - q_d (N, J)."""
+        self.evaluations += 1
+        with torch.no_grad():
+            e = self._run(rest_windows(u, self.rest, self.T)) - self.q_d
+            return 0.5 * float((self.w * e * e).sum()), e
+
+    def gradient(self, u: Tensor, error: Tensor | None = None) -> tuple[float, Tensor, Tensor]:
+        """(L, dL/du, e). With `error` given, back-propagates that (N, J) error instead of
+        y(u) - q_d (the robot-measured case) and L is 1/2 |error|_w^2."""
+        self.evaluations += 1
+        with torch.no_grad():
+            windows = rest_windows(u, self.rest, self.T)
+        grad_w = torch.zeros_like(windows)
+        errs = []
+        total = 0.0
+        for i in range(0, len(windows), self.chunk):
+            # Per chunk forward+backward into the window gradient: memory is one chunk's graph.
+            wi = windows[i : i + self.chunk].detach().requires_grad_(True)
+            y = self.model(wi)
+            e = (y - self.q_d[i : i + self.chunk]) if error is None else error[i : i + self.chunk]
+            e = e.detach()
+            we = self.w[i : i + self.chunk] * e
+            (gw,) = torch.autograd.grad(y, wi, grad_outputs=we)
+            grad_w[i : i + self.chunk] = gw
+            errs.append(e)
+            total += 0.5 * float((we * e).sum())
+        # Window gradient -> input gradient: the adjoint of the windowing (overlap-add).
+        u_leaf = u.detach().requires_grad_(True)
+        windows = rest_windows(u_leaf, self.rest, self.T)
+        (g,) = torch.autograd.grad(windows, u_leaf, grad_outputs=grad_w)
+        return total, g, torch.cat(errs)
+
+
+def model_gradient(
+    model: torch.nn.Module,
+    u: np.ndarray,
+    error: np.ndarray,
+    weights: np.ndarray | None = None,
+    rest: np.ndarray | None = None,
+    chunk: int = 4096,
+) -> np.ndarray:
+    """Model-based ILC direction for an error measured elsewhere (e.g. on the robot).
+
+    Returns J(u)^T (w * error) (N, J) rad: the exact adjoint of the forward model linearised at
+    the command `u` (N, J) rad, applied to `error` = q_measured - q_d (N, J) rad, the robot
+    resting at command `rest` (default u(0), held fixed) before t = 0. With a model gain near 1
+    the caller's step alpha is then near 1 as well."""
+    T, J = _check_model(model)
+    u = _as_traj(u, J, T, "command")
+    error = _as_traj(error, J, T, "error")
+    if error.shape != u.shape:
+        raise ValueError(f"error {error.shape} and command {u.shape} must have the same shape")
+    w = np.ones(len(u)) if weights is None else np.asarray(weights, dtype=np.float64)
+    r = u[0] if rest is None else np.asarray(rest, dtype=np.float64)
+    obj = _Objective(model, np.zeros_like(u), w, r, chunk)
+    dt = _dtype(model)
+    _, g, _ = obj.gradient(torch.as_tensor(u, dtype=dt), torch.as_tensor(error, dtype=dt))
+    return g.double().numpy()
+
+
+# ---------------------------------------------------------------- LTI adjoint (paper variant)
+
+
+def identify_impulse_response(
+    model: torch.nn.Module, rest: np.ndarray, eps: float = 1e-3
+) -> np.ndarray:
+    """h (T+1, J, J): h[k][i, j] = d y_i(t) / d u_j(t-k) at rest at `rest` (J,) rad, by central
+    finite differences on a float64 copy of the model. A window holds T samples, so k = 0..T
+    covers the model's whole memory whichever row convention the windows use."""
+    T, J = _check_model(model)
+    m = copy.deepcopy(model).double().eval()
+    N = 2 * T + 1
+    base = np.tile(np.asarray(rest, dtype=np.float64), (N, 1))
+    batch = np.repeat(base[None], 2 * J, axis=0)  # (2J, N, J): +eps and -eps per input joint
+    for j in range(J):
+        batch[2 * j, T, j] += eps
+        batch[2 * j + 1, T, j] -= eps
+    with torch.inference_mode():
+        w = forward_windows(torch.as_tensor(batch), T).reshape(2 * J * N, T, J)
+        y = m(w).reshape(2 * J, N, J).numpy()
+    h = np.empty((T + 1, J, J))
+    for j in range(J):
+        h[:, :, j] = (y[2 * j, T:] - y[2 * j + 1, T:]) / (2 * eps)
+    return h
+
+
+def lti_adjoint(h: np.ndarray, error: np.ndarray) -> np.ndarray:
+    """(G* e)(t) = sum_k h(k)^T e(t+k): the time-reversed convolution, (N, J) rad."""
+    K = h.shape[0]
+    N, J = error.shape
+    padded = np.vstack([error, np.zeros((K - 1, J))])
+    future = np.lib.stride_tricks.sliding_window_view(padded, K, axis=0)  # (N, J, K): e(t+k)
+    return np.einsum("njk,kji->ni", future, h)
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def run_ilc(
+    model: torch.nn.Module,
+    q_d: np.ndarray,
+    u0: np.ndarray | None = None,
+    config: IlcConfig | None = None,
+    progress: ProgressFn | None = None,
+    rest: np.ndarray | None = None,
+) -> IlcResult:
+    """Refine the input u for the desired trajectory q_d (N, J) rad on the forward model.
+
+    Starts at u0 (default q_d), the robot resting at command `rest` (J,) rad (default u0(0))
+    before t = 0; returns the best u found; `progress(k, error_k)` is called for
+    k = 0 (initial error) and after every accepted iteration."""
+    cfg = config or IlcConfig()
+    T, J = _check_model(model)
+    t0 = time.perf_counter()
+    q_d = _as_traj(q_d, J, T, "desired")
+    u_np = q_d.copy() if u0 is None else _as_traj(u0, J, T, "initial")
+    if u_np.shape != q_d.shape:
+        raise ValueError(f"initial {u_np.shape} and desired {q_d.shape} must have the same shape")
+    rest = u_np[0].copy() if rest is None else np.asarray(rest, dtype=np.float64)
+    obj = _Objective(model, q_d, error_weights(len(q_d), T, cfg.start_weight), rest, cfg.chunk)
+    dt = _dtype(model)
+    u = torch.as_tensor(u_np, dtype=dt)
+    if cfg.adjoint == "exact":
+        L, g, e = obj.gradient(u)
+    else:
+        h = identify_impulse_response(model, rest)
+        L, e = obj.error(u)
+        g = None
+    history, steps = [math.sqrt(2 * L)], []
+    if progress:
+        progress(0, history[0])
+    alpha, reason, converged = cfg.initial_step, "iteration cap", False
+    floor_l2 = cfg.floor * math.sqrt(q_d.size)
+    d_prev = g_prev = None
+    for k in range(1, cfg.max_iterations + 1):
+        if history[-1] <= floor_l2:
+            reason, converged = f"error below the floor {cfg.floor} rad RMS", True
+            break
+        if cfg.adjoint == "lti":  # approximate gradient: the time-reversed LTI adjoint
+            g = torch.as_tensor(lti_adjoint(h, (obj.w * e).double().numpy()), dtype=dt)
+        d = g
+        if cfg.direction == "conjugate" and d_prev is not None:
+            beta = max(0.0, float((g * (g - g_prev)).sum()) / float((g_prev * g_prev).sum()))
+            d = g + beta * d_prev
+            if float((g * d).sum()) <= 0:  # not a descent direction: restart
+                d = g
+        slope = -float((g * d).sum()) if cfg.adjoint == "exact" else None
+        step = _line_search(obj, u, d, L, slope, alpha, cfg)
+        if step is None:
+            reason, converged = "no descent along the direction (local minimum)", True
+            break
+        d_prev, g_prev = d, g
+        alpha, u, L, g_new, e = step
+        if g_new is not None:
+            g = g_new
+        history.append(math.sqrt(2 * L))
+        steps.append(alpha)
+        if progress:
+            progress(k, history[-1])
+        rel = (history[-2] - history[-1]) / history[-2]
+        if rel < cfg.tolerance:
+            reason, converged = f"relative decrease {rel:.2e} < tolerance {cfg.tolerance}", True
+            break
+    return IlcResult(
+        u=u.double().numpy(),
+        error_history=history,
+        step_history=steps,
+        iterations=len(steps),
+        seconds=time.perf_counter() - t0,
+        converged=converged,
+        reason=reason,
+    )
+
+
+def _line_search(
+    obj: _Objective,
+    u: Tensor,
+    d: Tensor,
+    L0: float,
+    slope: float | None,
+    a1: float,
+    cfg: IlcConfig,
+) -> tuple[float, Tensor, float, Tensor | None, Tensor] | None:
+    """Safeguarded parabolic step along -d. Returns (alpha, u_new, L_new, grad_new, e_new)
+    with L_new < L0, or None when no tried step decreases L."""
+    exact = slope is not None
+    L1, e1 = obj.error(u - a1 * d)
+    if exact:
+        c = 2.0 * (L1 - L0 - slope * a1) / (a1 * a1)  # curvature of the parabola
+        a_star = -slope / c if c > 0 else 4.0 * a1
+    else:
+        L2, _ = obj.error(u - 2 * a1 * d)
+        c = (L2 - 2 * L1 + L0) / (2 * a1 * a1)
+        b = (L1 - L0) / a1 - c * a1
+        a_star = -b / (2 * c) if c > 0 else (2 * a1 if L2 < L1 else 0.5 * a1)
+    a_star = float(np.clip(a_star, a1 / 8, a1 * 8))  # trust the parabola only so far
+
+    def evaluate(a: float) -> tuple[float, Tensor | None, Tensor]:
+        if exact:  # the gradient at the new point is needed next anyway: one pass for both
+            L, g, e = obj.gradient(u - a * d)
+            return L, g, e
+        L, e = obj.error(u - a * d)
+        return L, None, e
+
+    Ls, gs, es = evaluate(a_star)
+    if Ls < L0 and Ls <= L1:
+        return a_star, u - a_star * d, Ls, gs, es
+    if L1 < L0:
+        if exact:
+            L1, g1, e1 = obj.gradient(u - a1 * d)
+            return a1, u - a1 * d, L1, g1, e1
+        return a1, u - a1 * d, L1, None, e1
+    a = min(a1, a_star)
+    for _ in range(cfg.max_backtracks):
+        a *= 0.5
+        La, ga, ea = evaluate(a)
+        if La < L0:
+            return a, u - a * d, La, ga, ea
+    return None

@@ -1,0 +1,117 @@
+"""ILC on the learned forward model: exact adjoint, LTI adjoint, line search, convergence."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from inference_fixtures import FirForwardModel, fir_plant, fir_response, random_model
+from inference_fixtures import smooth_trajectory as traj
+
+from services.inference.ilc import (
+    IlcConfig,
+    error_weights,
+    identify_impulse_response,
+    lti_adjoint,
+    model_gradient,
+    predict,
+    run_ilc,
+)
+
+
+def test_model_gradient_matches_finite_differences():
+    model = copy.deepcopy(random_model("forward", window=8, hidden=6)).double()
+    rng = np.random.default_rng(1)
+    u = traj(rng, 40)
+    err = rng.normal(size=u.shape)
+    g = model_gradient(model, u, err)
+    for _ in range(3):
+        v = rng.normal(size=u.shape)
+        eps = 1e-6
+        fd = (
+            np.sum(predict(model, u + eps * v, rest=u[0]) * err)
+            - np.sum(predict(model, u - eps * v, rest=u[0]) * err)
+        ) / (2 * eps)
+        assert np.sum(g * v) == pytest.approx(fd, rel=1e-6, abs=1e-9)
+
+
+def test_impulse_response_and_lti_adjoint_exact_for_linear_model():
+    model = FirForwardModel(T=12, nonlinearity=0.0).double()
+    rng = np.random.default_rng(2)
+    u = traj(rng, 60)
+    h = identify_impulse_response(model, u[0])
+    np.testing.assert_allclose(h[:12], fir_response(12), atol=1e-8)
+    np.testing.assert_allclose(h[12], 0.0, atol=1e-8)  # memory is the window, nothing beyond
+    e = rng.normal(size=u.shape)
+    np.testing.assert_allclose(lti_adjoint(h, e), model_gradient(model, u, e), atol=1e-8)
+
+
+@pytest.mark.parametrize("adjoint", ["exact", "lti"])
+@pytest.mark.parametrize("direction", ["steepest", "conjugate"])
+def test_ilc_converges_on_known_model(adjoint, direction):
+    model = FirForwardModel(T=20, nonlinearity=0.2)
+    q_d = traj(np.random.default_rng(3), 400)
+    seen = []
+    cfg = IlcConfig(max_iterations=40, adjoint=adjoint, direction=direction)
+    res = run_ilc(model, q_d, config=cfg, progress=lambda k, e: seen.append((k, e)))
+    hist = np.array(res.error_history)
+    assert res.converged, res.reason
+    assert np.all(np.diff(hist) < 0)  # strictly decreasing: only descent steps are taken
+    assert hist[-1] < 1e-3 * hist[0]
+    assert [k for k, _ in seen] == list(range(res.iterations + 1))
+    assert res.u.shape == q_d.shape and res.iterations == len(res.step_history)
+    # The model is the plant here: the refined input really tracks, q_f = q_d does not.
+    true_err = np.linalg.norm(fir_plant(model, res.u, q_d[0]) - q_d)
+    assert true_err < 1e-3 * np.linalg.norm(fir_plant(model, q_d, q_d[0]) - q_d)
+
+
+def test_ilc_on_gru_decreases_monotonically_and_stops():
+    model = random_model("forward", window=10, hidden=8, layers=2, seed=4)
+    q_d = traj(np.random.default_rng(4), 120)
+    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=30, tolerance=1e-3))
+    hist = np.array(res.error_history)
+    assert np.all(np.diff(hist) < 0)
+    assert res.converged and res.iterations < 30, res.reason
+    assert hist[-1] < 0.1 * hist[0]
+    y = predict(model, res.u, rest=q_d[0])
+    assert np.linalg.norm(y - q_d) == pytest.approx(hist[-1], rel=1e-3)
+
+
+def test_iteration_cap_and_zero_iterations():
+    model = FirForwardModel(T=10)
+    q_d = traj(np.random.default_rng(5), 100)
+    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=0))
+    assert res.iterations == 0 and len(res.error_history) == 1
+    np.testing.assert_allclose(res.u, q_d, atol=1e-6)  # float32 model precision
+    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=1, tolerance=0.0))
+    assert res.iterations == 1 and res.reason == "iteration cap" and not res.converged
+
+
+def test_start_weight_masks_padded_rows():
+    np.testing.assert_array_equal(error_weights(6, 3, 0.0), [0, 0, 0, 1, 1, 1])
+    model = FirForwardModel(T=10)
+    q_d = traj(np.random.default_rng(6), 100)
+    err = np.ones_like(q_d)
+    g0 = model_gradient(model, q_d, err, weights=error_weights(100, 10, 0.0))
+    g1 = model_gradient(model, q_d, err * error_weights(100, 10, 0.0)[:, None])
+    np.testing.assert_allclose(g0, g1, atol=1e-6)
+
+
+def test_bad_inputs_are_refused_with_clear_messages():
+    model = FirForwardModel(T=10)
+    q_d = traj(np.random.default_rng(7), 50)
+    with pytest.raises(ValueError, match="N >= T=10"):
+        run_ilc(model, q_d[:5])
+    with pytest.raises(ValueError, match=r"\(N, J=7\)"):
+        run_ilc(model, q_d[:, :6])
+    bad = q_d.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        run_ilc(model, bad)
+    with pytest.raises(ValueError, match="forward model"):
+        run_ilc(random_model("inverse"), q_d)
+    with pytest.raises(ValueError, match="adjoint"):
+        IlcConfig(adjoint="magic")
+    torch.manual_seed(0)
