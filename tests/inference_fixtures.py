@@ -22,9 +22,10 @@ DT = 0.01  # s, the 100 Hz sample period
 
 
 def fir_response(T: int, J: int = 7, wn: float = 2 * np.pi * 4.0, zeta: float = 0.5) -> np.ndarray:
-    """h (T, J, J): h[k] maps command row t-k to response row t (one tick after command t). An underdamped 2nd-order lag per joint (a
-    series-elastic joint) truncated to T taps with unit DC gain, and a neighbour coupling that
-    acts only during motion (its taps sum to zero), so at rest q = u."""
+    """h (T, J, J): h[k] maps command row t-k to response row t (one tick after command t).
+    An underdamped 2nd-order lag per joint (a series-elastic joint) truncated to T taps with
+    unit DC gain, and a neighbour coupling that acts only during motion
+    (its taps sum to zero), so at rest q = u."""
     k = np.arange(1, T + 1) * DT
 
     def lag(w: float) -> np.ndarray:

@@ -256,8 +256,7 @@ def identify_impulse_response(
 
 def lti_adjoint(h: np.ndarray, error: np.ndarray) -> np.ndarray:
     """(G* e)(t) = sum_k h(k)^T e(t+k): the time-reversed convolution, (N, J) rad."""
-    K = h.shape[0]
-    N, J = error.shape
+    K, J = h.shape[0], error.shape[1]
     padded = np.vstack([error, np.zeros((K - 1, J))])
     future = np.lib.stride_tricks.sliding_window_view(padded, K, axis=0)  # (N, J, K): e(t+k)
     return np.einsum("njk,kji->ni", future, h)
