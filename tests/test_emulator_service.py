@@ -1,0 +1,308 @@
+"""The emulator service: its transport-free core, then the real process over Zenoh."""
+
+from __future__ import annotations
+
+import itertools
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from services.robot_emulator.config import EmulatorConfig
+from services.robot_emulator.sea_arm import SeaArm
+from services.robot_emulator.service import EmulatorCore
+from shared import keys
+from shared.codec import decode, encode
+from shared.messages import (
+    FLAG_CLAMPED,
+    FLAG_RATE_LIMITED,
+    FLAG_STALE_DROPPED,
+    FLAG_WATCHDOG_HOLD,
+    ErrorReply,
+    InfoRequest,
+    JointCommand,
+    JointState,
+    ResetRequest,
+    RobotInfo,
+    TrajectoryRequest,
+    TrajectoryResponse,
+)
+from shared.robot_description import load_arm
+from shared.transport import (
+    RemoteError,
+    RequestRejected,
+    Router,
+    ZenohSettings,
+    free_port,
+    open_session,
+    request,
+    wait_for_service,
+)
+
+ARM = load_arm()
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cmd(seq: int, q: np.ndarray) -> JointCommand:
+    return JointCommand(seq=seq, stamp=time.time(), position=np.asarray(q, dtype=float))
+
+
+# --- core, no transport --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def core():
+    with SeaArm(EmulatorConfig(seed=3)) as sim:
+        yield EmulatorCore(sim)
+
+
+def test_core_trajectory_equals_filtered_sim_run(core):
+    """Row i of the response is SeaArm's measurement after the filtered row i."""
+    q_c = np.tile(ARM.home, (120, 1))
+    q_c[20:, 3] += 0.3  # a jump: rate limited over several rows
+    resp = core.trajectory(TrajectoryRequest(seq=1, stamp=0.0, command=q_c))
+    assert resp.position.shape == (120, 7) and resp.flags.shape == (120,)
+    assert resp.flags[20] & FLAG_RATE_LIMITED and not resp.flags[0]
+    with SeaArm(core.config) as twin:
+        twin.reset(ARM.home)
+        Q, QD = twin.run(resp.applied)
+    assert np.array_equal(Q, resp.position) and np.array_equal(QD, resp.velocity)
+    assert core.mode == "lockstep"
+
+
+def test_core_modes_switch(core):
+    core.step(cmd(1_000, ARM.home))
+    assert core.mode == "lockstep"
+    assert core.realtime_tick() is None  # the wall clock does not move the arm
+    core.command(cmd(1_001, ARM.home))
+    assert core.mode == "realtime"
+    assert isinstance(core.realtime_tick(), JointState)
+
+
+def test_core_rejects_bad_requests(core):
+    with pytest.raises(RequestRejected, match="outside the joint limits"):
+        core.reset(ResetRequest(seq=1, stamp=0.0, position=ARM.upper + 0.2))
+    with pytest.raises(RequestRejected, match="reset=True"):
+        core.trajectory(
+            TrajectoryRequest(
+                seq=1, stamp=0.0, command=np.zeros((3, 7)), start=ARM.home, reset=False
+            )
+        )
+    with pytest.raises(RequestRejected, match="rows"):
+        core.trajectory(TrajectoryRequest(seq=1, stamp=0.0, command=np.zeros((0, 7))))
+
+
+def test_core_info_reports_every_parameter(core):
+    info = core.info(InfoRequest())
+    assert info.kind == "emulator" and info.fingerprint == ARM.fingerprint()
+    for name in ("spring_stiffness", "link_viscous_friction", "rotor_inertia", "servo_kp"):
+        assert len(info.parameters[name]) == 7
+    assert info.parameters["spring_stiffness"][0] == 843.0
+    assert decode(encode(info), RobotInfo).parameters == info.parameters
+
+
+# --- the real process over loopback Zenoh --------------------------------------------------
+
+ROBOT = "emutest"
+
+
+@pytest.fixture(scope="module")
+def live():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Router(endpoint)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.robot_emulator", "--robot", ROBOT, "--instance", "t",
+         "--connect", endpoint, "--watchdog", "0.2", "--seed", "1", "--log-level", "WARNING"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    session = None
+    try:
+        session = open_session(ZenohSettings(connect=(endpoint,)))
+        wait_for_service(session, "robot_emulator", ROBOT, timeout=60)
+        yield session, proc
+    finally:
+        if session is not None:
+            session.close()
+        proc.terminate()
+        try:
+            rc = proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait()
+        router.close()
+    assert rc == 0, proc.stdout.read().decode(errors="replace")[-2000:]
+
+
+def assert_alive(session) -> None:
+    info = request(session, keys.robot_info(ROBOT), InfoRequest(), RobotInfo, timeout=10)
+    assert info.robot_id == ROBOT
+    assert wait_for_service(session, "robot_emulator", ROBOT, timeout=5)
+
+
+def raw_query(session, key: str, payload: bytes) -> ErrorReply:
+    replies = list(session.get(key, payload=payload, timeout=10))
+    assert len(replies) == 1 and replies[0].err is not None
+    return decode(replies[0].err.payload.to_bytes(), ErrorReply)
+
+
+@pytest.mark.integration
+def test_info(live):
+    session, _ = live
+    info = request(session, keys.robot_info(ROBOT), InfoRequest(), RobotInfo, dims={"J": 7})
+    assert info.joint_names == list(ARM.joint_names)
+    assert info.fingerprint == ARM.fingerprint()
+    assert set(info.modes) == {"realtime", "step", "trajectory"}
+    np.testing.assert_array_equal(info.lower, ARM.lower)
+    assert info.rate_hz == 100.0 and info.parameters["watchdog_timeout_s"] == 0.2
+
+
+@pytest.mark.integration
+def test_reset_and_lockstep_step(live):
+    session, _ = live
+    pose = ARM.home + 0.05
+    rest = request(
+        session, keys.robot_reset(ROBOT), ResetRequest(seq=1, stamp=0.0, position=pose), JointState
+    )
+    assert rest.tick == 0 and np.max(np.abs(rest.position - pose)) < 0.1
+    ticks = []
+    for seq in range(1, 6):
+        st = request(session, keys.robot_step(ROBOT), cmd(seq, pose), JointState)
+        ticks.append(st.tick)
+        assert st.command_seq == seq and st.flags == 0
+    assert ticks == [1, 2, 3, 4, 5]  # one tick per step: nothing else moves the arm
+    # Out of limits: clamped and flagged, never applied beyond the limits.
+    st = request(session, keys.robot_step(ROBOT), cmd(6, ARM.upper + 1.0), JointState)
+    assert st.flags & FLAG_CLAMPED and np.all(st.applied <= ARM.upper)
+    # Stale sequence number: dropped, flagged, the arm keeps its previous setpoint.
+    stale = request(session, keys.robot_step(ROBOT), cmd(2, ARM.lower), JointState)
+    assert stale.flags & FLAG_STALE_DROPPED and stale.command_seq == 6
+    with pytest.raises(RemoteError, match="outside the joint limits"):
+        request(
+            session, keys.robot_reset(ROBOT),
+            ResetRequest(seq=2, stamp=0.0, position=ARM.lower - 1.0), JointState,
+        )  # fmt: skip
+    assert_alive(session)
+
+
+@pytest.mark.integration
+def test_lockstep_trajectory_is_deterministic_and_filtered(live):
+    session, _ = live
+    q_c = np.tile(ARM.home, (300, 1))
+    q_c[:, 3] += 0.3 * np.sin(np.linspace(0, 2 * np.pi, 300))
+    q_c[250:, 1] = ARM.upper[1] + 0.5  # beyond the limit at the end
+    req = TrajectoryRequest(seq=1, stamp=0.0, command=q_c, start=ARM.home, reset=True)
+    a = request(session, keys.robot_trajectory(ROBOT), req, TrajectoryResponse, timeout=60)
+    b = request(session, keys.robot_trajectory(ROBOT), req, TrajectoryResponse, timeout=60)
+    assert a.position.shape == (300, 7)
+    assert np.array_equal(a.position, b.position) and np.array_equal(a.velocity, b.velocity)
+    assert np.all(a.flags[250:] & FLAG_CLAMPED) and not np.any(a.flags[:250] & FLAG_CLAMPED)
+    assert np.all(a.applied <= ARM.upper) and np.all(a.position <= ARM.upper)
+    assert a.sim_seconds > 0
+    # Continuing without reset starts where the last request ended.
+    more = TrajectoryRequest(seq=2, stamp=0.0, command=q_c[-5:], reset=False)
+    c = request(session, keys.robot_trajectory(ROBOT), more, TrajectoryResponse, timeout=60)
+    assert np.max(np.abs(c.position[0] - a.position[-1])) < 0.05
+
+
+@pytest.mark.integration
+def test_realtime_stream_stale_and_watchdog(live):
+    session, _ = live
+    request(session, keys.robot_reset(ROBOT), ResetRequest(seq=3, stamp=0.0), JointState)
+    states: list[JointState] = []
+    lock = threading.Lock()
+
+    def on_state(sample) -> None:  # callback only stores; decoding happens below
+        with lock:
+            states.append(sample.payload.to_bytes())
+
+    sub = session.declare_subscriber(keys.robot_state(ROBOT), on_state)
+    pub = session.declare_publisher(keys.robot_command(ROBOT))
+    try:
+        target = ARM.home.copy()
+        target[3] += 0.1
+        for seq in range(1, 31):
+            pub.put(encode(cmd(seq, target)))
+            time.sleep(0.01)
+        pub.put(encode(cmd(10, ARM.lower)))  # stale
+        pub.put(b"\x93not a message")  # malformed: dropped with a log line
+        for seq in range(31, 41):
+            pub.put(encode(cmd(seq, target)))
+            time.sleep(0.01)
+        time.sleep(0.6)  # no commands: the watchdog must hold
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    with lock:
+        decoded = [decode(raw, JointState, {"J": 7}) for raw in states]
+    assert len(decoded) > 10
+    assert all(b.tick > a.tick for a, b in itertools.pairwise(decoded))
+    seqs = [s.command_seq for s in decoded]
+    assert max(seqs) == 40 and 10 not in seqs[seqs.index(30) :]
+    assert any(s.flags & FLAG_STALE_DROPPED for s in decoded)
+    streaming = [s for s in decoded if s.command_seq == 40]
+    np.testing.assert_allclose(streaming[0].applied, target, atol=1e-9)  # 0.1 rad < rate limit
+    tail = decoded[-5:]
+    assert all(s.flags & FLAG_WATCHDOG_HOLD for s in tail)
+    assert all(np.array_equal(s.applied, tail[0].applied) for s in tail)
+    info = request(session, keys.robot_info(ROBOT), InfoRequest(), RobotInfo)
+    assert info.parameters["mode"] == "realtime" and info.parameters["realtime_ticks"] > 0
+
+
+@pytest.mark.integration
+def test_bad_requests_get_error_replies_and_the_service_survives(live):
+    session, proc = live
+    step_key = keys.robot_step(ROBOT)
+    # Wrong length.
+    with pytest.raises(RemoteError, match=r"decode_error.*J=6"):
+        request(session, step_key, cmd(1, np.zeros(6)), JointState)
+    assert_alive(session)
+    # NaN.
+    with pytest.raises(RemoteError, match="NaN"):
+        request(session, step_key, cmd(1, np.full(7, np.nan)), JointState)
+    assert_alive(session)
+    # Malformed bytes.
+    err = raw_query(session, step_key, b"\xc1\xff garbage")
+    assert err.code == "decode_error"
+    assert_alive(session)
+    # Wrong schema version.
+    body = msgpack.unpackb(encode(cmd(1, ARM.home)))
+    body["v"] = 99
+    err = raw_query(session, step_key, msgpack.packb(body, use_bin_type=True))
+    assert err.code == "decode_error" and "version" in err.message
+    assert_alive(session)
+    # Wrong message type on the trajectory queryable.
+    err = raw_query(session, keys.robot_trajectory(ROBOT), encode(cmd(1, ARM.home)))
+    assert err.code == "decode_error" and "TrajectoryRequest" in err.message
+    assert_alive(session)
+    assert proc.poll() is None
+
+
+def test_cli_rejects_bad_config():
+    """Argument errors exit with a message instead of a traceback (no Zenoh needed)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "services.robot_emulator", "--physics-hz", "100"],
+        cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "physics_hz must be >= 500" in out.stderr
+
+
+def test_config_fields_reach_the_cli():
+    from services.robot_emulator.__main__ import build_parser, config_from_args
+
+    args = build_parser().parse_args(
+        ["--robot", "r2", "--seed", "5", "--noise", "0.001", "--payload", "1.5",
+         "--command-delay", "2", "--measurement-delay", "0", "--physics-hz", "1000",
+         "--watchdog", "0.5"]
+    )  # fmt: skip
+    cfg = config_from_args(args)
+    assert cfg == replace(
+        EmulatorConfig(), robot_id="r2", seed=5, noise_std=0.001, payload_kg=1.5,
+        command_delay_ticks=2, measurement_delay_ticks=0, physics_hz=1000.0,
+        watchdog_timeout_s=0.5,
+    )  # fmt: skip
