@@ -43,14 +43,16 @@ def test_shapes_and_raw_units(kind: str) -> None:
         model(torch.randn(4, cfg.window, 6))
 
 
-def test_residual_model_starts_near_identity_at_rest() -> None:
-    # A constant window (robot at rest) with zero-mean residual: output is the anchor +
-    # out_std * net(x); with tiny out_std the output must be the input angle.
-    cfg = dataclasses.replace(ModelConfig.default("forward"), **SMALL)
-    model = ForwardGRU(cfg, Normalisation((0.0,) * 7, (1.0,) * 7, (0.0,) * 7, (1e-6,) * 7)).eval()
-    q = torch.linspace(-1, 1, 7)
-    out = model(q.expand(2, cfg.window, 7).clone())
-    assert torch.allclose(out, q.expand(2, 7), atol=1e-5)
+@pytest.mark.parametrize("kind", ["forward", "inverse"])
+def test_untrained_model_predicts_anchor_plus_mean_residual(kind: str) -> None:
+    # zero-initialised head: before training the output is the anchor sample (last command /
+    # window centre) plus the mean residual, i.e. never worse than "output = input"
+    cfg = dataclasses.replace(ModelConfig.default(kind), **SMALL)
+    z, o = (0.0,) * 7, (1.0,) * 7
+    model = build_model(cfg, Normalisation(z, o, o, (0.1,) * 7, o)).eval()
+    w = torch.randn(3, cfg.window, 7)
+    anchor = w[:, -1] if kind == "forward" else w[:, cfg.window // 2]
+    assert torch.allclose(model(w), anchor + 0.1, atol=1e-6)
 
 
 def test_fit_normalisation_uses_data_statistics() -> None:
@@ -63,6 +65,8 @@ def test_fit_normalisation_uses_data_statistics() -> None:
     assert all(abs(m - 2) < 0.2 for m in n.in_mean)
     assert all(abs(s - 3) < 0.2 for s in n.in_std)
     assert all(abs(m - 0.5) < 1e-5 for m in n.out_mean)  # residual around the window centre
+    T = cfg.window  # iid samples: x - anchor has variance 2 sigma^2, except the anchor itself
+    assert all(abs(s - 3 * (2 * (T - 1) / T) ** 0.5) < 0.3 for s in n.rel_std)
     with pytest.raises(ValueError, match="targets must be"):
         model.fit_normalisation(w, y[:, :3])
 

@@ -17,7 +17,10 @@ q(t)), i.e. output = anchor + out_mean + out_std * net(normalised window). A fle
 response is the command plus a small lag/overshoot; learning only that small difference puts the
 network's precision where the tracking error is (without it a small GRU spends its capacity
 reproducing the absolute angle and cannot beat "output = input"). `ModelConfig.residual=False`
-gives the plain formulation for comparison.
+gives the plain formulation for comparison. For the same reason the GRU sees every sample
+twice: normalised absolute angle (configuration-dependent effects such as gravity) and
+normalised deviation from the anchor sample (the local motion: a few mrad per tick would be
+invisible at the scale of the joint's whole range). The output head starts at zero.
 """
 
 from __future__ import annotations
@@ -75,19 +78,25 @@ class ModelConfig:
         raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {kind!r}")
 
 
+_NORM_KEYS = ("in_mean", "in_std", "rel_std", "out_mean", "out_std")
+
+
 @dataclass(frozen=True)
 class Normalisation:
-    """Per-joint affine maps: x_n = (x - in_mean) / in_std, y = anchor + out_mean + out_std * y_n
-    (rad; without residual the anchor is 0)."""
+    """Per-joint affine maps (rad). Network input per sample: (x - in_mean) / in_std and
+    (x - anchor) / rel_std; output y = anchor + out_mean + out_std * y_n (anchor 0 without
+    residual)."""
 
-    in_mean: tuple[float, ...]
-    in_std: tuple[float, ...]
-    out_mean: tuple[float, ...]
-    out_std: tuple[float, ...]
+    in_mean: tuple[float, ...]  # where the joint usually is
+    in_std: tuple[float, ...]  # how far it ranges
+    rel_std: tuple[float, ...]  # how far a window strays from its anchor sample
+    out_mean: tuple[float, ...]  # mean residual (e.g. a steady gravity sag)
+    out_std: tuple[float, ...]  # residual spread: the loss weights joints by 1 / out_std^2
 
     @staticmethod
     def identity(joints: int) -> Normalisation:
-        return Normalisation((0.0,) * joints, (1.0,) * joints, (0.0,) * joints, (1.0,) * joints)
+        z, o = (0.0,) * joints, (1.0,) * joints
+        return Normalisation(z, o, o, z, o)
 
 
 class _WindowModel(nn.Module):
@@ -99,7 +108,7 @@ class _WindowModel(nn.Module):
         super().__init__()
         self.config = config
         J = config.joints
-        for name in ("in_mean", "in_std", "out_mean", "out_std"):
+        for name in _NORM_KEYS:
             self.register_buffer(name, torch.zeros(J))
         self.set_normalisation(normalisation or Normalisation.identity(J))
 
@@ -112,7 +121,7 @@ class _WindowModel(nn.Module):
 
     def set_normalisation(self, n: Normalisation) -> None:
         J = self.config.joints
-        for name in ("in_mean", "in_std", "out_mean", "out_std"):
+        for name in _NORM_KEYS:
             v = torch.as_tensor(getattr(n, name), dtype=torch.float32)
             if v.shape != (J,):
                 raise ValueError(f"normalisation {name} must have {J} values, got {tuple(v.shape)}")
@@ -121,8 +130,7 @@ class _WindowModel(nn.Module):
             getattr(self, name).copy_(v)
 
     def normalisation(self) -> Normalisation:
-        keys = ("in_mean", "in_std", "out_mean", "out_std")
-        return Normalisation(*(tuple(float(x) for x in getattr(self, k)) for k in keys))
+        return Normalisation(*(tuple(float(x) for x in getattr(self, k)) for k in _NORM_KEYS))
 
     @torch.no_grad()
     def fit_normalisation(self, windows: Tensor, targets: Tensor, min_std: float = 1e-4) -> None:
@@ -137,12 +145,15 @@ class _WindowModel(nn.Module):
                 f"targets must be (M={windows.shape[0]}, J={self.config.joints}), "
                 f"got {tuple(targets.shape)}"
             )
-        flat = windows.reshape(-1, self.config.joints)
+        J = self.config.joints
+        flat = windows.reshape(-1, J)
+        rel = (windows - windows[:, self.anchor_index(), None, :]).reshape(-1, J)
         y = targets - self._anchor(windows)
         self.set_normalisation(
             Normalisation(
                 tuple(flat.mean(0).tolist()),
                 tuple(flat.std(0).clamp_min(min_std).tolist()),
+                tuple(rel.pow(2).mean(0).sqrt().clamp_min(min_std).tolist()),
                 tuple(y.mean(0).tolist()),
                 tuple(y.std(0).clamp_min(min_std).tolist()),
             )
@@ -164,7 +175,9 @@ class _WindowModel(nn.Module):
     def forward(self, window: Tensor) -> Tensor:
         """window (B, T, J) rad -> (B, J) rad. Differentiable w.r.t. the window."""
         self._check(window)
-        x = (window - self.in_mean) / self.in_std
+        absolute = (window - self.in_mean) / self.in_std
+        relative = (window - window[:, self.anchor_index(), None, :]) / self.rel_std
+        x = torch.cat([absolute, relative], dim=-1)
         return self._anchor(window) + self.out_mean + self.out_std * self._core(x)
 
     def parameter_count(self) -> int:
@@ -183,13 +196,13 @@ class ForwardGRU(_WindowModel):
             )
         super().__init__(config, normalisation)
         self.gru = nn.GRU(
-            config.joints,
+            2 * config.joints,
             config.hidden,
             num_layers=config.layers,
             batch_first=True,
             dropout=config.dropout if config.layers > 1 else 0.0,
         )
-        self.head = nn.Linear(config.hidden, config.joints)
+        self.head = _zero_linear(config.hidden, config.joints)
 
     def anchor_index(self) -> int:
         return self.config.window - 1  # the most recent command
@@ -211,14 +224,14 @@ class InverseBiGRU(_WindowModel):
             )
         super().__init__(config, normalisation)
         self.gru = nn.GRU(
-            config.joints,
+            2 * config.joints,
             config.hidden,
             num_layers=config.layers,
             batch_first=True,
             bidirectional=True,
             dropout=config.dropout if config.layers > 1 else 0.0,
         )
-        self.head = nn.Linear(2 * config.hidden, config.joints)
+        self.head = _zero_linear(2 * config.hidden, config.joints)
 
     def anchor_index(self) -> int:
         return self.config.window // 2  # sample t of the window t-T/2 .. t+T/2-1
@@ -227,6 +240,15 @@ class InverseBiGRU(_WindowModel):
         out, _ = self.gru(x)
         H = self.config.hidden
         return self.head(torch.cat([out[:, -1, :H], out[:, 0, H:]], dim=-1))
+
+
+def _zero_linear(n_in: int, n_out: int) -> nn.Linear:
+    """Output head starting at zero: an untrained model predicts anchor + mean residual, which
+    is already no worse than "output = input"; training only improves from there."""
+    head = nn.Linear(n_in, n_out)
+    nn.init.zeros_(head.weight)
+    nn.init.zeros_(head.bias)
+    return head
 
 
 def build_model(config: ModelConfig, normalisation: Normalisation | None = None) -> _WindowModel:
