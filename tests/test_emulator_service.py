@@ -85,6 +85,17 @@ def test_core_modes_switch(core):
     assert isinstance(core.realtime_tick(), JointState)
 
 
+def test_core_step_sessions_restart_seq_after_a_pause():
+    with SeaArm(EmulatorConfig(watchdog_timeout_s=0.05)) as sim:
+        core = EmulatorCore(sim)
+        assert core.step(cmd(50, ARM.home)).command_seq == 50
+        stale = core.step(cmd(3, ARM.home))
+        assert stale.flags & FLAG_STALE_DROPPED and stale.command_seq == 50
+        time.sleep(0.1)  # longer than the timeout: a new client may start over
+        fresh = core.step(cmd(1, ARM.home))
+        assert not fresh.flags & FLAG_STALE_DROPPED and fresh.command_seq == 1
+
+
 def test_core_rejects_bad_requests(core):
     with pytest.raises(RequestRejected, match="outside the joint limits"):
         core.reset(ResetRequest(seq=1, stamp=0.0, position=ARM.upper + 0.2))

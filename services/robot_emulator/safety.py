@@ -78,6 +78,10 @@ class CommandFilter:
         self._stale_pending = False
         self.holding = False
 
+    def restart_sequence(self) -> None:
+        """Accept any seq next (a new client session); targets and setpoint are kept."""
+        self.last_seq = None
+
     def validate(self, position: np.ndarray) -> np.ndarray:
         """The command as a float vector, or CommandRejected saying what is wrong."""
         try:

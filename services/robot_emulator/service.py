@@ -18,6 +18,12 @@ moves when asked, as fast as it can. The next real-time command switches back to
 "realtime". Every command, including every trajectory row, passes the same safety filter;
 bad requests get an ErrorReply and change nothing, and the service keeps running.
 
+Sequence numbers: within a session commands must have increasing `seq` (older or repeated
+ones are dropped and flagged). A session ends with a reset, a trajectory request with
+reset=True, a real-time watchdog hold, or a pause of more than the watchdog timeout
+between lockstep steps; the next client may then start from any seq. Trajectory rows carry
+no seq of their own.
+
 `EmulatorCore` holds the logic with no transport (unit-testable); `EmulatorService` wires
 it to a `shared.transport.Node`. See `__main__.py` for the command line.
 """
@@ -68,6 +74,7 @@ class EmulatorCore:
         )  # fmt: skip
         self.lock = threading.Lock()
         self.mode = "realtime"
+        self._last_step = -np.inf  # monotonic time of the last lockstep step request, s
         self._seq = 0
         self._stats_lock = threading.Lock()  # seq and jitter: never wait for a long trajectory
         self._parameters = sim.parameters()
@@ -124,8 +131,17 @@ class EmulatorCore:
             return self._state(q, qd, q0, 0, -1)
 
     def step(self, cmd: JointCommand) -> JointState:
-        """Lockstep: apply one command, advance one tick, return the measurement."""
+        """Lockstep: apply one command, advance one tick, return the measurement.
+
+        Steps arriving less than the watchdog timeout apart form one session whose seq
+        must increase; after a longer pause (or a reset) a new client may start from any
+        seq, as after a real-time watchdog hold.
+        """
+        wall = time.monotonic()
         with self.lock:
+            if self.mode != "lockstep" or wall - self._last_step > self.config.watchdog_timeout_s:
+                self.filter.restart_sequence()
+            self._last_step = wall
             self.mode = "lockstep"
             try:
                 self.filter.submit(cmd.position, cmd.seq)
