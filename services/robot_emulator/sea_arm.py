@@ -46,6 +46,7 @@ class SeaArm:
         c = self.config
         self.dt = 1.0 / c.physics_hz  # s
         self.substeps = c.substeps
+        self._frac = np.arange(1, self.substeps + 1)[:, None] / self.substeps  # interpolation
         urdf = write_reduced_urdf(self.arm, Path(tempfile.gettempdir()) / "flextrack_urdf")
         self._clients: list[int] = []
         self._client, self._body, self._joints = self._load(urdf, c.gui, c.payload_kg)
@@ -137,7 +138,7 @@ class SeaArm:
     def _inverse_gravity(self, client: int, body: int, q: np.ndarray) -> np.ndarray:
         zeros = [0.0] * self.arm.dof
         tau = pb.calculateInverseDynamics(
-            body, [float(v) for v in q], zeros, zeros, physicsClientId=client
+            body, np.asarray(q, dtype=float).tolist(), zeros, zeros, physicsClientId=client
         )
         return np.array(tau)
 
@@ -233,11 +234,10 @@ class SeaArm:
 
     def _advance(self, q_c: np.ndarray) -> None:
         """One tick of physics with the servo moving from the last setpoint to q_c."""
-        c, n = self.config, self.substeps
+        c = self.config
         g_hat = (1.0 - c.gravity_comp_error) * self.nominal_gravity(q_c)
         u_end = self.Kp * (q_c + g_hat / self.K) + g_hat  # servo torque without feedback
-        frac = np.arange(1, n + 1)[:, None] / n
-        u_sub = self._u_prev + frac * (u_end - self._u_prev)
+        u_sub = self._u_prev + self._frac * (u_end - self._u_prev)
         self._u_prev = u_end
 
         # Implicit local terms: with the joint's own effective inertia I = 1/(M^-1)_ii
@@ -256,7 +256,7 @@ class SeaArm:
         if np.any(dist < 0.1 + 3.0 * np.abs(qd) / c.rate_hz):
             self._advance_exact(u_sub, self._I_eff, g_now)
         else:
-            self._W[:, -1] = self._W_g * np.tile(g_now, 3)
+            self._W[:, -1] = (self._W_g * g_now).ravel()
             self._advance_linear(u_sub, self._W)
 
     def _local_coefficients(self, I_eff: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -285,7 +285,7 @@ class SeaArm:
         diag = np.arange(nj)
         for (o, i), coef in blocks.items():
             W[o * nj + diag, i * nj + diag] = coef
-        g_factor = np.concatenate([(KdtD + B_l) * c1, np.zeros(nj), KdtD * c1])
+        g_factor = np.stack([(KdtD + B_l) * c1, np.zeros(nj), KdtD * c1])  # 3 x dof
         return W, g_factor
 
     def _advance_linear(self, u_sub: np.ndarray, W: np.ndarray) -> None:
