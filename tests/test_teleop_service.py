@@ -1,0 +1,271 @@
+"""The teleop service: its adapter on a fake node, then the real process over loopback Zenoh
+(scripted session end to end, network twists, bad samples, reset, clean shutdown)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.teleop.config import TeleopConfig
+from services.teleop.controller import run_script
+from services.teleop.inputs import ScriptSource
+from services.teleop.script import TwistScript, save_script
+from services.teleop.service import TeleopService
+from shared import keys
+from shared.codec import decode, encode
+from shared.messages import DesiredSetpoint, ResetRequest, Twist
+from shared.robot_description import load_arm
+from shared.transport import (
+    RemoteError,
+    RequestRejected,
+    Router,
+    ZenohSettings,
+    free_port,
+    open_session,
+    request,
+    wait_for_service,
+)
+
+ARM = load_arm()
+REPO = Path(__file__).resolve().parents[1]
+STATUSES = {"ok", "deadman_released", "input_lost", "infeasible", "solver_error"}
+DT = 0.01
+
+
+def move_script(duration: float = 3.0) -> TwistScript:
+    """Rest 0.5 s, move +x at 0.05 m/s for `duration`, then let go of the deadman."""
+    v = np.array([0, 0, 0, 0.05, 0, 0.0])
+    t = np.array([0.0, 0.5, 0.5 + duration, 1.0 + duration])
+    return TwistScript(t, np.array([np.zeros(6), v, np.zeros(6), np.zeros(6)]),
+                       np.array([True, True, False, False]))  # fmt: skip
+
+
+# --- adapter on a fake node (no Zenoh) -------------------------------------------------------
+class FakePublisher:
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(payload)
+
+
+class FakeNode:
+    """Records what the service declares; the test calls the handlers directly."""
+
+    def __init__(self) -> None:
+        self.robot, self.stopping, self.announced = "fake", False, False
+        self.pub = FakePublisher()
+        self.subs: dict[str, tuple] = {}
+        self.served: dict[str, tuple] = {}
+        self._seq = 0
+
+    def publisher(self, key: str) -> FakePublisher:
+        self.pub_key = key
+        return self.pub
+
+    def subscribe(self, key, cls, handler, dims=None, latest_only=False) -> None:
+        self.subs[key] = (cls, handler)
+
+    def serve(self, key, cls, handler, dims=None) -> None:
+        self.served[key] = (cls, handler)
+
+    def announce(self) -> None:
+        self.announced = True
+
+    def next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+
+def test_adapter_declares_then_announces_and_publishes() -> None:
+    node = FakeNode()
+    service = TeleopService(node, ARM, TeleopConfig(time_limit_s=None))  # type: ignore[arg-type]
+    service.declare()
+    assert node.announced and node.pub_key == keys.teleop_desired("fake")
+    _, on_twist = node.subs[keys.teleop_twist("fake")]
+    service.tick(0, time.monotonic())
+    first = decode(node.pub.sent[-1], DesiredSetpoint, {"J": 7})
+    assert first.status == "input_lost" and np.array_equal(first.position, ARM.home)
+    on_twist(Twist(seq=1, stamp=0.0, twist=np.array([0, 0, 0, 0.05, 0, 0])), "k")
+    service.tick(1, time.monotonic())
+    moved = decode(node.pub.sent[-1], DesiredSetpoint, {"J": 7})
+    assert moved.status == "ok" and moved.seq == 1 and np.linalg.norm(moved.joint_velocity) > 0
+    _, on_reset = node.served[keys.teleop_reset("fake")]
+    pose = ARM.home + 0.1
+    reply = on_reset(ResetRequest(seq=1, stamp=0.0, position=pose))
+    assert np.array_equal(reply.position, pose) and np.array_equal(service.controller.q_d, pose)
+    with pytest.raises(RequestRejected, match="joint limits"):
+        on_reset(ResetRequest(seq=2, stamp=0.0, position=ARM.upper + 1.0))
+
+
+def test_adapter_with_script_reports_end() -> None:
+    node = FakeNode()
+    script = move_script(0.2)
+    service = TeleopService(
+        node, ARM, TeleopConfig(time_limit_s=None), ScriptSource(script), exit_at_end=True
+    )  # type: ignore[arg-type]
+    service.declare()
+    assert keys.teleop_twist("fake") not in node.subs  # a local source: no subscription
+    done = [service.tick(k, 1000.0 + k * DT) for k in range(int(script.duration_s / DT) + 5)]
+    first = done.index(True)  # the first tick past the script's last sample
+    assert abs(first * DT - script.duration_s) <= 1.5 * DT and all(done[first:])
+
+
+# --- the real process ------------------------------------------------------------------------
+ROBOT = "teleoptest"
+
+
+def start_teleop(endpoint: str, log: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.teleop", "--robot", ROBOT, "--connect", endpoint,
+         "--log-level", "INFO", *extra],
+        cwd=REPO, stdout=log.open("w"), stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+def stop(proc: subprocess.Popen, log: Path) -> int:
+    if proc.poll() is None:
+        proc.terminate()
+    try:
+        return proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        pytest.fail(f"teleop did not exit on SIGTERM:\n{log.read_text()[-2000:]}")
+
+
+class Collector:
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.msgs: list[DesiredSetpoint] = []
+
+    def __call__(self, sample) -> None:  # zenoh callback: decode and append only
+        msg = decode(sample.payload.to_bytes(), DesiredSetpoint, {"J": 7})
+        with self.lock:
+            self.msgs.append(msg)
+
+    def snapshot(self) -> list[DesiredSetpoint]:
+        with self.lock:
+            return list(self.msgs)
+
+
+@pytest.fixture
+def network():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Router(endpoint)
+    session = open_session(ZenohSettings(connect=(endpoint,)))
+    try:
+        yield endpoint, session
+    finally:
+        session.close()
+        router.close()
+
+
+def wait_for(predicate, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+@pytest.mark.integration
+def test_scripted_session_end_to_end(network, tmp_path: Path) -> None:
+    endpoint, session = network
+    script = move_script()
+    path = save_script(script, tmp_path / "move.json")
+    got = Collector()
+    sub = session.declare_subscriber(keys.teleop_desired(ROBOT), got)
+    log = tmp_path / "teleop.log"
+    proc = start_teleop(endpoint, log, "--script", str(path), "--exit-at-end")
+    try:
+        assert proc.wait(timeout=60) == 0, log.read_text()[-2000:]
+    finally:
+        stop(proc, log)
+        sub.undeclare()
+    msgs = got.snapshot()
+    assert len(msgs) > 0.9 * script.duration_s / DT, f"{len(msgs)} setpoints\n{log.read_text()}"
+    seqs = np.array([m.seq for m in msgs])
+    assert np.all(np.diff(seqs) > 0), "in order"
+    assert seqs[0] <= 5 and np.mean(np.diff(seqs) == 1) > 0.95, "one setpoint per tick"
+    stamps = np.array([m.stamp for m in msgs])
+    assert 0.007 < np.median(np.diff(stamps)) < 0.013, "published at 100 Hz"
+    qs = np.array([m.position for m in msgs])
+    assert np.all(np.isfinite(qs)) and np.all(qs >= ARM.lower) and np.all(qs <= ARM.upper)
+    assert {m.status for m in msgs} <= STATUSES
+    consecutive = np.flatnonzero(np.diff(seqs) == 1) + 1
+    for i in consecutive:  # q_d(k) = q_d(k-1) + qdot(k) dt
+        assert np.allclose(qs[i] - qs[i - 1], msgs[i].joint_velocity * DT, atol=1e-9)
+    # it follows the script: the tool moved +x by about 0.05 m/s * 3 s, nothing else
+    p0 = ARM.forward_kinematics(qs[0])[1]
+    p1 = ARM.forward_kinematics(qs[-1])[1]
+    offline = run_script(script, ARM, TeleopConfig())
+    p_ref = ARM.forward_kinematics(offline.q_d[-1])[1]
+    d = p1 - p0
+    assert d[0] > 0.1 and np.linalg.norm(d[1:]) < 0.1 * d[0], d
+    assert np.linalg.norm(p1 - p_ref) < 0.03, "the live run ends where the offline run does"
+    assert msgs[-1].status in ("deadman_released", "input_lost")
+    assert "dropped" not in log.read_text()
+
+
+@pytest.mark.integration
+def test_network_twists_bad_samples_reset_and_shutdown(network, tmp_path: Path) -> None:
+    endpoint, session = network
+    log = tmp_path / "teleop.log"
+    proc = start_teleop(endpoint, log, "--instance", "net")
+    got = Collector()
+    sub = session.declare_subscriber(keys.teleop_desired(ROBOT), got)
+    pub = session.declare_publisher(keys.teleop_twist(ROBOT))
+    try:
+        wait_for_service(session, "teleop", ROBOT, timeout=60)
+        assert wait_for(lambda: len(got.snapshot()) > 10, 20)
+        assert got.snapshot()[-1].status == "input_lost"  # nobody sends twists yet
+        # bad samples: garbage bytes, NaN, wrong size; each dropped, the loop goes on
+        bad = [b"\x00not msgpack"] + [
+            encode(Twist(seq=1, stamp=time.time(), twist=tw))
+            for tw in (np.array([np.nan, 0, 0, 0, 0, 0]), np.zeros(5))
+        ]
+        for payload in bad:  # spaced out: the subscription keeps only the newest sample
+            pub.put(payload)
+            time.sleep(0.2)
+        assert wait_for(lambda: log.read_text().count("dropped bad sample") >= 3, 10), (
+            log.read_text()
+        )
+        n_before = len(got.snapshot())
+        for seq in range(60):  # 0.6 s of +y at 100 Hz with the deadman held
+            twist = np.array([0, 0, 0, 0, 0.05, 0])
+            pub.put(encode(Twist(seq=seq, stamp=time.time(), twist=twist, deadman=True)))
+            time.sleep(DT)
+        moving = got.snapshot()[n_before:]
+        assert sum(m.status == "ok" for m in moving) > 20
+        pub.put(encode(Twist(seq=99, stamp=time.time(), twist=np.zeros(6), deadman=False)))
+        assert wait_for(lambda: got.snapshot()[-1].status == "deadman_released", 5)
+        assert wait_for(lambda: got.snapshot()[-1].status == "input_lost", 5)
+        # reset to a pose: the stream restarts there
+        pose = ARM.home + 0.05
+        reply = request(
+            session, keys.teleop_reset(ROBOT), ResetRequest(seq=1, stamp=0.0, position=pose),
+            DesiredSetpoint, dims={"J": 7},
+        )  # fmt: skip
+        assert np.array_equal(reply.position, pose)
+        assert wait_for(lambda: np.array_equal(got.snapshot()[-1].position, pose), 5)
+        with pytest.raises(RemoteError, match="joint limits"):
+            request(
+                session, keys.teleop_reset(ROBOT),
+                ResetRequest(seq=2, stamp=0.0, position=ARM.lower - 1.0), DesiredSetpoint,
+            )  # fmt: skip
+        assert proc.poll() is None, "still running after every bad input"
+        assert all(np.all(np.isfinite(m.position)) for m in got.snapshot())
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        rc = stop(proc, log)
+    assert rc == 0, log.read_text()[-2000:]
+    assert "teleop stopped" in log.read_text()
