@@ -1,0 +1,74 @@
+"""The inference service: BRNN filter, RNN + ILC, model gradient and the real-time BRNN stream.
+
+    python -m services.inference --robot baxter --models runs/models
+    python -m services.inference --robot baxter --models runs/models \\
+        --connect tcp/127.0.0.1:7447 --instance 0 --threads 2
+    FLEXTRACK_ZENOH_CONNECT=tcp/10.0.0.5:7447 python -m services.inference --models /data/models
+
+It starts without checkpoints too (reporting that, refusing filter/ILC requests with a clear
+message) so `flextrack up` works before training; `flextrack train` then a ReloadRequest
+(InferenceClient.reload) loads them without a restart. Announces liveliness as "inference"
+once every endpoint is declared; exits cleanly on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import torch
+
+from services.inference.registry import ModelRegistry
+from services.inference.service import InferenceConfig, InferenceService
+from shared.keys import DEFAULT_ROBOT
+from shared.robot_description import load_arm
+from shared.transport import Node, add_zenoh_arguments, settings_from_args
+
+log = logging.getLogger("flextrack.inference")
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m services.inference", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--robot", default=DEFAULT_ROBOT, help="robot id (key prefix)")
+    p.add_argument("--instance", default=None, help="instance id (default: random)")
+    p.add_argument("--models", type=Path, default=Path("runs/models"),
+                   help="directory with forward.pt / inverse.pt (default runs/models)")  # fmt: skip
+    p.add_argument("--threads", type=int, default=2,
+                   help="torch intra-op threads (ILC and whole-trajectory passes)")  # fmt: skip
+    p.add_argument("--max-ilc-iterations", type=int, default=1000)
+    add_zenoh_arguments(p)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    settings = settings_from_args(args)
+    torch.set_num_threads(max(1, args.threads))
+    arm = load_arm()
+    registry = ModelRegistry(arm.fingerprint(), arm.dof)
+    report = registry.load(args.models)
+    if not report.models:
+        log.warning(
+            "no models in %s yet (train with `flextrack train forward|inverse`, then reload); "
+            "serving, but filter/ILC/stream requests are refused until then",
+            args.models,
+        )
+    config = InferenceConfig(
+        robot=args.robot, models_dir=args.models, max_ilc_iterations=args.max_ilc_iterations
+    )
+    with Node(settings, robot=args.robot, service="inference", instance=args.instance) as node:
+        node.install_signal_handlers()
+        service = InferenceService(node, config, registry)
+        service.declare()
+        node.announce()
+        log.info("inference for robot %s serving (models: %s)", args.robot, sorted(report.models))
+        try:
+            node.wait_for_shutdown()
+        finally:
+            service.close()
+
+
+if __name__ == "__main__":
+    main()

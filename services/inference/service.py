@@ -1,0 +1,249 @@
+"""The inference service's logic, wired to a Node (see __main__ for the process).
+
+Endpoints (all under flextrack/<robot>/inference/, see shared/keys.py):
+- filter    FilterRequest   -> FeedforwardResponse   q_f = BRNN(q_d), whole trajectory
+- ilc       IlcRequest      -> FeedforwardResponse   RNN + ILC; IlcProgress per iteration on
+                                                     ilc/progress/<request_id>
+- gradient  GradientRequest -> FeedforwardResponse   adjoint of the forward model at `command`
+                                                     applied to `error` (feedforward = gradient)
+- reload    ReloadRequest   -> ModelInfo             reload checkpoints without a restart
+- info      InfoRequest     -> ModelInfo
+- stream/<session>/desired  StreamSample  -> stream/<session>/feedforward  FeedforwardSample
+
+Every queryable has its own worker thread (Node.serve) and the stream its own subscriber
+thread, so a seconds-long ILC never delays the 100 Hz stream. Bad requests raise
+RequestRejected (-> ErrorReply); the service keeps serving.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from services.inference.feedforward import StreamingFilter, brnn_filter
+from services.inference.ilc import IlcConfig, model_gradient, run_ilc
+from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
+from shared import keys
+from shared.codec import encode
+from shared.messages import (
+    FeedforwardResponse,
+    FeedforwardSample,
+    FilterRequest,
+    GradientRequest,
+    IlcProgress,
+    IlcRequest,
+    InfoRequest,
+    ModelInfo,
+    ReloadRequest,
+    StreamSample,
+    now,
+)
+from shared.transport import Node, RequestRejected
+
+log = logging.getLogger("flextrack.inference")
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """How the service runs; read once from the command line."""
+
+    robot: str  # robot id: the key prefix flextrack/<robot>/
+    models_dir: Path  # where forward.pt / inverse.pt are (re)loaded from
+    max_ilc_iterations: int = 1000  # refuse requests above this: bounds one request's time
+    session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
+    max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
+
+
+@dataclass
+class _Session:
+    filter: StreamingFilter
+    model: LoadedModel
+    publisher: zenoh.Publisher
+    last_seen: float = field(default_factory=time.monotonic)
+
+
+class InferenceService:
+    """Handlers for every endpoint; `declare()` wires them to the node."""
+
+    def __init__(self, node: Node, config: InferenceConfig, registry: ModelRegistry) -> None:
+        self.node, self.config, self.registry = node, config, registry
+        self.joints = registry.joints
+        self._sessions: dict[str, _Session] = {}
+        self._warned_no_model: set[str] = set()
+
+    # wiring ------------------------------------------------------------------------------
+    def declare(self) -> None:
+        r, dims = self.config.robot, {"J": self.joints}
+        self.node.serve(keys.inference_filter(r), FilterRequest, self.handle_filter, dims)
+        self.node.serve(keys.inference_ilc(r), IlcRequest, self.handle_ilc, dims)
+        self.node.serve(keys.inference_gradient(r), GradientRequest, self.handle_gradient, dims)
+        self.node.serve(keys.inference_reload(r), ReloadRequest, self.handle_reload)
+        self.node.serve(keys.inference_info(r), InfoRequest, self.handle_info)
+        self.node.subscribe(keys.stream_desired_any(r), StreamSample, self.handle_stream, dims)
+
+    # helpers -----------------------------------------------------------------------------
+    def _model(self, name: str) -> LoadedModel:
+        try:
+            return self.registry.get(name)
+        except ModelUnavailable as exc:
+            raise RequestRejected(str(exc), code="unknown_model") from exc
+
+    @staticmethod
+    def _check_length(what: str, n: int, model: LoadedModel) -> None:
+        if n < model.window:
+            raise RequestRejected(
+                f"{what} has {n} samples; the {model.name} model needs at least T={model.window}"
+            )
+
+    def _reply(
+        self, q: np.ndarray, t0: float, model: LoadedModel, history: tuple | list = ()
+    ) -> FeedforwardResponse:
+        return FeedforwardResponse(
+            seq=self.node.next_seq(),
+            stamp=now(),
+            feedforward=np.ascontiguousarray(q, dtype=np.float64),
+            error_history=[float(e) for e in history],
+            seconds=time.perf_counter() - t0,
+            model_fingerprint=model.fingerprint,
+        )
+
+    # queryables --------------------------------------------------------------------------
+    def handle_filter(self, req: FilterRequest) -> FeedforwardResponse:
+        t0 = time.perf_counter()
+        if req.model == "forward":
+            raise RequestRejected(
+                "the filter runs the inverse (BRNN) model; 'forward' is for ILC", "unknown_model"
+            )
+        m = self._model(req.model)
+        self._check_length("desired", len(req.desired), m)
+        return self._reply(brnn_filter(m.model, req.desired), t0, m)
+
+    def handle_ilc(self, req: IlcRequest) -> FeedforwardResponse:
+        t0 = time.perf_counter()
+        m = self._model("forward")
+        self._check_length("desired", len(req.desired), m)
+        cap = self.config.max_ilc_iterations
+        if not 0 <= req.max_iterations <= cap:
+            raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
+        if not req.tolerance >= 0:
+            raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
+        progress_key = None
+        if req.request_id:
+            try:
+                progress_key = keys.ilc_progress(self.config.robot, req.request_id)
+            except ValueError as exc:
+                raise RequestRejected(str(exc)) from exc
+
+        def progress(k: int, err: float) -> None:
+            if progress_key is None:
+                return
+            msg = IlcProgress(
+                seq=self.node.next_seq(),
+                stamp=now(),
+                request_id=req.request_id,
+                iteration=k,
+                max_iterations=req.max_iterations,
+                error=float(err),
+            )
+            self.node.session.put(progress_key, encode(msg))
+
+        cfg = IlcConfig(max_iterations=req.max_iterations, tolerance=req.tolerance)
+        # One ILC at a time: the queryable has a single worker thread (Node.serve).
+        res = run_ilc(m.model, req.desired, u0=req.initial, config=cfg, progress=progress)
+        log.info(
+            "ILC N=%d: %d iterations, %.2f s, error %.4g -> %.4g rad (%s)",
+            len(req.desired), res.iterations, res.seconds,
+            res.error_history[0], res.error_history[-1], res.reason,
+        )  # fmt: skip
+        return self._reply(res.u, t0, m, res.error_history)
+
+    def handle_gradient(self, req: GradientRequest) -> FeedforwardResponse:
+        t0 = time.perf_counter()
+        m = self._model("forward")
+        self._check_length("command", len(req.command), m)
+        return self._reply(model_gradient(m.model, req.command, req.error), t0, m)
+
+    def handle_reload(self, req: ReloadRequest) -> ModelInfo:
+        directory = Path(req.models_dir) if req.models_dir else self.config.models_dir
+        if not directory.is_dir():
+            raise RequestRejected(f"models directory {directory} does not exist")
+        try:
+            self.registry.load(directory, strict=True)
+        except ValueError as exc:
+            raise RequestRejected(str(exc), code="unknown_model") from exc
+        return self.handle_info(InfoRequest())
+
+    def handle_info(self, _req: InfoRequest) -> ModelInfo:
+        return ModelInfo(seq=self.node.next_seq(), stamp=now(), models=self.registry.info())
+
+    # stream ------------------------------------------------------------------------------
+    def _session(self, name: str) -> _Session | None:
+        s = self._sessions.get(name)
+        try:
+            current = self.registry.get("inverse")
+        except ModelUnavailable as exc:
+            if name not in self._warned_no_model:
+                log.warning("stream %s: dropping samples: %s", name, exc)
+                self._warned_no_model.add(name)
+            return s  # an active stream keeps its model until it ends
+        # A stream keeps the model it started with; a new stream picks up a reloaded one.
+        if s is not None and not s.filter.active and s.model is not current:
+            s.filter, s.model = StreamingFilter(current.model), current
+        if s is None:
+            self._expire()
+            if len(self._sessions) >= self.config.max_sessions:
+                log.warning("stream %s refused: %d sessions open", name, len(self._sessions))
+                return None
+            pub = self.node.session.declare_publisher(
+                keys.stream_feedforward(self.config.robot, name),
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+            s = _Session(StreamingFilter(current.model), current, pub)
+            self._sessions[name] = s
+            log.info("stream %s opened (window T=%d)", name, current.window)
+        return s
+
+    def _expire(self) -> None:
+        cutoff = time.monotonic() - self.config.session_timeout_s
+        for name in [n for n, s in self._sessions.items() if s.last_seen < cutoff]:
+            log.info("stream %s idle for %.0f s: closed", name, self.config.session_timeout_s)
+            self._sessions.pop(name).publisher.undeclare()
+
+    def handle_stream(self, msg: StreamSample, key: str) -> None:
+        """One q_d(t) of session <key chunk>: publish every q_f it completes."""
+        arrival = time.perf_counter()
+        name = str(key).split("/")[-2]
+        s = self._session(name)
+        if s is None:
+            return
+        s.last_seen = time.monotonic()
+        if msg.reset:
+            s.filter.reset()
+        try:
+            outputs = s.filter.push(msg.seq, msg.position, end=msg.end)
+        except ValueError as exc:
+            log.warning("stream %s: dropped sample %d: %s", name, msg.seq, exc)
+            return
+        for index, q_f in outputs:
+            out = FeedforwardSample(
+                seq=self.node.next_seq(),
+                stamp=now(),
+                index=index,
+                feedforward=q_f,
+                latency_s=time.perf_counter() - arrival,
+            )
+            s.publisher.put(encode(out))
+
+    def close(self) -> None:
+        for s in self._sessions.values():
+            with contextlib.suppress(Exception):  # the session may already be closed
+                s.publisher.undeclare()
+        self._sessions.clear()
