@@ -137,3 +137,33 @@ def down(ctx: typer.Context, timeout: float = typer.Option(5.0, help="s before S
 
 def _print_json(obj: object) -> None:
     sys.stdout.write(json.dumps(obj, indent=2) + "\n")
+
+
+@commands.command("check-robot")
+def check_robot(
+    ctx: typer.Context,
+    robot: str = typer.Option(None, "--robot", help="robot id (default: the global --robot)"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object instead of a table"),
+    move: float = typer.Option(0.05, "--move", help="joint-0 move of the response check, rad"),
+) -> None:
+    """Check a live robot endpoint against the contract in docs/protocol.md (moves it a little)."""
+    from services.coordinator.conformance import ConformanceConfig, results_json, run_conformance
+    from shared.robot_description import load_arm
+
+    cli: CliContext = ctx.obj
+    robot_id = robot or cli.robot
+    if probe_router(cli.settings.router_endpoint, cli.settings.config_file) != "zenoh":
+        _fail(f"no zenoh router at {cli.settings.router_endpoint} (start one: flextrack up)")
+    with transport.open_session(replace(cli.settings, mode="client"), retries=2.0) as session:
+        results = run_conformance(session, robot_id, load_arm(), ConformanceConfig(move_rad=move))
+    if as_json:
+        _print_json({"robot": robot_id, **results_json(results)})
+    else:
+        table = Table(title=f"robot endpoint conformance: {robot_id}")
+        for col in ("point", "result", "detail"):
+            table.add_column(col)
+        for r in results:
+            table.add_row(r.name, "[green]pass" if r.passed else "[red]FAIL", r.detail)
+        console.print(table)
+    if not all(r.passed for r in results):
+        raise typer.Exit(1)

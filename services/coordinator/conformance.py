@@ -1,0 +1,453 @@
+"""Conformance check of a live robot endpoint against docs/protocol.md ("Robot endpoint contract").
+
+    flextrack check-robot --robot baxter          # pass/fail per point
+    flextrack check-robot --robot baxter --json
+
+The check moves the arm only a little: joint 0 by `move_rad` around the pose it finds after
+reset, and one over-limit command whose effect the endpoint's rate limit bounds to one tick.
+Points: announced, info, arm, reset, state_rate, command_response, clamp, rate_limit,
+bad_commands, stale_dropped, watchdog, limits, step, trajectory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import zenoh
+
+from shared import keys
+from shared.codec import DecodeError, decode, encode
+from shared.messages import (
+    FLAG_CLAMPED,
+    FLAG_RATE_LIMITED,
+    FLAG_STALE_DROPPED,
+    FLAG_WATCHDOG_HOLD,
+    InfoRequest,
+    JointCommand,
+    JointState,
+    ResetRequest,
+    RobotInfo,
+    TrajectoryRequest,
+    TrajectoryResponse,
+)
+from shared.robot_description import ArmDescription
+from shared.transport import NoReply, RemoteError, discover, request
+
+ROBOT_SERVICES = ("robot_emulator", "rr_bridge")
+
+
+@dataclass(frozen=True)
+class ConformanceConfig:
+    """Tolerances and durations of the check (defaults: the contract's numbers)."""
+
+    rate_hz: float = 100.0  # contract: state and command rate, Hz
+    rate_tolerance: float = 0.1  # relative deviation of the measured state rate allowed
+    stream_s: float = 1.5  # real-time stream used for rate and response, s
+    move_rad: float = 0.05  # joint-0 move of the response check, rad (small: real arms)
+    min_moved: float = 0.3  # fraction of move_rad the measured joint must follow
+    watchdog_timeout_s: float = 0.2  # contract: hold after this long without commands
+    watchdog_wait_s: float = 0.6  # how long the check stops commanding, s
+    limit_tolerance: float = 1e-3  # measured positions may overshoot limits by this, rad
+    query_timeout_s: float = 10.0  # per query; a real robot's reset is a slow move
+
+
+@dataclass
+class CheckResult:
+    name: str  # contract point
+    passed: bool
+    detail: str  # what was measured, or why it failed
+    value: float | None = None  # the headline number, if any (e.g. Hz)
+
+
+class StateRecorder:
+    """Every raw JointState sample with its arrival time; decoded on demand (no work in
+    the zenoh callback beyond an append)."""
+
+    def __init__(self, session: zenoh.Session, robot: str):
+        self._lock = threading.Lock()
+        self._raw: list[tuple[float, bytes]] = []
+        self._sub = session.declare_subscriber(keys.robot_state(robot), self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
+
+    def since(self, t0: float, J: int) -> list[tuple[float, JointState]]:
+        with self._lock:
+            raw = [(t, b) for t, b in self._raw if t >= t0]
+        out = []
+        for t, b in raw:
+            try:
+                out.append((t, decode(b, JointState, {"J": J})))
+            except DecodeError:
+                continue
+        return out
+
+    def latest(self, J: int, timeout: float = 1.0) -> JointState | None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            states = self.since(time.monotonic() - 0.5, J)
+            if states:
+                return states[-1][1]
+            time.sleep(0.01)
+        return None
+
+    def wait_applied(self, seq: int, J: int, t0: float, timeout: float) -> JointState | None:
+        """The first state whose command_seq is `seq`, or None after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for _, s in self.since(t0, J):
+                if s.command_seq == seq:
+                    return s
+            time.sleep(0.005)
+        return None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class _Commander:
+    """Real-time JointCommand stream at the contract rate, with its own increasing seq."""
+
+    def __init__(self, session: zenoh.Session, robot: str, rate_hz: float):
+        self.pub = session.declare_publisher(
+            keys.robot_command(robot),
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+            congestion_control=zenoh.CongestionControl.DROP,
+        )
+        self.period = 1.0 / rate_hz
+        self.seq = int(time.time() * 1000)  # fresh and increasing across runs
+
+    def send(self, position: np.ndarray, seq: int | None = None) -> int:
+        if seq is None:
+            self.seq += 1
+            seq = self.seq
+        self.pub.put(encode(JointCommand(seq=seq, stamp=time.time(), position=position)))
+        return seq
+
+    def stream(self, rows: np.ndarray) -> list[int]:
+        seqs, t_next = [], time.monotonic()
+        for row in rows:
+            seqs.append(self.send(row))
+            t_next += self.period
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        return seqs
+
+    def close(self) -> None:
+        self.pub.undeclare()
+
+
+def _ok(name: str, passed: bool, detail: str, value: float | None = None) -> CheckResult:
+    return CheckResult(name, bool(passed), detail, None if value is None else float(value))
+
+
+def run_conformance(
+    session: zenoh.Session,
+    robot: str,
+    arm: ArmDescription | None = None,
+    config: ConformanceConfig | None = None,
+) -> list[CheckResult]:
+    """Run every contract point against `flextrack/<robot>/robot/**`; never raises for a
+    non-conforming robot (that is a failed point), only for a broken network."""
+    cfg = config or ConformanceConfig()
+    results: list[CheckResult] = []
+    found = [s for s in discover(session, robot=robot, timeout=1.0) if s.service in ROBOT_SERVICES]
+    results.append(
+        _ok(
+            "announced",
+            bool(found),
+            ", ".join(f"{s.service}/{s.instance}" for s in found)
+            or f"no {' or '.join(ROBOT_SERVICES)} liveliness token for robot {robot!r}",
+        )
+    )
+    try:
+        info = request(
+            session, keys.robot_info(robot), InfoRequest(), RobotInfo, cfg.query_timeout_s
+        )
+    except (NoReply, RemoteError, DecodeError) as exc:
+        results.append(_ok("info", False, f"robot/info: {exc}; remaining points skipped"))
+        return results
+    results.append(_check_info(info))
+    J = len(info.joint_names)
+    if arm is not None:
+        same = list(info.joint_names) == list(arm.joint_names)
+        fp = info.fingerprint == arm.fingerprint()
+        results.append(
+            _ok(
+                "arm",
+                same and fp,
+                f"joint names {'match' if same else 'differ'}, "
+                f"fingerprint {'matches' if fp else f'{info.fingerprint!r} differs'}",
+            )
+        )
+    recorder = StateRecorder(session, robot)
+    commander = _Commander(session, robot, cfg.rate_hz)
+    try:
+        points, hold = _realtime_points(session, robot, info, recorder, commander, cfg, J)
+        results += points
+        if hold is not None:
+            results += _lockstep_points(session, robot, info, cfg, hold)
+    finally:
+        commander.close()
+        recorder.close()
+        # leave the arm where the check found it: at its reset pose
+        with contextlib.suppress(NoReply, RemoteError, DecodeError):
+            reset = ResetRequest(0, time.time())
+            request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
+    return results
+
+
+def _check_info(info: RobotInfo) -> CheckResult:
+    J = len(info.joint_names)
+    problems = []
+    if not (len(info.lower) == len(info.upper) == len(info.velocity_limit) == J > 0):
+        problems.append("limit arrays and joint_names differ in length")
+    elif np.any(info.lower >= info.upper) or np.any(info.velocity_limit <= 0):
+        problems.append("need lower < upper and velocity_limit > 0")
+    if "realtime" not in info.modes:
+        problems.append(f"modes {info.modes} lack 'realtime'")
+    if info.rate_hz <= 0:
+        problems.append(f"rate_hz {info.rate_hz}")
+    detail = "; ".join(problems) or (
+        f"{info.kind} {info.model!r}, {J} joints, {info.rate_hz:g} Hz, modes {info.modes}"
+    )
+    return _ok("info", not problems, detail)
+
+
+def _realtime_points(
+    session: zenoh.Session,
+    robot: str,
+    info: RobotInfo,
+    rec: StateRecorder,
+    cmd: _Commander,
+    cfg: ConformanceConfig,
+    J: int,
+) -> tuple[list[CheckResult], np.ndarray | None]:
+    """Points checked on the real-time stream; also returns the pose the arm holds."""
+    out: list[CheckResult] = []
+    t_begin = time.monotonic()
+    try:
+        start = request(
+            session,
+            keys.robot_reset(robot),
+            ResetRequest(0, time.time()),
+            JointState,
+            cfg.query_timeout_s,
+            {"J": J},
+        )
+        out.append(_ok("reset", True, f"at rest, tick {start.tick}"))
+    except (NoReply, RemoteError, DecodeError) as exc:
+        out.append(_ok("reset", False, f"robot/reset: {exc}"))
+        start = rec.latest(J)
+        if start is None:
+            return [*out, _ok("state_rate", False, "no JointState on robot/state")], None
+    base = np.array(start.applied, dtype=float)
+    max_step = info.velocity_limit / info.rate_hz
+
+    # state rate and command response: ramp joint 0 by move_rad, then hold
+    n = int(cfg.stream_s * cfg.rate_hz)
+    frac = np.clip(np.arange(n) / (n / 3), 0.0, 1.0)  # a third ramping, the rest holding
+    target = base.copy()
+    target[0] = np.clip(base[0] + cfg.move_rad, info.lower[0], info.upper[0])
+    rows = base + np.outer(frac, target - base)
+    t0 = time.monotonic()
+    seqs = cmd.stream(rows)
+    states = rec.since(t0, J)
+    arrivals = np.array([t for t, _ in states])
+    rate = (len(arrivals) - 1) / (arrivals[-1] - arrivals[0]) if len(arrivals) > 2 else 0.0
+    gaps = np.diff(arrivals) * 1e3 if len(arrivals) > 2 else np.zeros(1)
+    out.append(
+        _ok(
+            "state_rate",
+            abs(rate - cfg.rate_hz) <= cfg.rate_tolerance * cfg.rate_hz,
+            f"{rate:.1f} Hz over {len(arrivals)} samples (gap p50 {np.median(gaps):.1f} ms, "
+            f"max {gaps.max():.1f} ms); expected {cfg.rate_hz:g} Hz ± "
+            f"{cfg.rate_tolerance:.0%}",
+            rate,
+        )
+    )
+    by_seq = dict(zip(seqs, rows, strict=True))
+    applied = [(s, by_seq[s.command_seq]) for _, s in states if s.command_seq in by_seq]
+    exact = all(np.allclose(s.applied, row, atol=1e-9) for s, row in applied if s.flags == 0)
+    moved = (states[-1][1].position[0] - states[0][1].position[0]) if states else 0.0
+    seen = len({s.command_seq for s, _ in applied}) / len(seqs)
+    out.append(
+        _ok(
+            "command_response",
+            seen >= 0.5 and exact and moved >= cfg.min_moved * cfg.move_rad,
+            f"{seen:.0%} of {len(seqs)} commands applied "
+            f"({'exactly' if exact else 'NOT as sent'}); joint 0 moved {moved * 1e3:.1f} mrad "
+            f"of {cfg.move_rad * 1e3:.0f} commanded",
+            moved,
+        )
+    )
+
+    # clamp and rate limit: one command past joint 0's upper limit, then back to target
+    before = rec.latest(J)
+    over = target.copy()
+    over[0] = info.upper[0] + 0.5
+    t_over = time.monotonic()
+    s_over = cmd.send(over)
+    got = rec.wait_applied(s_over, J, t_over, timeout=0.15)
+    cmd.stream(np.repeat(target[None], 10, axis=0))
+    if got is None or before is None:
+        out.append(_ok("clamp", False, "the over-limit command never showed as applied"))
+        out.append(_ok("rate_limit", False, "the over-limit command never showed as applied"))
+    else:
+        step = np.abs(got.applied - before.applied)
+        out.append(
+            _ok(
+                "clamp",
+                bool(got.flags & FLAG_CLAMPED) and got.applied[0] <= info.upper[0],
+                f"flags {got.flags}, applied[0] {got.applied[0]:.4f} <= upper {info.upper[0]:.4f}",
+            )
+        )
+        out.append(
+            _ok(
+                "rate_limit",
+                bool(got.flags & FLAG_RATE_LIMITED)
+                and bool(np.all(step <= max_step * 1.01 + 1e-9)),
+                f"setpoint moved {step.max():.4f} rad in one tick (limit "
+                f"{max_step[np.argmax(step)]:.4f})",
+            )
+        )
+    out += _bad_command_points(rec, cmd, target, J)
+
+    # watchdog: stop commanding; the robot must hold its last setpoint and say so
+    last = rec.latest(J)
+    t_stop = time.monotonic()
+    time.sleep(cfg.watchdog_wait_s)
+    late = [s for t, s in rec.since(t_stop + cfg.watchdog_timeout_s + 0.1, J)]
+    held = bool(late) and all(s.flags & FLAG_WATCHDOG_HOLD for s in late)
+    still = last is not None and all(np.allclose(s.applied, last.applied, atol=1e-9) for s in late)
+    out.append(
+        _ok(
+            "watchdog",
+            held and still,
+            f"{len(late)} states after {cfg.watchdog_timeout_s:g} s without commands: "
+            f"hold flag {'on' if held else 'MISSING'}, setpoint "
+            f"{'held' if still else 'MOVED'}",
+        )
+    )
+    every = [s for _, s in rec.since(t_begin, J)]
+    q = np.array([s.position for s in every]) if every else np.zeros((0, J))
+    a = np.array([s.applied for s in every]) if every else np.zeros((0, J))
+    tol = cfg.limit_tolerance
+    inside = bool(
+        np.all(q >= info.lower - tol)
+        and np.all(q <= info.upper + tol)
+        and np.all(a >= info.lower)
+        and np.all(a <= info.upper)
+    )
+    out.append(
+        _ok(
+            "limits",
+            inside and len(every) > 0,
+            f"{len(every)} states inside limits"
+            if inside
+            else "a measured or applied position left the joint limits",
+        )
+    )
+    return out, target
+
+
+def _bad_command_points(
+    rec: StateRecorder, cmd: _Commander, hold: np.ndarray, J: int
+) -> list[CheckResult]:
+    """Wrong length, NaN and garbage must never be applied; a stale seq is dropped+flagged."""
+    t0 = time.monotonic()
+    bad_seqs = []
+    for position in (hold[:-1], np.full(J, np.nan)):
+        cmd.seq += 1
+        bad_seqs.append(cmd.seq)
+        cmd.pub.put(encode(JointCommand(seq=cmd.seq, stamp=time.time(), position=position)))
+        cmd.stream(np.repeat(hold[None], 3, axis=0))
+    cmd.pub.put(b"\x93not a flextrack message")
+    cmd.stream(np.repeat(hold[None], 5, axis=0))
+    states = rec.since(t0, J)
+    applied_bad = [s.command_seq for _, s in states if s.command_seq in bad_seqs]
+    alive = len(states) >= 5
+    out = [
+        _ok(
+            "bad_commands",
+            not applied_bad and alive,
+            "wrong-length, NaN and garbage commands were not applied; state kept flowing"
+            if not applied_bad and alive
+            else f"applied bad command seqs {applied_bad}"
+            if applied_bad
+            else "state stopped",
+        )
+    ]
+    t1 = time.monotonic()
+    good = cmd.send(hold)
+    stale_pos = hold.copy()
+    stale_pos[0] += 0.02
+    stale = cmd.send(stale_pos, seq=good - 10)
+    cmd.stream(np.repeat(hold[None], 5, axis=0))
+    states = rec.since(t1, J)
+    used = any(s.command_seq == stale for _, s in states)
+    flagged = any(s.flags & FLAG_STALE_DROPPED for _, s in states)
+    out.append(
+        _ok(
+            "stale_dropped",
+            not used and flagged,
+            f"stale seq {'APPLIED' if used else 'dropped'}, "
+            f"FLAG_STALE_DROPPED {'set' if flagged else 'MISSING'}",
+        )
+    )
+    return out
+
+
+def _lockstep_points(
+    session: zenoh.Session, robot: str, info: RobotInfo, cfg: ConformanceConfig, hold: np.ndarray
+) -> list[CheckResult]:
+    """robot/step and robot/trajectory, if offered, commanding the pose the arm holds."""
+    out = []
+    J = len(hold)
+    if "step" in info.modes:
+        try:
+            bad = JointCommand(seq=1, stamp=time.time(), position=np.zeros(J + 1))
+            request(session, keys.robot_step(robot), bad, JointState, cfg.query_timeout_s)
+            refused = "ACCEPTED a wrong-length step"
+        except RemoteError as exc:
+            refused = f"wrong length refused ({exc.code})"
+        except NoReply:
+            refused = "no reply to a wrong-length step"
+        try:
+            cmd = JointCommand(seq=2, stamp=time.time(), position=hold)
+            s = request(
+                session, keys.robot_step(robot), cmd, JointState, cfg.query_timeout_s, {"J": J}
+            )
+            out.append(_ok("step", "refused" in refused, f"one tick -> tick {s.tick}; {refused}"))
+        except (NoReply, RemoteError, DecodeError) as exc:
+            out.append(_ok("step", False, f"robot/step: {exc}"))
+    else:
+        out.append(_ok("step", True, "not offered (optional)"))
+    if "trajectory" in info.modes:
+        n = 20
+        rows = np.repeat(hold[None], n, axis=0)
+        req = TrajectoryRequest(seq=3, stamp=time.time(), command=rows, start=hold)
+        try:
+            r = request(
+                session,
+                keys.robot_trajectory(robot),
+                req,
+                TrajectoryResponse,
+                cfg.query_timeout_s,
+                {"J": J, "N": n},
+            )
+            out.append(_ok("trajectory", r.position.shape == (n, J), f"{n} x {J} response"))
+        except (NoReply, RemoteError, DecodeError) as exc:
+            out.append(_ok("trajectory", False, f"robot/trajectory: {exc}"))
+    else:
+        out.append(_ok("trajectory", True, "not offered (optional)"))
+    return out
+
+
+def results_json(results: list[CheckResult]) -> dict:
+    return {"passed": all(r.passed for r in results), "checks": [asdict(r) for r in results]}

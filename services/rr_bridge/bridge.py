@@ -1,0 +1,181 @@
+"""The bridge's logic, transport-free: one `tick()` per 100 Hz period reads the arm, picks
+the setpoint (real-time command through the safety filter, or the next row of a motion),
+commands the arm and returns the JointState to publish.
+
+Motions are what the queryables need on a real arm, played in real time by the same tick:
+`robot/step` = one row (reply one tick later), `robot/trajectory` = its rows at 100 Hz
+(row i's response is the state read one tick after row i was sent), `robot/reset` and a
+trajectory's start = a slow move at `reset_speed`, then waiting until the arm is at rest.
+While a motion plays, real-time commands are dropped; after it the arm holds its last
+setpoint (watchdog hold) until a new real-time stream starts.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.rr_bridge.arm import RobotArm
+from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.safety import SafetyFilter
+from shared.messages import JointState, now
+from shared.robot_description import ArmDescription
+
+log = logging.getLogger("flextrack.rr_bridge")
+
+
+class MotionFailed(RuntimeError):
+    pass
+
+
+@dataclass
+class Motion:
+    """Setpoint rows played one per tick, optionally followed by settling at the last row."""
+
+    rows: np.ndarray  # N x J setpoints, rad (clamped and rate-limited when played)
+    settle: bool = False  # then hold rows[-1] until at rest (or the settle timeout)
+    # filled while playing ------------------------------------------------------------------
+    position: list[np.ndarray] = field(default_factory=list)  # response of row i, rad
+    velocity: list[np.ndarray] = field(default_factory=list)  # rad/s
+    applied: list[np.ndarray] = field(default_factory=list)  # row i after safety, rad
+    flags: list[int] = field(default_factory=list)
+    settled: bool = False
+    last_state: JointState | None = None
+    done: threading.Event = field(default_factory=threading.Event)
+    _next: int = 0
+    _settle_ticks: int = 0
+
+
+def slow_path(start: np.ndarray, goal: np.ndarray, speed: float, rate_hz: float) -> np.ndarray:
+    """Rows from start to goal (rad) with peak joint speed `speed` (rad/s): a cosine blend."""
+    distance = float(np.max(np.abs(goal - start)))
+    n = max(1, int(np.ceil(distance / speed * rate_hz * np.pi / 2)))  # cosine peak = pi/2 avg
+    s = (1 - np.cos(np.linspace(0, np.pi, n + 1)[1:])) / 2
+    return start + np.outer(s, goal - start)
+
+
+class Bridge:
+    """Safety filter + motions around a `RobotArm`; thread-safe `submit` / `run`."""
+
+    def __init__(self, arm: RobotArm, desc: ArmDescription, config: BridgeConfig):
+        self.arm, self.desc, self.config = arm, desc, config
+        self.filter = SafetyFilter(
+            desc.lower, desc.upper, desc.velocity_limit, config.rate_hz, config.watchdog_timeout_s
+        )
+        q, _ = arm.read()
+        self.filter.reset(q)  # start by holding where the arm is: never jump at connect
+        self.tick_count = 0
+        self._lock = threading.Lock()
+        self._motions: collections.deque[Motion] = collections.deque()
+        self._seq = 0
+        self._settle_limit = int(config.settle_timeout_s * config.rate_hz)
+
+    @property
+    def busy(self) -> bool:
+        return bool(self._motions)
+
+    def submit(self, position: np.ndarray, seq: int, t: float) -> bool:
+        """A real-time command (raises CommandRejected); False if stale or a motion plays."""
+        with self._lock:
+            if self._motions:
+                return False
+            return self.filter.submit(position, seq, t)
+
+    def run(self, motion: Motion, timeout: float | None = None) -> Motion:
+        """Queue `motion` for the tick loop and wait until it has played (MotionFailed on
+        timeout: the arm then holds wherever the motion had brought it)."""
+        n = len(motion.rows) + (self._settle_limit if motion.settle else 0)
+        timeout = timeout if timeout is not None else n / self.config.rate_hz + 5.0
+        with self._lock:
+            self._motions.append(motion)
+        if not motion.done.wait(timeout):
+            with self._lock:
+                if motion in self._motions:
+                    self._motions.remove(motion)
+                    self.filter.reset(self.filter.applied)
+            raise MotionFailed(
+                f"motion of {len(motion.rows)} rows did not finish in {timeout:.1f} s"
+            )
+        return motion
+
+    def move_to(self, goal: np.ndarray) -> Motion:
+        """Slow move to `goal` (clamped to the limits), then wait until at rest."""
+        goal = np.clip(np.asarray(goal, float), self.desc.lower, self.desc.upper)
+        with self._lock:
+            start = self.filter.applied.copy()
+        rows = slow_path(start, goal, self.config.reset_speed, self.config.rate_hz)
+        return self.run(Motion(rows=rows, settle=True))
+
+    def tick(self, t: float) -> JointState:
+        """One period: read, choose the setpoint, command; the state to publish."""
+        q, qd = self.arm.read()
+        with self._lock:
+            self.tick_count += 1
+            motion = self._motions[0] if self._motions else None
+            if motion is not None and self._observe(motion, q, qd):
+                self._motions.popleft()
+                self.filter.reset(self.filter.applied)  # hold; a new stream restarts seqs
+                motion = self._motions[0] if self._motions else None
+            if motion is not None:
+                setpoint, flags, seq = self._play(motion)
+            else:
+                setpoint, flags, seq = self.filter.step(t)
+            tick = self.tick_count
+        self.arm.command(setpoint)
+        self._seq += 1
+        state = JointState(
+            seq=self._seq, stamp=now(), tick=tick, position=q, velocity=qd,
+            applied=setpoint, flags=flags, command_seq=seq,
+        )  # fmt: skip
+        if motion is not None:
+            motion.last_state = state
+        return state
+
+    def _play(self, m: Motion) -> tuple[np.ndarray, int, int]:
+        row = m.rows[min(m._next, len(m.rows) - 1)]
+        self.filter.submit(row, None, None)
+        setpoint, flags, _ = self.filter.step(None)
+        if m._next < len(m.rows):
+            m.applied.append(setpoint)
+            m.flags.append(flags)
+        m._next += 1
+        return setpoint, flags, -1
+
+    def _observe(self, m: Motion, q: np.ndarray, qd: np.ndarray) -> bool:
+        """Record the response to the row sent last tick; True when the motion is over."""
+        if 0 < m._next <= len(m.rows):
+            m.position.append(q)
+            m.velocity.append(qd)
+        if m._next < len(m.rows):
+            return False
+        if m.settle:
+            at_rest = np.all(np.abs(q - m.rows[-1]) < self.config.settle_tolerance) and np.all(
+                np.abs(qd) < self.config.settle_velocity
+            )
+            m._settle_ticks += 1
+            if not at_rest and m._settle_ticks < self._settle_limit:
+                return False
+            m.settled = bool(at_rest)
+        m.done.set()
+        return True
+
+
+def run_loop(bridge: Bridge, publish, stopping, rate_hz: float) -> None:
+    """Tick at `rate_hz` until `stopping()`; `publish(state)` after every tick. Late ticks
+    are not made up (a real arm must not get a burst of setpoints)."""
+    period = 1.0 / rate_hz
+    deadline = time.monotonic()
+    while not stopping():
+        publish(bridge.tick(time.monotonic()))
+        deadline += period
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -period:
+            log.warning("tick %d late by %.1f ms", bridge.tick_count, -delay * 1e3)
+            deadline = time.monotonic()

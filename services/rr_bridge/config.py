@@ -1,0 +1,33 @@
+"""Configuration of the Robot Raconteur bridge (read once, in `__main__`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """One bridge process: which RR service, which limb, and its safety numbers."""
+
+    # Robot Raconteur URL of the arm's service, e.g. rr+tcp://host:58654?service=Baxter
+    url: str
+    # Key namespace flextrack/<robot_id>/ this arm is served under.
+    robot_id: str = "baxter"
+    # Which Baxter limb the 7-joint commands go to; the shared arm description is the left.
+    limb: str = "left"
+    # Command/measurement rate, Hz: Baxter's joint command rate and the protocol's.
+    rate_hz: float = 100.0
+    # Hold the last setpoint after this long without a command, s (Baxter's own timeout).
+    watchdog_timeout_s: float = 0.2
+    # Baxter's joint position speed ratio (0..1) set at connect. 1.0 because the bridge
+    # already rate-limits every setpoint to the URDF velocity limits; a lower ratio would
+    # add a second, unmodelled lag to what the learned models see.
+    position_mode_speed: float = 1.0
+    # Peak joint speed of the slow move `robot/reset` and trajectory starts use, rad/s.
+    reset_speed: float = 0.3
+    # reset/trajectory start is "at rest" when every joint is this close to its target, rad,
+    # and slower than settle_velocity rad/s.
+    settle_tolerance: float = 0.01
+    settle_velocity: float = 0.02
+    # Give up settling after this long, s (the reply then says the pose was not reached).
+    settle_timeout_s: float = 5.0

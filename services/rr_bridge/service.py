@@ -1,0 +1,118 @@
+"""Wiring of a `Bridge` to flextrack's robot keys on a Zenoh `Node` (no argument parsing)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from services.rr_bridge.bridge import Bridge, Motion, MotionFailed
+from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.safety import CommandRejected
+from shared import keys
+from shared.messages import (
+    InfoRequest,
+    JointCommand,
+    JointState,
+    ResetRequest,
+    RobotInfo,
+    TrajectoryRequest,
+    TrajectoryResponse,
+    now,
+)
+from shared.robot_description import ArmDescription
+from shared.transport import Node, RequestRejected
+
+log = logging.getLogger("flextrack.rr_bridge")
+
+
+def robot_info(config: BridgeConfig, desc: ArmDescription) -> RobotInfo:
+    return RobotInfo(
+        seq=0, stamp=now(), robot_id=config.robot_id, model=f"baxter_{config.limb}_arm",
+        kind="bridge", joint_names=list(desc.joint_names), lower=desc.lower, upper=desc.upper,
+        velocity_limit=desc.velocity_limit, rate_hz=config.rate_hz,
+        fingerprint=desc.fingerprint(), modes=["realtime", "step", "trajectory"],
+        parameters={"url": config.url, "limb": config.limb,
+                    "watchdog_timeout_s": config.watchdog_timeout_s,
+                    "reset_speed": config.reset_speed},
+    )  # fmt: skip
+
+
+class Handlers:
+    """Query/subscription handlers (Node worker threads); the tick loop owns the arm."""
+
+    def __init__(self, bridge: Bridge, desc: ArmDescription):
+        self.bridge, self.desc = bridge, desc
+
+    def command(self, msg: JointCommand, _key: str) -> None:
+        try:
+            if not self.bridge.submit(msg.position, msg.seq, time.monotonic()):
+                log.debug("command seq %d dropped (stale, or a motion is playing)", msg.seq)
+        except CommandRejected as exc:
+            log.warning("refused command seq %d: %s", msg.seq, exc)
+
+    def _state(self, m: Motion, i: int, seq: int) -> JointState:
+        return JointState(
+            seq=seq, stamp=now(), tick=self.bridge.tick_count, position=m.position[i],
+            velocity=m.velocity[i], applied=m.applied[i], flags=m.flags[i], command_seq=seq,
+        )  # fmt: skip
+
+    def _checked(self, position: np.ndarray | None, what: str) -> np.ndarray:
+        try:
+            return self.bridge.filter.validate(self.desc.home if position is None else position)
+        except CommandRejected as exc:
+            raise RequestRejected(f"{what}: {exc}") from exc
+
+    def step(self, msg: JointCommand) -> JointState:
+        q = self._checked(msg.position, "step")
+        m = self.bridge.run(Motion(rows=q[None, :]))
+        return self._state(m, 0, msg.seq)
+
+    def reset(self, msg: ResetRequest) -> JointState:
+        goal = self._checked(msg.position, "reset")
+        try:
+            m = self.bridge.move_to(goal)
+        except MotionFailed as exc:
+            raise RequestRejected(str(exc), code="internal") from exc
+        if not m.settled:
+            err = np.max(np.abs(m.position[-1] - m.rows[-1]))
+            raise RequestRejected(
+                f"arm not at rest at the reset pose after the settle timeout "
+                f"(max error {err:.4f} rad)", code="internal",
+            )  # fmt: skip
+        last = m.last_state
+        assert last is not None
+        return JointState(
+            seq=msg.seq, stamp=now(), tick=last.tick, position=last.position,
+            velocity=last.velocity, applied=last.applied, flags=0,
+        )  # fmt: skip
+
+    def trajectory(self, msg: TrajectoryRequest) -> TrajectoryResponse:
+        rows = np.asarray(msg.command, dtype=float)
+        if rows.ndim != 2 or rows.shape[1] != len(self.desc.joint_names) or len(rows) == 0:
+            raise RequestRejected(f"command must be N x {len(self.desc.joint_names)}")
+        t0 = time.monotonic()
+        if msg.reset:
+            self.reset(ResetRequest(seq=msg.seq, stamp=msg.stamp, position=msg.start))
+        m = self.bridge.run(Motion(rows=rows))
+        return TrajectoryResponse(
+            seq=msg.seq, stamp=now(), position=np.array(m.position),
+            velocity=np.array(m.velocity), applied=np.array(m.applied),
+            flags=np.array(m.flags, dtype=np.int64), sim_seconds=time.monotonic() - t0,
+        )  # fmt: skip
+
+
+def serve(node: Node, bridge: Bridge, config: BridgeConfig, desc: ArmDescription):
+    """Declare every robot endpoint for `bridge` on `node`; returns the state publisher.
+    Call `node.announce()` afterwards."""
+    handlers = Handlers(bridge, desc)
+    info = robot_info(config, desc)
+    dims = {"J": len(desc.joint_names)}
+    robot = config.robot_id
+    node.subscribe(keys.robot_command(robot), JointCommand, handlers.command, dims)
+    node.serve(keys.robot_info(robot), InfoRequest, lambda _r: info)
+    node.serve(keys.robot_reset(robot), ResetRequest, handlers.reset, dims)
+    node.serve(keys.robot_step(robot), JointCommand, handlers.step, dims, realtime=True)
+    node.serve(keys.robot_trajectory(robot), TrajectoryRequest, handlers.trajectory, dims)
+    return node.publisher(keys.robot_state(robot))
