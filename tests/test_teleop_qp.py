@@ -247,3 +247,14 @@ def test_integrate_clamps_inside_limits() -> None:
 def test_config_rejects_bad_values(field: str, value: float) -> None:
     with pytest.raises(ConfigError, match=field):
         TeleopConfig(**{field: value})
+
+
+def test_benchmark_helpers_report_what_they_measured() -> None:
+    from services.teleop.bench import benchmark_qp, measure_deadline_misses
+
+    r = benchmark_qp(40, CFG)
+    assert r["n_ticks"] == 40 and 0 < r["p50_ms"] <= r["p99_ms"] <= r["max_ms"]
+    assert r["ok_share"] == 1.0
+    d = measure_deadline_misses(0.3, CFG)
+    assert d["ticks"] > 0 and 0.0 <= d["miss_share"] <= 1.0
+    assert d["ticks"] + d["skipped"] <= 31

@@ -15,6 +15,7 @@ import pytest
 from services.teleop.config import TeleopConfig
 from services.teleop.controller import run_script
 from services.teleop.inputs import ScriptSource
+from services.teleop.loop import run_periodic
 from services.teleop.script import TwistScript, save_script
 from services.teleop.service import TeleopService
 from shared import keys
@@ -115,6 +116,24 @@ def test_adapter_with_script_reports_end() -> None:
     done = [service.tick(k, 1000.0 + k * DT) for k in range(int(script.duration_s / DT) + 5)]
     first = done.index(True)  # the first tick past the script's last sample
     assert abs(first * DT - script.duration_s) <= 1.5 * DT and all(done[first:])
+
+
+def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall() -> None:
+    seen: list[tuple[int, float]] = []
+
+    def work(k: int, now_s: float) -> None:
+        seen.append((k, now_s))
+        if k == 2:
+            time.sleep(0.15)  # a stall of 7.5 periods: more than max_catch_up = 5
+
+    stats = run_periodic(work, 0.02, lambda: False, duration_s=0.4)
+    ks = [k for k, _ in seen]
+    assert ks == sorted(set(ks)) and ks[0] == 0 and ks[-1] < 20
+    assert stats.skipped >= 1 and stats.missed >= stats.skipped + 1  # tick 2 overran too
+    assert stats.ticks + stats.skipped <= 20
+    t0 = seen[0][1]
+    assert all(now >= t0 + k * 0.02 - 1e-3 for k, now in seen), "never early"
+    assert run_periodic(lambda k, now: k == 3, 0.001, lambda: False).ticks == 4
 
 
 # --- the real process ------------------------------------------------------------------------

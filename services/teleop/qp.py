@@ -28,11 +28,11 @@ Orientation hold linearises h_E(q) = log(R_hold R(q)^T) = 0: omega_ref = K_o log
 clipped in norm, so any drift decays like exp(-K_o t). The angular part of v_d is ignored
 while holding.
 
-    >>> qp = TeleopQp(load_arm(), TeleopConfig())
-    >>> qp.problem.problem.is_dpp()          # built once; each tick only sets parameters
-    True
-    >>> result = qp.solve(QpState(q=arm.home), v_d=np.array([0, 0, 0, 0.05, 0, 0]))
-    >>> result.status, result.alpha_p        # ('ok', ~1.0)
+    arm = load_arm()
+    qp = TeleopQp(arm, TeleopConfig())
+    qp.problem.problem.is_dpp()               # True: built once, each tick sets parameters
+    result = qp.solve(QpState(q=arm.home), v_d=np.array([0, 0, 0, 0.05, 0, 0]))  # m/s along x
+    result.status, result.alpha_p, result.qdot  # "ok", ~1.0, rad/s
 """
 
 from __future__ import annotations
