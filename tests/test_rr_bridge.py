@@ -178,7 +178,7 @@ def test_bridge_end_to_end_passes_check_robot(fake_baxter, tmp_path):
 
 
 @pytest.mark.integration
-def test_bridge_refuses_a_service_without_the_baxter_members(fake_baxter):
+def test_bridge_reports_a_missing_rr_service_clearly(fake_baxter):
     _, url = fake_baxter
     res = subprocess.run(
         [sys.executable, "-m", "services.rr_bridge", "--url", url.replace("Baxter", "Nope"),

@@ -145,6 +145,9 @@ def check_robot(
     robot: str = typer.Option(None, "--robot", help="robot id (default: the global --robot)"),
     as_json: bool = typer.Option(False, "--json", help="one JSON object instead of a table"),
     move: float = typer.Option(0.05, "--move", help="joint-0 move of the response check, rad"),
+    rate_tolerance: float = typer.Option(
+        0.1, "--rate-tolerance", help="relative deviation from the 100 Hz state rate allowed"
+    ),
 ) -> None:
     """Check a live robot endpoint against the contract in docs/protocol.md (moves it a little)."""
     from services.coordinator.conformance import ConformanceConfig, results_json, run_conformance
@@ -155,7 +158,8 @@ def check_robot(
     if probe_router(cli.settings.router_endpoint, cli.settings.config_file) != "zenoh":
         _fail(f"no zenoh router at {cli.settings.router_endpoint} (start one: flextrack up)")
     with transport.open_session(replace(cli.settings, mode="client"), retries=2.0) as session:
-        results = run_conformance(session, robot_id, load_arm(), ConformanceConfig(move_rad=move))
+        config = ConformanceConfig(move_rad=move, rate_tolerance=rate_tolerance)
+        results = run_conformance(session, robot_id, load_arm(), config)
     if as_json:
         _print_json({"robot": robot_id, **results_json(results)})
     else:

@@ -1,0 +1,118 @@
+"""`flextrack check-robot`: the emulator passes it; a robot without a watchdog or clamping
+does not. (The RR bridge passing it is in test_rr_bridge.py.)
+
+State-rate tolerances are loosened here (the machine running the tests is shared); the rate
+point itself is checked with the contract's 10 % in `flextrack check-robot` by default.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from services.coordinator.cmd_deploy import commands
+from services.coordinator.conformance import ConformanceConfig, _check_info, run_conformance
+from services.coordinator.context import CliContext
+from services.rr_bridge.bridge import Bridge, run_loop
+from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.service import robot_info, serve
+from shared.codec import encode
+from shared.robot_description import load_arm
+from shared.transport import Node, Router, ZenohSettings, free_port, open_session, wait_for_service
+
+REPO = Path(__file__).resolve().parents[1]
+ARM = load_arm()
+LOOSE = ConformanceConfig(rate_tolerance=0.5)
+
+
+def test_info_point_rejects_inconsistent_limits():
+    info = robot_info(BridgeConfig(url="rr+tcp://x"), ARM)
+    assert _check_info(info).passed
+    info.lower = info.upper + 0.1
+    assert not _check_info(info).passed
+    info = robot_info(BridgeConfig(url="rr+tcp://x"), ARM)
+    info.modes = ["step"]
+    assert "realtime" in _check_info(info).detail
+
+
+@pytest.fixture
+def router_endpoint():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Router(endpoint):
+        yield endpoint
+
+
+@pytest.mark.integration
+def test_emulator_passes_check_robot(router_endpoint, tmp_path):
+    with open(tmp_path / "emulator.log", "w") as log:
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "services.robot_emulator", "--robot", "conf",
+             "--connect", router_endpoint],
+            cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    try:
+        with open_session(ZenohSettings(connect=(router_endpoint,))) as s:
+            wait_for_service(s, "robot_emulator", robot="conf", timeout=60)
+        ctx = CliContext(settings=ZenohSettings(connect=(router_endpoint,)), workdir=tmp_path)
+        args = ["check-robot", "--robot", "conf", "--rate-tolerance", "0.5"]
+        res = CliRunner().invoke(commands, args, obj=ctx)
+        assert res.exit_code == 0, res.output + (tmp_path / "emulator.log").read_text()[-3000:]
+        for point in ("state_rate", "command_response", "clamp", "watchdog", "stale_dropped"):
+            assert point in res.output
+        assert "FAIL" not in res.output
+    finally:
+        emulator.terminate()
+        emulator.wait(10)
+
+
+class _LagArm:
+    """First-order position servo advanced one tick per command (the test's fake arm)."""
+
+    def __init__(self, q0: np.ndarray):
+        self.q, self.qd = q0.copy(), np.zeros_like(q0)
+
+    def read(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.q.copy(), self.qd.copy()
+
+    def command(self, position: np.ndarray) -> None:
+        new = self.q + 0.2 * (position - self.q)
+        self.qd, self.q = (new - self.q) / 0.01, new
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.mark.integration
+def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
+    """The same bridge logic with its watchdog and limits switched off must fail exactly
+    those points: the check is not a rubber stamp."""
+    config = BridgeConfig(url="rr+tcp://fake", robot_id="unsafe")
+    settings = ZenohSettings(connect=(router_endpoint,))
+    bridge = Bridge(_LagArm(ARM.home), ARM, config)
+    bridge.filter.watchdog_timeout_s = float("inf")
+    bridge.filter.lower = np.full(7, -np.inf)
+    bridge.filter.upper = np.full(7, np.inf)
+    with Node(settings, robot="unsafe", service="rr_bridge", instance="0") as node:
+        pub = serve(node, bridge, config, ARM)
+        node.announce()
+        loop = threading.Thread(
+            target=run_loop,
+            args=(bridge, lambda s: pub.put(encode(s)),
+                  lambda: node.stopping, config.rate_hz),
+            daemon=True,
+        )  # fmt: skip
+        loop.start()
+        try:
+            with open_session(settings) as s:
+                results = run_conformance(s, "unsafe", ARM, LOOSE)
+        finally:
+            node.stop()
+            loop.join(5)
+    failed = {r.name for r in results if not r.passed}
+    assert failed == {"clamp", "watchdog"}, [(r.name, r.detail) for r in results]
