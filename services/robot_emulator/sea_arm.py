@@ -49,11 +49,15 @@ class SeaArm:
         self._frac = np.arange(1, self.substeps + 1)[:, None] / self.substeps  # interpolation
         urdf = write_reduced_urdf(self.arm, Path(tempfile.gettempdir()) / "flextrack_urdf")
         self._clients: list[int] = []
-        self._client, self._body, self._joints = self._load(urdf, c.gui, c.payload_kg)
-        if c.payload_kg > 0:  # the servo's gravity model is the nominal arm, no payload
-            self._model_client, self._model_body, _ = self._load(urdf, False, 0.0)
-        else:
-            self._model_client, self._model_body = self._client, self._body
+        try:
+            self._client, self._body, self._joints = self._load(urdf, c.gui, c.payload_kg)
+            if c.payload_kg > 0:  # the servo's models are of the nominal arm, no payload
+                self._model_client, self._model_body, _ = self._load(urdf, False, 0.0)
+            else:
+                self._model_client, self._model_body = self._client, self._body
+        except Exception:
+            self.close()
+            raise
 
         self.K = np.array(c.spring_stiffness)
         self.D = np.array(c.spring_damping)
@@ -108,7 +112,8 @@ class SeaArm:
         return client, body, joints
 
     def _tune_servo(self) -> tuple[np.ndarray, np.ndarray]:
-        """PD gains for the configured bandwidth w with the inertia J = J_m + M_ii(home).
+        """PD gains for the configured bandwidth w with the inertia J = J_m + M_ii(home)
+        of the nominal arm (a servo is tuned without knowing the payload).
 
         Closed loop (rigid approximation) J s^2 + (Kd + B) s + Kp with B = B_m + B_l.
         If the plant's own damping B already exceeds 2 zeta w J (the wrist), Kd = 0 and
@@ -116,7 +121,9 @@ class SeaArm:
         """
         c = self.config
         M = np.array(
-            pb.calculateMassMatrix(self._body, list(self.arm.home), physicsClientId=self._client)
+            pb.calculateMassMatrix(
+                self._model_body, self.arm.home.tolist(), physicsClientId=self._model_client
+            )
         )
         J = self.J_m + np.diag(M)
         w = 2 * np.pi * np.array(c.servo_bandwidth_hz)
