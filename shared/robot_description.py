@@ -321,7 +321,7 @@ def write_reduced_urdf(arm: ArmDescription, out_dir: str | Path) -> Path:
     text = ET.tostring(robot, encoding="unicode")
     out = out_dir / f"baxter_left_arm_{hashlib.sha1(text.encode()).hexdigest()[:8]}.urdf"
     if not out.exists():
-        tmp = out.with_suffix(".tmp")
+        tmp = out.with_suffix(f".{os.getpid()}.tmp")  # per process: emulators start in parallel
         tmp.write_text(text)
         tmp.replace(out)
     return out
