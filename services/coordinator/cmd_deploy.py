@@ -12,11 +12,15 @@ flextrack hz flextrack/baxter/robot/state
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -171,3 +175,138 @@ def check_robot(
         console.print(table)
     if not all(r.passed for r in results):
         raise typer.Exit(1)
+
+
+def _zenoh_session(cli: CliContext):
+    if probe_router(cli.settings.router_endpoint, cli.settings.config_file) != "zenoh":
+        _fail(f"no zenoh router at {cli.settings.router_endpoint} (start one: flextrack up)")
+    return transport.open_session(replace(cli.settings, mode="client"), retries=2.0)
+
+
+def _loop(duration: float | None, body) -> None:
+    """Call `body()` until it returns False, Ctrl-C, SIGTERM or `duration` s; then return
+    normally, so the caller finishes its file or prints its summary."""
+    import signal
+
+    stop = threading.Event()
+    previous = None
+    with contextlib.suppress(ValueError):  # signals only in the main thread
+        previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    deadline = None if duration is None else time.monotonic() + duration
+    try:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            if body() is False:
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+@commands.command()
+def record(
+    ctx: typer.Context,
+    out: Path = typer.Option(..., "--out", help="MCAP file to write"),
+    key: str = typer.Option("flextrack/**", "--key", help="key expression to record"),
+    duration: float = typer.Option(None, "--duration", help="s (default: until Ctrl-C)"),
+) -> None:
+    """Record every flextrack stream to MCAP (JSON-schema channels, for Foxglove)."""
+    from services.coordinator.observe import McapRecorder
+
+    with _zenoh_session(ctx.obj) as session:
+        recorder = McapRecorder(session, out, key)
+        Console(stderr=True).print(f"recording {key} to {out} (Ctrl-C to stop)")
+        try:
+            _loop(duration, lambda: time.sleep(0.1))
+        finally:
+            recorder.close()
+    table = Table(title=f"{out}")
+    for col in ("channel", "type", "messages"):
+        table.add_column(col)
+    for (k, name), n in sorted(recorder.counts.items()):
+        table.add_row("/" + k, name, str(n))
+    console.print(table)
+    if recorder.undecodable or recorder.dropped:
+        console.print(f"skipped {recorder.undecodable} undecodable, {recorder.dropped} dropped")
+
+
+@commands.command()
+def echo(
+    ctx: typer.Context,
+    key: str = typer.Argument(..., help="key expression, e.g. flextrack/baxter/robot/state"),
+    count: int = typer.Option(0, "--count", help="stop after N messages (0: until Ctrl-C)"),
+    duration: float = typer.Option(None, "--duration", help="stop after this many s"),
+) -> None:
+    """Print each message on KEY, decoded (one JSON line per message)."""
+    from services.coordinator.observe import SampleQueue, decode_any, summarize, to_jsonable
+
+    seen = 0
+
+    def show_one(samples: SampleQueue) -> bool:
+        nonlocal seen
+        s = samples.get(timeout=0.1)
+        if s is None:
+            return True
+        try:
+            msg = decode_any(s.data)
+            body = json.dumps(summarize(to_jsonable(msg)))
+            sys.stdout.write(f"{s.key} {msg.SCHEMA_NAME} {body}\n")
+        except Exception as exc:  # not a flextrack message: say so, keep going
+            sys.stdout.write(f"{s.key} <{len(s.data)} bytes: {exc}>\n")
+        sys.stdout.flush()
+        seen += 1
+        return not (count and seen >= count)
+
+    with _zenoh_session(ctx.obj) as session:
+        samples = SampleQueue(session, key)
+        try:
+            _loop(duration, lambda: show_one(samples))
+        finally:
+            samples.close()
+
+
+@commands.command()
+def hz(
+    ctx: typer.Context,
+    key: str = typer.Argument(..., help="key expression (wildcards: one line per key)"),
+    window: float = typer.Option(2.0, "--window", help="averaging window, s"),
+    duration: float = typer.Option(None, "--duration", help="stop after this many s"),
+) -> None:
+    """Print the rate of each key matching KEY every second (rate, gap min/max/std)."""
+    from services.coordinator.observe import SampleQueue, rate_stats
+
+    arrivals: dict[str, list[float]] = {}
+    next_print = time.monotonic() + 1.0
+
+    def take_one(samples: SampleQueue) -> None:
+        nonlocal next_print
+        s = samples.get(timeout=0.05)
+        if s is not None:
+            arrivals.setdefault(s.key, []).append(s.t_ns * 1e-9)
+        if time.monotonic() >= next_print:
+            next_print += 1.0
+            _print_rates(arrivals, window, rate_stats)
+
+    with _zenoh_session(ctx.obj) as session:
+        samples = SampleQueue(session, key)
+        try:
+            _loop(duration, lambda: take_one(samples))
+        finally:
+            samples.close()
+    _print_rates(arrivals, window, rate_stats)
+
+
+def _print_rates(arrivals: dict[str, list[float]], window: float, rate_stats) -> None:
+    now_s = time.time()
+    if not arrivals:
+        sys.stdout.write("no messages yet\n")
+    for k, times in sorted(arrivals.items()):
+        times[:] = [t for t in times if t >= now_s - window]
+        st = rate_stats(np.array(times))
+        gaps = (
+            f"  gap min {st['gap_min_ms']:.1f} max {st['gap_max_ms']:.1f} "
+            f"std {st['gap_std_ms']:.2f} ms" if "gap_min_ms" in st else ""
+        )  # fmt: skip
+        sys.stdout.write(f"{k}: {st['rate_hz']:.1f} Hz over {int(st['samples'])} msgs{gaps}\n")
+    sys.stdout.flush()
