@@ -1,5 +1,8 @@
 """Scripted teleop input: timestamped twists in a file, for reproducible headless runs.
 
+In shared/ because two processes read the format: the teleop service (`--script`) and the
+coordinator, which plays scripts onto keys.teleop_twist and records the study.
+
 JSON format (`.json`)::
 
     {
@@ -42,7 +45,8 @@ FORMAT = "flextrack-teleop-script"
 VERSION = 1
 CSV_HEADER = ("t", "wx", "wy", "wz", "vx", "vy", "vz", "deadman")
 INTERPOLATIONS = ("hold", "linear")
-SESSIONS_DIR = Path(__file__).parent / "sessions"
+# the shipped sessions live with the teleop service that plays them
+SESSIONS_DIR = Path(__file__).resolve().parents[1] / "services" / "teleop" / "sessions"
 RANDOM_USER_PATH = SESSIONS_DIR / "random_user.json"
 RANDOM_USER_SEED = 6
 

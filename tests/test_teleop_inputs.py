@@ -27,7 +27,8 @@ from services.teleop.inputs import (
     gamepad_twist,
 )
 from services.teleop.qp import STATUS_OK
-from services.teleop.script import (
+from shared.robot_description import load_arm
+from shared.teleop_script import (
     RANDOM_USER_PATH,
     ScriptError,
     TwistScript,
@@ -35,7 +36,6 @@ from services.teleop.script import (
     random_user_script,
     save_script,
 )
-from shared.robot_description import load_arm
 
 ARM = load_arm()
 CFG = TeleopConfig(time_limit_s=None)

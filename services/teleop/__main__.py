@@ -12,6 +12,9 @@ python -m services.teleop --gamepad --hold-orientation
 # terminal keyboard fallback (w/s a/d r/f linear, i/k j/l u/o angular, space stops)
 python -m services.teleop --keyboard
 
+# on a loaded machine SCHED_FIFO keeps the 10 ms ticks on time (root or CAP_SYS_NICE)
+python -m services.teleop --script s.json --rt-priority 10
+
 # start somewhere else than arm.home (7 joint angles, rad)
 python -m services.teleop --script s.csv --start 0.1,-0.6,0,1.3,0,0.3,0
 
@@ -29,16 +32,17 @@ import numpy as np
 
 from services.teleop.config import ConfigError, TeleopConfig
 from services.teleop.inputs import GamepadSource, InputUnavailable, KeyboardSource, ScriptSource
-from services.teleop.script import (
+from services.teleop.loop import try_realtime_priority
+from services.teleop.service import TeleopService
+from shared import keys
+from shared.robot_description import load_arm
+from shared.teleop_script import (
     RANDOM_USER_SEED,
     ScriptError,
     load_script,
     random_user_script,
     save_script,
 )
-from services.teleop.service import TeleopService
-from shared import keys
-from shared.robot_description import load_arm
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
 log = logging.getLogger("flextrack.teleop")
@@ -77,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--velocity-scale", type=float, default=d.velocity_scale)
     parser.add_argument("--duration", type=float, help="stop after this many s")
     parser.add_argument(
+        "--rt-priority", type=int, metavar="N", help="SCHED_FIFO priority 1-99 for the loop"
+    )
+    parser.add_argument(
         "--write-random-user", metavar="OUT", help="write the seeded random-user script, exit"
     )
     parser.add_argument("--seed", type=int, default=RANDOM_USER_SEED, help="random-user seed")
@@ -108,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop: {exc}", file=sys.stderr)
         return 2
     arm = load_arm()
+    if args.rt_priority:
+        try_realtime_priority(args.rt_priority)
     try:
         with Node(settings, robot=args.robot, service="teleop", instance=args.instance) as node:
             node.install_signal_handlers()

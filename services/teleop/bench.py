@@ -16,10 +16,10 @@ import numpy as np
 
 from services.teleop.config import TeleopConfig
 from services.teleop.controller import TeleopController, TwistSample
-from services.teleop.loop import run_periodic
+from services.teleop.loop import run_periodic, try_realtime_priority
 from services.teleop.qp import STATUS_OK
-from services.teleop.script import TwistScript, random_user_script
 from shared.robot_description import ArmDescription, load_arm
+from shared.teleop_script import TwistScript, random_user_script
 
 
 def _looped_sample(script: TwistScript, t: float) -> tuple[np.ndarray, bool]:
@@ -73,9 +73,12 @@ def measure_deadline_misses(
     config: TeleopConfig | None = None,
     arm: ArmDescription | None = None,
     script: TwistScript | None = None,
+    rt_priority: int | None = None,
 ) -> dict:
     """Run the teleop tick (input gate + QP + integrate) in real time at config.rate_hz for
-    duration_s and report the share of ticks that missed their deadline (see loop.py)."""
+    duration_s and report the share of ticks that missed their deadline (see loop.py).
+    `rt_priority` asks for SCHED_FIFO first (for this whole process, and it stays)."""
+    granted = try_realtime_priority(rt_priority) if rt_priority else False
     config = config or TeleopConfig()
     arm = arm or load_arm()
     script = script or random_user_script()
@@ -87,4 +90,7 @@ def measure_deadline_misses(
         controller.step(TwistSample(twist, deadman, now_s), now_s)
 
     stats = run_periodic(work, config.dt, lambda: False, duration_s)
-    return {"duration_s": duration_s, "rate_hz": config.rate_hz, **stats.summary()}
+    return {
+        "duration_s": duration_s, "rate_hz": config.rate_hz, "rt_priority": granted,
+        **stats.summary(),
+    }  # fmt: skip

@@ -18,8 +18,8 @@ import numpy as np
 
 from services.teleop.config import TeleopConfig
 from services.teleop.qp import STATUS_OK, QpState, TeleopQp, integrate
-from services.teleop.script import TwistScript
 from shared.robot_description import ArmDescription
+from shared.teleop_script import TwistScript
 
 STATUS_DEADMAN = "deadman_released"
 STATUS_INPUT_LOST = "input_lost"

@@ -28,7 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from services.teleop.controller import TwistSample
-from services.teleop.script import TwistScript
+from shared.teleop_script import TwistScript
 
 
 class InputSource(Protocol):

@@ -9,11 +9,29 @@ since stale setpoints are worse than a gap; skipped ticks count as missed.
 
 from __future__ import annotations
 
+import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+
+log = logging.getLogger("flextrack.teleop")
+
+
+def try_realtime_priority(priority: int) -> bool:
+    """Ask the OS for SCHED_FIFO at `priority` (1-99) for this process; False (and a log
+    line) where that is not allowed. The loop sleeps between ticks, so it only preempts
+    others for its ~2 ms of work per tick; on a loaded machine this is what keeps ticks on
+    time."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:  # not Linux, or no CAP_SYS_NICE
+        log.warning("real-time priority %d not granted (%s): running as a normal process",
+                    priority, exc)  # fmt: skip
+        return False
+    return True
 
 
 @dataclass
