@@ -11,8 +11,8 @@
 # paths under /data map to the local workdir (x-flextrack.paths), the robot id replaces
 # `--robot baxter`, and FLEXTRACK_ZENOH_* point at the local router. The healthcheck of each
 # service names the liveliness token the launcher waits for (`--alive SERVICE`) and its
-# start_period is the launcher's start timeout.
-name: flextrack
+# start_period is the launcher's start timeout. (No top-level `name:`, so docker-compose 1.29
+# validates the file too; pass `-p flextrack` for a project name other than the folder's.)
 
 x-flextrack:
   # container path prefix -> local path; "{workdir}" is the coordinator's --workdir

@@ -173,20 +173,27 @@ def test_compose_errors_are_explicit(tmp_path: Path):
         plan(load_compose(), ["coordinator"], "baxter")
 
 
-def _has_docker_compose() -> bool:
-    if shutil.which("docker") is None:
-        return False
-    return subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+def _compose_cli() -> list[str] | None:
+    """`docker compose` (v2) or `docker-compose` (1.29+), whichever is installed."""
+    if (
+        shutil.which("docker")
+        and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+    ):
+        return ["docker", "compose"]
+    return ["docker-compose"] if shutil.which("docker-compose") else None
 
 
-@pytest.mark.skipif(not _has_docker_compose(), reason="docker compose is not installed")
+@pytest.mark.skipif(_compose_cli() is None, reason="neither docker compose nor docker-compose")
 def test_docker_compose_config_accepts_the_file():
-    out = subprocess.run(
-        ["docker", "compose", "-f", str(REPO_ROOT / "compose.yaml"), "config", "--quiet"],
-        capture_output=True,
-        text=True,
-    )
-    assert out.returncode == 0, out.stderr
+    compose_cli = _compose_cli()
+    assert compose_cli is not None
+    for extra in ([], ["--profile", "tools"]):
+        out = subprocess.run(
+            [*compose_cli, "-f", str(REPO_ROOT / "compose.yaml"), *extra, "config", "-q"],
+            capture_output=True,
+            text=True,
+        )
+        assert out.returncode == 0, out.stderr
 
 
 # --- embedded services -----------------------------------------------------------------------
@@ -293,13 +300,40 @@ def test_up_status_down_with_real_processes(ctx, fake_compose):
 
 
 @pytest.mark.integration
-def test_up_down_router_from_the_real_compose_file(ctx):
+def test_up_down_the_real_emulator_from_compose(ctx):
+    """The real router and emulator processes, commands taken from compose.yaml."""
     runner = CliRunner()
-    res = runner.invoke(commands, ["up", "--services", "router"], obj=ctx)
+    res = runner.invoke(commands, ["up", "--services", "robot_emulator"], obj=ctx)
     try:
         assert res.exit_code == 0, res.output
-        assert probe_router(ctx.settings.router_endpoint) == "zenoh"
+        handles = load_state(ctx.workdir / "services.json")
+        assert [h.name for h in handles] == ["router", "robot_emulator"]
+        assert "-m services.robot_emulator --robot baxter" in " ".join(handles[1].argv)
     finally:
         res = runner.invoke(commands, ["down"], obj=ctx)
-    assert res.exit_code == 0 and "router" in res.output
+    assert res.exit_code == 0 and res.output.count("stopped") == 2, res.output
+    assert all(_gone(h.pid) for h in handles)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_up_status_down_every_service_of_the_real_compose_file(ctx):
+    """The real services (router, 2 emulators, inference, teleop) from compose.yaml."""
+    runner = CliRunner()
+    res = runner.invoke(commands, ["up", "--emulators", "2"], obj=ctx)
+    try:
+        assert res.exit_code == 0, res.output
+        handles = load_state(ctx.workdir / "services.json")
+        names = [h.name for h in handles]
+        assert names == ["router", "robot_emulator", "robot_emulator-2", "inference", "teleop"]
+        res = runner.invoke(commands, ["status"], obj=ctx)
+        assert res.exit_code == 0 and res.output.count("alive") == 5, res.output
+        with transport.open_session(ctx.settings) as s:
+            found = {(i.robot, i.service) for i in transport.discover(s)}
+        assert {("baxter", "robot_emulator"), ("baxter-2", "robot_emulator")} <= found
+        assert {("baxter", "inference"), ("baxter", "teleop")} <= found
+    finally:
+        res = runner.invoke(commands, ["down"], obj=ctx)
+    assert res.exit_code == 0 and res.output.count("stopped") == 5, res.output
+    assert all(_gone(h.pid) for h in handles)
     assert probe_router(ctx.settings.router_endpoint) == "absent"

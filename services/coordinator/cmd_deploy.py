@@ -79,7 +79,8 @@ def up(
     for col in ("service", "robot", "pid", "state", "log"):
         table.add_column(col)
     for h in running.started:
-        table.add_row(h.name, h.robot, str(h.pid), "[green]started, announced", h.log)
+        robot = "-" if h.liveliness is None else h.robot
+        table.add_row(h.name, robot, str(h.pid), "[green]started, announced", h.log)
     for name in running.reused:
         table.add_row(name, "", "", "already running", "")
     console.print(table)
@@ -108,7 +109,7 @@ def status(ctx: typer.Context) -> None:
             ok = (h.robot, h.liveliness) in seen
         table.add_row(
             h.name,
-            h.robot,
+            "-" if h.liveliness is None else h.robot,
             str(h.pid),
             "[green]alive" if h.alive() else "[red]gone",
             "[green]yes" if ok else "[red]no",
