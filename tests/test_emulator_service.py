@@ -83,6 +83,8 @@ def test_core_modes_switch(core):
     core.command(cmd(1_001, ARM.home))
     assert core.mode == "realtime"
     assert isinstance(core.realtime_tick(), JointState)
+    core.reset(ResetRequest(seq=1, stamp=0.0))
+    assert core.mode == "lockstep" and core.realtime_tick() is None
 
 
 def test_core_step_sessions_restart_seq_after_a_pause():
@@ -254,7 +256,8 @@ def test_realtime_stream_stale_and_watchdog(live):
     assert len(decoded) > 10
     assert all(b.tick > a.tick for a, b in itertools.pairwise(decoded))
     seqs = [s.command_seq for s in decoded]
-    assert max(seqs) == 40 and 10 not in seqs[seqs.index(30) :]
+    after_stale = seqs[int(np.argmax(np.array(seqs) >= 30)) :]
+    assert max(seqs) == 40 and 10 not in after_stale  # the stale command was never applied
     assert any(s.flags & FLAG_STALE_DROPPED for s in decoded)
     streaming = [s for s in decoded if s.command_seq == 40]
     np.testing.assert_allclose(streaming[0].applied, target, atol=1e-9)  # 0.1 rad < rate limit

@@ -12,11 +12,12 @@ Endpoints (keys in shared/keys.py, messages in shared/messages.py; J = 7 joints)
 Modes. The simulation is one object guarded by one lock. It starts in mode "realtime": a
 drift-free 100 Hz wall-clock loop steps it and publishes `robot_state`; the newest
 command received is the target, and with no command for the watchdog timeout the arm
-holds its last setpoint (FLAG_WATCHDOG_HOLD). Any step or trajectory request switches to
-mode "lockstep": the wall-clock loop stops stepping and publishing, and the robot only
-moves when asked, as fast as it can. The next real-time command switches back to
-"realtime". Every command, including every trajectory row, passes the same safety filter;
-bad requests get an ErrorReply and change nothing, and the service keeps running.
+holds its last setpoint (FLAG_WATCHDOG_HOLD). Any step, trajectory or reset request
+switches to mode "lockstep": the wall-clock loop stops stepping and publishing, and the
+robot only moves when asked, as fast as it can (after a reset, the first step is tick 1).
+The next real-time command switches back to "realtime". Every command, including every
+trajectory row, passes the same safety filter; bad requests get an ErrorReply and change
+nothing, and the service keeps running.
 
 Sequence numbers: within a session commands must have increasing `seq` (older or repeated
 ones are dropped and flagged). A session ends with a reset, a trajectory request with
@@ -127,6 +128,7 @@ class EmulatorCore:
     def reset(self, req: ResetRequest) -> JointState:
         q0 = self.arm.home if req.position is None else self._check_pose(req.position, "reset pose")
         with self.lock:
+            self.mode = "lockstep"  # the arm waits at rest until the next command
             q, qd = self._reset_locked(q0)
             return self._state(q, qd, q0, 0, -1)
 
