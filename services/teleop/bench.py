@@ -16,7 +16,7 @@ import numpy as np
 
 from services.teleop.config import TeleopConfig
 from services.teleop.controller import TeleopController, TwistSample
-from services.teleop.loop import run_periodic, try_realtime_priority
+from services.teleop.loop import run_periodic, running_realtime, try_realtime_priority
 from services.teleop.qp import STATUS_OK
 from shared.robot_description import ArmDescription, load_arm
 from shared.teleop_script import TwistScript, random_user_script
@@ -33,10 +33,14 @@ def benchmark_qp(
     config: TeleopConfig | None = None,
     arm: ArmDescription | None = None,
     script: TwistScript | None = None,
+    rt_priority: int | None = None,
 ) -> dict:
     """Solve the QP on n_ticks ticks of the random-user session (as fast as possible) and
     report solve-time percentiles in ms. Ticks with a released deadman skip the QP and are
-    not counted; the controller restarts at home whenever the script loops."""
+    not counted; the controller restarts at home whenever the script loops. `rt_priority`
+    asks for SCHED_FIFO first (for this whole process, and it stays)."""
+    if rt_priority:
+        try_realtime_priority(rt_priority)
     config = config or TeleopConfig()
     arm = arm or load_arm()
     script = script or random_user_script()
@@ -64,6 +68,7 @@ def benchmark_qp(
         "mean_ms": float(ms.mean()),
         "ok_share": statuses.get(STATUS_OK, 0) / len(times),
         "statuses": statuses,
+        "rt_priority": running_realtime(),
         "config": asdict(config),
     }
 
@@ -78,7 +83,8 @@ def measure_deadline_misses(
     """Run the teleop tick (input gate + QP + integrate) in real time at config.rate_hz for
     duration_s and report the share of ticks that missed their deadline (see loop.py).
     `rt_priority` asks for SCHED_FIFO first (for this whole process, and it stays)."""
-    granted = try_realtime_priority(rt_priority) if rt_priority else False
+    if rt_priority:
+        try_realtime_priority(rt_priority)
     config = config or TeleopConfig()
     arm = arm or load_arm()
     script = script or random_user_script()
@@ -91,6 +97,6 @@ def measure_deadline_misses(
 
     stats = run_periodic(work, config.dt, lambda: False, duration_s)
     return {
-        "duration_s": duration_s, "rate_hz": config.rate_hz, "rt_priority": granted,
+        "duration_s": duration_s, "rate_hz": config.rate_hz, "rt_priority": running_realtime(),
         **stats.summary(),
     }  # fmt: skip

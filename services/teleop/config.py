@@ -41,8 +41,9 @@ class TeleopConfig:
     # headroom for the feedback and feedforward terms added downstream
     # solver ---------------------------------------------------------------------------------
     max_iter: int = 50  # Clarabel iteration cap: bounds the worst-case solve time per tick
-    time_limit_s: float | None = 0.008  # Clarabel wall-time cap per solve, s: under one 10 ms
-    # tick; None = no cap, which makes results independent of machine load (offline runs)
+    time_limit_s: float | None = None  # optional Clarabel wall-time cap per solve, s. Off by
+    # default: wall time measures machine load, not the problem (with 8 ms on a loaded 2-core
+    # box ~1 % of ticks became zero-velocity stutters in q_d); max_iter bounds the work instead
 
     @property
     def dt(self) -> float:

@@ -20,6 +20,14 @@ import numpy as np
 log = logging.getLogger("flextrack.teleop")
 
 
+def running_realtime() -> bool:
+    """True when this process runs under SCHED_FIFO (see try_realtime_priority)."""
+    try:
+        return os.sched_getscheduler(0) == os.SCHED_FIFO
+    except (AttributeError, OSError):
+        return False
+
+
 def try_realtime_priority(priority: int) -> bool:
     """Ask the OS for SCHED_FIFO at `priority` (1-99) for this process; False (and a log
     line) where that is not allowed. The loop sleeps between ticks, so it only preempts
