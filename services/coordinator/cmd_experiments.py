@@ -139,26 +139,31 @@ MODELS = typer.Option(
 )
 
 
-@commands.command()
-def coupling(ctx: typer.Context, out: Path = typer.Option(None, help="figure path (PNG)")) -> None:
-    """Fig. 2: command only joint 4 (left_e1); every other joint held. Prints peak deviations."""
+def run_coupling(env: Live, path: Path) -> np.ndarray:
+    """Fig. 2 on a live robot; returns each joint's peak deviation (rad)."""
     arm = load_arm()
     q_d = coupling_trajectory(arm)
-    with live(ctx.obj, ["robot_emulator"]) as env:
-        resp = env.robot.run_trajectory(q_d, start=q_d[0])
-    path = out or ctx.obj.workdir / "reports" / "fig2_coupling.png"
+    resp = env.robot.run_trajectory(q_d, start=q_d[0])
     path.parent.mkdir(parents=True, exist_ok=True)
     plot_coupling(resp.position, q_d, arm, path)
+    deviation = peak_deviation(resp.position, q_d)
     t = Table(title="Peak deviation |q - q_d| with only left_e1 commanded to move")
     t.add_column("joint")
     t.add_column("commanded", justify="center")
     t.add_column("peak deviation (rad)", justify="right")
-    for name, dev, moving in zip(
-        arm.joint_names, peak_deviation(resp.position, q_d), np.ptp(q_d, axis=0) > 0, strict=True
-    ):
-        t.add_row(name, "moves" if moving else "fixed", f"{dev:.4f}")
+    moving = np.ptp(q_d, axis=0) > 0
+    for name, dev, moves in zip(arm.joint_names, deviation, moving, strict=True):
+        t.add_row(name, "moves" if moves else "fixed", f"{dev:.4f}")
     console.print(t)
     console.print(f"figure: {path}")
+    return deviation
+
+
+@commands.command()
+def coupling(ctx: typer.Context, out: Path = typer.Option(None, help="figure path (PNG)")) -> None:
+    """Fig. 2: command only joint 4 (left_e1); every other joint held. Prints peak deviations."""
+    with live(ctx.obj, ["robot_emulator"]) as env:
+        run_coupling(env, out or ctx.obj.workdir / "reports" / "fig2_coupling.png")
 
 
 @commands.command()

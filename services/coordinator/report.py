@@ -166,9 +166,14 @@ def save_runs(studies: list[StudyResult], path: Path) -> Path:
 
 
 def write_report(
-    studies: list[StudyResult], out_dir: Path, arm: ArmDescription, provenance: dict
+    studies: list[StudyResult],
+    out_dir: Path,
+    arm: ArmDescription,
+    provenance: dict,
+    extra_figures: dict[str, str] | None = None,
 ) -> dict:
-    """Write tables.md, tables.json, figures and raw runs; returns the JSON document."""
+    """Write tables.md, tables.json, figures and raw runs; returns the JSON document.
+    `extra_figures` (caption -> file name already in out_dir) are linked too (Fig. 2, 5)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
     for s in studies:
@@ -191,6 +196,11 @@ def write_report(
     ]
     for s in studies:
         md += [markdown_table(s), f"![{s.title}]({figures[s.name]})", ""]
+    for caption, name in (extra_figures or {}).items():
+        if (out_dir / name).exists():
+            md += [f"### {caption}", "", f"![{caption}]({name})", ""]
+            doc["figures"][caption] = name
+    (out_dir / "tables.json").write_text(json.dumps(doc, indent=2))
     (out_dir / "tables.md").write_text("\n".join(md))
     save_runs(studies, out_dir / "runs.npz")
     return doc
