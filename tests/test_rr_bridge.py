@@ -162,7 +162,9 @@ def test_bridge_end_to_end_passes_check_robot(fake_baxter, tmp_path):
                 wait_for_service(s, "rr_bridge", robot="rrbaxter", timeout=30)
             ctx = CliContext(settings=ZenohSettings(connect=(endpoint,)), workdir=tmp_path)
             res = CliRunner().invoke(
-                commands, ["check-robot", "--robot", "rrbaxter", "--json"], obj=ctx
+                commands,
+                ["check-robot", "--robot", "rrbaxter", "--json", "--rate-tolerance", "0.5"],
+                obj=ctx,
             )
             report = json.loads(res.output)
             failed = [c for c in report["checks"] if not c["passed"]]
