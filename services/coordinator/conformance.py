@@ -293,7 +293,7 @@ def _realtime_points(
     over[0] = info.upper[0] + 0.5
     t_over = time.monotonic()
     s_over = cmd.send(over)
-    got = rec.wait_applied(s_over, J, t_over, timeout=0.5)  # < watchdog + one tick
+    got = rec.wait_applied(s_over, J, t_over, timeout=0.5)  # generous: loaded hosts stall
     cmd.stream(np.repeat(target[None], 10, axis=0))
     if got is None or before is None:
         out.append(_ok("clamp", False, "the over-limit command never showed as applied"))
