@@ -287,9 +287,9 @@ class Node:
         ErrorReply (reply_err) and a log line; the worker keeps serving."""
         queryable = self.session.declare_queryable(key, zenoh.handlers.FifoChannel(256))
         self._entities.append(queryable)
-        reply_opts: dict[str, Any] = {}
-        if realtime:
-            reply_opts = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+        # Replies inherit the query's priority (zenoh 1.10 ignores a reply priority); express
+        # still skips batching.
+        reply_opts: dict[str, Any] = {"express": True} if realtime else {}
 
         def worker() -> None:
             for query in queryable:

@@ -147,7 +147,7 @@ def run_coupling(env: Live, path: Path) -> np.ndarray:
     path.parent.mkdir(parents=True, exist_ok=True)
     plot_coupling(resp.position, q_d, arm, path)
     deviation = peak_deviation(resp.position, q_d)
-    t = Table(title="Peak deviation |q - q_d| with only left_e1 commanded to move")
+    t = Table(title="Peak deviation from rest with only left_e1 commanded to move")
     t.add_column("joint")
     t.add_column("commanded", justify="center")
     t.add_column("peak deviation (rad)", justify="right")

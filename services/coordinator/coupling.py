@@ -45,20 +45,28 @@ def coupling_trajectory(
     return q
 
 
+def deviation(actual: np.ndarray, desired: np.ndarray) -> np.ndarray:
+    """q - q_d minus its value at rest (t = 0): the motion caused by the test, without the
+    static sag that imperfect gravity compensation leaves at the start pose (rad)."""
+    e = np.asarray(actual, float) - np.asarray(desired, float)
+    return e - e[0]
+
+
 def peak_deviation(actual: np.ndarray, desired: np.ndarray) -> np.ndarray:
-    """max_t |q_j(t) - q_d,j(t)| per joint, rad."""
-    return np.max(np.abs(np.asarray(actual) - np.asarray(desired)), axis=0)
+    """max_t |deviation| per joint, rad."""
+    return np.max(np.abs(deviation(actual, desired)), axis=0)
 
 
 def plot_coupling(actual: np.ndarray, desired: np.ndarray, arm: ArmDescription, path: Path) -> Path:
-    """Dashed desired and solid actual, one colour per joint; offsets removed so the
-    small motions of the 'fixed' joints are visible next to the moving one."""
+    """Top: the moving joint, desired dashed and actual solid. Bottom: the joints commanded
+    to stay fixed, their deviation from rest (static sag removed) so coupling is visible."""
     t = np.arange(len(desired)) / 100.0
     fig, (top, bottom) = plt.subplots(
         2, 1, figsize=(10, 7), sharex=True, gridspec_kw={"height_ratios": [1, 1.3]}
     )
     colors = plt.cm.tab10(np.arange(arm.dof))
     j = MOVING_JOINT
+    dev = deviation(actual, desired)
     top.plot(t, desired[:, j], "--", color=colors[j], label=f"{arm.joint_names[j]} desired")
     top.plot(t, actual[:, j], "-", color=colors[j], label=f"{arm.joint_names[j]} actual")
     top.set_ylabel("joint angle (rad)")
@@ -68,9 +76,9 @@ def plot_coupling(actual: np.ndarray, desired: np.ndarray, arm: ArmDescription, 
     for i in range(arm.dof):
         if i == j:
             continue
-        bottom.plot(t, actual[:, i] - desired[:, i], "-", color=colors[i], label=arm.joint_names[i])
+        bottom.plot(t, dev[:, i], "-", color=colors[i], label=arm.joint_names[i])
     bottom.axhline(0.0, color="k", ls="--", lw=0.8, label="desired (fixed)")
-    bottom.set_ylabel("actual - desired (rad)")
+    bottom.set_ylabel("deviation from rest (rad)")
     bottom.set_xlabel("time (s)")
     bottom.set_title("Joints commanded to stay fixed")
     bottom.legend(fontsize=8, ncol=4)
