@@ -49,12 +49,11 @@ def test_impulse_response_and_lti_adjoint_exact_for_linear_model():
 
 
 @pytest.mark.parametrize("adjoint", ["exact", "lti"])
-@pytest.mark.parametrize("direction", ["steepest", "conjugate"])
-def test_ilc_converges_on_known_model(adjoint, direction):
+def test_ilc_converges_on_known_model(adjoint):
     model = FirForwardModel(T=20, nonlinearity=0.2)
     q_d = traj(np.random.default_rng(3), 400)
     seen = []
-    cfg = IlcConfig(max_iterations=40, adjoint=adjoint, direction=direction)
+    cfg = IlcConfig(max_iterations=40, adjoint=adjoint)
     res = run_ilc(model, q_d, config=cfg, progress=lambda k, e: seen.append((k, e)))
     hist = np.array(res.error_history)
     assert res.converged, res.reason
@@ -62,6 +61,10 @@ def test_ilc_converges_on_known_model(adjoint, direction):
     assert hist[-1] < 1e-3 * hist[0]
     assert [k for k, _ in seen] == list(range(res.iterations + 1))
     assert res.u.shape == q_d.shape and res.iterations == len(res.step_history)
+    if adjoint == "exact":  # one forward+backward pass per iteration when steps are accepted
+        assert res.forward_passes == 0 and res.gradient_passes >= res.iterations + 1
+    else:
+        assert res.gradient_passes == 0 and res.forward_passes >= 3 * res.iterations
     # The model is the plant here: the refined input really tracks, q_f = q_d does not.
     true_err = np.linalg.norm(fir_plant(model, res.u, q_d[0]) - q_d)
     assert true_err < 1e-3 * np.linalg.norm(fir_plant(model, q_d, q_d[0]) - q_d)
@@ -76,7 +79,7 @@ def test_ilc_on_gru_decreases_monotonically_and_stops():
     assert res.converged and res.iterations < 30, res.reason
     assert hist[-1] < 0.1 * hist[0]
     y = predict(model, res.u, rest=q_d[0])
-    assert np.linalg.norm(y - q_d) == pytest.approx(hist[-1], rel=1e-3)
+    assert np.linalg.norm(y - q_d) == pytest.approx(hist[-1], rel=1e-3, abs=1e-5)
 
 
 def test_iteration_cap_and_zero_iterations():

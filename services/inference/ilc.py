@@ -18,14 +18,17 @@ Direction (`IlcConfig.adjoint`):
   convolution sum_k h(k)^T e(t+k). Forward passes only (no backprop); the
   direction is approximate, so the line search may stop earlier.
 
-Line search: alpha_k minimises L(u - alpha d) along d by a safeguarded parabola through
-L(0), L'(0) (= -<g, d>, exact variant) or a second probe (LTI variant), and a trial step
-(the previous alpha; 1 at first, since a residual model is near identity), then backtracking.
-Only steps that decrease L are taken, so the error history is monotone by construction.
+Line search (1-D, on the model): exact variant, one forward+backward pass per trial step:
+alpha = the minimiser of the previous iteration's parabola (1 at first: a residual model is
+near identity), accepted on sufficient decrease (Armijo), else the minimiser of the parabola
+through L(0), L'(0) = -<g, d> and the trial (backtracking). The pass that tests a step also
+yields the next gradient, so an iteration costs one forward+backward pass. LTI variant:
+parabola through three forward-only evaluations. Only steps that decrease L are taken, so the
+error history is monotone by construction.
 
 Start of the trajectory: for t < T-1 the window of row t reaches before t = 0. The model is told
-the robot rested at a fixed command `rest` (default u^0(0), i.e. q_d(0)) before the trajectory:
-the coordinator resets the robot there (TrajectoryRequest start = rest) before playing u. The
+the robot rested at a fixed command `rest` (default q_d(0)) before the trajectory: the
+coordinator resets the robot there (TrajectoryRequest start = q_d(0)) before playing u. The
 padding is a constant, not part of u: had it been u(0) itself (forward_windows' default), u(0)
 would appear in T padded rows, get a T times larger gradient and make steepest descent zig-zag.
 Rows t < T get weight `IlcConfig.start_weight` (default 1: with a settled start they are as
@@ -47,7 +50,6 @@ from torch import Tensor
 from services.inference.models import forward_windows
 
 ADJOINTS = ("exact", "lti")
-DIRECTIONS = ("steepest", "conjugate")
 ProgressFn = Callable[[int, float], None]  # (iteration, l2 error in rad)
 
 
@@ -58,20 +60,16 @@ class IlcConfig:
     max_iterations: int = 50  # cap: the loop also stops when it no longer improves
     tolerance: float = 1e-4  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad)
     adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
-    direction: str = "steepest"  # "steepest" (the paper's u - alpha G* e) or "conjugate"
-    # (Polak-Ribiere+ conjugate gradient: same cost per iteration, fewer iterations when the
-    # model's gain differs a lot between frequencies)
     floor: float = 1e-6  # rad RMS: stop below this, the float32 resolution of the model output
     start_weight: float = 1.0  # weight of outputs t < T whose windows are padded with u(0)
     initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
-    chunk: int = 4096  # windows per batched pass; bounds autograd memory for long trajectories
+    chunk: int = 512  # windows per batched pass: bounds autograd memory, and measured faster
+    # than one 2500-window pass (cache)
 
     def __post_init__(self) -> None:
         if self.adjoint not in ADJOINTS:
             raise ValueError(f"adjoint must be one of {ADJOINTS}, got {self.adjoint!r}")
-        if self.direction not in DIRECTIONS:
-            raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
         if self.max_iterations < 0 or self.tolerance < 0 or self.chunk < 1:
             raise ValueError(
                 "need max_iterations >= 0, tolerance >= 0, chunk >= 1, got "
@@ -92,6 +90,8 @@ class IlcResult:
     seconds: float = 0.0  # wall time of the whole loop
     converged: bool = False  # relative decrease fell below tolerance (or no descent left)
     reason: str = ""  # why the loop stopped
+    forward_passes: int = 0  # whole-trajectory model passes without autograd (line search)
+    gradient_passes: int = 0  # whole-trajectory forward+backward passes (exact adjoint)
 
 
 def _check_model(model: torch.nn.Module) -> tuple[int, int]:
@@ -161,7 +161,8 @@ class _Objective:
         self.q_d = torch.as_tensor(q_d, dtype=dt)
         self.w = torch.as_tensor(weights, dtype=dt)[:, None]
         self.rest = torch.as_tensor(rest, dtype=dt)
-        self.evaluations = 0
+        self.forward_passes = 0  # whole-trajectory passes without autograd
+        self.gradient_passes = 0  # whole-trajectory forward+backward passes
 
     def _run(self, windows: Tensor) -> Tensor:
         c = self.chunk
@@ -169,7 +170,7 @@ class _Objective:
 
     def error(self, u: Tensor) -> tuple[float, Tensor]:
         """(L, e) without autograd; e = y(u) - q_d (N, J)."""
-        self.evaluations += 1
+        self.forward_passes += 1
         with torch.no_grad():
             e = self._run(rest_windows(u, self.rest, self.T)) - self.q_d
             return 0.5 * float((self.w * e * e).sum()), e
@@ -177,7 +178,7 @@ class _Objective:
     def gradient(self, u: Tensor, error: Tensor | None = None) -> tuple[float, Tensor, Tensor]:
         """(L, dL/du, e). With `error` given, back-propagates that (N, J) error instead of
         y(u) - q_d (the robot-measured case) and L is 1/2 |error|_w^2."""
-        self.evaluations += 1
+        self.gradient_passes += 1
         with torch.no_grad():
             windows = rest_windows(u, self.rest, self.T)
         grad_w = torch.zeros_like(windows)
@@ -275,7 +276,7 @@ def run_ilc(
 ) -> IlcResult:
     """Refine the input u for the desired trajectory q_d (N, J) rad on the forward model.
 
-    Starts at u0 (default q_d), the robot resting at command `rest` (J,) rad (default u0(0))
+    Starts at u0 (default q_d), the robot resting at command `rest` (J,) rad (default q_d(0))
     before t = 0; returns the best u found; `progress(k, error_k)` is called for
     k = 0 (initial error) and after every accepted iteration."""
     cfg = config or IlcConfig()
@@ -285,7 +286,7 @@ def run_ilc(
     u_np = q_d.copy() if u0 is None else _as_traj(u0, J, T, "initial")
     if u_np.shape != q_d.shape:
         raise ValueError(f"initial {u_np.shape} and desired {q_d.shape} must have the same shape")
-    rest = u_np[0].copy() if rest is None else np.asarray(rest, dtype=np.float64)
+    rest = q_d[0].copy() if rest is None else np.asarray(rest, dtype=np.float64)
     obj = _Objective(model, q_d, error_weights(len(q_d), T, cfg.start_weight), rest, cfg.chunk)
     dt = _dtype(model)
     u = torch.as_tensor(u_np, dtype=dt)
@@ -298,9 +299,8 @@ def run_ilc(
     history, steps = [math.sqrt(2 * L)], []
     if progress:
         progress(0, history[0])
-    alpha, reason, converged = cfg.initial_step, "iteration cap", False
+    trial, reason, converged = cfg.initial_step, "iteration cap", False
     floor_l2 = cfg.floor * math.sqrt(q_d.size)
-    d_prev = g_prev = None
     for k in range(1, cfg.max_iterations + 1):
         if history[-1] <= floor_l2:
             reason, converged = f"error below the floor {cfg.floor} rad RMS", True
@@ -308,18 +308,14 @@ def run_ilc(
         if cfg.adjoint == "lti":  # approximate gradient: the time-reversed LTI adjoint
             g = torch.as_tensor(lti_adjoint(h, (obj.w * e).double().numpy()), dtype=dt)
         d = g
-        if cfg.direction == "conjugate" and d_prev is not None:
-            beta = max(0.0, float((g * (g - g_prev)).sum()) / float((g_prev * g_prev).sum()))
-            d = g + beta * d_prev
-            if float((g * d).sum()) <= 0:  # not a descent direction: restart
-                d = g
-        slope = -float((g * d).sum()) if cfg.adjoint == "exact" else None
-        step = _line_search(obj, u, d, L, slope, alpha, cfg)
+        if cfg.adjoint == "exact":
+            step = _armijo_step(obj, u, d, L, -float((g * d).sum()), trial, cfg)
+        else:
+            step = _parabolic_step(obj, u, d, L, trial, cfg)
         if step is None:
             reason, converged = "no descent along the direction (local minimum)", True
             break
-        d_prev, g_prev = d, g
-        alpha, u, L, g_new, e = step
+        alpha, trial, u, L, g_new, e = step
         if g_new is not None:
             g = g_new
         history.append(math.sqrt(2 * L))
@@ -338,51 +334,54 @@ def run_ilc(
         seconds=time.perf_counter() - t0,
         converged=converged,
         reason=reason,
+        forward_passes=obj.forward_passes,
+        gradient_passes=obj.gradient_passes,
     )
 
 
-def _line_search(
-    obj: _Objective,
-    u: Tensor,
-    d: Tensor,
-    L0: float,
-    slope: float | None,
-    a1: float,
-    cfg: IlcConfig,
-) -> tuple[float, Tensor, float, Tensor | None, Tensor] | None:
-    """Safeguarded parabolic step along -d. Returns (alpha, u_new, L_new, grad_new, e_new)
-    with L_new < L0, or None when no tried step decreases L."""
-    exact = slope is not None
+Step = tuple[float, float, Tensor, float, Tensor | None, Tensor]
+# (alpha taken, next trial alpha, u_new, L_new, gradient at u_new or None, error at u_new)
+
+
+def _armijo_step(
+    obj: _Objective, u: Tensor, d: Tensor, L0: float, slope: float, a: float, cfg: IlcConfig
+) -> Step | None:
+    """Exact-gradient line search, one forward+backward pass per trial: try alpha = a (the
+    minimiser predicted by the previous iteration), accept on sufficient decrease (Armijo),
+    else move to the minimiser of the parabola through L(0), L'(0) = slope and L(a). The
+    accepted trial's parabola predicts the next alpha, so no pass is spent on probing."""
+    for _ in range(cfg.max_backtracks + 1):
+        u_new = u - a * d
+        L1, g1, e1 = obj.gradient(u_new)
+        c = 2.0 * (L1 - L0 - slope * a) / (a * a)  # curvature along d, rad^2 / alpha^2
+        a_star = -slope / c if c > 0 else 4.0 * a
+        armijo = L0 + 1e-4 * a * slope  # sufficient decrease (slope < 0)
+        if armijo >= L1:
+            return a, float(np.clip(a_star, a / 4, 4 * a)), u_new, L1, g1, e1
+        a = float(np.clip(a_star, 0.1 * a, 0.5 * a))
+    return None
+
+
+def _parabolic_step(
+    obj: _Objective, u: Tensor, d: Tensor, L0: float, a1: float, cfg: IlcConfig
+) -> Step | None:
+    """Derivative-free line search for the approximate (LTI) direction, forward passes only:
+    the parabola through L(0), L(a1), L(2 a1), then its minimiser, halving if none descends."""
     L1, e1 = obj.error(u - a1 * d)
-    if exact:
-        c = 2.0 * (L1 - L0 - slope * a1) / (a1 * a1)  # curvature of the parabola
-        a_star = -slope / c if c > 0 else 4.0 * a1
-    else:
-        L2, _ = obj.error(u - 2 * a1 * d)
-        c = (L2 - 2 * L1 + L0) / (2 * a1 * a1)
-        b = (L1 - L0) / a1 - c * a1
-        a_star = -b / (2 * c) if c > 0 else (2 * a1 if L2 < L1 else 0.5 * a1)
+    L2, _ = obj.error(u - 2 * a1 * d)
+    c = (L2 - 2 * L1 + L0) / (2 * a1 * a1)
+    b = (L1 - L0) / a1 - c * a1
+    a_star = -b / (2 * c) if c > 0 else (2 * a1 if L2 < L1 else 0.5 * a1)
     a_star = float(np.clip(a_star, a1 / 8, a1 * 8))  # trust the parabola only so far
-
-    def evaluate(a: float) -> tuple[float, Tensor | None, Tensor]:
-        if exact:  # the gradient at the new point is needed next anyway: one pass for both
-            L, g, e = obj.gradient(u - a * d)
-            return L, g, e
-        L, e = obj.error(u - a * d)
-        return L, None, e
-
-    Ls, gs, es = evaluate(a_star)
+    Ls, es = obj.error(u - a_star * d)
     if Ls < L0 and Ls <= L1:
-        return a_star, u - a_star * d, Ls, gs, es
+        return a_star, a_star, u - a_star * d, Ls, None, es
     if L1 < L0:
-        if exact:
-            L1, g1, e1 = obj.gradient(u - a1 * d)
-            return a1, u - a1 * d, L1, g1, e1
-        return a1, u - a1 * d, L1, None, e1
+        return a1, a1, u - a1 * d, L1, None, e1
     a = min(a1, a_star)
     for _ in range(cfg.max_backtracks):
         a *= 0.5
-        La, ga, ea = evaluate(a)
+        La, ea = obj.error(u - a * d)
         if La < L0:
-            return a, u - a * d, La, ga, ea
+            return a, a, u - a * d, La, None, ea
     return None
