@@ -14,6 +14,7 @@ from dataclasses import asdict
 import numpy as np
 import pytest
 import torch
+import typer
 
 from services.coordinator.collect import collect
 from services.coordinator.trajectories import GeneratorParams, TrainingSetSpec, generate
@@ -32,10 +33,10 @@ ARM = load_arm()
 
 
 class FakeSeaPlant:
-    """q'' = w^2 (u(t - delay) - q) - 2 z w q' + C q' - g sin(q), integrated at 1 kHz,
+    """q'' = w^2 (u(t - delay) - q) - 2 z w q' + C q' - g sin(q), integrated at 500 Hz,
     sampled at 100 Hz; row i of the response is the state one tick after command row i."""
 
-    def __init__(self, delay: int = 2, rate_hz: float = 100.0, substeps: int = 10) -> None:
+    def __init__(self, delay: int = 2, rate_hz: float = 100.0, substeps: int = 5) -> None:
         self.w = 2 * np.pi * np.array([1.5, 1.3, 1.8, 1.6, 2.4, 2.2, 2.6])  # rad/s
         self.z = np.array([0.25, 0.2, 0.3, 0.25, 0.35, 0.3, 0.35])
         C = np.zeros((7, 7))
@@ -78,7 +79,7 @@ def trained(tmp_path_factory):
     q_d = {i.id: generate(i, ARM, params) for i in spec.items()}
     report = collect(ds, q_d, [FakeSeaPlant(), FakeSeaPlant()], progress=False)
     assert report.remaining == 0 and not report.failures
-    tc = TrainConfig(iterations=300, eval_every=100, eval_windows=1024, threads=1, seed=0)
+    tc = TrainConfig(iterations=200, eval_every=100, eval_windows=1024, threads=1, seed=0)
     models = {}
     for kind, hidden in (("forward", 16), ("inverse", 16)):
         cfg = dataclasses.replace(ModelConfig.default(kind), hidden=hidden)
@@ -89,7 +90,7 @@ def trained(tmp_path_factory):
 
 
 def test_inverse_model_as_feedforward_beats_plain_setpoints(trained) -> None:
-    ds, models, params = trained
+    _ds, models, params = trained
     model, meta = models["inverse"]
     assert meta.test_mse < meta.baseline_test_mse  # held-out windows, split by trajectory
     plant = FakeSeaPlant()
@@ -100,11 +101,11 @@ def test_inverse_model_as_feedforward_beats_plain_setpoints(trained) -> None:
     base = _rms(plant.run_trajectory(q_d, q_d[0]) - q_d)
     learned = _rms(plant.run_trajectory(q_f, q_d[0]) - q_d)
     print(f"open-loop RMS tracking error: q_f = q_d {base:.4f} rad, q_f = BRNN(q_d) {learned:.4f}")
-    assert learned < 0.8 * base
+    assert learned < 0.5 * base
 
 
 def test_forward_model_predicts_held_out_responses(trained) -> None:
-    ds, models, params = trained
+    _ds, models, params = trained
     model, meta = models["forward"]
     assert meta.test_mse < meta.baseline_test_mse
     q_d = unseen_random(ARM, params)
@@ -113,13 +114,57 @@ def test_forward_model_predicts_held_out_responses(trained) -> None:
         pred = predict_trajectory(model, torch.as_tensor(q_d, dtype=torch.float32)).double().numpy()
     base, learned = _rms(q_d - q), _rms(pred - q)
     print(f"forward model RMS error: output = input {base:.4f} rad, GRU {learned:.4f}")
-    assert learned < 0.8 * base
+    assert learned < 0.5 * base
 
 
 def test_checkpoint_traces_back_to_the_data(trained) -> None:
     ds, models, _ = trained
     for _kind, (_model, meta) in models.items():
         assert meta.dataset_fingerprint == ds.fingerprint()
-        assert meta.arm_fingerprint == ARM.fingerprint() and meta.iterations == 300
+        assert meta.arm_fingerprint == ARM.fingerprint() and meta.iterations == 200
         assert len(meta.test_trajectories) == 2  # 20 % of 12, whole trajectories
         assert meta.parameters > 0 and meta.joint_names == ARM.joint_names
+
+
+def _cli(tmp_path):
+    from services.coordinator import cmd_data
+    from services.coordinator.context import CliContext
+
+    app = typer.Typer()
+
+    @app.callback()
+    def _root(ctx: typer.Context) -> None:
+        ctx.obj = CliContext(workdir=tmp_path)
+
+    app.registered_commands.extend(cmd_data.commands.registered_commands)
+    return app
+
+
+def test_train_command_runs_the_trainer_as_a_child_process(trained, tmp_path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    ds, _, _ = trained
+    out = tmp_path / "inverse.pt"
+    argv = ["train", "inverse", "--dataset", str(ds.root), "--out", str(out)]
+    res = CliRunner().invoke(_cli(tmp_path), [*argv, "--iterations", "5", "--hidden", "4"])
+    assert res.exit_code == 0, res.output
+    _model, meta = load_checkpoint(out, expect_arm_fingerprint=ARM.fingerprint())
+    assert meta.config.hidden == 4 and meta.iterations == 5
+    assert meta.dataset_fingerprint == ds.fingerprint()
+    bad = CliRunner().invoke(_cli(tmp_path), ["train", "inverse", "--dataset", str(tmp_path)])
+    assert bad.exit_code == 2  # the child's clear error, not a traceback
+    assert json.loads(json.dumps(meta.test_trajectories)) == list(meta.test_trajectories)
+
+
+def test_manipulability_command_writes_fig5(trained, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    ds, _, _ = trained
+    out = tmp_path / "fig5.png"
+    res = CliRunner().invoke(
+        _cli(tmp_path), ["manipulability", "--dataset", str(ds.root), "--out", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"

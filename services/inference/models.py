@@ -55,6 +55,7 @@ class ModelConfig:
     layers: int = 4  # stacked GRU layers (paper: 4 forward, 2 inverse)
     dropout: float = 0.5  # between GRU layers, training only (paper: 0.5, forward model)
     residual: bool = True  # predict output - anchor sample (see module docstring)
+    linear_skip: bool = True  # add a linear (FIR) map of the window to the GRU output
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -111,6 +112,8 @@ class _WindowModel(nn.Module):
         for name in _NORM_KEYS:
             self.register_buffer(name, torch.zeros(J))
         self.set_normalisation(normalisation or Normalisation.identity(J))
+        # the linear part of the joint dynamics as an FIR term: learned in a few hundred steps
+        self.skip = _zero_linear(config.window * J, J) if config.linear_skip else None
 
     def anchor_index(self) -> int:
         """Which sample of the window the residual is taken around."""
@@ -178,7 +181,10 @@ class _WindowModel(nn.Module):
         absolute = (window - self.in_mean) / self.in_std
         relative = (window - window[:, self.anchor_index(), None, :]) / self.rel_std
         x = torch.cat([absolute, relative], dim=-1)
-        return self._anchor(window) + self.out_mean + self.out_std * self._core(x)
+        y = self._core(x)
+        if self.skip is not None:
+            y = y + self.skip(relative.flatten(1))
+        return self._anchor(window) + self.out_mean + self.out_std * y
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())

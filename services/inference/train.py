@@ -34,7 +34,7 @@ from services.inference.models import (
     build_model,
     save_checkpoint,
 )
-from shared.dataset import Dataset, TrajectoryData
+from shared.dataset import Dataset, DatasetError, TrajectoryData
 from shared.robot_description import load_arm
 
 
@@ -297,10 +297,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{k:8s} {s:8.1f} s / 1000 iterations   (10000: {10 * s / 60:.1f} min)")
         return 0
     if args.dataset is None:
-        print("error: --dataset DIR is required (a directory written by `flextrack collect`)")
+        print("error: --dataset DIR is required (written by `flextrack collect`)", file=sys.stderr)
         return 2
     arm = load_arm()
-    dataset = Dataset.open(args.dataset, expect_arm_fingerprint=arm.fingerprint())
+    try:
+        dataset = Dataset.open(args.dataset, expect_arm_fingerprint=arm.fingerprint())
+        if len(dataset.completed()) < 2:
+            raise DatasetError(
+                f"{args.dataset} has {len(dataset.completed())} collected trajectories; "
+                "training needs at least 2 (one is held out): run `flextrack collect`"
+            )
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     cfg = ModelConfig.default(args.kind, len(dataset.robot.joint_names))
     overrides = {
         k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None

@@ -1,0 +1,167 @@
+"""Data commands: collect the training set, train the two models, plot manipulability (Fig. 5).
+
+flextrack collect                               # 100 random + 400 sinusoids, every emulator
+flextrack collect --emulators 2 --random 10 --sinusoid 40 --dataset runs/data/small
+flextrack train forward                         # WORKDIR/models/forward.pt, progress bar
+flextrack train inverse --iterations 2000 --hidden 16
+flextrack manipulability --out runs/reports/fig5_manipulability.png
+
+`collect` resumes: rerun the same command after Ctrl-C or a crash and only the missing
+trajectories are played. `train` runs `python -m services.inference.train` as a child process
+(the coordinator never imports the inference service).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from services.coordinator import trajectories as tj
+from services.coordinator.collect import RobotEndpoint, collect
+from services.coordinator.manipulability import plot_manipulability
+from services.coordinator.output import console
+from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
+from shared.robot_description import load_arm
+
+commands = typer.Typer()
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def default_dataset(ctx_obj) -> Path:
+    return ctx_obj.workdir / "data" / "train"
+
+
+@commands.command("collect")
+def collect_cmd(
+    ctx: typer.Context,
+    dataset: Path = typer.Option(None, "--dataset", help="dataset directory (WORKDIR/data/train)"),
+    n_random: int = typer.Option(100, "--random", help="band-limited random trajectories"),
+    n_sinusoid: int = typer.Option(400, "--sinusoid", help="multi-joint sinusoid trajectories"),
+    length: int = typer.Option(2500, "--length", help="setpoints per trajectory (100 Hz)"),
+    seed: int = typer.Option(0, "--seed", help="set seed (trajectory i: seed*100000 + i)"),
+    emulators: int = typer.Option(
+        1, "--emulators", help="emulators to start if none run; every one found is used"
+    ),
+) -> None:
+    """Play every trajectory open loop (q_c = q_d) and store (q_d, q); resumable."""
+    from services.coordinator.live import connect_robots
+
+    arm = load_arm()
+    params = tj.GeneratorParams(n_samples=length)
+    spec = tj.TrainingSetSpec(n_random=n_random, n_sinusoid=n_sinusoid, seed=seed, params=params)
+    items = spec.items()
+    root = dataset or default_dataset(ctx.obj)
+    generator = {"params": asdict(params), "n_random": n_random, "n_sinusoid": n_sinusoid}
+    generator["set_seed"] = seed
+    records = [TrajectoryRecord(i.id, i.kind, i.seed) for i in items]
+    try:
+        ds = Dataset.open_or_create(
+            root, RobotRecord.from_arm(arm), params.rate_hz, generator, records
+        )
+    except DatasetError as e:
+        raise typer.BadParameter(str(e)) from e
+    todo = ds.missing()
+    console.print(f"dataset {root}: {len(items) - len(todo)}/{len(items)} already collected")
+    if not todo:
+        return
+    by_id = {i.id: i for i in items}
+    with connect_robots(ctx.obj, min_count=emulators) as robots:
+        console.print(f"collecting on {len(robots)} robot(s): {[r.robot for r in robots]}")
+        report = collect(
+            ds, lambda tid: tj.generate(by_id[tid], arm, params), [RobotEndpoint(r) for r in robots]
+        )
+    for f in report.failures:
+        console.print(f"[yellow]failed[/] {f.trajectory} on {f.endpoint}: {f.error}")
+    console.print(
+        f"wrote {len(report.written)} trajectories in {report.seconds:.1f} s "
+        f"({report.per_minute:.1f}/min; per robot {report.per_endpoint}); "
+        f"{report.remaining} remaining"
+    )
+    if report.interrupted:
+        console.print("interrupted: rerun the same command to resume")
+        raise typer.Exit(130)
+    if report.remaining:
+        raise typer.Exit(1)
+
+
+@commands.command("train")
+def train_cmd(
+    ctx: typer.Context,
+    kind: str = typer.Argument(..., help="forward (GRU, for ILC) or inverse (BiGRU filter)"),
+    dataset: Path = typer.Option(None, "--dataset", help="dataset directory (WORKDIR/data/train)"),
+    out: Path = typer.Option(None, "--out", help="checkpoint (WORKDIR/models/<kind>.pt)"),
+    iterations: int = typer.Option(10000, "--iterations", help="optimiser steps (paper 10000)"),
+    hidden: int = typer.Option(None, "--hidden", help="GRU hidden units (default per kind)"),
+    layers: int = typer.Option(None, "--layers", help="GRU layers (default 4 / 2)"),
+    seed: int = typer.Option(0, "--seed"),
+    threads: int = typer.Option(None, "--threads", help="torch CPU threads"),
+    json_out: bool = typer.Option(False, "--json", help="one JSON line with the result"),
+) -> None:
+    """Train a model in a child process (progress bar with train and test MSE)."""
+    if kind not in ("forward", "inverse"):
+        raise typer.BadParameter(f"kind must be 'forward' or 'inverse', got {kind!r}")
+    root = dataset or default_dataset(ctx.obj)
+    target = out or ctx.obj.workdir / "models" / f"{kind}.pt"
+    argv = [sys.executable, "-m", "services.inference.train", kind]
+    argv += ["--dataset", str(Path(root).resolve()), "--out", str(Path(target).resolve())]
+    argv += ["--iterations", str(iterations), "--seed", str(seed)]
+    for flag, value in (("--hidden", hidden), ("--layers", layers), ("--threads", threads)):
+        if value is not None:
+            argv += [flag, str(value)]
+    if json_out:
+        argv += ["--json", "--quiet"]
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
+    }
+    # inherits the terminal: the child's progress bar draws directly
+    rc = subprocess.call(argv, cwd=REPO_ROOT, env=env)
+    if rc:
+        raise typer.Exit(rc)
+
+
+@commands.command("manipulability")
+def manipulability_cmd(
+    ctx: typer.Context,
+    dataset: Path = typer.Option(
+        None, "--dataset", help="use this dataset's q_d (default: regenerate the default set)"
+    ),
+    trajectory: list[Path] = typer.Option(
+        None, "--trajectory", "-t", help="extra test trajectory file(s) (.npy / .csv)"
+    ),
+    out: Path = typer.Option(None, "--out", help="PNG (WORKDIR/reports/fig5_manipulability.png)"),
+    percentile: bool = typer.Option(
+        False, "--percentile", help="5-95 percentile band, not min-max"
+    ),
+) -> None:
+    """Fig. 5: manipulability of the training set (band) and the test trajectories (lines)."""
+    arm = load_arm()
+    if dataset is not None:
+        ds = Dataset.open(dataset, expect_arm_fingerprint=arm.fingerprint())
+        train = [d.q_d for d in ds.load_arrays()]
+        if not train:
+            raise typer.BadParameter(f"{dataset} has no collected trajectories yet")
+    else:
+        spec = tj.TrainingSetSpec()
+        train = [tj.generate(i, arm, spec.params) for i in spec.items()]
+    tests = {"sinusoid": tj.test_sinusoid(arm), "random": tj.test_random(arm)}
+    for path in trajectory or []:
+        tests[path.stem] = tj.load_trajectory(path, arm)
+    target = out or ctx.obj.workdir / "reports" / "fig5_manipulability.png"
+    stats = plot_manipulability(
+        arm, train, tests, target, percentiles=(5.0, 95.0) if percentile else None
+    )
+    lo, hi = stats.train_range
+    t = Table(title=f"Manipulability (training set range {lo:.4f} .. {hi:.4f})")
+    for col in ("test trajectory", "min", "max", "inside training range"):
+        t.add_column(col, justify="right")
+    for name, (t_lo, t_hi) in stats.test_range.items():
+        t.add_row(name, f"{t_lo:.4f}", f"{t_hi:.4f}", f"{100 * stats.coverage[name]:.1f} %")
+    console.print(t)
+    console.print(f"figure: {target}")
