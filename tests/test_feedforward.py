@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from inference_fixtures import random_model
 from inference_fixtures import smooth_trajectory as traj
 
+from services.inference.fast_bigru import FastBiGRUWindow
 from services.inference.feedforward import StreamingFilter, brnn_filter
 
 ATOL = 2e-5  # float32 model: batch-1 and batched GRU kernels round differently
@@ -109,3 +111,23 @@ def test_reset_duplicates_and_bad_samples(model):
         f.push(50, np.full(7, np.nan))
     with pytest.raises(ValueError, match="7 finite"):
         f.push(50, np.zeros(6))
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_fast_numpy_path_reproduces_the_torch_model(layers):
+    m = random_model("inverse", window=12, hidden=6, layers=layers, seed=layers)
+    fast = FastBiGRUWindow.build(m)
+    assert fast is not None
+    q = traj(np.random.default_rng(7), 40)
+    f_fast, f_torch = StreamingFilter(m), StreamingFilter(m, fast=False)
+    assert f_fast.uses_fast_path and not f_torch.uses_fast_path
+    a, b = stream(f_fast, q), stream(f_torch, q)
+    np.testing.assert_allclose(as_array(a, range(40)), as_array(b, range(40)), atol=ATOL)
+    np.testing.assert_allclose(as_array(a, range(40)), brnn_filter(m, q), atol=ATOL)
+
+
+def test_fast_path_refuses_a_model_it_does_not_reproduce():
+    m = random_model("inverse", window=8, hidden=4, layers=1)
+    m.forward = lambda w: torch.zeros(w.shape[0], 7) + 1.0  # not what the numpy path computes
+    assert FastBiGRUWindow.build(m) is None
+    assert FastBiGRUWindow.build(random_model("forward", window=8)) is None  # not bidirectional

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from services.inference.fast_bigru import FastBiGRUWindow
 from services.inference.models import centered_windows
 
 
@@ -78,14 +79,19 @@ class StreamingFilter:
     - end: `push(..., end=True)` or `finish()` flushes the last L outputs with edge padding;
       the next sample starts a new stream;
     - reset(): forget everything (no flush); duplicates / older seq numbers are ignored.
-    Model calls are batch-1 windows (batched when a gap or a flush emits several outputs)."""
+    One output is one batch-1 window through `FastBiGRUWindow` (numpy, checked against the
+    model at construction; `fast=False` or a mismatch uses torch); several at once (a gap, a
+    flush) go through torch as one batch."""
 
-    def __init__(self, model: torch.nn.Module, max_gap: int | None = None) -> None:
+    def __init__(
+        self, model: torch.nn.Module, max_gap: int | None = None, fast: bool = True
+    ) -> None:
         self.T, self.J = _check_inverse(model)
         self.model = model
         self.lookahead = self.T - 1 - self.T // 2  # L future samples per output
         self.max_gap = self.lookahead if max_gap is None else int(max_gap)
         self._dtype = _dtype(model)
+        self._fast = FastBiGRUWindow.build(model) if fast else None
         self.stats = StreamStats()
         self.reset()
 
@@ -104,6 +110,10 @@ class StreamingFilter:
     @property
     def last_index(self) -> int:
         return self._last
+
+    @property
+    def uses_fast_path(self) -> bool:
+        return self._fast is not None
 
     def push(self, index: int, q_d: np.ndarray, end: bool = False) -> list[tuple[int, np.ndarray]]:
         """Add q_d(index) (J,) rad; returns [(i, q_f(i))] for every output now complete, in
@@ -170,6 +180,9 @@ class StreamingFilter:
     def _evaluate(self, pending: list) -> list[tuple[int, np.ndarray]]:
         if not pending:
             return []
+        if len(pending) == 1 and self._fast is not None:
+            self.stats.emitted += 1
+            return [(pending[0][0], self._fast(pending[0][1]))]
         batch = torch.as_tensor(np.stack([w for _, w in pending]), dtype=self._dtype)
         with torch.inference_mode():
             out = self.model(batch).double().numpy()

@@ -1,0 +1,117 @@
+"""A numpy evaluator of the inverse model for ONE window: the streaming filter's hot path.
+
+torch's GRU costs ~9 us per cell step at batch 1 (dispatch overhead, not arithmetic): a
+2-layer bidirectional GRU over T = 50 is 200 steps, ~2 ms per sample. Here both directions of
+a layer advance together (block-diagonal recurrent weights, one small matmul per step), which
+halves the steps and removes the dispatch cost, about 2x faster.
+
+It reimplements `InverseBiGRU.forward` (normalisation, residual anchor, GRU, head), so it is
+only used after `build()` has checked it against the torch model on random windows; if the
+model class changes and they disagree, `build()` returns None and the caller keeps torch.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import torch
+
+log = logging.getLogger("flextrack.inference.fast")
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 + 0.5 * np.tanh(0.5 * x)
+
+
+class _Layer:
+    """One bidirectional GRU layer, both directions fused. Gate layout of the fused vectors:
+    [r_f, r_b, z_f, z_b, n_f, n_b], each H wide (torch's per-direction order is r, z, n)."""
+
+    def __init__(self, sd: dict[str, np.ndarray], layer: int, H: int) -> None:
+        f = [sd[f"{k}_l{layer}"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
+        b = [sd[f"{k}_l{layer}_reverse"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
+        self.H = H
+        self.Wf, self.bf = f[0].T.copy(), f[2]
+        self.Wb, self.bb = b[0].T.copy(), b[2]
+        Whh = np.zeros((6 * H, 2 * H))
+        for g in range(3):
+            Whh[2 * g * H : (2 * g + 1) * H, :H] = f[1][g * H : (g + 1) * H]
+            Whh[(2 * g + 1) * H : (2 * g + 2) * H, H:] = b[1][g * H : (g + 1) * H]
+        self.WhhT = Whh.T.copy()
+        self.bhh = self._interleave(f[3], b[3])
+
+    def _interleave(self, a: np.ndarray, c: np.ndarray) -> np.ndarray:
+        H = self.H
+        return np.concatenate(
+            [a[..., :H], c[..., :H], a[..., H : 2 * H], c[..., H : 2 * H], a[..., 2 * H :],
+             c[..., 2 * H :]], axis=-1,
+        )  # fmt: skip
+
+    def run(self, x: np.ndarray, sequence: bool) -> np.ndarray:
+        """x (T, D) -> (T, 2H) outputs, or (2H,) final states [h_f(T-1), h_b(0)]."""
+        T, H = x.shape[0], self.H
+        gi_all = self._interleave(x @ self.Wf + self.bf, (x @ self.Wb + self.bb)[::-1])
+        h = np.zeros(2 * H)
+        out = np.empty((T, 2 * H)) if sequence else None
+        W, bhh = self.WhhT, self.bhh
+        for k in range(T):  # forward direction at step k, backward direction at T-1-k
+            gh = h @ W + bhh
+            gi = gi_all[k]
+            rz = _sigmoid(gi[: 4 * H] + gh[: 4 * H])
+            n = np.tanh(gi[4 * H :] + rz[: 2 * H] * gh[4 * H :])
+            h = n + rz[2 * H :] * (h - n)
+            if out is not None:
+                out[k, :H] = h[:H]
+                out[T - 1 - k, H:] = h[H:]
+        return out if sequence else h
+
+
+class FastBiGRUWindow:
+    """q_f(t) from one centred window (T, J) rad, in float64 numpy."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        gru = model.gru
+        if not (gru.bidirectional and gru.batch_first and gru.bias):
+            raise ValueError("needs a batch-first bidirectional GRU with biases")
+        sd = {k: v.detach().double().cpu().numpy() for k, v in gru.state_dict().items()}
+        self.layers = [_Layer(sd, i, gru.hidden_size) for i in range(gru.num_layers)]
+        buf = {k: v.detach().double().cpu().numpy() for k, v in model.named_buffers()}
+        self.in_mean, self.in_std = buf["in_mean"], buf["in_std"]
+        self.rel_std, self.out_mean, self.out_std = buf["rel_std"], buf["out_mean"], buf["out_std"]
+        self.anchor = model.anchor_index() if model.config.residual else None
+        self.head_W = model.head.weight.detach().double().numpy().T.copy()
+        self.head_b = model.head.bias.detach().double().numpy()
+
+    def __call__(self, window: np.ndarray) -> np.ndarray:
+        a = window[self.anchor] if self.anchor is not None else np.zeros(window.shape[1])
+        x = np.concatenate(
+            [(window - self.in_mean) / self.in_std, (window - a) / self.rel_std], axis=1
+        )
+        for i, layer in enumerate(self.layers):
+            x = layer.run(x, sequence=i < len(self.layers) - 1)
+        return a + self.out_mean + self.out_std * (x @ self.head_W + self.head_b)
+
+    @classmethod
+    def build(cls, model: torch.nn.Module, tol: float = 1e-5) -> FastBiGRUWindow | None:
+        """The fast evaluator if it reproduces `model` to `tol` rad on random windows around
+        the model's input range, else None (logged)."""
+        try:
+            fast = cls(model)
+            T, J = model.config.window, model.config.joints
+            rng = np.random.default_rng(0)
+            mean = fast.in_mean
+            windows = mean + fast.in_std * rng.normal(size=(4, T, J))
+            with torch.inference_mode():
+                ref = model(torch.as_tensor(windows, dtype=next(model.parameters()).dtype))
+            err = max(
+                float(np.abs(fast(w) - r).max())
+                for w, r in zip(windows, ref.double().numpy(), strict=True)
+            )
+        except (AttributeError, KeyError, ValueError, RuntimeError) as exc:
+            log.info("fast BiGRU path unavailable (%s): using torch", exc)
+            return None
+        if err > tol:
+            log.warning("fast BiGRU path disagrees with the model by %.2e rad: using torch", err)
+            return None
+        return fast
