@@ -129,25 +129,49 @@ def test_bridge_motions_row_convention_and_settling():
 
 
 # --- end to end on loopback ------------------------------------------------------------------
-@pytest.fixture
-def fake_baxter():
+def _start_fake(script: str):
     proc = subprocess.Popen(
-        [sys.executable, str(REPO / "tests" / "fake_baxter_rr.py"), "--port", str(free_port())],
+        [sys.executable, str(REPO / "tests" / script), "--port", str(free_port())],
         stdout=subprocess.PIPE,
         text=True,
     )
+    line = proc.stdout.readline()
+    if not line.startswith("ready "):
+        proc.kill()
+        raise AssertionError(f"{script} did not start: {line!r}")
+    return proc, line.split()[1]
+
+
+@pytest.fixture
+def fake_baxter():
+    proc, url = _start_fake("fake_baxter_rr.py")
     try:
-        line = proc.stdout.readline()
-        assert line.startswith("ready "), f"fake Baxter did not start: {line!r}"
-        yield proc, line.split()[1]
+        yield proc, url
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+# (fake RR service, what it reports on exit): Baxter in position mode at full speed ratio,
+# the standard robot in command_mode position_command (3)
+FAKES = [("fake_baxter_rr.py", "mode 0, speed 1.0"), ("fake_std_robot_rr.py", "mode 3")]
+
+
+@pytest.fixture(params=FAKES, ids=["baxter_rr_bridge", "std_robot"])
+def fake_arm(request):
+    script, expect = request.param
+    proc, url = _start_fake(script)
+    try:
+        yield proc, url, expect
     finally:
         proc.terminate()
         proc.wait(10)
 
 
 @pytest.mark.integration
-def test_bridge_end_to_end_passes_check_robot(fake_baxter, tmp_path):
-    fake, url = fake_baxter
+def test_bridge_end_to_end_passes_check_robot(fake_arm, tmp_path):
+    """Both RR shapes (auto-detected by the bridge) pass check-robot."""
+    fake, url, expect = fake_arm
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with Router(endpoint):
         log = tmp_path / "bridge.log"
@@ -176,7 +200,7 @@ def test_bridge_end_to_end_passes_check_robot(fake_baxter, tmp_path):
             assert bridge.wait(10) == 0, log.read_text()
     fake.terminate()
     out = fake.communicate(timeout=10)[0]
-    assert "mode 0, speed 1.0" in out  # the bridge put Baxter in position mode at full ratio
+    assert expect in out  # the bridge put the arm in its position mode
 
 
 @pytest.mark.integration

@@ -16,7 +16,7 @@ import argparse
 import logging
 import sys
 
-from services.rr_bridge.arm import ArmConnectionError, BaxterRRArm
+from services.rr_bridge.arm import ArmConnectionError, connect_arm
 from services.rr_bridge.bridge import Bridge, run_loop
 from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.service import serve
@@ -37,7 +37,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot", default=keys.DEFAULT_ROBOT, help="robot id (key prefix)")
     parser.add_argument("--instance", default="0", help="liveliness instance id")
     parser.add_argument("--url", required=True, help="rr+tcp://host:port?service=Baxter")
-    parser.add_argument("--limb", default="left", choices=["left", "right"])
+    parser.add_argument("--limb", default="left", choices=["left", "right"], help="Baxter limb")
+    parser.add_argument(
+        "--interface",
+        default="auto",
+        choices=["auto", "baxter", "robot"],
+        help="baxter_rr_bridge shape, or the RR standard robot (auto: by the object found)",
+    )
     parser.add_argument("--position-speed", type=float, default=1.0, help="Baxter ratio 0..1")
     parser.add_argument("--reset-speed", type=float, default=0.3, help="slow-move peak, rad/s")
     add_zenoh_arguments(parser)
@@ -49,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     desc = load_arm()
     try:
-        arm = BaxterRRArm(config.url, config.limb, config.position_mode_speed)
+        arm = connect_arm(config.url, args.interface, config.limb, config.position_mode_speed)
     except (ArmConnectionError, ValueError) as exc:
         log.error("%s", exc)
         return 2
