@@ -12,15 +12,15 @@ bad_commands, stale_dropped, watchdog, limits, step, trajectory.
 from __future__ import annotations
 
 import contextlib
-import threading
 import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import zenoh
 
+from services.coordinator.robot_probe import Commander, StateRecorder
 from shared import keys
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, encode
 from shared.messages import (
     FLAG_CLAMPED,
     FLAG_RATE_LIMITED,
@@ -61,85 +61,6 @@ class CheckResult:
     passed: bool
     detail: str  # what was measured, or why it failed
     value: float | None = None  # the headline number, if any (e.g. Hz)
-
-
-class StateRecorder:
-    """Every raw JointState sample with its arrival time; decoded on demand (no work in
-    the zenoh callback beyond an append)."""
-
-    def __init__(self, session: zenoh.Session, robot: str):
-        self._lock = threading.Lock()
-        self._raw: list[tuple[float, bytes]] = []
-        self._sub = session.declare_subscriber(keys.robot_state(robot), self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:
-            self._raw.append((time.monotonic(), sample.payload.to_bytes()))
-
-    def since(self, t0: float, J: int) -> list[tuple[float, JointState]]:
-        with self._lock:
-            raw = [(t, b) for t, b in self._raw if t >= t0]
-        out = []
-        for t, b in raw:
-            try:
-                out.append((t, decode(b, JointState, {"J": J})))
-            except DecodeError:
-                continue
-        return out
-
-    def latest(self, J: int, timeout: float = 1.0) -> JointState | None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            states = self.since(time.monotonic() - 0.5, J)
-            if states:
-                return states[-1][1]
-            time.sleep(0.01)
-        return None
-
-    def wait_applied(self, seq: int, J: int, t0: float, timeout: float) -> JointState | None:
-        """The first state whose command_seq is `seq`, or None after `timeout` s."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            for _, s in self.since(t0, J):
-                if s.command_seq == seq:
-                    return s
-            time.sleep(0.005)
-        return None
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-
-class _Commander:
-    """Real-time JointCommand stream at the contract rate, with its own increasing seq."""
-
-    def __init__(self, session: zenoh.Session, robot: str, rate_hz: float):
-        self.pub = session.declare_publisher(
-            keys.robot_command(robot),
-            priority=zenoh.Priority.REAL_TIME,
-            express=True,
-            congestion_control=zenoh.CongestionControl.DROP,
-        )
-        self.period = 1.0 / rate_hz
-        self.seq = int(time.time() * 1000)  # fresh and increasing across runs
-
-    def send(self, position: np.ndarray, seq: int | None = None) -> int:
-        if seq is None:
-            self.seq += 1
-            seq = self.seq
-        self.pub.put(encode(JointCommand(seq=seq, stamp=time.time(), position=position)))
-        return seq
-
-    def stream(self, rows: np.ndarray) -> list[int]:
-        seqs, t_next = [], time.monotonic()
-        for row in rows:
-            seqs.append(self.send(row))
-            t_next += self.period
-            time.sleep(max(0.0, t_next - time.monotonic()))
-        return seqs
-
-    def close(self) -> None:
-        self.pub.undeclare()
 
 
 def _ok(name: str, passed: bool, detail: str, value: float | None = None) -> CheckResult:
@@ -186,7 +107,7 @@ def run_conformance(
             )
         )
     recorder = StateRecorder(session, robot)
-    commander = _Commander(session, robot, cfg.rate_hz)
+    commander = Commander(session, robot, cfg.rate_hz)
     try:
         points, hold = _realtime_points(session, robot, info, recorder, commander, cfg, J)
         results += points
@@ -224,7 +145,7 @@ def _realtime_points(
     robot: str,
     info: RobotInfo,
     rec: StateRecorder,
-    cmd: _Commander,
+    cmd: Commander,
     cfg: ConformanceConfig,
     J: int,
 ) -> tuple[list[CheckResult], np.ndarray | None]:
@@ -357,7 +278,7 @@ def _realtime_points(
 
 
 def _bad_command_points(
-    rec: StateRecorder, cmd: _Commander, hold: np.ndarray, J: int
+    rec: StateRecorder, cmd: Commander, hold: np.ndarray, J: int
 ) -> list[CheckResult]:
     """Wrong length, NaN and garbage must never be applied; a stale seq is dropped+flagged."""
     t0 = time.monotonic()
