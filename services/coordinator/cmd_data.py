@@ -53,8 +53,11 @@ def collect_cmd(
     from services.coordinator.live import connect_robots
 
     arm = load_arm()
-    params = tj.GeneratorParams(n_samples=length)
-    spec = tj.TrainingSetSpec(n_random=n_random, n_sinusoid=n_sinusoid, seed=seed, params=params)
+    try:
+        params = tj.GeneratorParams(n_samples=length)
+        spec = tj.TrainingSetSpec(n_random, n_sinusoid, seed=seed, params=params)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
     items = spec.items()
     root = dataset or default_dataset(ctx.obj)
     generator = {"params": asdict(params), "n_random": n_random, "n_sinusoid": n_sinusoid}

@@ -21,6 +21,13 @@ gives the plain formulation for comparison. For the same reason the GRU sees eve
 twice: normalised absolute angle (configuration-dependent effects such as gravity) and
 normalised deviation from the anchor sample (the local motion: a few mrad per tick would be
 invisible at the scale of the joint's whole range). The output head starts at zero.
+
+`ModelConfig.linear_skip` (default on) adds a linear FIR map of the anchor-relative window to
+the GRU's output: the spring-and-servo part of a flexible joint is close to linear, the FIR
+term learns it within a few hundred iterations and the GRU learns what is left (coupling,
+gravity, friction). Measured on emulator data it cuts the test MSE by a large factor at equal
+iterations (numbers in services/inference/train.py); `linear_skip=False` is the paper's
+plain GRU + linear head.
 """
 
 from __future__ import annotations
