@@ -136,6 +136,39 @@ def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall() -> None:
     assert run_periodic(lambda k, now: k == 3, 0.001, lambda: False).ticks == 4
 
 
+def test_failing_input_device_is_a_lost_stream() -> None:
+    class Unplugged:
+        def read(self, now_s: float):
+            raise OSError("device unplugged")
+
+        def close(self) -> None:
+            pass
+
+    node = FakeNode()
+    service = TeleopService(node, ARM, TeleopConfig(), Unplugged())  # type: ignore[arg-type]
+    service.declare()
+    for k in range(3):
+        service.tick(k, time.monotonic())
+    msgs = [decode(raw, DesiredSetpoint, {"J": 7}) for raw in node.pub.sent]
+    assert [m.status for m in msgs] == ["input_lost"] * 3
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--gamepad"], "gamepad"),  # no pygame or no pad here: a clear error, exit 2
+        (["--script", "/nonexistent/s.json"], "cannot read teleop script"),
+        (["--script", __file__], ".json or .csv"),
+        (["--rate", "0"], "rate_hz"),
+    ],
+)
+def test_cli_refuses_bad_setups(argv: list[str], message: str, capsys) -> None:
+    from services.teleop.__main__ import main
+
+    assert main([*argv, "--connect", "tcp/127.0.0.1:1"]) == 2
+    assert message in capsys.readouterr().err
+
+
 # --- the real process ------------------------------------------------------------------------
 ROBOT = "teleoptest"
 

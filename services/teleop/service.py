@@ -55,6 +55,7 @@ class TeleopService:
         self._pub = None
         self._statuses: dict[str, int] = {}
         self._last_status = ""
+        self._source_failing = False  # log a failing input device once, not 100 times a second
 
     def declare(self) -> None:
         """Declare every endpoint, then announce liveliness (service name 'teleop')."""
@@ -84,7 +85,14 @@ class TeleopService:
 
     def tick(self, index: int, now_s: float) -> bool:
         """One 100 Hz tick: returns True when a finished script should end the service."""
-        sample = self.source.read(now_s)
+        try:
+            sample = self.source.read(now_s)
+            self._source_failing = False
+        except Exception as exc:  # an unplugged device is a lost input stream, not a crash
+            if not self._source_failing:
+                log.warning("input source failed: %s: %s", type(exc).__name__, exc)
+            self._source_failing = True
+            sample = None
         with self._lock:
             tick = self.controller.step(sample, now_s)
         msg = DesiredSetpoint(
