@@ -337,3 +337,25 @@ def test_up_status_down_every_service_of_the_real_compose_file(ctx):
     assert res.exit_code == 0 and res.output.count("stopped") == 5, res.output
     assert all(_gone(h.pid) for h in handles)
     assert probe_router(ctx.settings.router_endpoint) == "absent"
+
+
+@pytest.mark.integration
+def test_a_bridge_stands_in_for_the_emulator(ctx, fake_compose):
+    """A real arm (rr_bridge) on the robot id: reuse it, never start an emulator beside it."""
+    with transport.Router(ctx.settings.router_endpoint):
+        with pytest.raises(ServiceStartError, match="no rr_bridge announced"):
+            EmbeddedServices(ctx, ["rr_bridge"], compose=fake_compose).start()
+        bridge = subprocess.Popen(
+            [sys.executable, "tests/fake_service.py", "--service", "rr_bridge",
+             "--connect", ctx.settings.router_endpoint],
+            cwd=REPO_ROOT,
+        )  # fmt: skip
+        try:
+            with transport.open_session(ctx.settings) as s:
+                transport.wait_for_service(s, "rr_bridge", "baxter", timeout=20)
+            for needed in (["robot_emulator"], ["rr_bridge"]):
+                with EmbeddedServices(ctx, needed, compose=fake_compose) as running:
+                    assert running.started == [] and running.reused == ["router", "robot_emulator"]
+        finally:
+            bridge.terminate()
+            bridge.wait(10)

@@ -12,7 +12,9 @@ It reuses whatever is already announced on the router at ctx.settings, starts on
 missing (router first), waits until each process announces its liveliness token, and stops
 everything it started on exit, also on exceptions and Ctrl-C. With `emulators=2` there are
 two emulator processes, robot ids "<robot>" and "<robot>-2": every emulator instance is a
-robot of its own, with its own key prefix flextrack/<robot>/.
+robot of its own, with its own key prefix flextrack/<robot>/. A robot id already served by
+an rr_bridge (a real arm) counts as its emulator: no emulator is started for it; needing
+"rr_bridge" means that bridge must already be announced (it is never started here).
 
 Compose healthchecks call this module, so a container is healthy once it is announced:
 
@@ -52,6 +54,8 @@ from shared import transport
 from shared.transport import ZenohSettings
 
 EMULATOR = "robot_emulator"
+BRIDGE = "rr_bridge"
+ROBOT_ENDPOINTS = (EMULATOR, BRIDGE)  # liveliness names of whatever serves robot/**
 
 __all__ = [
     "COMPOSE_FILE",
@@ -164,6 +168,9 @@ class EmbeddedServices:
     ):
         self.ctx = ctx
         self.compose = compose or load_compose()
+        # "rr_bridge" is a robot endpoint that must already run (it needs a real arm)
+        self.require_bridge = BRIDGE in needed
+        needed = [EMULATOR if n == BRIDGE else n for n in needed]
         self.instances = plan(self.compose, needed, ctx.robot, emulators)
         self.models_dir = models_dir
         self.detach = detach  # True for `flextrack up`: children outlive this process
@@ -203,9 +210,18 @@ class EmbeddedServices:
                 )
             self._launch([router])
         with transport.open_session(replace(self.settings, mode="client"), retries=5.0) as s:
+            announced = {(a.robot, a.service) for a in transport.discover(s, timeout=1.0)}
+            if self.require_bridge and (self.ctx.robot, BRIDGE) not in announced:
+                raise ServiceStartError(
+                    BRIDGE,
+                    f"no rr_bridge announced for robot {self.ctx.robot!r} on {self.endpoint}; "
+                    "start it next to the arm: python -m services.rr_bridge --url ...",
+                )
             missing: list[Instance] = []
             for inst in self.instances[1:]:
-                if transport.discover(s, inst.spec.liveliness or "*", inst.robot, 1.0):
+                # a bridge serving this robot id stands in for its emulator: never start both
+                names = ROBOT_ENDPOINTS if inst.spec.name == EMULATOR else (inst.spec.liveliness,)
+                if any((inst.robot, n) in announced for n in names):
                     self.reused.append(inst.name)
                 else:
                     missing.append(inst)
