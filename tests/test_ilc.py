@@ -15,6 +15,7 @@ from services.inference.ilc import (
     error_weights,
     identify_impulse_response,
     lti_adjoint,
+    lti_response,
     model_gradient,
     predict,
     run_ilc,
@@ -64,7 +65,7 @@ def test_ilc_converges_on_known_model(adjoint):
     if adjoint == "exact":  # one forward+backward pass per iteration when steps are accepted
         assert res.forward_passes == 0 and res.gradient_passes >= res.iterations + 1
     else:
-        assert res.gradient_passes == 0 and res.forward_passes >= 3 * res.iterations
+        assert res.gradient_passes == 0 and res.forward_passes >= res.iterations + 1
     # The model is the plant here: the refined input really tracks, q_f = q_d does not.
     true_err = np.linalg.norm(fir_plant(model, res.u, q_d[0]) - q_d)
     assert true_err < 1e-3 * np.linalg.norm(fir_plant(model, q_d, q_d[0]) - q_d)
@@ -118,3 +119,13 @@ def test_bad_inputs_are_refused_with_clear_messages():
     with pytest.raises(ValueError, match="adjoint"):
         IlcConfig(adjoint="magic")
     torch.manual_seed(0)
+
+
+def test_lti_response_is_the_linear_models_output_change():
+    model = FirForwardModel(T=12, nonlinearity=0.0).double()
+    rng = np.random.default_rng(8)
+    u = traj(rng, 60)
+    du = 1e-3 * rng.normal(size=u.shape)
+    h = identify_impulse_response(model, u[0])
+    expected = predict(model, u + du, rest=u[0]) - predict(model, u, rest=u[0])
+    np.testing.assert_allclose(lti_response(h, du), expected, atol=1e-10)

@@ -38,6 +38,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2,
                    help="torch intra-op threads (ILC and whole-trajectory passes)")  # fmt: skip
     p.add_argument("--max-ilc-iterations", type=int, default=1000)
+    p.add_argument("--ilc-adjoint", choices=["exact", "lti"], default="exact",
+                   help="ILC direction: exact VJP of the GRU (default) or the paper's "
+                   "time-reversed LTI adjoint (forward passes only)")  # fmt: skip
     add_zenoh_arguments(p)
     return p.parse_args(argv)
 
@@ -56,7 +59,10 @@ def main(argv: list[str] | None = None) -> None:
             args.models,
         )
     config = InferenceConfig(
-        robot=args.robot, models_dir=args.models, max_ilc_iterations=args.max_ilc_iterations
+        robot=args.robot,
+        models_dir=args.models,
+        max_ilc_iterations=args.max_ilc_iterations,
+        ilc_adjoint=args.ilc_adjoint,
     )
     with Node(settings, robot=args.robot, service="inference", instance=args.instance) as node:
         node.install_signal_handlers()

@@ -15,16 +15,17 @@ Direction (`IlcConfig.adjoint`):
   step, with no LTI approximation of a GRU whose gain depends on the pose.
 - "lti": the paper's variant. G is approximated by the model's impulse response h(0..T)
   (J x J each), identified once by finite differences at rest; G* e is the time-reversed
-  convolution sum_k h(k)^T e(t+k). Forward passes only (no backprop); the
-  direction is approximate, so the line search may stop earlier.
+  convolution sum_k h(k)^T e(t+k). No backprop: alpha minimises the linearised error
+  |e - alpha G d|^2 in closed form and one forward pass checks it, so an iteration costs one
+  forward pass (~1/3 of an exact iteration). The direction is only as good as the LTI fit.
 
 Line search (1-D, on the model): exact variant, one forward+backward pass per trial step:
 alpha = the minimiser of the previous iteration's parabola (1 at first: a residual model is
 near identity), accepted on sufficient decrease (Armijo), else the minimiser of the parabola
 through L(0), L'(0) = -<g, d> and the trial (backtracking). The pass that tests a step also
-yields the next gradient, so an iteration costs one forward+backward pass. LTI variant:
-parabola through three forward-only evaluations. Only steps that decrease L are taken, so the
-error history is monotone by construction.
+yields the next gradient, so an iteration costs one forward+backward pass. LTI variant: see
+above, with a parabola through three forward-only evaluations as the fallback. Only steps
+that decrease L are taken, so the error history is monotone by construction.
 
 Start of the trajectory: for t < T-1 the window of row t reaches before t = 0. The model is told
 the robot rested at a fixed command `rest` (default q_d(0)) before the trajectory: the
@@ -60,7 +61,8 @@ class IlcConfig:
     max_iterations: int = 50  # cap: the loop also stops when it no longer improves
     tolerance: float = 1e-4  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad)
     adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
-    floor: float = 1e-6  # rad RMS: stop below this, the float32 resolution of the model output
+    floor: float = 1e-5  # rad RMS: stop below this; far below any learned model's accuracy
+    # (test RMS ~1e-3 rad) and encoder resolution, so further passes would chase float noise
     start_weight: float = 1.0  # weight of outputs t < T whose windows are padded with u(0)
     initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
@@ -255,6 +257,15 @@ def identify_impulse_response(
     return h
 
 
+def lti_response(h: np.ndarray, du: np.ndarray) -> np.ndarray:
+    """(G du)(t) = sum_k h(k) du(t-k), du = 0 before t = 0: the linearised output change for
+    an input change du (N, J) rad (the rest before the trajectory is fixed)."""
+    K, J = h.shape[0], du.shape[1]
+    padded = np.vstack([np.zeros((K - 1, J)), du])
+    past = np.lib.stride_tricks.sliding_window_view(padded, K, axis=0)  # (N, J, K): du(t-K+1+k)
+    return np.einsum("njk,kij->ni", past[:, :, ::-1], h)
+
+
 def lti_adjoint(h: np.ndarray, error: np.ndarray) -> np.ndarray:
     """(G* e)(t) = sum_k h(k)^T e(t+k): the time-reversed convolution, (N, J) rad."""
     K, J = h.shape[0], error.shape[1]
@@ -311,7 +322,7 @@ def run_ilc(
         if cfg.adjoint == "exact":
             step = _armijo_step(obj, u, d, L, -float((g * d).sum()), trial, cfg)
         else:
-            step = _parabolic_step(obj, u, d, L, trial, cfg)
+            step = _lti_step(obj, u, d, L, e, h, trial, cfg)
         if step is None:
             reason, converged = "no descent along the direction (local minimum)", True
             break
@@ -360,6 +371,32 @@ def _armijo_step(
             return a, float(np.clip(a_star, a / 4, 4 * a)), u_new, L1, g1, e1
         a = float(np.clip(a_star, 0.1 * a, 0.5 * a))
     return None
+
+
+def _lti_step(
+    obj: _Objective,
+    u: Tensor,
+    d: Tensor,
+    L0: float,
+    e: Tensor,
+    h: np.ndarray,
+    a1: float,
+    cfg: IlcConfig,
+) -> Step | None:
+    """LTI variant: alpha minimising the linearised error |e - alpha G d|_w^2 in closed form
+    (numpy, no model pass), checked with one forward pass; the parabolic search otherwise."""
+    Gd = lti_response(h, d.double().numpy())
+    w = obj.w.double().numpy()
+    en = e.double().numpy()
+    den = float((w * Gd * Gd).sum())
+    if den > 0:
+        a = float((w * en * Gd).sum()) / den
+        if a > 0:
+            u_new = u - a * d
+            La, ea = obj.error(u_new)
+            if La < L0:
+                return a, a, u_new, La, None, ea
+    return _parabolic_step(obj, u, d, L0, a1, cfg)
 
 
 def _parabolic_step(

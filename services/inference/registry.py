@@ -121,9 +121,7 @@ class ModelRegistry:
         (wrong robot, damaged) raises ValueError and the current set is kept."""
         report = self.scan(directory)
         if strict and report.errors:
-            raise ValueError(
-                f"not reloading from {report.directory}: " + "; ".join(report.errors)
-            )
+            raise ValueError(f"not reloading from {report.directory}: " + "; ".join(report.errors))
         if not Path(directory).is_dir():
             log.warning("models directory %s does not exist: no models loaded", directory)
         for err in report.errors:

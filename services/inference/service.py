@@ -56,6 +56,7 @@ class InferenceConfig:
     robot: str  # robot id: the key prefix flextrack/<robot>/
     models_dir: Path  # where forward.pt / inverse.pt are (re)loaded from
     max_ilc_iterations: int = 1000  # refuse requests above this: bounds one request's time
+    ilc_adjoint: str = "exact"  # "exact" (autograd VJP) or "lti" (paper's variant, ~3x faster)
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 
@@ -153,7 +154,11 @@ class InferenceService:
             )
             self.node.session.put(progress_key, encode(msg))
 
-        cfg = IlcConfig(max_iterations=req.max_iterations, tolerance=req.tolerance)
+        cfg = IlcConfig(
+            max_iterations=req.max_iterations,
+            tolerance=req.tolerance,
+            adjoint=self.config.ilc_adjoint,
+        )
         # One ILC at a time: the queryable has a single worker thread (Node.serve).
         res = run_ilc(m.model, req.desired, u0=req.initial, config=cfg, progress=progress)
         log.info(

@@ -1,0 +1,238 @@
+"""Benchmarks of the inference service's logic, and of the live service over Zenoh.
+
+    python -m services.inference.bench ilc --models runs/models --json
+    python -m services.inference.bench inference --models runs/models --json
+    python -m services.inference.bench zenoh --robot baxter --streams 4 --json   # live service
+
+`ilc`: wall time for RNN + ILC to converge on a 2500-step trajectory and the error per
+iteration. `inference`: whole-trajectory BRNN filter time and per-sample streaming latency
+in process. `zenoh`: per-sample round trip through a running service (publish q_d(t) ->
+receive q_f(t - L)), p50/p99, for several concurrent streams, and their throughput. Without
+--models (or with no checkpoint there) the in-process benchmarks use untrained models of the
+default architecture with a random output head (same cost per pass as trained ones; the ILC
+iteration count differs).
+Pure functions; the coordinator runs this module as a process (it must not import it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+import zenoh
+
+from services.inference.feedforward import StreamingFilter, brnn_filter
+from services.inference.ilc import IlcConfig, run_ilc
+from services.inference.models import ModelConfig, build_model
+from services.inference.registry import ModelRegistry
+from shared import keys
+from shared.codec import decode, encode
+from shared.messages import FeedforwardSample, InfoRequest, ModelInfo, StreamSample
+from shared.robot_description import load_arm
+from shared.transport import add_zenoh_arguments, open_session, request, settings_from_args
+
+
+def demo_trajectory(N: int = 2500, seed: int = 0, rate_hz: float = 100.0) -> np.ndarray:
+    """A multi-joint sinusoid about home within the joint limits, at rest at both ends,
+    (N, 7) rad: the paper's test-trajectory shape."""
+    arm = load_arm()
+    rng = np.random.default_rng(seed)
+    t = np.arange(N) / rate_hz
+    span = np.minimum(arm.home - arm.lower, arm.upper - arm.home)
+    amp = 0.3 * span * rng.uniform(0.5, 1.0, arm.dof)
+    freq = rng.uniform(0.1, 0.4, arm.dof)  # Hz
+    env = np.sin(np.pi * t / t[-1]) ** 2
+    return arm.home + env[:, None] * amp * np.sin(2 * np.pi * freq * t[:, None])
+
+
+def _percentiles_ms(seconds: list[float]) -> dict:
+    a = np.asarray(seconds) * 1e3
+    return {
+        "p50_ms": float(np.percentile(a, 50)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+        "samples": len(a),
+    }
+
+
+def bench_ilc(model: torch.nn.Module, q_d: np.ndarray, config: IlcConfig | None = None) -> dict:
+    """Time RNN + ILC to convergence; error per iteration (l2, rad)."""
+    res = run_ilc(model, q_d, config=config or IlcConfig())
+    passes = res.forward_passes + res.gradient_passes
+    return {
+        "samples": len(q_d),
+        "seconds": res.seconds,
+        "iterations": res.iterations,
+        "error_history": res.error_history,
+        "error_rms_rad": [e / np.sqrt(q_d.size) for e in res.error_history],
+        "forward_passes": res.forward_passes,
+        "gradient_passes": res.gradient_passes,
+        "seconds_per_pass": res.seconds / max(passes, 1),
+        "converged": res.converged,
+        "reason": res.reason,
+        "torch_threads": torch.get_num_threads(),
+    }
+
+
+def bench_filter(model: torch.nn.Module, q_d: np.ndarray, repeats: int = 3) -> dict:
+    """Whole-trajectory BRNN filter wall time (one batched call), best and median of repeats."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        brnn_filter(model, q_d)
+        times.append(time.perf_counter() - t0)
+    return {"samples": len(q_d), "best_s": min(times), "median_s": statistics.median(times)}
+
+
+def bench_stream_inprocess(
+    model: torch.nn.Module, q_d: np.ndarray, fast: bool = True, warmup: int = 30
+) -> dict:
+    """Per-sample StreamingFilter.push latency (the compute part of the streaming path)."""
+    f = StreamingFilter(model, fast=fast)
+    times = []
+    for t, x in enumerate(q_d):
+        t0 = time.perf_counter()
+        f.push(t, x)
+        times.append(time.perf_counter() - t0)
+    return {"fast_path": f.uses_fast_path, **_percentiles_ms(times[warmup:])}
+
+
+def bench_stream_zenoh(
+    session: zenoh.Session,
+    robot: str,
+    samples: int = 500,
+    streams: int = 1,
+    rate_hz: float = 100.0,
+    timeout: float = 10.0,
+) -> dict:
+    """Round trip through a running inference service: for each output q_f(s), the time from
+    publishing q_d(s + L) (the newest sample it needs) to receiving q_f(s). `streams` sessions
+    run concurrently, each at `rate_hz` (0: as fast as possible, for throughput)."""
+    info = request(session, keys.inference_info(robot), InfoRequest(), ModelInfo, timeout)
+    if "inverse" not in info.models:
+        raise RuntimeError(f"the inference service of robot {robot!r} has no inverse model")
+    T = int(info.models["inverse"]["window"])
+    L = T - 1 - T // 2
+    q_d = demo_trajectory(samples)
+    results = []
+
+    def one(name: str) -> None:
+        sent: dict[int, float] = {}
+        got: dict[int, float] = {}
+        service_lat: list[float] = []
+        done = threading.Event()
+
+        def on(sample: zenoh.Sample) -> None:
+            msg = decode(sample.payload.to_bytes(), FeedforwardSample)
+            got[msg.index] = time.perf_counter()
+            service_lat.append(msg.latency_s)
+            if len(got) >= samples:
+                done.set()
+
+        sub = session.declare_subscriber(keys.stream_feedforward(robot, name), on)
+        pub = session.declare_publisher(
+            keys.stream_desired(robot, name), priority=zenoh.Priority.REAL_TIME, express=True
+        )
+        time.sleep(0.3)  # let both declarations reach the router
+        start = time.perf_counter()
+        for t, x in enumerate(q_d):
+            if rate_hz > 0:
+                time.sleep(max(0.0, start + t / rate_hz - time.perf_counter()))
+            sent[t] = time.perf_counter()
+            msg = StreamSample(seq=t, stamp=time.time(), position=x, end=t == samples - 1)
+            pub.put(encode(msg))
+        done.wait(timeout)
+        elapsed = max(got.values(), default=start) - start
+        sub.undeclare()
+        pub.undeclare()
+        rtt = [got[s] - sent[s + L] for s in got if s + L in sent]
+        results.append((rtt, service_lat, len(got), elapsed))
+
+    names = [f"bench{uuid.uuid4().hex[:6]}{i}" for i in range(streams)]
+    threads = [threading.Thread(target=one, args=(n,)) for n in names]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    rtt = [x for r in results for x in r[0]]
+    svc = [x for r in results for x in r[1]]
+    received = sum(r[2] for r in results)
+    return {
+        "streams": streams,
+        "rate_hz": rate_hz,
+        "window": T,
+        "lookahead_samples": L,
+        "received": received,
+        "expected": streams * samples,
+        "round_trip": _percentiles_ms(rtt) if rtt else {},
+        "service_latency": _percentiles_ms(svc) if svc else {},
+        "throughput_samples_per_s": received / max(max(r[3] for r in results), 1e-9),
+    }
+
+
+def _models(models_dir: Path | None) -> tuple[torch.nn.Module, torch.nn.Module, str]:
+    arm = load_arm()
+    loaded = {}
+    if models_dir is not None:
+        registry = ModelRegistry(arm.fingerprint(), arm.dof)
+        loaded = {n: m.model for n, m in registry.load(models_dir).models.items()}
+    source = {n: "checkpoint" for n in loaded}
+    for kind in ("forward", "inverse"):
+        if kind not in loaded:
+            torch.manual_seed(0)
+            model = build_model(ModelConfig.default(kind, arm.dof)).eval()
+            with torch.no_grad():  # a zero head would be the identity: nothing for ILC to do
+                for prm in model.head.parameters():
+                    prm.normal_(0.0, 0.1)
+            loaded[kind] = model
+            source[kind] = "untrained default architecture, random head"
+    return loaded["forward"], loaded["inverse"], json.dumps(source)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m services.inference.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("what", choices=["ilc", "inference", "zenoh"])
+    p.add_argument("--models", type=Path, default=None, help="checkpoint directory")
+    p.add_argument("--robot", default=keys.DEFAULT_ROBOT)
+    p.add_argument("--samples", type=int, default=2500)
+    p.add_argument("--streams", type=int, default=1)
+    p.add_argument("--rate", type=float, default=100.0, help="Hz per stream (0: flat out)")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--adjoint", choices=["exact", "lti"], default="exact", help="ILC variant")
+    p.add_argument("--json", action="store_true")
+    add_zenoh_arguments(p)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.what == "zenoh":
+        session = open_session(settings_from_args(args))
+        try:
+            out = bench_stream_zenoh(session, args.robot, min(args.samples, 1000), args.streams,
+                                     args.rate)  # fmt: skip
+        finally:
+            session.close()
+    else:
+        forward, inverse, source = _models(args.models)
+        q_d = demo_trajectory(args.samples)
+        if args.what == "ilc":
+            cfg = IlcConfig(adjoint=args.adjoint)
+            out = {"models": json.loads(source), "ilc": bench_ilc(forward, q_d, cfg)}
+        else:
+            out = {
+                "models": json.loads(source),
+                "filter": bench_filter(inverse, q_d),
+                "stream_fast": bench_stream_inprocess(inverse, q_d[:1000]),
+                "stream_torch": bench_stream_inprocess(inverse, q_d[:1000], fast=False),
+            }
+    print(json.dumps(out, indent=None if args.json else 2))
+
+
+if __name__ == "__main__":
+    main()
