@@ -321,3 +321,14 @@ def test_network_twists_bad_samples_reset_and_shutdown(network, tmp_path: Path) 
         rc = stop(proc, log)
     assert rc == 0, log.read_text()[-2000:]
     assert "teleop stopped" in log.read_text()
+
+
+def test_cli_bench_prints_json(capsys) -> None:
+    import json
+
+    from services.teleop.__main__ import main
+
+    assert main(["--bench", "--bench-ticks", "10", "--bench-seconds", "0.1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["qp"]["n_ticks"] == 10 and out["qp"]["p50_ms"] <= out["qp"]["p99_ms"]
+    assert out["deadline"]["ticks"] + out["deadline"]["skipped"] >= 1

@@ -18,6 +18,10 @@ python -m services.teleop --script s.json --rt-priority 10
 # start somewhere else than arm.home (7 joint angles, rad)
 python -m services.teleop --script s.csv --start 0.1,-0.6,0,1.3,0,0.3,0
 
+# benchmark without Zenoh: QP solve time p50/p99 and 100 Hz deadline misses, JSON on stdout
+# (what `flextrack bench teleop` runs, so the coordinator need not import this package)
+python -m services.teleop --bench --bench-ticks 2000 --bench-seconds 60 --rt-priority 10
+
 # regenerate the shipped random-user session (seeded, deterministic)
 python -m services.teleop --write-random-user services/teleop/sessions/random_user.json
 """
@@ -25,6 +29,7 @@ python -m services.teleop --write-random-user services/teleop/sessions/random_us
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 
@@ -87,8 +92,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--write-random-user", metavar="OUT", help="write the seeded random-user script, exit"
     )
     parser.add_argument("--seed", type=int, default=RANDOM_USER_SEED, help="random-user seed")
+    parser.add_argument("--bench", action="store_true", help="print benchmark JSON, exit")
+    parser.add_argument("--bench-ticks", type=int, default=2000, help="QP solves to time")
+    parser.add_argument(
+        "--bench-seconds", type=float, default=60.0, help="real-time run for deadline misses"
+    )
     add_zenoh_arguments(parser)
     return parser
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from services.teleop.bench import benchmark_qp, measure_deadline_misses
+
+    if args.rt_priority:
+        try_realtime_priority(args.rt_priority)
+    config = TeleopConfig(hold_orientation=args.hold_orientation, rate_hz=args.rate)
+    result = {"qp": benchmark_qp(args.bench_ticks, config)}
+    if args.bench_seconds > 0:
+        result["deadline"] = measure_deadline_misses(args.bench_seconds, config)
+    print(json.dumps(result, indent=1))
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {path}")
         return 0
     settings = settings_from_args(args)
+    if args.bench:
+        return _bench(args)
     try:
         config = TeleopConfig(
             eps_r=args.eps_r, eps_p=args.eps_p, rate_hz=args.rate,
