@@ -131,3 +131,12 @@ def test_fast_path_refuses_a_model_it_does_not_reproduce():
     m.forward = lambda w: torch.zeros(w.shape[0], 7) + 1.0  # not what the numpy path computes
     assert FastBiGRUWindow.build(m) is None
     assert FastBiGRUWindow.build(random_model("forward", window=8)) is None  # not bidirectional
+
+
+def test_streaming_benchmark_helpers(model):
+    from services.inference.bench import bench_filter, bench_stream_inprocess
+
+    q = traj(np.random.default_rng(8), 120)
+    out = bench_stream_inprocess(model, q, warmup=10)
+    assert out["fast_path"] and out["samples"] == 110 and 0 < out["p50_ms"] <= out["p99_ms"]
+    assert bench_filter(model, q, repeats=2)["samples"] == 120

@@ -129,3 +129,14 @@ def test_lti_response_is_the_linear_models_output_change():
     h = identify_impulse_response(model, u[0])
     expected = predict(model, u + du, rest=u[0]) - predict(model, u, rest=u[0])
     np.testing.assert_allclose(lti_response(h, du), expected, atol=1e-10)
+
+
+def test_ilc_benchmark_helper_reports_convergence():
+    from services.inference.bench import bench_ilc, demo_trajectory
+
+    q_d = demo_trajectory(300)
+    assert q_d.shape == (300, 7)
+    np.testing.assert_allclose(q_d[0], q_d[-1], atol=1e-9)  # at rest at home at both ends
+    out = bench_ilc(FirForwardModel(T=10), q_d, IlcConfig(max_iterations=20))
+    assert out["converged"] and out["iterations"] == len(out["error_history"]) - 1
+    assert out["gradient_passes"] >= out["iterations"] and out["seconds_per_pass"] > 0

@@ -1,4 +1,5 @@
-"""The inference service over real Zenoh: a router here, the service in its own process."""
+"""The inference service: its handlers with a fake node, then the real process over Zenoh
+(a router here, the service in its own process)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,12 @@ import zenoh
 from inference_fixtures import random_model, write_checkpoint
 from inference_fixtures import smooth_trajectory as traj
 
+from services.inference.bench import bench_stream_zenoh
 from services.inference.feedforward import brnn_filter
 from services.inference.ilc import model_gradient
 from services.inference.models import load_checkpoint
+from services.inference.registry import ModelRegistry
+from services.inference.service import InferenceConfig, InferenceService
 from shared import keys
 from shared.codec import decode, encode
 from shared.messages import (
@@ -35,6 +39,7 @@ from shared.messages import (
 from shared.robot_description import load_arm
 from shared.transport import (
     RemoteError,
+    RequestRejected,
     Router,
     ZenohSettings,
     free_port,
@@ -43,11 +48,111 @@ from shared.transport import (
     wait_for_service,
 )
 
-pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[1]
 ROBOT, EMPTY = "inftest", "infempty"
 FP = load_arm().fingerprint()
 T = 10
+
+
+# --- handlers with a fake node (no Zenoh) --------------------------------------------------
+
+
+class FakePublisher:
+    def __init__(self, key: str, log: list):
+        self.key, self.log, self.undeclared = key, log, False
+
+    def put(self, payload: bytes) -> None:
+        self.log.append((self.key, decode(payload, FeedforwardSample)))
+
+    def undeclare(self) -> None:
+        self.undeclared = True
+
+
+class FakeNode:
+    """The parts of shared.transport.Node the service uses, recording what it publishes."""
+
+    def __init__(self):
+        self.published: list = []
+        self.publishers: list[FakePublisher] = []
+        self.session = self
+        self._seq = 0
+
+    def next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def declare_publisher(self, key, **_):
+        pub = FakePublisher(str(key), self.published)
+        self.publishers.append(pub)
+        return pub
+
+    def put(self, key, payload) -> None:
+        self.published.append((str(key), payload))
+
+
+def core(models: Path, timeout: float = 60.0):
+    registry = ModelRegistry(FP, 7)
+    registry.load(models)
+    node = FakeNode()
+    cfg = InferenceConfig(robot=ROBOT, models_dir=models, session_timeout_s=timeout)
+    return InferenceService(node, cfg, registry), node, registry
+
+
+def sample(t: int, x: np.ndarray, **kw) -> StreamSample:
+    return StreamSample(seq=t, stamp=0.0, position=x, **kw)
+
+
+def test_stream_sessions_models_and_expiry_without_zenoh(tmp_path):
+    empty = tmp_path / "none"
+    empty.mkdir()
+    svc, node, registry = core(empty, timeout=0.05)
+    q = traj(np.random.default_rng(9), 30)
+    key = keys.stream_desired(ROBOT, "a")
+    svc.handle_stream(sample(0, q[0]), key)  # no model: dropped, nothing declared
+    assert node.publishers == [] and node.published == []
+    write_checkpoint(tmp_path / "inverse.pt", random_model("inverse", window=T, seed=3), FP)
+    registry.load(tmp_path)
+    for t, x in enumerate(q):
+        svc.handle_stream(sample(t, x, end=t == len(q) - 1), key)
+    out = {m.index: m for k, m in node.published}
+    assert sorted(out) == list(range(30))
+    assert {k for k, _ in node.published} == {keys.stream_feedforward(ROBOT, "a")}
+    inv = registry.get("inverse").model
+    np.testing.assert_allclose(
+        [out[i].feedforward for i in range(30)], brnn_filter(inv, q), atol=2e-5
+    )
+    # a reload between streams: the session's next stream uses the new model
+    write_checkpoint(tmp_path / "inverse.pt", random_model("inverse", window=T, seed=4), FP)
+    registry.load(tmp_path)
+    node.published.clear()
+    for t, x in enumerate(q):
+        svc.handle_stream(sample(t, x, reset=t == 0, end=t == len(q) - 1), key)
+    got = np.array([m.feedforward for _, m in sorted(node.published, key=lambda km: km[1].index)])
+    np.testing.assert_allclose(got, brnn_filter(registry.get("inverse").model, q), atol=2e-5)
+    # an idle session is closed when another one opens
+    time.sleep(0.1)
+    svc.handle_stream(sample(0, q[0]), keys.stream_desired(ROBOT, "b"))
+    assert node.publishers[0].undeclared and set(svc._sessions) == {"b"}
+
+
+def test_handlers_reject_bad_requests_without_zenoh(tmp_path):
+    write_checkpoint(tmp_path / "forward.pt", random_model("forward", window=T), FP)
+    svc, _, _ = core(tmp_path)
+    q = traj(np.random.default_rng(10), 30)
+    with pytest.raises(RequestRejected, match="no 'inverse' model loaded") as exc:
+        svc.handle_filter(FilterRequest(1, 0.0, q))
+    assert exc.value.code == "unknown_model"
+    with pytest.raises(RequestRejected, match="'forward' is for ILC"):
+        svc.handle_filter(FilterRequest(1, 0.0, q, model="forward"))
+    with pytest.raises(RequestRejected, match="at least T=10"):
+        svc.handle_gradient(GradientRequest(1, 0.0, q[:5], q[:5]))
+    with pytest.raises(RequestRejected, match="tolerance"):
+        svc.handle_ilc(IlcRequest(1, 0.0, q, tolerance=-1.0))
+    rep = svc.handle_ilc(IlcRequest(1, 0.0, q, max_iterations=3))
+    assert rep.feedforward.shape == q.shape and len(rep.error_history) <= 4
+
+
+# --- the real process over Zenoh -----------------------------------------------------------
 
 
 def start_service(endpoint: str, robot: str, models: Path) -> subprocess.Popen:
@@ -94,6 +199,7 @@ def local(models: Path, name: str):
     return load_checkpoint(models / f"{name}.pt", FP)[0]
 
 
+@pytest.mark.integration
 def test_info_filter_and_gradient_match_in_process(net):
     session, models, _ = net
     info = ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo)
@@ -113,6 +219,7 @@ def test_info_filter_and_gradient_match_in_process(net):
                                atol=1e-5)  # fmt: skip
 
 
+@pytest.mark.integration
 def test_ilc_reports_progress_and_reduces_error(net):
     session, _, _ = net
     got: list[IlcProgress] = []
@@ -135,6 +242,7 @@ def test_ilc_reports_progress_and_reduces_error(net):
     np.testing.assert_allclose([p.error for p in got], hist)
 
 
+@pytest.mark.integration
 def test_bad_requests_are_refused_and_service_keeps_serving(net):
     session, _, _ = net
     q_d = traj(np.random.default_rng(3), 40)
@@ -158,6 +266,7 @@ def test_bad_requests_are_refused_and_service_keeps_serving(net):
     assert ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo).models
 
 
+@pytest.mark.integration
 def test_service_without_models_starts_and_refuses_clearly(net):
     session, _, _ = net
     assert ask(session, keys.inference_info(EMPTY), InfoRequest(), ModelInfo).models == {}
@@ -177,6 +286,7 @@ def run_stream(session, robot: str, name: str, q: np.ndarray, out: dict) -> None
     pub.undeclare()
 
 
+@pytest.mark.integration
 def test_streams_per_session_equal_the_batch_filter(net):
     session, models, _ = net
     rng = np.random.default_rng(5)
@@ -193,10 +303,16 @@ def test_streams_per_session_equal_the_batch_filter(net):
     time.sleep(0.3)
     threads = [threading.Thread(target=run_stream, args=(session, ROBOT, n, q, received[n]))
                for n, q in streams.items()]  # fmt: skip
+    # an ILC request in flight at the same time must not stop the streams
+    ilc = IlcRequest(9, 0.0, traj(rng, 1500), max_iterations=50, tolerance=0.0)
+    ilc_reply: list = []
+    threads.append(threading.Thread(target=lambda: ilc_reply.append(
+        ask(session, keys.inference_ilc(ROBOT), ilc, FeedforwardResponse))))  # fmt: skip
     for th in threads:
         th.start()
     for th in threads:
         th.join()
+    assert ilc_reply and ilc_reply[0].feedforward.shape == (1500, 7)
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and any(
         len(received[n]) < len(q) for n, q in streams.items()
@@ -212,6 +328,7 @@ def test_streams_per_session_equal_the_batch_filter(net):
         assert all(received[n][i].latency_s > 0 for i in range(len(q)))
 
 
+@pytest.mark.integration
 def test_reload_swaps_models_and_refuses_foreign_checkpoints(net):
     session, _models, factory = net
     before = ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo).models
@@ -231,3 +348,11 @@ def test_reload_swaps_models_and_refuses_foreign_checkpoints(net):
     assert ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo).models == info.models
     info = ask(session, keys.inference_reload(ROBOT), ReloadRequest(4, 0.0), ModelInfo)
     assert info.models == before
+
+
+@pytest.mark.integration
+def test_zenoh_stream_benchmark_runs_concurrent_streams(net):
+    session, _, _ = net
+    out = bench_stream_zenoh(session, ROBOT, samples=80, streams=3, rate_hz=0.0)
+    assert out["received"] == out["expected"] == 240 and out["lookahead_samples"] == 4
+    assert out["round_trip"]["samples"] == 3 * (80 - 4) and out["throughput_samples_per_s"] > 0

@@ -153,7 +153,8 @@ def bench_stream_zenoh(
         sub.undeclare()
         pub.undeclare()
         rtt = [got[s] - sent[s + L] for s in got if s + L in sent]
-        results.append((rtt, service_lat, len(got), elapsed))
+        missing = sorted(set(range(samples)) - set(got))
+        results.append((rtt, service_lat, len(got), elapsed, missing))
 
     names = [f"bench{uuid.uuid4().hex[:6]}{i}" for i in range(streams)]
     threads = [threading.Thread(target=one, args=(n,)) for n in names]
@@ -174,6 +175,7 @@ def bench_stream_zenoh(
         "round_trip": _percentiles_ms(rtt) if rtt else {},
         "service_latency": _percentiles_ms(svc) if svc else {},
         "throughput_samples_per_s": received / max(max(r[3] for r in results), 1e-9),
+        "missing_indices": [r[4][:20] for r in results],  # per stream, first 20
     }
 
 
