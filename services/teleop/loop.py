@@ -59,16 +59,17 @@ class LoopStats:
         return self.missed / total if total else 0.0
 
     def summary(self) -> dict:
-        work = np.array(self.work_s) if self.work_s else np.zeros(1)
-        return {
+        out = {
             "ticks": self.ticks,
             "missed": self.missed,
             "skipped": self.skipped,
             "miss_share": self.miss_share,
             "max_late_ms": 1e3 * self.max_late_s,
-            "work_p50_ms": 1e3 * float(np.percentile(work, 50)),
-            "work_p99_ms": 1e3 * float(np.percentile(work, 99)),
         }
+        if self.work_s:  # only when the loop recorded per-tick work times
+            out["work_p50_ms"] = 1e3 * float(np.percentile(self.work_s, 50))
+            out["work_p99_ms"] = 1e3 * float(np.percentile(self.work_s, 99))
+        return out
 
 
 def sleep_until(deadline_s: float, should_stop: Callable[[], bool]) -> None:
