@@ -63,9 +63,12 @@ def _mount(module_app: typer.Typer, target: typer.Typer) -> None:
 
 
 def _register() -> None:
-    from services.coordinator import cmd_bench, cmd_experiments
+    from services.coordinator import cmd_bench, cmd_data, cmd_demo, cmd_deploy, cmd_experiments
 
+    _mount(cmd_demo.commands, app)
+    _mount(cmd_data.commands, app)
     _mount(cmd_experiments.commands, app)
+    _mount(cmd_deploy.commands, app)
     _mount(cmd_bench.commands, bench)
 
 

@@ -16,7 +16,7 @@ import typer
 from rich.table import Table
 
 from services.coordinator import trajectories
-from services.coordinator.cartesian import joint_path, square_path
+from services.coordinator.cartesian import SquareSpec, joint_path, square_path
 from services.coordinator.context import CliContext
 from services.coordinator.coupling import coupling_trajectory, peak_deviation, plot_coupling
 from services.coordinator.experiments import (
@@ -58,14 +58,17 @@ def use_models(env: Live, directory: Path) -> dict:
     return {"models_dir": str(directory), "models": info.models}
 
 
-def study_trajectory(name: str) -> np.ndarray:
+def study_trajectory(name: str, samples: int = 2500) -> np.ndarray:
+    """The study's desired joint trajectory; `samples` < 2500 shortens it (quick runs)."""
     arm = load_arm()
+    params = trajectories.GeneratorParams(n_samples=samples)
     if name == "sinusoid":
-        return trajectories.test_sinusoid(arm)
+        return trajectories.test_sinusoid(arm, params)
     if name == "random":
-        return trajectories.test_random(arm)
+        return trajectories.test_random(arm, params)
     if name == "cartesian":
-        return joint_path(arm, square_path(arm))
+        spec = SquareSpec() if samples >= 2500 else SquareSpec(laps=1, rest_seconds=0.5)
+        return joint_path(arm, square_path(arm, spec))
     raise typer.BadParameter(f"unknown study {name!r}; choose from {', '.join(STUDIES)}")
 
 
@@ -88,25 +91,25 @@ def print_study(study: StudyResult) -> None:
 
 
 def run_named_study(
-    ctx: CliContext, env: Live, name: str, cfg: ExperimentConfig, provenance: dict
+    ctx: CliContext,
+    env: Live,
+    name: str,
+    cfg: ExperimentConfig,
+    provenance: dict,
+    samples: int = 2500,
+    teleop_script: Path | None = None,
 ) -> StudyResult:
+    """Run a study and save it under WORKDIR/studies for `report`."""
     if name == "teleop":
         from services.coordinator.teleop_loop import run_teleop_study
 
-        study = run_teleop_study(ctx, env, cfg.gain, log=console.print)
+        study = run_teleop_study(ctx, env, cfg.gain, log=console.print, script_path=teleop_script)
     else:
-        q_d = study_trajectory(name)
+        q_d = study_trajectory(name, samples)
         study = run_study(
-            name,
-            STUDIES[name],
-            q_d,
-            env.robot,
-            env.inference,
-            load_arm(),
-            cfg,
-            cartesian=name == "cartesian",
-            log=console.print,
-        )
+            name, STUDIES[name], q_d, env.robot, env.inference, load_arm(), cfg,
+            cartesian=name == "cartesian", log=console.print,
+        )  # fmt: skip
     study.provenance.update(provenance)
     save_study(study, ctx.workdir / "studies")
     return study

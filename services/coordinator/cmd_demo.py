@@ -1,0 +1,235 @@
+"""`flextrack demo`: the whole pipeline, end to end, against live services.
+
+    flextrack demo            # reduced scale, < 20 min on 2 cores
+    flextrack demo --full     # paper scale: 500 trajectories, 10000 iterations per model
+    flextrack demo --fresh    # redo every step instead of reusing what is on disk
+
+Steps: start (or reuse) the services; Fig. 2 coupling test; collect the training set on every
+emulator; train the forward GRU and the bidirectional GRU; load them into the inference
+service; run the four studies; Fig. 5; write the report. Each step's output lands in
+WORKDIR and is reused on a re-run (the dataset resumes, trained checkpoints and finished
+studies are kept unless --fresh).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from services.coordinator.cmd_data import (
+    collect_cmd,
+    default_dataset,
+    manipulability_cmd,
+    train_cmd,
+)
+from services.coordinator.cmd_experiments import (
+    STUDIES,
+    print_study,
+    run_coupling,
+    run_named_study,
+    use_models,
+)
+from services.coordinator.experiments import ExperimentConfig
+from services.coordinator.live import live
+from services.coordinator.output import console
+from services.coordinator.report import write_report
+from services.coordinator.study_store import load_study
+from shared.dataset import Dataset
+from shared.robot_description import load_arm
+
+commands = typer.Typer()
+
+
+@dataclass(frozen=True)
+class Scale:
+    n_random: int
+    n_sinusoid: int
+    length: int
+    forward_iterations: int
+    inverse_iterations: int
+
+
+QUICK = Scale(
+    n_random=12, n_sinusoid=48, length=2500, forward_iterations=1500, inverse_iterations=1500
+)
+FULL = Scale(
+    n_random=100, n_sinusoid=400, length=2500, forward_iterations=10000, inverse_iterations=10000
+)
+
+
+def _step(title: str) -> float:
+    console.rule(f"[bold]{title}")
+    return time.perf_counter()
+
+
+def _trained(
+    state_file: Path, kind: str, dataset_fp: str, iterations: int, checkpoint: Path
+) -> bool:
+    if not checkpoint.exists() or not state_file.exists():
+        return False
+    state = json.loads(state_file.read_text()).get(kind, {})
+    return state.get("dataset") == dataset_fp and state.get("iterations") == iterations
+
+
+def _mark_trained(state_file: Path, kind: str, dataset_fp: str, iterations: int) -> None:
+    state = json.loads(state_file.read_text()) if state_file.exists() else {}
+    state[kind] = {"dataset": dataset_fp, "iterations": iterations, "finished": time.time()}
+    tmp = state_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(state_file)
+
+
+@commands.command()
+def demo(
+    ctx: typer.Context,
+    full: bool = typer.Option(
+        False, "--full", help="paper scale (500 trajectories, 10000 iterations)"
+    ),
+    fresh: bool = typer.Option(False, "--fresh", help="redo every step, reuse nothing"),
+    emulators: int = typer.Option(2, help="emulator instances to start for data collection"),
+    gain: float = typer.Option(ExperimentConfig.gain, "--gain", "-k", help="feedback gain k"),
+    n_random: int = typer.Option(None, "--random", help="override: random training trajectories"),
+    n_sinusoid: int = typer.Option(
+        None, "--sinusoid", help="override: sinusoid training trajectories"
+    ),
+    length: int = typer.Option(None, "--length", help="override: samples per training trajectory"),
+    iterations: int = typer.Option(
+        None, "--iterations", help="override: training iterations per model"
+    ),
+    study_samples: int = typer.Option(
+        2500, help="samples of the sinusoid/random/Cartesian test paths"
+    ),
+    teleop_script: Path = typer.Option(
+        None, help="teleop input script (default: the shipped random user)"
+    ),
+    robot_ilc: int = typer.Option(
+        ExperimentConfig.robot_ilc_iterations, help="extra robot ILC iterations"
+    ),
+    limit: int = typer.Option(
+        ExperimentConfig.limit_iterations, help="robot ILC iterations for the limit"
+    ),
+) -> None:
+    """Start services, collect, train both models, run all four studies, write the report."""
+    c = ctx.obj
+    base = FULL if full else QUICK
+    scale = Scale(
+        n_random=base.n_random if n_random is None else n_random,
+        n_sinusoid=base.n_sinusoid if n_sinusoid is None else n_sinusoid,
+        length=base.length if length is None else length,
+        forward_iterations=base.forward_iterations if iterations is None else iterations,
+        inverse_iterations=base.inverse_iterations if iterations is None else iterations,
+    )
+    workdir = c.workdir
+    if fresh:
+        for sub in ("data", "models", "studies", "report"):
+            shutil.rmtree(workdir / sub, ignore_errors=True)
+    dataset_dir = default_dataset(c)
+    models = (workdir / "models").resolve()
+    models.mkdir(parents=True, exist_ok=True)
+    report_dir = workdir / "report"
+    report_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    console.print(
+        f"flextrack demo ({'paper' if full else 'reduced'} scale): {scale}; workdir {workdir}"
+    )
+    with live(
+        c, ["robot_emulator", "inference", "teleop"], emulators=emulators, models_dir=models
+    ) as env:
+        _step("1/6 coupling test (Fig. 2)")
+        run_coupling(env, report_dir / "fig2_coupling.png")
+
+        counts = f"{scale.n_random} random + {scale.n_sinusoid} sinusoid x {scale.length}"
+        t = _step(f"2/6 data collection: {counts}")
+        collect_cmd(
+            ctx,
+            dataset=dataset_dir,
+            n_random=scale.n_random,
+            n_sinusoid=scale.n_sinusoid,
+            length=scale.length,
+            seed=0,
+            emulators=emulators,
+        )
+        dataset_fp = Dataset.open(dataset_dir).fingerprint()
+        console.print(
+            f"collection step: {time.perf_counter() - t:.0f} s; dataset fingerprint {dataset_fp}"
+        )
+
+        state_file = models / "demo_state.json"
+        for i, (kind, iters) in enumerate(
+            (("forward", scale.forward_iterations), ("inverse", scale.inverse_iterations))
+        ):
+            t = _step(f"{3 + i}/6 train {kind} model, {iters} iterations")
+            checkpoint = models / f"{kind}.pt"
+            if _trained(state_file, kind, dataset_fp, iters, checkpoint):
+                console.print(
+                    f"{checkpoint} is trained on this dataset already: reused (--fresh to retrain)"
+                )
+                continue
+            train_cmd(
+                ctx,
+                kind=kind,
+                dataset=dataset_dir,
+                out=checkpoint,
+                iterations=iters,
+                hidden=None,
+                layers=None,
+                seed=0,
+                threads=None,
+                json_out=False,
+            )
+            _mark_trained(state_file, kind, dataset_fp, iters)
+            console.print(f"train {kind}: {time.perf_counter() - t:.0f} s")
+
+        t = _step("5/6 tracking studies")
+        provenance = use_models(env, models) | {
+            "dataset": str(dataset_dir),
+            "dataset_fingerprint": dataset_fp,
+        }
+        cfg = ExperimentConfig(gain=gain, robot_ilc_iterations=robot_ilc, limit_iterations=limit)
+        results = []
+        for name in STUDIES:
+            saved = load_study(workdir / "studies", name)
+            if saved is not None and saved.provenance.get("dataset_fingerprint") == dataset_fp:
+                console.print(
+                    f"study {name}: reusing the saved run ({workdir / 'studies' / name}.json)"
+                )
+                results.append(saved)
+                continue
+            console.rule(STUDIES[name])
+            results.append(
+                run_named_study(c, env, name, cfg, provenance, study_samples, teleop_script)
+            )
+        console.print(f"studies: {time.perf_counter() - t:.0f} s")
+
+    _step("6/6 manipulability (Fig. 5) and report")
+    test_files = []
+    for s in results:
+        if s.name in ("cartesian", "teleop"):
+            path = workdir / "studies" / f"{s.name}_q_d.npy"
+            np.save(path, s.desired)
+            test_files.append(path)
+    manipulability_cmd(
+        ctx,
+        dataset=dataset_dir,
+        trajectory=test_files,
+        out=report_dir / "fig5_manipulability.png",
+        percentile=False,
+    )
+    figures = {
+        "Fig. 2: joint coupling": "fig2_coupling.png",
+        "Fig. 5: manipulability": "fig5_manipulability.png",
+    }
+    scale_name = "paper" if full else "reduced"
+    write_report(
+        results, report_dir, load_arm(), provenance | {"scale": scale_name, "gain": gain}, figures
+    )
+    for s in results:
+        print_study(s)
+    minutes = (time.perf_counter() - t_start) / 60
+    console.print(f"demo finished in {minutes:.1f} min; report: {report_dir / 'tables.md'}")
