@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-DEFAULT_GAIN = 0.4  # measured: reproduces the paper's Table I baseline errors; see README "Calibration"
+DEFAULT_GAIN = 0.4  # measured: gives the paper's Table I baseline errors (README "Calibration")
 
 
 @dataclass(frozen=True)
