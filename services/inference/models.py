@@ -58,7 +58,7 @@ class ModelConfig:
     kind: str = "forward"  # "forward" (causal GRU, q_d window -> q) or "inverse" (BiGRU)
     joints: int = 7  # J: joints in and out (the paper models all 7 jointly for coupling)
     window: int = 50  # T: samples per input window (paper: 50 at 100 Hz = 0.5 s)
-    hidden: int = 32  # GRU hidden units per layer (per direction for the BiGRU)
+    hidden: int = 16  # GRU hidden units per layer (per direction for the BiGRU)
     layers: int = 4  # stacked GRU layers (paper: 4 forward, 2 inverse)
     dropout: float = 0.5  # between GRU layers, training only (paper: 0.5, forward model)
     residual: bool = True  # predict output - anchor sample (see module docstring)
@@ -80,9 +80,9 @@ class ModelConfig:
         """The defaults of the paper's architectures (hidden sizes chosen by measured test
         error, see services/inference/train.py)."""
         if kind == "forward":
-            return ModelConfig("forward", joints, 50, hidden=32, layers=4, dropout=0.5)
+            return ModelConfig("forward", joints, 50, hidden=16, layers=4, dropout=0.5)
         if kind == "inverse":
-            return ModelConfig("inverse", joints, 50, hidden=32, layers=2, dropout=0.0)
+            return ModelConfig("inverse", joints, 50, hidden=16, layers=2, dropout=0.0)
         raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {kind!r}")
 
 

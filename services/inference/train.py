@@ -12,6 +12,27 @@ in 49 of 50 samples. Windows are cut on the fly from the stored trajectories (th
 set would be 1.75 GB as materialised float32 windows). The loss is the MSE of the normalised
 residual (each joint weighted by its own residual variance so that the wrist, which moves
 little, counts as much as the shoulder); every MSE reported is in rad^2 of the raw output.
+
+Default hidden sizes, by measured test MSE (rad^2): emulator data (SeaArm, default config),
+40 trajectories x 2500 samples (8 random + 32 sinusoid, set seed 5), 32 train / 8 test
+trajectories, 800 iterations, batch 256, seed 0; "output = input" MSE 1.007e-2:
+
+    model              hidden  params   test MSE   train MSE
+    forward (4 layer)       8    4392   1.60e-4    1.87e-4
+    forward                16    9008   1.45e-4    1.39e-4   <- default
+    forward                32   26304   1.28e-4    1.12e-4
+    forward, no FIR skip   16    6551   2.81e-3    4.00e-3
+    inverse (2 layer)       8    4976   1.05e-4    1.20e-4
+    inverse                16   10560   9.77e-5    8.44e-5   <- default
+    inverse                32   30944   8.63e-5    4.79e-5
+    inverse, no FIR skip   16    8103   2.41e-4    2.58e-4
+
+32 units gain another ~12 % MSE for ~3x the parameters and ~2.5x the time per iteration (and
+the inverse model starts to overfit: train MSE half the test MSE); 16 is the default and
+`--hidden 32` is there for the full data set. The linear FIR skip (models.py) is what makes
+a few hundred iterations enough: without it the MSE is 2.5x (inverse) to 19x (forward) worse.
+Threads: 1 torch thread trained as fast as 2 on this 2-core machine when idle (61.7 vs 111 s
+per 1000 forward iterations, hidden 16) and 5x faster when other processes load it.
 """
 
 from __future__ import annotations
@@ -19,7 +40,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -50,7 +70,7 @@ class TrainConfig:
     eval_every: int = 100  # iterations between progress-bar MSE evaluations
     eval_windows: int = 2048  # fixed random windows per split for the progress-bar MSE
     final_train_windows: int = 20000  # train-set windows for the final train MSE (subset)
-    threads: int = 2  # torch CPU threads (this machine has 2 cores)
+    threads: int = 1  # torch CPU threads: 1 measured as fast as 2 here (see module docstring)
 
 
 @dataclass
@@ -207,7 +227,7 @@ def benchmark_training(
     kinds: tuple[str, ...] = ("forward", "inverse"),
     iterations: int = 30,
     batch_size: int = 256,
-    threads: int = 2,
+    threads: int = 1,
     configs: dict[str, ModelConfig] | None = None,
 ) -> dict[str, float]:
     """Seconds per 1000 training iterations for each model kind on this CPU (random data of
@@ -279,7 +299,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dropout", type=float, help="between GRU layers (default 0.5 forward)")
     p.add_argument("--window", type=int, default=50, help="T, samples per window")
     p.add_argument("--seed", type=int, default=TrainConfig.seed)
-    p.add_argument("--threads", type=int, default=min(2, os.cpu_count() or 1))
+    p.add_argument("--threads", type=int, default=TrainConfig.threads, help="torch CPU threads")
     p.add_argument("--test-fraction", type=float, default=TrainConfig.test_fraction)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print one JSON object with the result")
