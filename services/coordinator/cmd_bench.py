@@ -6,18 +6,29 @@ flextrack bench emulator --json     # one JSON object on stdout
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
 import typer
 
+from services.coordinator import trajectories as tj
 from services.coordinator.bench_emulator import (
     bench_realtime_jitter,
     bench_step_mode,
     bench_trajectory_mode,
 )
+from services.coordinator.collect import RobotEndpoint, collect
 from services.coordinator.live import live
 from services.coordinator.output import console, emit
+from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.robot_description import load_arm
 
 commands = typer.Typer()
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 @commands.command("emulator")
@@ -48,3 +59,126 @@ def bench_emulator(
         json_output,
         "bench emulator",
     )
+
+
+def _run_json(argv: list[str], env_extra: dict[str, str] | None = None) -> dict:
+    """Run a service's own benchmark as a process (services are not imported) and parse
+    the one JSON object it prints on stdout."""
+    env = {**os.environ, **(env_extra or {})}
+    proc = subprocess.run(
+        [sys.executable, "-m", *argv], cwd=REPO_ROOT, env=env, capture_output=True, text=True
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    for line in reversed(proc.stdout.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    raise RuntimeError(f"{' '.join(argv)} printed no JSON:\n{proc.stdout[-1000:]}")
+
+
+@commands.command("teleop")
+def bench_teleop(
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object"),
+    ticks: int = typer.Option(2000, help="QP solves to time"),
+    seconds: float = typer.Option(60.0, help="real-time run for the 100 Hz deadline-miss share"),
+) -> None:
+    """QP solve time p50/p99 and the share of 100 Hz ticks that missed their deadline."""
+    console.print(f"teleop QP: {ticks} solves, then {seconds:.0f} s at 100 Hz ...")
+    res = _run_json(
+        ["services.teleop", "--bench", "--bench-ticks", str(ticks), "--bench-seconds", str(seconds)]
+    )
+    emit(res, json_output, "bench teleop")
+
+
+@commands.command("train")
+def bench_train(
+    ctx: typer.Context,
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object"),
+) -> None:
+    """Seconds per 1000 training iterations for each model on this CPU, and paper scale."""
+    res = _run_json(["services.inference.train", "bench", "--json"])
+    per_1000 = res.get("seconds_per_1000_iterations", res)
+    paper = {k: v * 10 / 60 for k, v in per_1000.items()}  # 10000 iterations, minutes
+    emit(
+        {"seconds_per_1000_iterations": per_1000, "paper_scale_minutes_extrapolated": paper},
+        json_output,
+        "bench train",
+    )
+
+
+@commands.command("ilc")
+def bench_ilc(
+    ctx: typer.Context,
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object"),
+    models: Path = typer.Option(None, "--models", help="checkpoints (default WORKDIR/models)"),
+) -> None:
+    """Wall time for RNN + ILC to converge on a 2500-step trajectory, error per iteration."""
+    directory = (models or ctx.obj.workdir / "models").resolve()
+    res = _run_json(["services.inference.bench", "ilc", "--models", str(directory), "--json"])
+    emit(res, json_output, "bench ilc")
+
+
+@commands.command("inference")
+def bench_inference(
+    ctx: typer.Context,
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object"),
+    models: Path = typer.Option(None, "--models", help="checkpoints (default WORKDIR/models)"),
+    streams: int = typer.Option(4, help="concurrent streams for the throughput test"),
+) -> None:
+    """Streaming latency over Zenoh (p50/p99, 1 and N streams), whole-trajectory filter time."""
+    directory = (models or ctx.obj.workdir / "models").resolve()
+    local = _run_json(
+        ["services.inference.bench", "inference", "--models", str(directory), "--json"]
+    )
+    with live(ctx.obj, ["inference"], models_dir=directory) as env:
+        env.inference.reload(str(directory))
+        zenv = ctx.obj.settings.as_env()
+        base = ["services.inference.bench", "zenoh", "--robot", ctx.obj.robot, "--json"]
+        one = _run_json([*base, "--streams", "1"], zenv)
+        many = _run_json([*base, "--streams", str(streams)], zenv)
+    emit(
+        {**local, "zenoh_1_stream": one, f"zenoh_{streams}_streams": many},
+        json_output,
+        "bench inference",
+    )
+
+
+@commands.command("collect")
+def bench_collect(
+    ctx: typer.Context,
+    json_output: bool = typer.Option(False, "--json", help="print one JSON object"),
+    count: int = typer.Option(10, help="trajectories per measurement"),
+    length: int = typer.Option(2500, help="samples per trajectory (100 Hz)"),
+) -> None:
+    """Collection throughput (trajectories per minute) with 1 and with 2 emulators."""
+    arm = load_arm()
+    params = tj.GeneratorParams(n_samples=length)
+    spec = tj.TrainingSetSpec(
+        n_random=count // 2, n_sinusoid=count - count // 2, seed=7, params=params
+    )
+    items = {i.id: i for i in spec.items()}
+    records = [TrajectoryRecord(i.id, i.kind, i.seed) for i in items.values()]
+    result = {}
+    with live(ctx.obj, ["robot_emulator"], emulators=2) as env:
+        robots = env.robots(2)[:2]
+        for n in (1, 2):
+            with tempfile.TemporaryDirectory() as tmp:
+                ds = Dataset.create(
+                    Path(tmp) / "bench", RobotRecord.from_arm(arm), params.rate_hz, {}, records
+                )
+                console.print(f"collect: {count} x {length} samples on {n} emulator(s) ...")
+                report = collect(
+                    ds,
+                    lambda tid: tj.generate(items[tid], arm, params),
+                    [RobotEndpoint(r) for r in robots[:n]],
+                    progress=False,
+                )
+            result[f"{n}_emulator{'s' if n > 1 else ''}"] = {
+                "trajectories": len(report.written),
+                "seconds": report.seconds,
+                "per_minute": report.per_minute,
+                "full_set_minutes": 500 / report.per_minute if report.per_minute else None,
+            }
+    one, two = result["1_emulator"]["per_minute"], result["2_emulators"]["per_minute"]
+    result["speedup"] = {"two_vs_one": two / one if one else None}
+    emit(result, json_output, "bench collect")
