@@ -9,6 +9,7 @@ flextrack report --out runs/report              # all studies: tables.md/json + 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from services.coordinator.experiments import (
     run_study,
 )
 from services.coordinator.live import Live, live
+from services.coordinator.metrics import tracking_error
 from services.coordinator.output import console
 from services.coordinator.report import study_table, write_report
 from services.coordinator.study_store import load_study, save_study
@@ -107,9 +109,16 @@ def run_named_study(
     else:
         q_d = study_trajectory(name, samples)
         study = run_study(
-            name, STUDIES[name], q_d, env.robot, env.inference, load_arm(), cfg,
-            cartesian=name == "cartesian", log=console.print,
-        )  # fmt: skip
+            name,
+            STUDIES[name],
+            q_d,
+            env.robot,
+            env.inference,
+            load_arm(),
+            cfg,
+            cartesian=name == "cartesian",
+            log=console.print,
+        )
     study.provenance.update(provenance)
     save_study(study, ctx.workdir / "studies")
     return study
@@ -262,3 +271,63 @@ def report(
         print_study(s)
     figures = ", ".join(sorted(doc["figures"].values()))
     console.print(f"report: {out / 'tables.md'}, {out / 'tables.json'}, figures: {figures}")
+
+
+@commands.command()
+def teleop(
+    ctx: typer.Context,
+    script: Path = typer.Option(
+        None, "--script", exists=True, help="headless: play this twist script (.json/.csv)"
+    ),
+    duration: float = typer.Option(60.0, help="live runs: seconds to record (Ctrl-C stops early)"),
+    compensate: bool = typer.Option(
+        True, help="real-time BRNN compensation (--no-compensate: baseline)"
+    ),
+    gain: float = GAIN,
+    models: Path = MODELS,
+) -> None:
+    """Teleoperation with real-time BRNN compensation. With --script: the headless teleop
+    study (baseline vs BRNN, Table IV). Without: drive the teleop service yourself
+    (`python -m services.teleop --gamepad` or --keyboard) while this records."""
+    from services.coordinator.teleop_loop import run_compensated, settle
+
+    directory = models_dir(ctx.obj, models)
+    with live(ctx.obj, ["robot_emulator", "inference", "teleop"], models_dir=directory) as env:
+        provenance = use_models(env, directory)
+        if script is not None:
+            result = run_named_study(
+                ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance, teleop_script=script
+            )
+            print_study(result)
+            return
+        lookahead = int(env.inference.info().models.get("inverse", {}).get("window", 50)) // 2 - 1
+        arm = load_arm()
+        settle(env, arm.home)
+        console.print(
+            f"recording {duration:.0f} s: drive the arm with the teleop service's input (Ctrl-C)"
+        )
+        run = run_compensated(
+            env,
+            None,
+            gain,
+            lookahead,
+            log=console.print,
+            duration_s=duration,
+            use_feedforward=compensate,
+        )
+    data = run.record.arrays()
+    out = ctx.obj.workdir / "teleop" / f"live-{time.strftime('%Y%m%d-%H%M%S')}.npz"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out, **data, events=np.array(run.record.events, dtype=str))
+    if len(data["actual"]):
+        err = tracking_error(data["actual"], data["desired"])
+        t = Table(title=f"live teleop, {'BRNN + feedback' if compensate else 'baseline feedback'}")
+        t.add_column("joint")
+        t.add_column("l2 (rad)", justify="right")
+        t.add_column("l-inf (rad)", justify="right")
+        for name, l2, li in zip(arm.joint_names, err.l2, err.linf, strict=True):
+            t.add_row(name, f"{l2:.4f}", f"{li:.4f}")
+        console.print(t)
+    console.print(
+        f"{len(data['actual'])} ticks, {int(data['fallback'].sum())} fallback ticks; data: {out}"
+    )

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from shared.teleop_script import TwistScript, load_script
 
 from services.coordinator.control import TrackResult
 from services.coordinator.experiments import MethodRun, StudyResult
@@ -39,6 +38,7 @@ from shared.messages import (
     now,
 )
 from shared.robot_description import load_arm
+from shared.teleop_script import TwistScript, load_script
 from shared.transport import request
 
 DEFAULT_SCRIPT = Path(__file__).resolve().parents[1] / "teleop" / "sessions" / "random_user.json"
@@ -75,6 +75,16 @@ class _Latest:
         self._thread.join(timeout=1.0)
 
 
+def _recv(sub: zenoh.Subscriber, timeout_s: float) -> zenoh.Sample | None:
+    """recv with a timeout (the channel handler has none): poll at 0.2 ms."""
+    deadline = time.perf_counter() + timeout_s
+    while (sample := sub.try_recv()) is None:
+        if time.perf_counter() > deadline:
+            return None
+        time.sleep(0.0002)
+    return sample
+
+
 def _play_twists(
     session: zenoh.Session, robot: str, script: TwistScript, stop: threading.Event
 ) -> None:
@@ -97,13 +107,17 @@ def _play_twists(
 
 def run_compensated(
     env: Live,
-    script: TwistScript,
+    script: TwistScript | None,
     gain: float,
     lookahead: int,
     tail_s: float = 1.0,
     log: Callable[[str], None] = print,
+    duration_s: float | None = None,
+    use_feedforward: bool = True,
 ) -> RealtimeRun:
-    """Live teleop with real-time BRNN compensation; stops `tail_s` after the script ends."""
+    """Live teleop with real-time BRNN compensation. With a script the coordinator plays the
+    input device and stops `tail_s` after it ends; without one, a person drives the teleop
+    service (gamepad, keyboard) and the run lasts `duration_s` or until Ctrl-C."""
     session, robot = env.node.session, env.robot.robot
     stream = uuid.uuid4().hex[:8]
     desired_sub = session.declare_subscriber(
@@ -116,9 +130,14 @@ def run_compensated(
         keys.stream_desired(robot, stream), priority=zenoh.Priority.REAL_TIME, express=True
     )
     latest = _Latest(session, robot)
-    tracker = CompensatedTracker(gain, lookahead)
+    tracker = CompensatedTracker(gain, lookahead, use_feedforward)
     stop = threading.Event()
-    player = threading.Thread(target=_play_twists, args=(session, robot, script, stop), daemon=True)
+    player = None
+    if script is not None:
+        player = threading.Thread(
+            target=_play_twists, args=(session, robot, script, stop), daemon=True
+        )
+    t_end = None if duration_s is None else time.monotonic() + duration_s
     latencies: list[float] = []
     stream_all: list[np.ndarray] = []
 
@@ -132,10 +151,14 @@ def run_compensated(
             latencies.append(ff.latency_s * 1e3)
 
     end_at = None
-    player.start()
+    measured = None
+    if player is not None:
+        player.start()
     try:
         while True:
-            sample = desired_sub.recv()  # the teleop's 100 Hz clock drives the loop
+            sample = _recv(desired_sub, 1.0)  # the teleop's 100 Hz clock drives the loop
+            if sample is None:
+                raise RuntimeError("no q_d from the teleop service for 1 s: is it running?")
             try:
                 desired = decode(sample.payload.to_bytes(), DesiredSetpoint)
             except DecodeError:
@@ -154,7 +177,9 @@ def run_compensated(
             measured = latest.position if latest.position is not None else desired.position
             q_c = tracker.command(measured)
             env.robot.send_command(tracker.desired[0] if q_c is None else q_c)
-            if end_at is None and not player.is_alive():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            if end_at is None and player is not None and not player.is_alive():
                 end_at = t + lookahead + int(tail_s * RATE_HZ)
                 log(f"teleop script finished at sample {t}; recording {end_at - t} more ticks")
             if end_at is not None and t >= end_at:
@@ -168,9 +193,12 @@ def run_compensated(
                 )
             )
         )
+    except KeyboardInterrupt:
+        log("teleop: stopped by Ctrl-C; keeping what was recorded")
     finally:
         stop.set()
-        player.join(timeout=2.0)
+        if player is not None:
+            player.join(timeout=2.0)
         for entity in (desired_sub, ff_sub, stream_pub):
             entity.undeclare()
         latest.close()
@@ -197,7 +225,8 @@ def run_baseline_replay(
     return RealtimeRun(tracker.record, desired_stream, np.array([]))
 
 
-def _settle(env: Live, q0: np.ndarray) -> None:
+def settle(env: Live, q0: np.ndarray) -> None:
+    """Robot at rest at q0 and the teleop integrator restarted there."""
     env.robot.reset(q0)
     msg = ResetRequest(seq=1, stamp=now(), position=q0)
     request(
@@ -219,7 +248,7 @@ def run_teleop_study(
     window = int(env.inference.info().models.get("inverse", {}).get("window", 50))
     lookahead = window // 2 - 1
     log(f"teleop: {script.duration_s:.0f} s scripted session, BRNN lookahead {lookahead} ticks")
-    _settle(env, arm.home)
+    settle(env, arm.home)
     compensated = run_compensated(env, script, gain, lookahead, log=log)
     fallbacks = sum(compensated.record.fallback)
     log(f"teleop: compensated run done, {fallbacks} fallback ticks; replaying baseline")
