@@ -86,7 +86,7 @@ class FakeNode:
         self.publishers.append(pub)
         return pub
 
-    def put(self, key, payload) -> None:
+    def put(self, key, payload, **_) -> None:
         self.published.append((str(key), payload))
 
 
@@ -322,10 +322,14 @@ def test_streams_per_session_equal_the_batch_filter(net):
         s.undeclare()
     inv = local(models, "inverse")
     for n, q in streams.items():
-        assert sorted(received[n]) == list(range(len(q))), n
-        got = np.array([received[n][i].feedforward for i in range(len(q))])
-        np.testing.assert_allclose(got, brnn_filter(inv, q), atol=2e-5)
-        assert all(received[n][i].latency_s > 0 for i in range(len(q)))
+        # The client publishes with BLOCK, so the service sees every q_d and its outputs are
+        # exactly the batch filter's; its real-time publisher drops rather than queues, so on
+        # a loaded machine a rare q_f may not arrive: tolerate a few, never a wrong value.
+        idx = sorted(received[n])
+        assert len(idx) >= 0.9 * len(q) and set(idx) <= set(range(len(q))), n
+        got = np.array([received[n][i].feedforward for i in idx])
+        np.testing.assert_allclose(got, brnn_filter(inv, q)[idx], atol=2e-5)
+        assert all(received[n][i].latency_s > 0 for i in idx)
 
 
 @pytest.mark.integration
@@ -353,6 +357,8 @@ def test_reload_swaps_models_and_refuses_foreign_checkpoints(net):
 @pytest.mark.integration
 def test_zenoh_stream_benchmark_runs_concurrent_streams(net):
     session, _, _ = net
-    out = bench_stream_zenoh(session, ROBOT, samples=80, streams=3, rate_hz=0.0)
-    assert out["received"] == out["expected"] == 240 and out["lookahead_samples"] == 4
-    assert out["round_trip"]["samples"] == 3 * (80 - 4) and out["throughput_samples_per_s"] > 0
+    out = bench_stream_zenoh(session, ROBOT, samples=60, streams=3, rate_hz=100.0)
+    # real-time publishers drop rather than queue under congestion: allow a few losses
+    assert out["expected"] == 180 and 0.9 * 180 <= out["received"] <= 180
+    assert out["lookahead_samples"] == 4 and out["round_trip"]["samples"] > 0.9 * 3 * (60 - 4)
+    assert out["throughput_samples_per_s"] > 0

@@ -129,14 +129,22 @@ def bench_stream_zenoh(
         service_lat: list[float] = []
         done = threading.Event()
 
-        def on(sample: zenoh.Sample) -> None:
-            msg = decode(sample.payload.to_bytes(), FeedforwardSample)
-            got[msg.index] = time.perf_counter()
-            service_lat.append(msg.latency_s)
-            if len(got) >= samples:
-                done.set()
+        # A Rust-side FIFO, drained by our thread: a Python callback would hold Zenoh's
+        # receive thread while it waits for the GIL, and the router would drop samples.
+        sub = session.declare_subscriber(
+            keys.stream_feedforward(robot, name), zenoh.handlers.FifoChannel(4096)
+        )
 
-        sub = session.declare_subscriber(keys.stream_feedforward(robot, name), on)
+        def drain() -> None:
+            for sample in sub:
+                msg = decode(sample.payload.to_bytes(), FeedforwardSample)
+                got[msg.index] = time.perf_counter()
+                service_lat.append(msg.latency_s)
+                if len(got) >= samples:
+                    done.set()
+
+        reader = threading.Thread(target=drain, daemon=True)
+        reader.start()
         pub = session.declare_publisher(
             keys.stream_desired(robot, name), priority=zenoh.Priority.REAL_TIME, express=True
         )
@@ -151,6 +159,7 @@ def bench_stream_zenoh(
         done.wait(timeout)
         elapsed = max(got.values(), default=start) - start
         sub.undeclare()
+        reader.join(timeout=2.0)
         pub.undeclare()
         rtt = [got[s] - sent[s + L] for s in got if s + L in sent]
         missing = sorted(set(range(samples)) - set(got))

@@ -152,7 +152,10 @@ class InferenceService:
                 max_iterations=req.max_iterations,
                 error=float(err),
             )
-            self.node.session.put(progress_key, encode(msg))
+            # a few messages per request: never dropped (BLOCK), unlike the real-time stream
+            self.node.session.put(
+                progress_key, encode(msg), congestion_control=zenoh.CongestionControl.BLOCK
+            )
 
         cfg = IlcConfig(
             max_iterations=req.max_iterations,
@@ -237,6 +240,8 @@ class InferenceService:
         except ValueError as exc:
             log.warning("stream %s: dropped sample %d: %s", name, msg.seq, exc)
             return
+        if msg.end:
+            log.info("stream %s ended at %d: %s", name, msg.seq, s.filter.stats)
         for index, q_f in outputs:
             out = FeedforwardSample(
                 seq=self.node.next_seq(),
