@@ -204,6 +204,7 @@ def test_info_filter_and_gradient_match_in_process(net):
     session, models, _ = net
     info = ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo)
     assert set(info.models) == {"forward", "inverse"} and info.models["inverse"]["window"] == T
+    assert info.models["inverse"]["lookahead"] == T - 1 - T // 2
     q_d = traj(np.random.default_rng(0), 80)
     rep = ask(
         session, keys.inference_filter(ROBOT), FilterRequest(1, 0.0, q_d), FeedforwardResponse

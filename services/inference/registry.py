@@ -46,7 +46,7 @@ class LoadedModel:
     def describe(self) -> dict:
         """What ModelInfo.models[name] carries (msgpack-friendly values only)."""
         cfg = self.meta.config
-        return {
+        info = {
             "fingerprint": self.fingerprint,
             "window": cfg.window,
             "params": sum(p.numel() for p in self.model.parameters()),
@@ -61,6 +61,9 @@ class LoadedModel:
             "created": self.meta.created,
             "iterations": int(self.meta.iterations),
         }
+        if self.name == "inverse":  # samples of future q_d the stream waits for per q_f
+            info["lookahead"] = cfg.window - 1 - cfg.window // 2
+        return info
 
 
 @dataclass
