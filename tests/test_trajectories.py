@@ -178,3 +178,22 @@ def test_rejects_malformed_files(tmp_path, case: str, match: str) -> None:
         path = tmp_path / "nope.npy"
     with pytest.raises(TrajectoryError, match=match):
         load_trajectory(path, ARM)
+
+
+def test_manipulability_band_and_coverage(tmp_path, generated: list[np.ndarray]) -> None:
+    from services.coordinator.manipulability import manipulability_series, plot_manipulability
+
+    q = generated[0]
+    m = manipulability_series(ARM, q, stride=50)
+    assert len(m) == len(q[::50]) and m[0] == pytest.approx(ARM.manipulability(q[0]))
+    # a straight, stretched-out arm (e1 = 0 is an elbow singularity) is outside the band
+    stretched = np.tile(np.clip(np.zeros(7), ARM.lower, ARM.upper), (len(q), 1))
+    stats = plot_manipulability(
+        ARM, generated, {"member": generated[3], "stretched": stretched}, tmp_path / "f.png"
+    )
+    assert stats.coverage["member"] == 1.0  # a training trajectory is inside its own band
+    assert stats.coverage["stretched"] < 0.5
+    assert np.all(stats.band_low <= stats.band_high)
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="N x 7"):
+        manipulability_series(ARM, q[:, :3])

@@ -162,7 +162,7 @@ def manipulability_cmd(
     )
     lo, hi = stats.train_range
     t = Table(title=f"Manipulability (training set range {lo:.4f} .. {hi:.4f})")
-    for col in ("test trajectory", "min", "max", "inside training range"):
+    for col in ("test trajectory", "min", "max", "inside the training band"):
         t.add_column(col, justify="right")
     for name, (t_lo, t_hi) in stats.test_range.items():
         t.add_row(name, f"{t_lo:.4f}", f"{t_hi:.4f}", f"{100 * stats.coverage[name]:.1f} %")

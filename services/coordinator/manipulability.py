@@ -29,7 +29,7 @@ class ManipulabilityStats:
     band_high: np.ndarray  # upper edge
     train_range: tuple[float, float]  # min and max over every training sample
     test_range: dict[str, tuple[float, float]]  # per test trajectory
-    coverage: dict[str, float]  # fraction of test samples within the training band's range
+    coverage: dict[str, float]  # fraction of test samples inside the band at the same time
 
 
 def manipulability_series(arm: ArmDescription, q: np.ndarray, stride: int = 1) -> np.ndarray:
@@ -54,8 +54,8 @@ def plot_manipulability(
     """Fig. 5: the training trajectories as a band over time (min-max, or the given
     percentiles across trajectories), each test trajectory as a line. Writes a PNG.
 
-    Trajectories of different lengths are compared over their common time span for the band;
-    `coverage` compares value ranges (time-independent)."""
+    Trajectories of different lengths are compared over their common time span (the band and
+    `coverage`, the fraction of each test trajectory's samples inside the band)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,7 +85,8 @@ def plot_manipulability(
         m = manipulability_series(arm, q, stride)
         ax.plot(np.arange(len(m)) * stride / rate_hz, m, color=color, lw=1.5, label=f"test: {name}")
         test_range[name] = (float(m.min()), float(m.max()))
-        coverage[name] = float(np.mean((m >= lo) & (m <= hi)))
+        k = min(len(m), n)
+        coverage[name] = float(np.mean((m[:k] >= low[:k]) & (m[:k] <= high[:k])))
     ax.set_xlabel("time (s)")
     ax.set_ylabel(r"manipulability $\sqrt{\det(J J^T)}$")
     ax.set_title(f"Yoshikawa manipulability, {arm.robot_model}")
