@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--streams", type=int, default=1)
     p.add_argument("--rate", type=float, default=100.0, help="Hz per stream (0: flat out)")
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--adjoint", choices=["exact", "lti"], default="exact", help="ILC variant")
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
