@@ -35,10 +35,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--instance", default=None, help="instance id (default: random)")
     p.add_argument("--models", type=Path, default=Path("runs/models"),
                    help="directory with forward.pt / inverse.pt (default runs/models)")  # fmt: skip
+    # 1 by default: on a 2-core machine shared with the emulator, 2 OpenMP threads were
+    # measured up to 15x slower (spinning on a busy core); the stream runs on the other core.
     p.add_argument("--threads", type=int, default=1,
-                   help="torch intra-op threads for ILC / whole-trajectory passes. 1 by default: "
-                   "on a 2-core machine shared with the emulator, 2 OpenMP threads were measured "
-                   "up to 15x slower (spinning on a busy core); the stream runs on another core")  # fmt: skip
+                   help="torch intra-op threads for ILC and whole-trajectory passes")  # fmt: skip
     p.add_argument("--max-ilc-iterations", type=int, default=1000)
     p.add_argument("--ilc-adjoint", choices=["exact", "lti"], default="exact",
                    help="ILC direction: exact VJP of the GRU (default) or the paper's "
