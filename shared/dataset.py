@@ -96,6 +96,7 @@ class TrajectoryData:
 
 def _atomic_write(path: Path, write) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o644)  # mkstemp makes 0600; other users/containers read these files
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

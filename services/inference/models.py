@@ -370,6 +370,7 @@ def save_checkpoint(path: str | Path, model: _WindowModel, meta: CheckpointMeta)
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o644)  # mkstemp makes 0600; other users/containers read these files
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
