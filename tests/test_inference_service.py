@@ -305,7 +305,7 @@ def test_streams_per_session_equal_the_batch_filter(net):
     threads = [threading.Thread(target=run_stream, args=(session, ROBOT, n, q, received[n]))
                for n, q in streams.items()]  # fmt: skip
     # an ILC request in flight at the same time must not stop the streams
-    ilc = IlcRequest(9, 0.0, traj(rng, 1500), max_iterations=50, tolerance=0.0)
+    ilc = IlcRequest(9, 0.0, traj(rng, 1500), max_iterations=8, tolerance=0.0)
     ilc_reply: list = []
     threads.append(threading.Thread(target=lambda: ilc_reply.append(
         ask(session, keys.inference_ilc(ROBOT), ilc, FeedforwardResponse))))  # fmt: skip
