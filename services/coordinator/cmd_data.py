@@ -102,6 +102,10 @@ def train_cmd(
     iterations: int = typer.Option(10000, "--iterations", help="optimiser steps (paper 10000)"),
     hidden: int = typer.Option(None, "--hidden", help="GRU hidden units (default per kind)"),
     layers: int = typer.Option(None, "--layers", help="GRU layers (default 4 / 2)"),
+    dropout: float = typer.Option(None, "--dropout", help="between layers (default 0.5 / 0)"),
+    no_linear_skip: bool = typer.Option(
+        False, "--no-linear-skip", help="the paper's plain GRU, without the FIR skip term"
+    ),
     seed: int = typer.Option(0, "--seed"),
     threads: int = typer.Option(None, "--threads", help="torch CPU threads"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line with the result"),
@@ -114,9 +118,12 @@ def train_cmd(
     argv = [sys.executable, "-m", "services.inference.train", kind]
     argv += ["--dataset", str(Path(root).resolve()), "--out", str(Path(target).resolve())]
     argv += ["--iterations", str(iterations), "--seed", str(seed)]
-    for flag, value in (("--hidden", hidden), ("--layers", layers), ("--threads", threads)):
+    options = (("--hidden", hidden), ("--layers", layers), ("--dropout", dropout))
+    for flag, value in (*options, ("--threads", threads)):
         if value is not None:
             argv += [flag, str(value)]
+    if no_linear_skip:
+        argv += ["--no-linear-skip"]
     if json_out:
         argv += ["--json", "--quiet"]
     env = {

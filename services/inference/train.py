@@ -298,6 +298,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--layers", type=int, help="GRU layers (default 4 forward, 2 inverse)")
     p.add_argument("--dropout", type=float, help="between GRU layers (default 0.5 forward)")
     p.add_argument("--window", type=int, default=50, help="T, samples per window")
+    p.add_argument(
+        "--no-linear-skip", action="store_true", help="the paper's plain GRU (no FIR skip term)"
+    )
     p.add_argument("--seed", type=int, default=TrainConfig.seed)
     p.add_argument("--threads", type=int, default=TrainConfig.threads, help="torch CPU threads")
     p.add_argument("--test-fraction", type=float, default=TrainConfig.test_fraction)
@@ -334,7 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {
         k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None
     }
-    cfg = replace(cfg, window=args.window, **overrides)
+    cfg = replace(cfg, window=args.window, linear_skip=not args.no_linear_skip, **overrides)
     tc = TrainConfig(
         iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         threads=args.threads, test_fraction=args.test_fraction,
