@@ -14,6 +14,15 @@ from services.inference.feedforward import StreamingFilter, brnn_filter
 ATOL = 2e-5  # float32 model: batch-1 and batched GRU kernels round differently
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """2 OpenMP threads on a busy 2-core machine are many times slower than 1."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def model():
     return random_model("inverse", window=10, hidden=8, layers=2, seed=1)

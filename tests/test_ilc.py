@@ -22,6 +22,15 @@ from services.inference.ilc import (
 )
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """2 OpenMP threads on a busy 2-core machine are many times slower than 1."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def test_model_gradient_matches_finite_differences():
     model = copy.deepcopy(random_model("forward", window=8, hidden=6)).double()
     rng = np.random.default_rng(1)
@@ -74,7 +83,7 @@ def test_ilc_converges_on_known_model(adjoint):
 def test_ilc_on_gru_decreases_monotonically_and_stops():
     model = random_model("forward", window=10, hidden=8, layers=2, seed=4)
     q_d = traj(np.random.default_rng(4), 120)
-    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=30, tolerance=1e-3))
+    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=30, tolerance=1e-3, floor=1e-4))
     hist = np.array(res.error_history)
     assert np.all(np.diff(hist) < 0)
     assert res.converged and res.iterations < 30, res.reason
@@ -140,3 +149,33 @@ def test_ilc_benchmark_helper_reports_convergence():
     out = bench_ilc(FirForwardModel(T=10), q_d, IlcConfig(max_iterations=20))
     assert out["converged"] and out["iterations"] == len(out["error_history"]) - 1
     assert out["gradient_passes"] >= out["iterations"] and out["seconds_per_pass"] > 0
+
+
+def test_ilc_with_a_small_trained_gru_improves_the_true_plant():
+    """Train the real ForwardGRU class on data from a known plant, run ILC on the model only,
+    then play the refined input on the plant: the tracking error must drop a lot."""
+    from services.inference.models import ModelConfig, build_model, forward_windows
+
+    torch.manual_seed(0)
+    T = 10
+    plant = FirForwardModel(T=T, nonlinearity=0.2)
+    rng = np.random.default_rng(0)
+    us = [traj(rng, 200) for _ in range(12)]
+    X = torch.cat([forward_windows(torch.tensor(u, dtype=torch.float32), T) for u in us])
+    Y = torch.cat([torch.tensor(fir_plant(plant, u, u[0]), dtype=torch.float32) for u in us])
+    model = build_model(ModelConfig("forward", 7, T, hidden=16, layers=1, dropout=0.0))
+    model.fit_normalisation(X, Y)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(200):
+        idx = torch.randint(0, len(X), (256,))
+        loss = torch.mean((model(X[idx]) - Y[idx]) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    q_d = traj(np.random.default_rng(42), 300)
+    res = run_ilc(model, q_d, config=IlcConfig(max_iterations=30, tolerance=1e-3, floor=1e-4))
+    hist = np.array(res.error_history)
+    assert res.converged and np.all(np.diff(hist) < 0), res.reason
+    open_loop = np.linalg.norm(fir_plant(plant, q_d, q_d[0]) - q_d)
+    assert np.linalg.norm(fir_plant(plant, res.u, q_d[0]) - q_d) < 0.1 * open_loop
