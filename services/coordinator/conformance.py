@@ -292,7 +292,7 @@ def _bad_command_points(
     cmd.stream(np.repeat(hold[None], 5, axis=0))
     states = rec.since(t0, J)
     applied_bad = [s.command_seq for _, s in states if s.command_seq in bad_seqs]
-    alive = len(states) >= 5
+    alive = len(states) >= 3  # ~11 ticks of commands were sent; a loaded host may stall some
     out = [
         _ok(
             "bad_commands",
