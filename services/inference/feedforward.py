@@ -80,18 +80,24 @@ class StreamingFilter:
       the next sample starts a new stream;
     - reset(): forget everything (no flush); duplicates / older seq numbers are ignored.
     One output is one batch-1 window through `FastBiGRUWindow` (numpy, checked against the
-    model at construction; `fast=False` or a mismatch uses torch); several at once (a gap, a
-    flush) go through torch as one batch."""
+    model at construction, or a prebuilt one passed as `fast`; `fast=False` or a mismatch
+    uses torch); several at once (a gap, a flush) go through torch as one batch."""
 
     def __init__(
-        self, model: torch.nn.Module, max_gap: int | None = None, fast: bool = True
+        self,
+        model: torch.nn.Module,
+        max_gap: int | None = None,
+        fast: bool | FastBiGRUWindow = True,
     ) -> None:
         self.T, self.J = _check_inverse(model)
         self.model = model
         self.lookahead = self.T - 1 - self.T // 2  # L future samples per output
         self.max_gap = self.lookahead if max_gap is None else int(max_gap)
         self._dtype = _dtype(model)
-        self._fast = FastBiGRUWindow.build(model) if fast else None
+        if isinstance(fast, FastBiGRUWindow):  # built once per model and shared (stateless)
+            self._fast: FastBiGRUWindow | None = fast
+        else:
+            self._fast = FastBiGRUWindow.build(model) if fast else None
         self.stats = StreamStats()
         self.reset()
 

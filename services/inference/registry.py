@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from services.inference.fast_bigru import FastBiGRUWindow
 from services.inference.models import MODEL_KINDS, CheckpointError, CheckpointMeta, load_checkpoint
 
 log = logging.getLogger("flextrack.inference.registry")
@@ -38,6 +39,8 @@ class LoadedModel:
     meta: CheckpointMeta
     path: Path
     fingerprint: str  # sha256 of the checkpoint file (first 16 hex): which weights answered
+    fast: FastBiGRUWindow | None = None  # inverse only: the stream's batch-1 evaluator, built
+    # (and checked against the model) once at load, shared by every stream session
 
     @property
     def window(self) -> int:
@@ -116,7 +119,10 @@ class ModelRegistry:
             model = model.float().eval()
             for p in model.parameters():
                 p.requires_grad_(False)  # autograd still flows to the inputs (ILC)
-            report.models[name] = LoadedModel(name, model, meta, path, file_fingerprint(path))
+            with torch.inference_mode():  # torch's lazy init now, not in the first request
+                model(torch.zeros(2, meta.config.window, meta.config.joints))
+            fast = FastBiGRUWindow.build(model) if name == "inverse" else None
+            report.models[name] = LoadedModel(name, model, meta, path, file_fingerprint(path), fast)
         return report
 
     def load(self, directory: Path, strict: bool = False) -> LoadReport:

@@ -202,7 +202,7 @@ class InferenceService:
             return s  # an active stream keeps its model until it ends
         # A stream keeps the model it started with; a new stream picks up a reloaded one.
         if s is not None and not s.filter.active and s.model is not current:
-            s.filter, s.model = StreamingFilter(current.model), current
+            s.filter, s.model = self._filter(current), current
         if s is None:
             self._expire()
             if len(self._sessions) >= self.config.max_sessions:
@@ -214,10 +214,14 @@ class InferenceService:
                 express=True,
                 congestion_control=zenoh.CongestionControl.DROP,
             )
-            s = _Session(StreamingFilter(current.model), current, pub)
+            s = _Session(self._filter(current), current, pub)
             self._sessions[name] = s
             log.info("stream %s opened (window T=%d)", name, current.window)
         return s
+
+    @staticmethod
+    def _filter(m: LoadedModel) -> StreamingFilter:
+        return StreamingFilter(m.model, fast=m.fast if m.fast is not None else False)
 
     def _expire(self) -> None:
         cutoff = time.monotonic() - self.config.session_timeout_s
