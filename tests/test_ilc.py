@@ -10,16 +10,8 @@ import torch
 from inference_fixtures import FirForwardModel, fir_plant, fir_response, random_model
 from inference_fixtures import smooth_trajectory as traj
 
-from services.inference.ilc import (
-    IlcConfig,
-    error_weights,
-    identify_impulse_response,
-    lti_adjoint,
-    lti_response,
-    model_gradient,
-    predict,
-    run_ilc,
-)
+from services.inference.ilc import IlcConfig, error_weights, model_gradient, predict, run_ilc
+from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
 
 
 @pytest.fixture(autouse=True)
