@@ -6,6 +6,8 @@ robot/step) logged in as "robot"; clients try to command it with JointCommand me
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -43,17 +45,30 @@ def test_shipped_configs_parse_as_zenoh_configs():
     assert users == USERS  # the docs and this test use these example passwords
 
 
-def _router_config(tmp: Path) -> str:
+def _uncomment_tls(text: str, tls_dir: Path | None) -> str:
+    """Enable the shipped files' commented TLS template, with certificates from `tls_dir`."""
+    if tls_dir is None:
+        return text
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.strip().startswith("// link:"))
+    end = start if "}," in lines[start].split("link:", 1)[1] else start + 6  # one-line or block
+    for i in range(start, end + 1):
+        lines[i] = lines[i].replace("// ", "", 1)
+    return "\n".join(lines).replace('"config/tls/', f'"{tls_dir}/')
+
+
+def _router_config(tmp: Path, tls_dir: Path | None = None) -> str:
     """The shipped router config, with its users file made absolute (tests run anywhere)."""
     text = (CONFIG / "zenoh-secure.json5").read_text()
     text = text.replace('"config/zenoh-users.txt"', f'"{CONFIG / "zenoh-users.txt"}"')
+    text = _uncomment_tls(text, tls_dir)
     path = tmp / "router.json5"
     path.write_text(text)
     return str(path)
 
 
-def _client_config(tmp: Path, user: str, password: str) -> str:
-    text = (CONFIG / "zenoh-secure-client.json5").read_text()
+def _client_config(tmp: Path, user: str, password: str, tls_dir: Path | None = None) -> str:
+    text = _uncomment_tls((CONFIG / "zenoh-secure-client.json5").read_text(), tls_dir)
     text = text.replace(
         'user: "operator", password: "change-me-operator"',
         f'user: "{user}", password: "{password}"',
@@ -153,5 +168,44 @@ def test_without_protection_any_client_can_command(tmp_path: Path):
         try:
             with open_session(ZenohSettings(connect=(endpoint,))) as anyone:
                 assert _can_command(robot, anyone, 0.75) == (True, True)
+        finally:
+            robot.close()
+
+
+def _make_certificates(out: Path) -> Path:
+    """A throwaway CA and a router certificate for localhost/127.0.0.1 (openssl CLI)."""
+    out.mkdir()
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=out, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca-key.pem",
+        "-out", "ca.pem", "-days", "2", "-subj", "/CN=flextrack-test-ca")  # fmt: skip
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router-key.pem",
+        "-out", "router.csr", "-subj", "/CN=localhost")  # fmt: skip
+    (out / "san.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca-key.pem",
+        "-CAcreateserial", "-out", "router.pem", "-days", "2", "-extfile", "san.cnf")  # fmt: skip
+    return out
+
+
+@pytest.mark.integration
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
+def test_tls_templates_work_with_authentication(tmp_path: Path):
+    """The commented TLS blocks of both shipped files, enabled: encrypted, still protected."""
+    tls = _make_certificates(tmp_path / "tls")
+    endpoint = f"tls/localhost:{free_port()}"
+    with Router(endpoint, config_file=_router_config(tmp_path, tls)):
+        robot_cfg = _client_config(tmp_path, "robot", USERS["robot"], tls)
+        robot = FakeRobot(ZenohSettings(connect=(endpoint,), config_file=robot_cfg))
+        try:
+            op_cfg = _client_config(tmp_path, "operator", USERS["operator"], tls)
+            with open_session(ZenohSettings(connect=(endpoint,), config_file=op_cfg)) as op:
+                assert _can_command(robot, op, 0.5) == (True, True)
+            # right password, but no CA to trust the router with: no session
+            plain = _client_config(tmp_path, "operator", USERS["operator"])
+            with pytest.raises(RuntimeError, match="cannot join zenoh network"):
+                bad = ZenohSettings(connect=(endpoint,), config_file=plain)
+                open_session(replace_timeout(bad), retries=0.0)
         finally:
             robot.close()
