@@ -11,8 +11,8 @@ Minimised: L(u) = 1/2 sum_t w_t |y_t(u) - q_d(t)|^2 (rad^2).
 Direction (`IlcConfig.adjoint`):
 - "exact" (default): d = dL/du, the vector-Jacobian product of the error through the model
   by autograd, i.e. the exact adjoint of the learned (nonlinear, time-varying) model linearised
-  at the current u. It is the true gradient, so every line-search step along it is a descent
-  step, with no LTI approximation of a GRU whose gain depends on the pose.
+  at the current u. It is the true gradient, so a small enough step along it always descends,
+  with no LTI approximation of a GRU whose gain depends on the pose.
 - "lti": the paper's variant. G is approximated by the model's impulse response h(0..T)
   (J x J each), identified once by finite differences at rest; G* e is the time-reversed
   convolution sum_k h(k)^T e(t+k). No backprop: alpha minimises the linearised error
@@ -32,7 +32,7 @@ the robot rested at a fixed command `rest` (default q_d(0)) before the trajector
 coordinator resets the robot there (TrajectoryRequest start = q_d(0)) before playing u. The
 padding is a constant, not part of u: had it been u(0) itself (forward_windows' default), u(0)
 would appear in T padded rows, get a T times larger gradient and make steepest descent zig-zag.
-Rows t < T get weight `IlcConfig.start_weight` (default 1: with a settled start they are as
+The first T rows get weight `IlcConfig.start_weight` (default 1: with a settled start they are as
 valid as the rest, and the training windows are padded the same way; 0 ignores them).
 """
 
@@ -63,7 +63,7 @@ class IlcConfig:
     adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
     floor: float = 1e-5  # rad RMS: stop below this; far below any learned model's accuracy
     # (test RMS ~1e-3 rad) and encoder resolution, so further passes would chase float noise
-    start_weight: float = 1.0  # weight of outputs t < T whose windows are padded with u(0)
+    start_weight: float = 1.0  # weight of the first T rows, whose windows reach before t = 0
     initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
     chunk: int = 512  # windows per batched pass: bounds autograd memory, and measured faster
@@ -115,7 +115,7 @@ def _as_traj(x: np.ndarray | Tensor, J: int, T: int, name: str) -> np.ndarray:
 
 
 def error_weights(N: int, T: int, start_weight: float = 1.0) -> np.ndarray:
-    """(N,) weight per output sample: `start_weight` for t < T (padded windows), else 1."""
+    """(N,) weight per output row: `start_weight` for the first T rows, else 1."""
     w = np.ones(N)
     w[: min(T, N)] = start_weight
     return w
@@ -186,6 +186,25 @@ class _Objective:
         grad_w = torch.zeros_like(windows)
         errs = []
         total = 0.0
+        # Weights need no gradient: without this the GRU backward also computes theirs.
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        for p in trainable:
+            p.requires_grad_(False)
+        try:
+            total = self._backprop(windows, grad_w, errs, error)
+        finally:
+            for p in trainable:
+                p.requires_grad_(True)
+        # Window gradient -> input gradient: the adjoint of the windowing (overlap-add).
+        u_leaf = u.detach().requires_grad_(True)
+        windows = rest_windows(u_leaf, self.rest, self.T)
+        (g,) = torch.autograd.grad(windows, u_leaf, grad_outputs=grad_w)
+        return total, g, torch.cat(errs)
+
+    def _backprop(
+        self, windows: Tensor, grad_w: Tensor, errs: list[Tensor], error: Tensor | None
+    ) -> float:
+        total = 0.0
         for i in range(0, len(windows), self.chunk):
             # Per chunk forward+backward into the window gradient: memory is one chunk's graph.
             wi = windows[i : i + self.chunk].detach().requires_grad_(True)
@@ -197,11 +216,7 @@ class _Objective:
             grad_w[i : i + self.chunk] = gw
             errs.append(e)
             total += 0.5 * float((we * e).sum())
-        # Window gradient -> input gradient: the adjoint of the windowing (overlap-add).
-        u_leaf = u.detach().requires_grad_(True)
-        windows = rest_windows(u_leaf, self.rest, self.T)
-        (g,) = torch.autograd.grad(windows, u_leaf, grad_outputs=grad_w)
-        return total, g, torch.cat(errs)
+        return total
 
 
 def model_gradient(
@@ -210,7 +225,7 @@ def model_gradient(
     error: np.ndarray,
     weights: np.ndarray | None = None,
     rest: np.ndarray | None = None,
-    chunk: int = 4096,
+    chunk: int = 512,
 ) -> np.ndarray:
     """Model-based ILC direction for an error measured elsewhere (e.g. on the robot).
 
