@@ -359,3 +359,26 @@ def test_a_bridge_stands_in_for_the_emulator(ctx, fake_compose):
         finally:
             bridge.terminate()
             bridge.wait(10)
+
+
+@pytest.mark.integration
+def test_ensure_services_records_the_command_when_asked(ctx, fake_compose, tmp_path, monkeypatch):
+    from mcap.reader import make_reader
+
+    from services.coordinator import launcher
+    from shared.codec import encode
+    from shared.messages import InfoRequest
+
+    ctx.record = tmp_path / "run.mcap"  # what the CLI's --record sets
+    monkeypatch.setattr(launcher, "load_compose", lambda path=None: fake_compose)
+    with (
+        launcher.ensure_services(ctx, ["robot_emulator"]),
+        transport.open_session(ctx.settings) as s,
+    ):
+        time.sleep(0.3)
+        for i in range(5):
+            s.put("flextrack/baxter/robot/anything", encode(InfoRequest(seq=i)))
+        time.sleep(0.5)
+    with open(ctx.record, "rb") as f:
+        seqs = [json.loads(m.data)["seq"] for _, _, m in make_reader(f).iter_messages()]
+    assert seqs == [0, 1, 2, 3, 4]

@@ -300,9 +300,21 @@ def ensure_services(
     emulators: int = 1,
     models_dir: Path | None = None,
 ) -> Iterator[EmbeddedServices]:
-    """Use the running services in `needed` or start the missing ones for the `with` body."""
+    """Use the running services in `needed` or start the missing ones for the `with` body.
+
+    If the context carries `record` (a path: the CLI's `--record FILE.mcap`), every
+    flextrack/** stream of the body is recorded to that MCAP file as well.
+    """
     services = EmbeddedServices(ctx, needed, emulators, models_dir)
-    with services:
+    record = getattr(ctx, "record", None)
+    with services, contextlib.ExitStack() as stack:
+        if record:
+            from services.coordinator.observe import recording  # mcap only when asked
+
+            session = stack.enter_context(
+                transport.open_session(replace(ctx.settings, mode="client"), retries=5.0)
+            )
+            stack.enter_context(recording(session, Path(record)))
         yield services
 
 
