@@ -20,10 +20,6 @@ import torch
 log = logging.getLogger("flextrack.inference.fast")
 
 
-def _sigmoid(x: np.ndarray) -> np.ndarray:
-    return 0.5 + 0.5 * np.tanh(0.5 * x)
-
-
 class _Layer:
     """One bidirectional GRU layer, both directions fused. Gate layout of the fused vectors:
     [r_f, r_b, z_f, z_b, n_f, n_b], each H wide (torch's per-direction order is r, z, n)."""
@@ -38,8 +34,15 @@ class _Layer:
         for g in range(3):
             Whh[2 * g * H : (2 * g + 1) * H, :H] = f[1][g * H : (g + 1) * H]
             Whh[(2 * g + 1) * H : (2 * g + 2) * H, H:] = b[1][g * H : (g + 1) * H]
-        self.WhhT = Whh.T.copy()
-        self.bhh = self._interleave(f[3], b[3])
+        # sigmoid(x) = 0.5 + 0.5 tanh(x / 2): halve the r and z rows once, here, so each step
+        # needs one tanh for both gates; their recurrent biases fold into the input part.
+        bhh = self._interleave(f[3], b[3])
+        scale = np.ones(6 * H)
+        scale[: 4 * H] = 0.5
+        self.WhhT = (Whh * scale[:, None]).T.copy()
+        self.bias_rz = scale[: 4 * H] * bhh[: 4 * H]
+        self.bhn = bhh[4 * H :]
+        self.scale = scale
 
     def _interleave(self, a: np.ndarray, c: np.ndarray) -> np.ndarray:
         H = self.H
@@ -52,19 +55,23 @@ class _Layer:
         """x (T, D) -> (T, 2H) outputs, or (2H,) final states [h_f(T-1), h_b(0)]."""
         T, H = x.shape[0], self.H
         gi_all = self._interleave(x @ self.Wf + self.bf, (x @ self.Wb + self.bb)[::-1])
+        gi_all *= self.scale
+        gi_all[:, : 4 * H] += self.bias_rz
         h = np.zeros(2 * H)
-        out = np.empty((T, 2 * H)) if sequence else None
-        W, bhh = self.WhhT, self.bhh
+        hs = np.empty((T, 2 * H)) if sequence else None
+        W, bhn, H2, H4 = self.WhhT, self.bhn, 2 * H, 4 * H
         for k in range(T):  # forward direction at step k, backward direction at T-1-k
-            gh = h @ W + bhh
+            gh = h @ W
             gi = gi_all[k]
-            rz = _sigmoid(gi[: 4 * H] + gh[: 4 * H])
-            n = np.tanh(gi[4 * H :] + rz[: 2 * H] * gh[4 * H :])
-            h = n + rz[2 * H :] * (h - n)
-            if out is not None:
-                out[k, :H] = h[:H]
-                out[T - 1 - k, H:] = h[H:]
-        return out if sequence else h
+            t = np.tanh(gi[:H4] + gh[:H4])  # [r, z] = 0.5 + 0.5 t
+            m = gh[H4:] + bhn
+            n = np.tanh(gi[H4:] + 0.5 * (m + t[:H2] * m))
+            h = n + (0.5 + 0.5 * t[H2:]) * (h - n)
+            if hs is not None:
+                hs[k] = h
+        if hs is None:
+            return h
+        return np.concatenate([hs[:, :H], hs[::-1, H:]], axis=1)
 
 
 class FastBiGRUWindow:
