@@ -49,11 +49,16 @@ def _global(
     no_embedded: bool = typer.Option(
         False, "--no-embedded", help="fail instead of starting services that are not running"
     ),
+    record: Path = typer.Option(
+        None, "--record", help="record every flextrack stream of this command to FILE.mcap"
+    ),
 ) -> None:
     settings = ZenohSettings.from_env(
         connect=connect, config_file=str(zenoh_config) if zenoh_config else None
     )
-    ctx.obj = CliContext(settings=settings, robot=robot, workdir=workdir, embedded=not no_embedded)
+    ctx.obj = CliContext(
+        settings=settings, robot=robot, workdir=workdir, embedded=not no_embedded, record=record
+    )
 
 
 def _mount(module_app: typer.Typer, target: typer.Typer) -> None:

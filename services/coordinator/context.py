@@ -18,3 +18,4 @@ class CliContext:
     robot: str = DEFAULT_ROBOT  # robot id: key prefix flextrack/<robot>/...
     workdir: Path = Path("runs")  # datasets, models, reports, logs of the embedded services
     embedded: bool = True  # start services when none are running
+    record: Path | None = None  # --record FILE.mcap: every flextrack/** stream of the run

@@ -1,0 +1,117 @@
+"""The whole pipeline at toy scale, through the CLI and live services on loopback:
+collect -> train both models -> all four studies -> report. The services are started by
+`flextrack demo` itself (embedded set on a free port) and stopped when it returns."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.teleop_script import random_user_script, save_script
+from shared.transport import free_port
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    work = tmp_path_factory.mktemp("demo")
+    script = save_script(random_user_script(seed=3, duration_s=6.0), work / "short_user.json")
+    argv = [
+        sys.executable,
+        "-m",
+        "services.coordinator",
+        "--workdir",
+        str(work),
+        "--connect",
+        f"tcp/127.0.0.1:{free_port()}",
+        "demo",
+        "--random",
+        "3",
+        "--sinusoid",
+        "9",
+        "--length",
+        "800",
+        "--iterations",
+        "300",
+        "--emulators",
+        "2",
+        "--study-samples",
+        "800",
+        "--teleop-script",
+        str(script),
+        "--robot-ilc",
+        "1",
+        "--limit",
+        "2",
+    ]
+    env = {**os.environ, "COLUMNS": "200"}
+    proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, f"demo failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
+    return work, proc
+
+
+@pytest.mark.integration
+def test_report_structure(demo_run) -> None:
+    work, _ = demo_run
+    doc = json.loads((work / "report" / "tables.json").read_text())
+    assert set(doc["studies"]) == {"sinusoid", "random", "cartesian", "teleop"}
+    for name, study in doc["studies"].items():
+        n_axes = 3 if name == "cartesian" else 7
+        assert len(study["axes"]) == n_axes
+        for method, entry in study["methods"].items():
+            assert len(entry["l2"]) == n_axes and len(entry["linf"]) == n_axes, (name, method)
+            assert all(np.isfinite(entry["l2"])) and all(np.isfinite(entry["linf"]))
+    assert set(doc["studies"]["teleop"]["methods"]) == {"baseline", "brnn_realtime"}
+    expected = {"baseline", "rnn_ilc", "brnn", "rnn_ilc+robot_ilc", "brnn+robot_ilc", "limit"}
+    assert set(doc["studies"]["sinusoid"]["methods"]) == expected
+    for fig in (
+        "fig2_coupling.png",
+        "fig5_manipulability.png",
+        "fig7_sinusoid.png",
+        "fig7_random.png",
+        "fig8_cartesian.png",
+        "fig9_teleop.png",
+    ):
+        assert (work / "report" / fig).stat().st_size > 5000, fig
+    assert "dataset_fingerprint" in doc["provenance"]
+    assert "| left_s0 |" in (work / "report" / "tables.md").read_text()
+
+
+@pytest.mark.integration
+def test_learned_methods_beat_baseline_on_the_sinusoid(demo_run) -> None:
+    work, _ = demo_run
+    methods = json.loads((work / "report" / "tables.json").read_text())["studies"]["sinusoid"][
+        "methods"
+    ]
+    base = methods["baseline"]["mean_l2"]
+    for m in ("rnn_ilc", "brnn"):
+        assert methods[m]["mean_l2"] < base, (m, methods[m]["mean_l2"], base)
+    assert methods["limit"]["mean_l2"] < base
+
+
+@pytest.mark.integration
+def test_rerun_reuses_everything(demo_run) -> None:
+    """A second demo with the same settings collects nothing, trains nothing, reruns no study."""
+    _, first = demo_run
+    argv = list(first.args)
+    argv[argv.index("--connect") + 1] = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.run(
+        argv,
+        cwd=REPO,
+        env={**os.environ, "COLUMNS": "200"},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout + proc.stderr
+    assert "12/12 already collected" in out
+    assert out.count("reused (--fresh to retrain)") == 2
+    assert out.count("reusing the saved run") == 4
