@@ -56,7 +56,11 @@ def use_models(env: Live, directory: Path) -> dict:
             f"no trained models in {directory}: run `flextrack train` or `flextrack demo`"
         )
     for name, m in info.models.items():
-        console.print(f"model [bold]{name}[/]: {m}")
+        console.print(
+            f"model [bold]{name}[/]: {m.get('path')} ({m.get('params')} parameters, "
+            f"hidden {m.get('hidden')}, {m.get('iterations')} iterations, "
+            f"test MSE {m.get('test_mse', 0):.3g} rad^2)"
+        )
     return {"models_dir": str(directory), "models": info.models}
 
 

@@ -103,6 +103,12 @@ def _noop(_: str) -> None:
     pass
 
 
+def _every(iteration: int, total: int, log: Progress, text: str, step: int = 10) -> None:
+    """Log every `step`-th iteration (and the first and last): progress without a flood."""
+    if iteration % step == 0 or iteration in (0, 1, total):
+        log(text)
+
+
 def run_with_feedback(
     robot: Robot, desired: np.ndarray, feedforward: np.ndarray, gain: float
 ) -> TrackResult:
@@ -142,8 +148,11 @@ def compute_feedforward(
             reply = inference.ilc(
                 desired,
                 max_iterations=cfg.model_ilc_iterations,
-                progress=lambda p: log(
-                    f"model ILC iteration {p.iteration}/{p.max_iterations}: error {p.error:.4f} rad"
+                progress=lambda p: _every(
+                    p.iteration,
+                    p.max_iterations,
+                    log,
+                    f"model ILC {p.iteration}/{p.max_iterations}: error {p.error:.4f} rad",
                 ),
             )
             notes = {
