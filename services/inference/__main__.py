@@ -43,6 +43,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ilc-adjoint", choices=["exact", "lti"], default="exact",
                    help="ILC direction: exact VJP of the GRU (default) or the paper's "
                    "time-reversed LTI adjoint (forward passes only)")  # fmt: skip
+    p.add_argument("--ilc-floor", type=float, default=1e-4,
+                   help="rad RMS: ILC stops below this model-predicted error")  # fmt: skip
     add_zenoh_arguments(p)
     return p.parse_args(argv)
 
@@ -65,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         models_dir=args.models,
         max_ilc_iterations=args.max_ilc_iterations,
         ilc_adjoint=args.ilc_adjoint,
+        ilc_floor=args.ilc_floor,
     )
     with Node(settings, robot=args.robot, service="inference", instance=args.instance) as node:
         node.install_signal_handlers()

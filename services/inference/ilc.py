@@ -61,8 +61,10 @@ class IlcConfig:
     max_iterations: int = 50  # cap: the loop also stops when it no longer improves
     tolerance: float = 1e-4  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad)
     adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
-    floor: float = 1e-5  # rad RMS: stop below this; far below any learned model's accuracy
-    # (test RMS ~1e-3 rad) and encoder resolution, so further passes would chase float noise
+    floor: float = 1e-4  # rad RMS: stop below this model-predicted error. It is 10x below a
+    # learned model's own accuracy (test RMS ~1e-3 rad) and below encoder resolution (~4e-4
+    # rad at 14 bit), so further passes only polish the model, not the robot's tracking; it
+    # also ends steepest descent's slow tail on the model's ill-conditioned directions
     start_weight: float = 1.0  # weight of the first T rows, whose windows reach before t = 0
     initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"

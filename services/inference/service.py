@@ -57,6 +57,7 @@ class InferenceConfig:
     models_dir: Path  # where forward.pt / inverse.pt are (re)loaded from
     max_ilc_iterations: int = 1000  # refuse requests above this: bounds one request's time
     ilc_adjoint: str = "exact"  # "exact" (autograd VJP) or "lti" (paper's variant, ~3x faster)
+    ilc_floor: float = 1e-4  # rad RMS: ILC stops below this model-predicted error
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 
@@ -161,6 +162,7 @@ class InferenceService:
             max_iterations=req.max_iterations,
             tolerance=req.tolerance,
             adjoint=self.config.ilc_adjoint,
+            floor=self.config.ilc_floor,
         )
         # One ILC at a time: the queryable has a single worker thread (Node.serve).
         res = run_ilc(m.model, req.desired, u0=req.initial, config=cfg, progress=progress)
