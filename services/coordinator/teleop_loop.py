@@ -168,7 +168,7 @@ def run_compensated(
             stream_pub.put(
                 encode(StreamSample(seq=t, stamp=now(), position=desired.position, reset=t == 0))
             )
-            deadline = time.perf_counter() + 0.6 / RATE_HZ  # q_f must come within the tick
+            deadline = time.perf_counter() + 0.8 / RATE_HZ  # q_f must come within the tick
             while True:
                 drain_feedforward()
                 if tracker.ready() or time.perf_counter() > deadline:
