@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 
 import torch
@@ -53,6 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     settings = settings_from_args(args)
     torch.set_num_threads(max(1, args.threads))
+    # The stream thread must not wait out the default 5 ms GIL switch interval while the ILC
+    # thread runs Python between torch ops: hand the GIL over ten times sooner.
+    sys.setswitchinterval(0.0005)
     arm = load_arm()
     registry = ModelRegistry(arm.fingerprint(), arm.dof)
     report = registry.load(args.models)
