@@ -111,10 +111,41 @@ def train_cmd(
     json_out: bool = typer.Option(False, "--json", help="one JSON line with the result"),
 ) -> None:
     """Train a model in a child process (progress bar with train and test MSE)."""
+    run_training(
+        ctx.obj,
+        kind,
+        dataset,
+        out,
+        iterations,
+        hidden,
+        layers,
+        dropout,
+        linear_skip=not no_linear_skip,
+        seed=seed,
+        threads=threads,
+        json_out=json_out,
+    )
+
+
+def run_training(
+    ctx_obj,
+    kind: str,
+    dataset: Path | None = None,
+    out: Path | None = None,
+    iterations: int = 10000,
+    hidden: int | None = None,
+    layers: int | None = None,
+    dropout: float | None = None,
+    linear_skip: bool = True,
+    seed: int = 0,
+    threads: int | None = None,
+    json_out: bool = False,
+) -> None:
+    """`python -m services.inference.train ...` as a child process; raises typer.Exit on failure."""
     if kind not in ("forward", "inverse"):
         raise typer.BadParameter(f"kind must be 'forward' or 'inverse', got {kind!r}")
-    root = dataset or default_dataset(ctx.obj)
-    target = out or ctx.obj.workdir / "models" / f"{kind}.pt"
+    root = dataset or default_dataset(ctx_obj)
+    target = out or ctx_obj.workdir / "models" / f"{kind}.pt"
     argv = [sys.executable, "-m", "services.inference.train", kind]
     argv += ["--dataset", str(Path(root).resolve()), "--out", str(Path(target).resolve())]
     argv += ["--iterations", str(iterations), "--seed", str(seed)]
@@ -122,7 +153,7 @@ def train_cmd(
     for flag, value in (*options, ("--threads", threads)):
         if value is not None:
             argv += [flag, str(value)]
-    if no_linear_skip:
+    if not linear_skip:
         argv += ["--no-linear-skip"]
     if json_out:
         argv += ["--json", "--quiet"]

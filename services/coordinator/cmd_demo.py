@@ -26,7 +26,7 @@ from services.coordinator.cmd_data import (
     collect_cmd,
     default_dataset,
     manipulability_cmd,
-    train_cmd,
+    run_training,
 )
 from services.coordinator.cmd_experiments import (
     STUDIES,
@@ -171,18 +171,7 @@ def demo(
                     f"{checkpoint} is trained on this dataset already: reused (--fresh to retrain)"
                 )
                 continue
-            train_cmd(
-                ctx,
-                kind=kind,
-                dataset=dataset_dir,
-                out=checkpoint,
-                iterations=iters,
-                hidden=None,
-                layers=None,
-                seed=0,
-                threads=None,
-                json_out=False,
-            )
+            run_training(c, kind, dataset=dataset_dir, out=checkpoint, iterations=iters)
             _mark_trained(state_file, kind, dataset_fp, iters)
             console.print(f"train {kind}: {time.perf_counter() - t:.0f} s")
 
