@@ -100,6 +100,13 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
+        # 100 Hz streams on a busy 2-core host: a real-time queue of 2 batches that drops
+        # after 1 ms lost setpoints whenever the sender thread was descheduled. Four batches
+        # and 5 ms (half a tick) keep them; a setpoint older than that is useless anyway.
+        config.insert_json5("transport/link/tx/queue/size/real_time", "4")
+        config.insert_json5(
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop", "5000"
+        )
     config.insert_json5("mode", json.dumps(settings.mode))
     config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))

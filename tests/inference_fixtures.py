@@ -76,13 +76,17 @@ def smooth_trajectory(rng: np.random.Generator, N: int, J: int = 7, amp: float =
 
 def random_model(kind: str, window: int = 10, hidden: int = 8, layers: int = 2, seed: int = 0):
     """A randomly initialised model of the real class (ForwardGRU / InverseBiGRU), its output
-    head randomised too (models start it at zero, i.e. at "output = anchor sample")."""
+    head and linear skip randomised too (models start them at zero, i.e. at "output = anchor
+    sample")."""
     torch.manual_seed(seed)
     cfg = ModelConfig(kind, 7, window, hidden=hidden, layers=layers, dropout=0.0)
     model = build_model(cfg)
     with torch.no_grad():
         for p in model.head.parameters():
             p.normal_(0.0, 0.1)
+        if model.skip is not None:  # the FIR term too: the fast path must reproduce it
+            for p in model.skip.parameters():
+                p.normal_(0.0, 0.01)
     return model.eval()
 
 

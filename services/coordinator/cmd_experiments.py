@@ -293,7 +293,7 @@ def teleop(
     """Teleoperation with real-time BRNN compensation. With --script: the headless teleop
     study (baseline vs BRNN, Table IV). Without: drive the teleop service yourself
     (`python -m services.teleop --gamepad` or --keyboard) while this records."""
-    from services.coordinator.teleop_loop import run_compensated, settle
+    from services.coordinator.teleop_loop import run_compensated, settle, stream_lookahead
 
     directory = models_dir(ctx.obj, models)
     with live(ctx.obj, ["robot_emulator", "inference", "teleop"], models_dir=directory) as env:
@@ -304,7 +304,7 @@ def teleop(
             )
             print_study(result)
             return
-        lookahead = int(env.inference.info().models.get("inverse", {}).get("window", 50)) // 2 - 1
+        lookahead = stream_lookahead(env)
         arm = load_arm()
         settle(env, arm.home)
         console.print(

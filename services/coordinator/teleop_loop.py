@@ -225,6 +225,19 @@ def run_baseline_replay(
     return RealtimeRun(tracker.record, desired_stream, np.array([]))
 
 
+def stream_lookahead(env: Live) -> int:
+    """Ticks between q_d(t) arriving and q_f(t - lookahead) being available (T/2 - 1 for
+    T = 50), as the inference service reports it for its loaded inverse model."""
+    model = env.inference.info().models.get("inverse")
+    if not model:
+        raise RuntimeError(
+            "the inference service has no inverse model loaded: run `flextrack train inverse`"
+        )
+    if "lookahead" in model:
+        return int(model["lookahead"])
+    return int(model["window"]) // 2 - 1
+
+
 def settle(env: Live, q0: np.ndarray) -> None:
     """Robot at rest at q0 and the teleop integrator restarted there."""
     env.robot.reset(q0)
@@ -245,8 +258,7 @@ def run_teleop_study(
     """Table IV: baseline vs real-time BRNN + feedback on one teleoperated trajectory."""
     arm = load_arm()
     script = load_script(script_path or DEFAULT_SCRIPT)
-    window = int(env.inference.info().models.get("inverse", {}).get("window", 50))
-    lookahead = window // 2 - 1
+    lookahead = stream_lookahead(env)
     log(f"teleop: {script.duration_s:.0f} s scripted session, BRNN lookahead {lookahead} ticks")
     settle(env, arm.home)
     compensated = run_compensated(env, script, gain, lookahead, log=log)

@@ -86,18 +86,25 @@ class FastBiGRUWindow:
         buf = {k: v.detach().double().cpu().numpy() for k, v in model.named_buffers()}
         self.in_mean, self.in_std = buf["in_mean"], buf["in_std"]
         self.rel_std, self.out_mean, self.out_std = buf["rel_std"], buf["out_mean"], buf["out_std"]
-        self.anchor = model.anchor_index() if model.config.residual else None
+        self.anchor = model.anchor_index()
+        self.residual = bool(model.config.residual)
         self.head_W = model.head.weight.detach().double().numpy().T.copy()
         self.head_b = model.head.bias.detach().double().numpy()
+        skip = getattr(model, "skip", None)  # the linear FIR term over the relative window
+        self.skip_W = None if skip is None else skip.weight.detach().double().numpy().T.copy()
+        self.skip_b = None if skip is None else skip.bias.detach().double().numpy()
 
     def __call__(self, window: np.ndarray) -> np.ndarray:
-        a = window[self.anchor] if self.anchor is not None else np.zeros(window.shape[1])
-        x = np.concatenate(
-            [(window - self.in_mean) / self.in_std, (window - a) / self.rel_std], axis=1
-        )
+        a = window[self.anchor]
+        relative = (window - a) / self.rel_std
+        x = np.concatenate([(window - self.in_mean) / self.in_std, relative], axis=1)
         for i, layer in enumerate(self.layers):
             x = layer.run(x, sequence=i < len(self.layers) - 1)
-        return a + self.out_mean + self.out_std * (x @ self.head_W + self.head_b)
+        y = x @ self.head_W + self.head_b
+        if self.skip_W is not None:
+            y = y + relative.reshape(-1) @ self.skip_W + self.skip_b
+        offset = a if self.residual else 0.0
+        return offset + self.out_mean + self.out_std * y
 
     @classmethod
     def build(cls, model: torch.nn.Module, tol: float = 1e-5) -> FastBiGRUWindow | None:
