@@ -425,20 +425,66 @@ def discover(
     return sorted(set(found), key=lambda s: (s.robot, s.service, s.instance))
 
 
+class ServiceWatcher:
+    """The live set of announced services, kept by a liveliness subscriber with history:
+    a late joiner first receives every token already declared, then each arrival (PUT) and
+    departure (DELETE). Samples are handed to our own thread, never processed in Zenoh's."""
+
+    def __init__(self, session: zenoh.Session, service: str = "*", robot: str = "*"):
+        self._present: set[ServiceInstance] = set()
+        self._changed = threading.Condition()
+        self._sub = session.liveliness().declare_subscriber(
+            keys.alive_any(service, robot), zenoh.handlers.FifoChannel(256), history=True
+        )
+        self._thread = threading.Thread(target=self._drain, name="liveliness", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        for sample in self._sub:
+            try:
+                inst = ServiceInstance(*keys.parse_alive(str(sample.key_expr)))
+            except ValueError:
+                continue
+            with self._changed:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    self._present.discard(inst)
+                else:
+                    self._present.add(inst)
+                self._changed.notify_all()
+
+    def present(self) -> list[ServiceInstance]:
+        with self._changed:
+            return sorted(self._present, key=lambda s: (s.robot, s.service, s.instance))
+
+    def wait(self, count: int, timeout: float) -> list[ServiceInstance]:
+        """Block until at least `count` instances are announced (TimeoutError otherwise)."""
+        deadline = time.monotonic() + timeout
+        with self._changed:
+            while len(self._present) < count:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"only {len(self._present)} of {count} announced")
+                self._changed.wait(min(left, 0.5))
+        return self.present()
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._thread.join(timeout=2.0)
+
+
 def wait_for_service(
     session: zenoh.Session, service: str, robot: str = "*", timeout: float = 20.0, count: int = 1
 ) -> list[ServiceInstance]:
     """Block until at least `count` instances of `service` are announced."""
-    deadline = time.monotonic() + timeout
-    while True:
-        found = discover(session, service, robot, timeout=0.5)
-        if len(found) >= count:
-            return found
-        if time.monotonic() > deadline:
-            raise TimeoutError(
-                f"{service} on robot {robot!r} did not announce itself within {timeout} s"
-            )
-        time.sleep(0.1)
+    watcher = ServiceWatcher(session, service, robot)
+    try:
+        return watcher.wait(count, timeout)
+    except TimeoutError:
+        raise TimeoutError(
+            f"{service} on robot {robot!r} did not announce itself within {timeout} s"
+        ) from None
+    finally:
+        watcher.close()
 
 
 def add_zenoh_arguments(parser: Any) -> None:

@@ -1,0 +1,156 @@
+"""Transport toolkit over a real loopback router: discovery (history), errors, shutdown."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from shared import keys
+from shared.messages import JointCommand, JointState, now
+from shared.transport import (
+    Node,
+    NoReply,
+    RemoteError,
+    RequestRejected,
+    Router,
+    ServiceWatcher,
+    ZenohSettings,
+    discover,
+    free_port,
+    wait_for_service,
+)
+
+
+@pytest.fixture
+def network():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Router(endpoint):
+        yield ZenohSettings(connect=(endpoint,))
+
+
+def test_late_joiner_sees_services_already_there_and_departures(network) -> None:
+    with Node(network, "bot", "robot_emulator", "a") as early:
+        early.announce()
+        with Node(network, "bot", "coordinator") as late:
+            watcher = ServiceWatcher(late.session, "robot_emulator")
+            try:
+                assert [s.instance for s in watcher.wait(1, timeout=5)] == ["a"]
+                second = Node(network, "bot-2", "robot_emulator", "b")
+                second.announce()
+                assert {s.robot for s in watcher.wait(2, timeout=5)} == {"bot", "bot-2"}
+                second.close()
+                deadline = time.monotonic() + 5
+                while len(watcher.present()) != 1 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                assert [s.robot for s in watcher.present()] == ["bot"]
+            finally:
+                watcher.close()
+            # A liveliness get right after a token's departure can come back empty on zenoh
+            # 1.10 (seen here); a moment later it answers again.
+            deadline = time.monotonic() + 5
+            while (
+                not (found := discover(late.session, "robot_emulator"))
+                and time.monotonic() < deadline
+            ):
+                time.sleep(0.2)
+            assert [s.robot for s in found] == ["bot"]
+
+
+def test_wait_for_service_times_out_clearly(network) -> None:
+    with (
+        Node(network, "bot", "coordinator") as node,
+        pytest.raises(TimeoutError, match="inference"),
+    ):
+        wait_for_service(node.session, "inference", timeout=0.5)
+
+
+def test_handler_errors_become_error_replies_and_service_survives(network) -> None:
+    calls = []
+
+    def handler(cmd: JointCommand) -> JointState:
+        calls.append(cmd.seq)
+        if cmd.seq == 2:
+            raise RequestRejected("seq 2 is not welcome")
+        if cmd.seq == 3:
+            raise ZeroDivisionError("bug")
+        return JointState(
+            seq=cmd.seq,
+            stamp=now(),
+            tick=0,
+            position=cmd.position,
+            velocity=cmd.position,
+            applied=cmd.position,
+        )
+
+    with Node(network, "bot", "robot_emulator", "x") as server, Node(network, "bot", "c") as client:
+        server.serve(keys.robot_step("bot"), JointCommand, handler, dims={"J": 7})
+        server.announce()
+        wait_for_service(client.session, "robot_emulator", timeout=5)
+        key = keys.robot_step("bot")
+        ok = client.request(key, JointCommand(seq=1, stamp=now(), position=np.ones(7)), JointState)
+        assert ok.seq == 1
+        with pytest.raises(RemoteError) as rejected:
+            client.request(key, JointCommand(seq=2, stamp=now(), position=np.ones(7)), JointState)
+        assert rejected.value.code == "bad_request"
+        with pytest.raises(RemoteError) as crashed:
+            client.request(key, JointCommand(seq=3, stamp=now(), position=np.ones(7)), JointState)
+        assert crashed.value.code == "internal" and "ZeroDivisionError" in crashed.value.message
+        with pytest.raises(RemoteError) as bad:
+            client.request(key, JointCommand(seq=4, stamp=now(), position=np.ones(5)), JointState)
+        assert bad.value.code == "decode_error"
+        assert (
+            client.request(
+                key, JointCommand(seq=5, stamp=now(), position=np.ones(7)), JointState
+            ).seq
+            == 5
+        )
+        assert calls == [1, 2, 3, 5]  # the malformed one never reached the handler
+
+
+def test_no_reply_when_nobody_serves(network) -> None:
+    with Node(network, "bot", "c") as client, pytest.raises(NoReply, match="no reply"):
+        client.request(
+            keys.robot_info("bot"),
+            JointCommand(seq=1, stamp=0.0, position=np.zeros(7)),
+            JointState,
+            timeout=0.5,
+        )
+
+
+def test_subscriber_worker_skips_bad_samples(network) -> None:
+    got: list[int] = []
+    done = threading.Event()
+
+    def on_cmd(cmd: JointCommand, _key: str) -> None:
+        got.append(cmd.seq)
+        if cmd.seq == 3:
+            done.set()
+
+    with Node(network, "bot", "robot_emulator", "s") as server, Node(network, "bot", "c") as client:
+        server.subscribe(keys.robot_command("bot"), JointCommand, on_cmd, dims={"J": 7})
+        pub = client.publisher(keys.robot_command("bot"))
+        time.sleep(0.3)
+        from shared.codec import encode
+
+        pub.put(encode(JointCommand(seq=1, stamp=now(), position=np.zeros(7))))
+        pub.put(b"garbage")
+        pub.put(encode(JointCommand(seq=2, stamp=now(), position=np.zeros(3))))
+        pub.put(encode(JointCommand(seq=3, stamp=now(), position=np.zeros(7))))
+        assert done.wait(5)
+    assert got == [1, 3]
+
+
+def test_settings_from_env() -> None:
+    s = ZenohSettings.from_env(
+        {
+            "FLEXTRACK_ZENOH_CONNECT": "tcp/10.0.0.1:7447, tcp/10.0.0.2:7447",
+            "FLEXTRACK_ZENOH_MODE": "peer",
+        },
+        connect=None,
+    )
+    assert s.connect == ("tcp/10.0.0.1:7447", "tcp/10.0.0.2:7447") and s.mode == "peer"
+    assert ZenohSettings.from_env({}, connect="tcp/127.0.0.1:1").connect == ("tcp/127.0.0.1:1",)
+    assert ZenohSettings.from_env({}).as_env()["FLEXTRACK_ZENOH_CONNECT"] == "tcp/127.0.0.1:7447"
