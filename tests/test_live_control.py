@@ -1,0 +1,84 @@
+"""Control loops against live services started by the launcher (the way the CLI runs them):
+ILC on the emulator itself, and the real-time teleop loop losing its q_f stream."""
+
+from __future__ import annotations
+
+import itertools
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from inference_fixtures import write_checkpoint
+
+from services.coordinator.context import CliContext
+from services.coordinator.experiments import robot_plant
+from services.coordinator.live import live
+from services.coordinator.robot_ilc import RobotIlcConfig, robot_ilc
+from services.coordinator.teleop_loop import run_compensated, settle, stream_lookahead
+from services.inference.models import ModelConfig, build_model
+from shared.robot_description import load_arm
+from shared.teleop_script import random_user_script
+from shared.transport import ZenohSettings, free_port
+
+pytestmark = pytest.mark.integration
+
+
+def _ctx(tmp_path) -> CliContext:
+    return CliContext(
+        settings=ZenohSettings(connect=(f"tcp/127.0.0.1:{free_port()}",)), workdir=tmp_path
+    )
+
+
+def test_ilc_on_the_emulator_reduces_the_measured_error(tmp_path) -> None:
+    arm = load_arm()
+    t = np.arange(400) / 100.0
+    envelope = np.sin(np.pi * t / t[-1]) ** 2  # starts and ends at rest
+    q_d = arm.home + 0.3 * envelope[:, None] * np.sin(2 * np.pi * 0.4 * t)[:, None] * np.linspace(
+        1, 0.5, 7
+    )
+    with live(_ctx(tmp_path), ["robot_emulator"]) as env:
+        result = robot_ilc(
+            robot_plant(env.robot, q_d[0]),
+            q_d,
+            config=RobotIlcConfig(iterations=3),
+            clamp=lambda u: np.clip(u, arm.lower, arm.upper),
+        )
+    errors = result.errors
+    assert len(errors) == 4 and all(b < a for a, b in itertools.pairwise(errors)), errors
+    assert errors[-1] < 0.5 * errors[0], errors
+
+
+def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> None:
+    """Kill the inference service mid-run: every later tick uses baseline feedback, the event
+    is recorded, and the run completes with finite, in-limit data."""
+    arm = load_arm()
+    models = tmp_path / "models"
+    models.mkdir()
+    identity = build_model(ModelConfig("inverse", 7, 50, hidden=8, layers=1)).eval()  # q_f = q_d
+    write_checkpoint(models / "inverse.pt", identity, arm.fingerprint())
+    script = random_user_script(seed=2, duration_s=6.0)
+    with live(_ctx(tmp_path), ["robot_emulator", "inference", "teleop"], models_dir=models) as env:
+        env.inference.reload(str(models))
+        lookahead = stream_lookahead(env)
+        assert lookahead == 24
+        settle(env, arm.home)
+        inference = next(h for h in env.services.started if h.service == "inference")
+
+        def kill_inference() -> None:
+            time.sleep(3.0)
+            inference.proc.send_signal(signal.SIGTERM)
+
+        killer = threading.Thread(target=kill_inference)
+        killer.start()
+        run = run_compensated(env, script, gain=0.4, lookahead=lookahead, log=lambda _: None)
+        killer.join()
+    data = run.record.arrays()
+    fallback = data["fallback"]
+    assert len(fallback) > 400
+    assert not fallback[:100].any() or fallback[:100].mean() < 0.2  # compensating at first
+    assert fallback[-150:].all()  # after the stream died: baseline on every tick
+    assert any("no q_f, baseline feedback" in e for e in run.record.events)
+    assert np.all(np.isfinite(data["actual"]))
+    assert np.all(data["actual"] >= arm.lower - 1e-9) and np.all(data["actual"] <= arm.upper + 1e-9)
