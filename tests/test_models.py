@@ -58,6 +58,7 @@ def test_untrained_model_predicts_anchor_plus_mean_residual(kind: str) -> None:
 def test_fit_normalisation_uses_data_statistics() -> None:
     cfg = dataclasses.replace(ModelConfig.default("inverse"), **SMALL)
     model = InverseBiGRU(cfg)
+    torch.manual_seed(0)  # statistics of random data: fixed so the tolerances always hold
     w = torch.randn(200, cfg.window, 7) * 3 + 2
     y = w[:, cfg.window // 2] + 0.5
     model.fit_normalisation(w, y)
