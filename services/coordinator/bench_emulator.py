@@ -11,6 +11,7 @@ import time
 import numpy as np
 import zenoh
 
+from services.coordinator import trajectories
 from services.coordinator.robot_client import RobotClient
 from shared import keys
 from shared.codec import DecodeError, decode
@@ -18,14 +19,9 @@ from shared.messages import JointState
 from shared.robot_description import ArmDescription
 
 
-def benchmark_trajectory(
-    arm: ArmDescription, steps: int = 2500, rate_hz: float = 100.0
-) -> np.ndarray:
-    """A smooth multi-joint sinusoid around home, well inside the limits."""
-    t = np.arange(steps) / rate_hz
-    envelope = np.clip(np.minimum(t, t[-1] - t), 0, 1)
-    freqs = np.linspace(0.1, 0.3, arm.dof)
-    return arm.home + 0.3 * envelope[:, None] * np.sin(2 * np.pi * freqs * t[:, None])
+def benchmark_trajectory(arm: ArmDescription, steps: int = 2500) -> np.ndarray:
+    """The unseen test sinusoid (all 7 joints, paper-like speed), `steps` samples long."""
+    return trajectories.test_sinusoid(arm, trajectories.GeneratorParams(n_samples=steps))
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
