@@ -165,6 +165,23 @@ def save_runs(studies: list[StudyResult], path: Path) -> Path:
     return path
 
 
+def provenance_lines(provenance: dict) -> list[str]:
+    """Markdown bullets naming what produced the numbers (full detail is in tables.json)."""
+    lines = []
+    for key, value in provenance.items():
+        if key == "models" and isinstance(value, dict):
+            for name, m in value.items():
+                lines.append(
+                    f"- model {name}: `{m.get('path')}` (fingerprint {m.get('fingerprint')}, "
+                    f"{m.get('params')} parameters, {m.get('iterations')} iterations, "
+                    f"test MSE {m.get('test_mse', float('nan')):.3g} rad^2, "
+                    f"dataset {m.get('dataset_fingerprint')})"
+                )
+        else:
+            lines.append(f"- {key}: {value}")
+    return lines
+
+
 def write_report(
     studies: list[StudyResult],
     out_dir: Path,
@@ -188,12 +205,7 @@ def write_report(
         "figures": figures,
     }
     (out_dir / "tables.json").write_text(json.dumps(doc, indent=2))
-    md = [
-        "# flextrack tracking report",
-        "",
-        "Provenance: " + ", ".join(f"{k}: {v}" for k, v in provenance.items()),
-        "",
-    ]
+    md = ["# flextrack tracking report", "", *provenance_lines(provenance), ""]
     for s in studies:
         md += [markdown_table(s), f"![{s.title}]({figures[s.name]})", ""]
     for caption, name in (extra_figures or {}).items():
