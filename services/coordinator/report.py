@@ -109,9 +109,16 @@ def plot_joint_study(study: StudyResult, path: Path, methods: list[str] | None =
     for ax in axes[max(n - 2, 0) : n]:
         ax.set_xlabel("time (s)")
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=9)
     fig.suptitle(study.title, y=0.995)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    fig.legend(
+        handles,
+        labels,
+        loc="upper center",
+        ncol=min(len(labels), 4),
+        fontsize=9,
+        bbox_to_anchor=(0.5, 0.965),
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
