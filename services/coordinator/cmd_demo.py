@@ -19,13 +19,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import typer
 
 from services.coordinator.cmd_data import (
     collect_cmd,
     default_dataset,
-    manipulability_cmd,
     run_training,
 )
 from services.coordinator.cmd_experiments import (
@@ -37,6 +35,7 @@ from services.coordinator.cmd_experiments import (
 )
 from services.coordinator.experiments import ExperimentConfig
 from services.coordinator.live import live
+from services.coordinator.manipulability import plot_manipulability
 from services.coordinator.output import console
 from services.coordinator.report import write_report
 from services.coordinator.study_store import load_study
@@ -197,19 +196,12 @@ def demo(
         console.print(f"studies: {time.perf_counter() - t:.0f} s")
 
     _step("6/6 manipulability (Fig. 5) and report")
-    test_files = []
-    for s in results:
-        if s.name in ("cartesian", "teleop"):
-            path = workdir / "studies" / f"{s.name}_q_d.npy"
-            np.save(path, s.desired)
-            test_files.append(path)
-    manipulability_cmd(
-        ctx,
-        dataset=dataset_dir,
-        trajectory=test_files,
-        out=report_dir / "fig5_manipulability.png",
-        percentile=False,
-    )
+    # The four test trajectories are the studies' own q_d (the teleop one as recorded live).
+    train = [d.q_d for d in Dataset.open(dataset_dir).load_arrays()]
+    tests = {s.name: s.desired for s in results}
+    stats = plot_manipulability(load_arm(), train, tests, report_dir / "fig5_manipulability.png")
+    for name, share in stats.coverage.items():
+        console.print(f"manipulability: {name} {100 * share:.0f} % inside the training band")
     figures = {
         "Fig. 2: joint coupling": "fig2_coupling.png",
         "Fig. 5: manipulability": "fig5_manipulability.png",
