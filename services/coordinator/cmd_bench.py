@@ -70,7 +70,11 @@ def _run_json(argv: list[str], env_extra: dict[str, str] | None = None) -> dict:
     )
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(argv)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
-    for line in reversed(proc.stdout.strip().splitlines()):
+    try:
+        return json.loads(proc.stdout)  # one (possibly indented) object
+    except json.JSONDecodeError:
+        pass
+    for line in reversed(proc.stdout.strip().splitlines()):  # or a JSON line after logs
         if line.startswith("{"):
             return json.loads(line)
     raise RuntimeError(f"{' '.join(argv)} printed no JSON:\n{proc.stdout[-1000:]}")
