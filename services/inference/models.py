@@ -111,11 +111,27 @@ class _WindowModel(nn.Module):
     """Shared plumbing: shape checks, normalisation buffers, residual anchor."""
 
     config: ModelConfig
+    KIND = ""  # the ModelConfig.kind this class implements
+    BIDIRECTIONAL = False
 
     def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
+        if config.kind != self.KIND:
+            raise ValueError(
+                f"{type(self).__name__} needs a ModelConfig with kind={self.KIND!r}, "
+                f"got {config.kind!r}"
+            )
         super().__init__()
         self.config = config
         J = config.joints
+        # input per sample: normalised absolute angle and deviation from the anchor (2 J)
+        self.gru = nn.GRU(
+            2 * J,
+            config.hidden,
+            num_layers=config.layers,
+            batch_first=True,
+            bidirectional=self.BIDIRECTIONAL,
+            dropout=config.dropout if config.layers > 1 else 0.0,
+        )
         for name in _NORM_KEYS:
             self.register_buffer(name, torch.zeros(J))
         self.set_normalisation(normalisation or Normalisation.identity(J))
@@ -202,19 +218,10 @@ class ForwardGRU(_WindowModel):
     last hidden state feeds a linear head. In array rows: command rows t-T+1..t -> response
     row t (see `forward_windows`)."""
 
+    KIND = "forward"
+
     def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
-        if config.kind != "forward":
-            raise ValueError(
-                f"ForwardGRU needs a ModelConfig with kind='forward', got {config.kind!r}"
-            )
         super().__init__(config, normalisation)
-        self.gru = nn.GRU(
-            2 * config.joints,
-            config.hidden,
-            num_layers=config.layers,
-            batch_first=True,
-            dropout=config.dropout if config.layers > 1 else 0.0,
-        )
         self.head = _zero_linear(config.hidden, config.joints)
 
     def anchor_index(self) -> int:
@@ -230,20 +237,11 @@ class InverseBiGRU(_WindowModel):
     the head reads the forward direction's last state and the backward direction's first
     state, each of which has seen the whole window."""
 
+    KIND = "inverse"
+    BIDIRECTIONAL = True
+
     def __init__(self, config: ModelConfig, normalisation: Normalisation | None = None) -> None:
-        if config.kind != "inverse":
-            raise ValueError(
-                f"InverseBiGRU needs a ModelConfig with kind='inverse', got {config.kind!r}"
-            )
         super().__init__(config, normalisation)
-        self.gru = nn.GRU(
-            2 * config.joints,
-            config.hidden,
-            num_layers=config.layers,
-            batch_first=True,
-            bidirectional=True,
-            dropout=config.dropout if config.layers > 1 else 0.0,
-        )
         self.head = _zero_linear(2 * config.hidden, config.joints)
 
     def anchor_index(self) -> int:
