@@ -115,3 +115,45 @@ def test_rerun_reuses_everything(demo_run) -> None:
     assert "12/12 already collected" in out
     assert out.count("reused (--fresh to retrain)") == 2
     assert out.count("reusing the saved run") == 4
+
+
+@pytest.mark.integration
+def test_track_any_trajectory_file_with_the_trained_models(demo_run, tmp_path) -> None:
+    """`flextrack track` on a user CSV prints the table as one JSON object; a bad file is
+    refused with a message naming the problem."""
+    from services.coordinator import trajectories as tj
+    from shared.robot_description import load_arm
+
+    work, _ = demo_run
+    arm = load_arm()
+    csv = tj.save_csv(
+        tmp_path / "mine.csv", tj.test_random(arm, tj.GeneratorParams(n_samples=600)), arm
+    )
+    base = [
+        sys.executable,
+        "-m",
+        "services.coordinator",
+        "--workdir",
+        str(work),
+        "--connect",
+        f"tcp/127.0.0.1:{free_port()}",
+        "track",
+    ]
+    proc = subprocess.run(
+        [*base, "--trajectory", str(csv), "--methods", "baseline,brnn", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads(proc.stdout)
+    assert set(table["methods"]) == {"baseline", "brnn"} and table["samples"] == 600
+    assert str(work / "models" / "inverse.pt") in proc.stderr  # says which models it used
+    bad = tmp_path / "bad.csv"
+    bad.write_text("left_s0,left_s1\n0,0\n")
+    proc = subprocess.run(
+        [*base, "--trajectory", str(bad)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode != 0
+    assert "left_e0" in proc.stderr  # names a missing joint column

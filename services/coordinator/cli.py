@@ -80,8 +80,35 @@ def _register() -> None:
 _register()
 
 
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Failures that are the user's or the environment's, not bugs: one clear line each."""
+    from services.coordinator.procs import ServiceStartError
+    from services.coordinator.robot_client import RobotMismatch
+    from services.coordinator.trajectories import TrajectoryError
+    from shared.dataset import DatasetError
+    from shared.robot_description import RobotDescriptionError
+    from shared.transport import NoReply, RemoteError
+
+    return (
+        TrajectoryError,
+        DatasetError,
+        ServiceStartError,
+        RemoteError,
+        NoReply,
+        RobotMismatch,
+        RobotDescriptionError,
+        TimeoutError,
+    )
+
+
 def main() -> None:
-    app()
+    try:
+        app()
+    except _user_errors() as exc:
+        from services.coordinator.output import console
+
+        console.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":
