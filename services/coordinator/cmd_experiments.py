@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +64,22 @@ def use_models(env: Live, directory: Path) -> dict:
             f"test MSE {m.get('test_mse', 0):.3g} rad^2)"
         )
     return {"models_dir": str(directory), "models": info.models}
+
+
+def services_for(studies: list[str]) -> list[str]:
+    """The services these studies talk to (teleop only for the teleop study)."""
+    return ["robot_emulator", "inference"] + (["teleop"] if "teleop" in studies else [])
+
+
+@contextmanager
+def live_with_models(
+    ctx: CliContext, needed: list[str], override: Path | None = None
+) -> Iterator[tuple[Live, dict]]:
+    """Live services with the inference service pointed at the model directory; yields the
+    services and the provenance of the checkpoints it loaded."""
+    directory = models_dir(ctx, override)
+    with live(ctx, needed, models_dir=directory) as env:
+        yield env, use_models(env, directory)
 
 
 def study_trajectory(name: str, samples: int = 2500) -> np.ndarray:
@@ -197,14 +215,7 @@ def study(
     if name not in STUDIES:
         raise typer.BadParameter(f"unknown study {name!r}; choose from {', '.join(STUDIES)}")
     cfg = _config(gain, methods, robot_ilc, limit)
-    with live(
-        ctx.obj,
-        ["robot_emulator", "inference", "teleop"]
-        if name == "teleop"
-        else ["robot_emulator", "inference"],
-        models_dir=models_dir(ctx.obj, models),
-    ) as env:
-        provenance = use_models(env, models_dir(ctx.obj, models))
+    with live_with_models(ctx.obj, services_for([name]), models) as (env, provenance):
         result = run_named_study(ctx.obj, env, name, cfg, provenance)
     print(json.dumps(study_table(result))) if json_output else print_study(result)
 
@@ -226,10 +237,7 @@ def track(
     arm = load_arm()
     q_d = trajectories.load_trajectory(trajectory, arm)
     cfg = _config(gain, methods, robot_ilc, limit)
-    with live(
-        ctx.obj, ["robot_emulator", "inference"], models_dir=models_dir(ctx.obj, models)
-    ) as env:
-        provenance = use_models(env, models_dir(ctx.obj, models))
+    with live_with_models(ctx.obj, services_for([]), models) as (env, provenance):
         result = run_study(
             trajectory.stem,
             f"Trajectory {trajectory.name}",
@@ -262,9 +270,7 @@ def report(
     missing = [n for n, s in done.items() if s is None]
     if missing:
         cfg = _config(gain, "", robot_ilc, limit)
-        needed = ["robot_emulator", "inference"] + (["teleop"] if "teleop" in missing else [])
-        with live(ctx.obj, needed, models_dir=models_dir(ctx.obj, models)) as env:
-            provenance = use_models(env, models_dir(ctx.obj, models))
+        with live_with_models(ctx.obj, services_for(missing), models) as (env, provenance):
             for n in missing:
                 done[n] = run_named_study(ctx.obj, env, n, cfg, provenance)
     results = [done[n] for n in names]
@@ -295,9 +301,7 @@ def teleop(
     (`python -m services.teleop --gamepad` or --keyboard) while this records."""
     from services.coordinator.teleop_loop import run_compensated, settle, stream_lookahead
 
-    directory = models_dir(ctx.obj, models)
-    with live(ctx.obj, ["robot_emulator", "inference", "teleop"], models_dir=directory) as env:
-        provenance = use_models(env, directory)
+    with live_with_models(ctx.obj, services_for(["teleop"]), models) as (env, provenance):
         if script is not None:
             result = run_named_study(
                 ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance, teleop_script=script
