@@ -34,8 +34,10 @@ import json
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -94,7 +96,11 @@ class TrajectoryData:
     flags: np.ndarray  # (N,) robot safety flags per tick (0 = untouched)
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
+    """Write `path` so readers see the old file or the whole new one, never a part:
+    `write(f)` fills a temporary file beside it (binary), which is fsynced and renamed over
+    `path`. Used for every file one process writes and another reads (datasets,
+    checkpoints, saved studies)."""
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.fchmod(fd, 0o644)  # mkstemp makes 0600; other users/containers read these files
     try:
@@ -154,7 +160,7 @@ class Dataset:
         }
         (root / "trajectories").mkdir(parents=True, exist_ok=True)
         text = json.dumps(meta, indent=1, sort_keys=True).encode()
-        _atomic_write(root / "meta.json", lambda f: f.write(text))
+        atomic_write(root / "meta.json", lambda f: f.write(text))
         return Dataset(root, json.loads(text))
 
     @staticmethod
@@ -253,7 +259,7 @@ class Dataset:
         if fl.shape != (n,):
             raise DatasetError(f"{tid}: flags must be ({n},), got {fl.shape}")
         path = self._path(tid)
-        _atomic_write(path, lambda f: np.savez(f, flags=fl, **arrays))
+        atomic_write(path, lambda f: np.savez(f, flags=fl, **arrays))
         return path
 
     def load(self, tid: str) -> TrajectoryData:

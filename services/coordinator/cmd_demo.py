@@ -39,7 +39,7 @@ from services.coordinator.manipulability import plot_manipulability
 from services.coordinator.output import console
 from services.coordinator.report import write_report
 from services.coordinator.study_store import load_study
-from shared.dataset import Dataset
+from shared.dataset import Dataset, atomic_write
 from shared.robot_description import load_arm
 
 commands = typer.Typer()
@@ -79,9 +79,8 @@ def _trained(
 def _mark_trained(state_file: Path, kind: str, dataset_fp: str, iterations: int) -> None:
     state = json.loads(state_file.read_text()) if state_file.exists() else {}
     state[kind] = {"dataset": dataset_fp, "iterations": iterations, "finished": time.time()}
-    tmp = state_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(state, indent=1))
-    tmp.replace(state_file)
+    text = json.dumps(state, indent=1).encode()
+    atomic_write(state_file, lambda f: f.write(text))
 
 
 @commands.command()

@@ -20,6 +20,7 @@ import numpy as np
 from services.coordinator.cartesian import tool_positions
 from services.coordinator.experiments import METHOD_TITLES, StudyResult
 from services.coordinator.metrics import mean_improvement, percent_improvement
+from shared.dataset import atomic_write
 from shared.robot_description import ArmDescription
 
 COLORS = {
@@ -166,9 +167,7 @@ def save_runs(studies: list[StudyResult], path: Path) -> Path:
         for m, run in s.runs.items():
             for sig in ("feedforward", "command", "actual"):
                 arrays[f"{s.name}/{m}/{sig}"] = getattr(run.result, sig)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
+    atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
     return path
 
 

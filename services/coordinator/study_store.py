@@ -12,6 +12,7 @@ import numpy as np
 from services.coordinator.control import TrackResult
 from services.coordinator.experiments import MethodRun, StudyResult
 from services.coordinator.metrics import TrackingError
+from shared.dataset import atomic_write
 
 SIGNALS = ("feedforward", "command", "actual")
 
@@ -33,12 +34,9 @@ def save_study(study: StudyResult, directory: Path) -> Path:
         arrays[f"{m}/l2"], arrays[f"{m}/linf"] = run.error.l2, run.error.linf
         meta["runs"][m] = {"gain": run.result.gain, "seconds": run.seconds, "notes": run.notes}
     npz, js = directory / f"{study.name}.npz", directory / f"{study.name}.json"
-    tmp = directory / f".{study.name}.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    tmp_js = directory / f".{study.name}.json.tmp"
-    tmp_js.write_text(json.dumps(meta, indent=1, default=float))
-    tmp.replace(npz)
-    tmp_js.replace(js)  # the .json appears last: its presence means the study is complete
+    text = json.dumps(meta, indent=1, default=float).encode()
+    atomic_write(npz, lambda f: np.savez_compressed(f, **arrays))
+    atomic_write(js, lambda f: f.write(text))  # last: its presence means the study is complete
     return js
 
 
