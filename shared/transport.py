@@ -18,6 +18,7 @@ a worker thread of its own, so a slow handler never stalls Zenoh's threads.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import logging
 import os
@@ -208,8 +209,7 @@ class Node:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._entities: list[Any] = []
-        self._seq = 0
-        self._seq_lock = threading.Lock()
+        self._seq = itertools.count(1)  # next() is atomic: safe from every worker thread
         self.token = None
 
     # lifecycle ---------------------------------------------------------------------------
@@ -260,9 +260,7 @@ class Node:
         self.close()
 
     def next_seq(self) -> int:
-        with self._seq_lock:
-            self._seq += 1
-            return self._seq
+        return next(self._seq)
 
     def _spawn(self, target: Callable[[], None], name: str) -> None:
         t = threading.Thread(target=target, name=name, daemon=True)

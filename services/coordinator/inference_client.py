@@ -7,6 +7,7 @@ q_f, history = client.ilc(q_d, progress=cb)     # RNN + ILC, progress per iterat
 
 from __future__ import annotations
 
+import itertools
 import threading
 import uuid
 from collections.abc import Callable
@@ -38,13 +39,10 @@ class InferenceClient:
     timeout: float = 600.0  # s: ILC on a 2500-step trajectory takes seconds, not minutes
 
     def __post_init__(self) -> None:
-        self._seq = 0
-        self._lock = threading.Lock()
+        self._seq = itertools.count(1)  # next() is atomic: safe from several threads
 
     def _next_seq(self) -> int:
-        with self._lock:
-            self._seq += 1
-            return self._seq
+        return next(self._seq)
 
     def info(self) -> ModelInfo:
         msg = InfoRequest(seq=self._next_seq(), stamp=now())

@@ -12,7 +12,7 @@ robot refuses a request (the robot's ErrorReply message is in the exception).
 
 from __future__ import annotations
 
-import threading
+import itertools
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -50,15 +50,12 @@ class RobotClient:
     trajectory_timeout: float = 600.0  # s, a whole 2500-tick trajectory on a slow host
 
     def __post_init__(self) -> None:
-        self._seq = 0
-        self._lock = threading.Lock()
+        self._seq = itertools.count(1)  # next() is atomic: safe from several threads
         self._info: RobotInfo | None = None
         self._publisher: zenoh.Publisher | None = None
 
     def _next_seq(self) -> int:
-        with self._lock:
-            self._seq += 1
-            return self._seq
+        return next(self._seq)
 
     @property
     def dims(self) -> dict[str, int]:
