@@ -6,11 +6,12 @@ import json
 import threading
 import time
 from dataclasses import asdict
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from services.coordinator.runs.collect import RobotEndpoint, collect
+from services.coordinator.runs.collect import Deadline, collect
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
 from shared.robot_description import load_arm
@@ -42,22 +43,24 @@ def _response(command: np.ndarray) -> np.ndarray:
     return q
 
 
-class FakeEndpoint:
-    """Plays trajectories with `_response`; can raise after `fail_after` calls."""
+class FakeRobot:
+    """A `shared.robot.Robot` for collect (only run_trajectory): plays trajectories with
+    `_response`, applies the command unchanged; can raise after `fail_after` calls."""
 
-    def __init__(self, name: str, fail_after: int | None = None, exc: type = RuntimeError):
-        self.name, self.fail_after, self.exc = name, fail_after, exc
+    def __init__(self, robot: str, fail_after: int | None = None, exc: type = RuntimeError):
+        self.robot, self.fail_after, self.exc = robot, fail_after, exc
         self.calls: list[np.ndarray] = []
         self.lock = threading.Lock()
 
-    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
         with self.lock:
             self.calls.append(command)
             n = len(self.calls)
-        assert start is not None and np.array_equal(start, command[0])
+        assert reset and start is not None and np.array_equal(start, command[0])
         if self.fail_after is not None and n > self.fail_after:
-            raise self.exc(f"{self.name} broke")
-        return _response(command)
+            raise self.exc(f"{self.robot} broke")
+        flags = np.zeros(len(command), np.int64)
+        return SimpleNamespace(position=_response(command), applied=command, flags=flags)
 
 
 def _check_complete(ds: Dataset, q_d: dict) -> None:
@@ -86,7 +89,7 @@ def test_meta_is_self_describing(tmp_path) -> None:
 
 def test_collect_two_endpoints_share_the_work(tmp_path) -> None:
     ds, q_d = _create(tmp_path / "ds")
-    a, b = FakeEndpoint("a"), FakeEndpoint("b")
+    a, b = FakeRobot("a"), FakeRobot("b")
     seen: list[tuple[int, int]] = []
     report = collect(ds, q_d, [a, b], progress=lambda done, total: seen.append((done, total)))
     assert not report.interrupted and report.failed == [] and report.remaining == 0
@@ -97,7 +100,7 @@ def test_collect_two_endpoints_share_the_work(tmp_path) -> None:
     fp = ds.fingerprint()
     assert fp == Dataset.open(tmp_path / "ds").fingerprint()
     # nothing left to do: a rerun plays no trajectory
-    again = collect(ds, q_d, [FakeEndpoint("c")], progress=False)
+    again = collect(ds, q_d, [FakeRobot("c")], progress=False)
     assert again.written == [] and again.skipped == 12 and ds.fingerprint() == fp
 
 
@@ -106,7 +109,7 @@ def test_resume_after_interruption_neither_duplicates_nor_loses(tmp_path, exc) -
     ds, q_d = _create(tmp_path / "ds")
     # a "crash" while a write was in flight leaves a temporary file behind
     (tmp_path / "ds" / "trajectories" / "sinusoid-0003.npz.abc.tmp").write_bytes(b"partial")
-    crashing = FakeEndpoint("crashing", fail_after=5, exc=exc)
+    crashing = FakeRobot("crashing", fail_after=5, exc=exc)
     if exc is KeyboardInterrupt:
         report = collect(ds, q_d, [crashing], progress=False)
         assert report.interrupted
@@ -117,7 +120,7 @@ def test_resume_after_interruption_neither_duplicates_nor_loses(tmp_path, exc) -
     assert len(done_first) == 5  # the 6th was in flight: not written
     first_bytes = {t: (ds.root / "trajectories" / f"{t}.npz").read_bytes() for t in done_first}
     ds2, _ = _create(tmp_path / "ds")  # resume = open the same plan again
-    healthy = FakeEndpoint("healthy")
+    healthy = FakeRobot("healthy")
     report2 = collect(ds2, q_d, [healthy], progress=False)
     assert report2.skipped == 5 and len(report2.written) == 7 and len(healthy.calls) == 7
     assert not set(report2.written) & set(done_first)
@@ -128,7 +131,7 @@ def test_resume_after_interruption_neither_duplicates_nor_loses(tmp_path, exc) -
 
 def test_failing_endpoint_is_retired_and_its_work_retried_elsewhere(tmp_path) -> None:
     ds, q_d = _create(tmp_path / "ds")
-    broken, good = FakeEndpoint("broken", fail_after=0), FakeEndpoint("good")
+    broken, good = FakeRobot("broken", fail_after=0), FakeRobot("good")
     report = collect(ds, q_d, [broken, good], progress=False)
     assert "broken" in report.retired and report.failed == []
     assert report.failures and all(f.endpoint == "broken" for f in report.failures)
@@ -136,30 +139,25 @@ def test_failing_endpoint_is_retired_and_its_work_retried_elsewhere(tmp_path) ->
     _check_complete(ds, q_d)
 
 
-class DyingEndpoint(FakeEndpoint):
-    """Plays `dies_after` trajectories, then hangs in the next one; `alive()` turns False at
-    that moment when `announced` (a killed emulator's token), else it stays True (a hang)."""
+class DyingRobot(FakeRobot):
+    """Plays `dies_after` trajectories, then hangs in the next one; `announced()` turns False
+    at that moment when `token_goes` (a killed emulator's token), else it stays True (a hang)."""
 
-    def __init__(self, name: str, dies_after: int, announced: bool = True):
-        super().__init__(name)
-        self.dies_after, self.announced = dies_after, announced
+    def __init__(self, robot: str, dies_after: int, token_goes: bool = True):
+        super().__init__(robot)
+        self.dies_after, self.token_goes = dies_after, token_goes
         self.dead = threading.Event()
-        self.died_at = 0.0
 
-    def alive(self) -> bool:
-        return not (self.announced and self.dead.is_set())
+    def announced(self) -> bool:
+        return not (self.token_goes and self.dead.is_set())
 
-    def deadline_s(self, rows: int) -> float:
-        return 2.0
-
-    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
         with self.lock:
             n = len(self.calls) + 1
         if n > self.dies_after:
-            self.died_at = self.died_at or time.monotonic()
             self.dead.set()
             time.sleep(30)  # the request never returns within the test
-        return super().run_trajectory(command, start)
+        return super().run_trajectory(command, start, reset)
 
 
 @pytest.mark.parametrize("announced", [True, False], ids=["killed", "hung"])
@@ -167,9 +165,23 @@ def test_dead_endpoint_is_noticed_within_seconds_and_its_trajectory_redone(
     tmp_path, announced: bool
 ) -> None:
     ds, q_d = _create(tmp_path / "ds")
-    dying, good = DyingEndpoint("dying", dies_after=2, announced=announced), FakeEndpoint("good")
+    dying = DyingRobot("dying", dies_after=2, token_goes=announced)
+
+    class Good(FakeRobot):  # starts once `dying` hangs, so it cannot take all the work first
+        def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+            dying.dead.wait(10)
+            return super().run_trajectory(command, start, reset)
+
+    good = Good("good")
+    alive = {"dying": dying.announced, "good": lambda: True}
+    # a hang is noticed at the deadline: a short one here (the default waits for at least
+    # the robot's own time budget, 5 s, plus 5 s of slack)
+    short = Deadline(floor_s=1.0, slack_s=1.0)
     t0 = time.monotonic()
-    report = collect(ds, q_d, [dying, good], progress=False, max_endpoint_failures=1)
+    report = collect(
+        ds, q_d, [dying, good], progress=False, max_endpoint_failures=1,
+        alive=lambda robot: alive[robot](), deadline=short,
+    )  # fmt: skip
     assert time.monotonic() - t0 < 10  # not the 30 s the hung request would take
     assert "dying" in report.retired and report.failed == []
     why = report.failures[0].error
@@ -180,7 +192,7 @@ def test_dead_endpoint_is_noticed_within_seconds_and_its_trajectory_redone(
 
 def test_all_endpoints_failing_leaves_the_rest_missing(tmp_path) -> None:
     ds, q_d = _create(tmp_path / "ds")
-    report = collect(ds, q_d, [FakeEndpoint("x", fail_after=2)], progress=False)
+    report = collect(ds, q_d, [FakeRobot("x", fail_after=2)], progress=False)
     assert report.retired == ["x"] and len(report.written) == 2 and report.remaining == 10
     assert len(ds.missing()) == 10
 
@@ -208,24 +220,35 @@ def test_mismatched_plans_and_bad_writes_are_refused(tmp_path) -> None:
         Dataset.open(tmp_path / "nowhere")
 
 
-def test_robot_endpoint_adapts_a_trajectory_response() -> None:
-    class Resp:
-        def __init__(self, command):
-            self.position = _response(command)
-            self.applied = command
-            self.flags = np.zeros(len(command), np.int64)
+def test_collect_stores_what_the_robot_applied(tmp_path) -> None:
+    """A Robot's TrajectoryResponse goes to disk whole: position, applied and flags."""
 
-    class Client:
-        robot = "baxter"
+    class Clamping(FakeRobot):
+        def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+            resp = super().run_trajectory(command, start, reset)
+            resp.applied = np.clip(command, -0.5, 0.5)  # what a safety filter would send
+            resp.flags = (resp.applied != command).any(axis=1).astype(np.int64)
+            return resp
 
-        def run_trajectory(self, command, start=None, reset=True):
-            assert reset and start is not None
-            return Resp(command)
+    ds, q_d = _create(tmp_path / "ds")
+    report = collect(ds, q_d, [Clamping("baxter"), Clamping("baxter")], progress=False)
+    assert set(report.per_endpoint) == {"baxter", "baxter-1"}  # ids made unique
+    for d in ds.load_arrays():
+        assert np.array_equal(d.applied, np.clip(q_d[d.id], -0.5, 0.5))
+        assert np.array_equal(d.flags, (d.applied != q_d[d.id]).any(axis=1))
+    assert any(d.flags.any() for d in ds.load_arrays())  # the check above saw a clamp
 
-    ep = RobotEndpoint(Client())
-    assert ep.name == "baxter"
-    q = generate(SPEC.items()[0], ARM, PARAMS)
-    assert np.allclose(ep.run_trajectory(q, start=q[0]).position, _response(q))
+
+def test_deadline_follows_the_slowest_pace_never_below_the_robots_budget() -> None:
+    d = Deadline(margin=3.0, floor_s=5.0, slack_s=5.0)
+    assert d.seconds(25.0) == 5.0 + 3 * 25.0  # before a measurement: real time
+    for wall in (0.5, 5.0, 1.0):  # 25 s of motion each; the middle one on a loaded host
+        d.measured(25.0, wall)
+    assert d.slowest_pace == 0.2  # the slowest, not the fastest (0.02)
+    assert d.seconds(25.0) == 5.0 + 25.0  # the robot's own budget: real time, here
+    assert d.seconds(1.0) == 5.0 + 5.0  # short: the 5 s floor
+    d.measured(25.0, 50.0)  # slower than real time
+    assert d.seconds(25.0) == 5.0 + 3 * 25.0 * 2.0
 
 
 def test_ctrl_c_in_the_main_thread_keeps_finished_work(tmp_path) -> None:
@@ -234,9 +257,9 @@ def test_ctrl_c_in_the_main_thread_keeps_finished_work(tmp_path) -> None:
 
     ds, q_d = _create(tmp_path / "ds")
 
-    class CtrlC(FakeEndpoint):
-        def run_trajectory(self, command, start=None):
-            q = super().run_trajectory(command, start)
+    class CtrlC(FakeRobot):
+        def run_trajectory(self, command, start=None, reset=True):
+            q = super().run_trajectory(command, start, reset)
             if len(self.calls) == 3:
                 _thread.interrupt_main()  # what Ctrl-C does: KeyboardInterrupt in main
                 time.sleep(0.3)  # this trajectory is still in flight when it arrives
@@ -245,7 +268,7 @@ def test_ctrl_c_in_the_main_thread_keeps_finished_work(tmp_path) -> None:
     report = collect(ds, q_d, [CtrlC("a")], progress=False)
     assert report.interrupted and len(report.written) == 3  # the in-flight one finished
     assert len(ds.completed()) == 3
-    collect(ds, q_d, [FakeEndpoint("b")], progress=False)
+    collect(ds, q_d, [FakeRobot("b")], progress=False)
     _check_complete(ds, q_d)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import asdict
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -46,7 +47,11 @@ class FakeSeaPlant:
         self.g = np.array([0.0, 3.0, 0.0, 2.0, 0.0, 1.0, 0.0])  # rad/s^2
         self.delay, self.dt, self.substeps = delay, 1.0 / rate_hz / substeps, substeps
 
-    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+        """The `shared.robot.Robot` call collect makes: a TrajectoryResponse's position."""
+        return SimpleNamespace(position=self.play(command, start))
+
+    def play(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         start = command[0] if start is None else start
         q = start.copy()
         # rest: the spring holds the gravity-like torque (steady-state offset of a real SEA)
@@ -98,8 +103,8 @@ def test_inverse_model_as_feedforward_beats_plain_setpoints(trained) -> None:
     with torch.no_grad():
         q_f = predict_trajectory(model, torch.as_tensor(q_d, dtype=torch.float32)).double().numpy()
     q_f = np.clip(q_f, ARM.lower, ARM.upper)
-    base = _rms(plant.run_trajectory(q_d, q_d[0]) - q_d)
-    learned = _rms(plant.run_trajectory(q_f, q_d[0]) - q_d)
+    base = _rms(plant.play(q_d, q_d[0]) - q_d)
+    learned = _rms(plant.play(q_f, q_d[0]) - q_d)
     print(f"open-loop RMS tracking error: q_f = q_d {base:.4f} rad, q_f = BRNN(q_d) {learned:.4f}")
     assert learned < 0.5 * base
 
@@ -109,7 +114,7 @@ def test_forward_model_predicts_held_out_responses(trained) -> None:
     model, meta = models["forward"]
     assert meta.test_mse < meta.baseline_test_mse
     q_d = unseen_random(ARM, params)
-    q = FakeSeaPlant().run_trajectory(q_d, q_d[0])
+    q = FakeSeaPlant().play(q_d, q_d[0])
     with torch.no_grad():
         pred = predict_trajectory(model, torch.as_tensor(q_d, dtype=torch.float32)).double().numpy()
     base, learned = _rms(q_d - q), _rms(pred - q)

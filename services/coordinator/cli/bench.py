@@ -19,7 +19,7 @@ import typer
 
 from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
-from services.coordinator.runs.collect import RobotEndpoint, collect
+from services.coordinator.runs.collect import collect
 from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
@@ -240,7 +240,7 @@ def bench_collect(
                 report = collect(
                     ds,
                     lambda tid: tj.generate(items[tid], arm, params),
-                    [RobotEndpoint(r) for r in robots[:n]],
+                    robots[:n],
                     progress=False,
                 )
             result[f"{n}_emulator{'s' if n > 1 else ''}"] = {

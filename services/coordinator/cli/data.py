@@ -24,7 +24,7 @@ import typer
 from rich.table import Table
 
 from services.coordinator.cli.output import JSON, console
-from services.coordinator.runs.collect import RobotEndpoint, collect
+from services.coordinator.runs.collect import collect
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.manipulability import plot_manipulability
 from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
@@ -39,10 +39,12 @@ def default_dataset(ctx_obj) -> Path:
     return ctx_obj.paths.train_dataset
 
 
-def _announced(watcher: ServiceWatcher, robot: str) -> Callable[[], bool]:
-    """Whether an emulator or a bridge still announces `robot`."""
+def _announced(watcher: ServiceWatcher) -> Callable[[str], bool]:
+    """Whether an emulator or a bridge still announces a robot id."""
     robot_services = ("robot_emulator", "rr_bridge")
-    return lambda: any(s.robot == robot and s.service in robot_services for s in watcher.present())
+    return lambda robot: any(
+        s.robot == robot and s.service in robot_services for s in watcher.present()
+    )
 
 
 @commands.command("collect")
@@ -87,8 +89,10 @@ def collect_cmd(
         # liveliness of every robot endpoint: a dead one is noticed in seconds (runs.collect)
         watcher = ServiceWatcher(robots[0].session)
         try:
-            endpoints = [RobotEndpoint(r, alive=_announced(watcher, r.robot)) for r in robots]
-            report = collect(ds, lambda tid: tj.generate(by_id[tid], arm, params), endpoints)
+            report = collect(
+                ds, lambda tid: tj.generate(by_id[tid], arm, params), robots,
+                alive=_announced(watcher),
+            )  # fmt: skip
         finally:
             watcher.close()
     for f in report.failures:

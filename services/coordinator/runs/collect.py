@@ -1,22 +1,25 @@
-"""Open-loop data collection (q_c = q_d) fanned out over robot endpoints. No Zenoh in here.
+"""Open-loop data collection (q_c = q_d) fanned out over robots. No Zenoh in here.
 
     ds = Dataset.open_or_create(...)
-    report = collect(ds, lambda tid: q_d_by_id[tid], [RobotEndpoint(c) for c in clients])
+    report = collect(ds, lambda tid: q_d_by_id[tid], robots, alive=announced)
     report.written, report.failed, report.interrupted
 
-One worker thread per endpoint pulls trajectory ids from a shared queue, so N emulators give
-about N times the throughput (each emulator is its own process; the threads here only wait on
-replies). Every finished trajectory is written atomically by `Dataset.write`; ids already on
-disk are skipped, so rerunning after a crash or Ctrl-C continues where it stopped without
-duplicates or losses. A trajectory whose endpoint fails is put back on the queue for another
-endpoint; an endpoint that fails `max_endpoint_failures` times in a row is retired.
+The robots are `shared.robot.Robot`s (the coordinator's RobotClient; numpy fakes in tests):
+each trajectory is played with `run_trajectory(q_d, start=q_d[0], reset=True)` and its
+TrajectoryResponse stored (position, and what was applied after safety). One worker thread
+per robot pulls trajectory ids from a shared queue, so N emulators give about N times the
+throughput (each emulator is its own process; the threads here only wait on replies). Every
+finished trajectory is written atomically by `Dataset.write`; ids already on disk are
+skipped, so rerunning after a crash or Ctrl-C continues where it stopped without duplicates
+or losses. A trajectory whose robot fails is put back on the queue for another robot; a
+robot that fails `max_endpoint_failures` times in a row is retired.
 
-A dead endpoint is noticed within seconds, not after a long request timeout: the request runs
-on a thread of its own while the worker watches the endpoint's `alive()` (its liveliness token,
-gone as soon as the process dies, or after Zenoh's lease when it hangs) and a deadline derived
-from the trajectory length and the endpoint's measured speed (`RobotEndpoint.deadline_s`). On
-either, the trajectory goes back on the queue at once and a lost endpoint is retired; a late
-reply of an abandoned request is discarded, so nothing is written twice.
+A dead robot is noticed within seconds, not after a long request timeout: the request runs
+on a thread of its own while the worker polls `alive(robot_id)` (its liveliness token, gone
+as soon as the process dies, or after Zenoh's lease when it hangs) and the trajectory's
+`Deadline` (a hung robot that still announces itself). On either, the trajectory goes back
+on the queue at once and a lost robot is retired; a late reply of an abandoned request is
+discarded, so nothing is written twice.
 """
 
 from __future__ import annotations
@@ -25,79 +28,73 @@ import contextlib
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 
 from shared.dataset import Dataset
 from shared.errors import FlextrackError
-
-
-class Endpoint(Protocol):
-    """Anything that plays a command trajectory in lockstep from rest at `start` and returns
-    the response: an (N, J) position array, or an object with `.position` (N, J) and
-    optionally `.applied` (N, J) and `.flags` (N,) like shared.messages.TrajectoryResponse."""
-
-    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> object: ...
+from shared.robot import Robot
 
 
 @dataclass
-class RobotEndpoint:
-    """Adapter for services.coordinator.clients.robot.RobotClient (reset to rest at `start`).
+class Deadline:
+    """How long one trajectory may take before collect gives up on it and re-queues it: the
+    guard against a hung robot that still announces itself (a dead one is noticed sooner, by
+    its liveliness token). For a trajectory of `duration` s at real time (rows / rate_hz):
 
-    `alive` says whether the robot is still announced (a ServiceWatcher lookup); the deadline
-    of one trajectory is `margin` x its length at the measured rows/s, plus `slack_s` (before
-    the first measurement: at real time, the slowest a robot endpoint plays)."""
+        deadline = slack_s + max(floor_s, duration, margin x duration x slowest pace)
 
-    client: object  # a RobotClient: run_trajectory(command, start=None, reset=True)
-    name: str = ""  # shown in reports; defaults to the client's robot id
-    alive: Callable[[], bool] = lambda: True
-    rate_hz: float = 100.0  # command rows per second of motion
-    margin: float = 3.0  # deadline = margin x expected time + slack
-    slack_s: float = 5.0
-    rows_per_s: float = 0.0  # measured (fastest seen); 0 until the first trajectory
+    max(floor_s, duration) is the robot's own limit: the emulator stops a trajectory there
+    with `time_budget` (docs/security.md), a real arm streams it in real time. pace is wall
+    seconds per second of motion (1 / realtime factor), the SLOWEST measured so far over all
+    robots of this collection (they share the host and its load); real time (1) before the
+    first measurement. Not the fastest: on a loaded host one trajectory can take many times
+    another, and one given up on while its robot still plays it is re-queued for nothing
+    while that robot answers the next request busy (the containerised demo lost its
+    emulators that way). One Deadline per collection: it keeps the measurements."""
 
-    def __post_init__(self) -> None:
-        self.name = self.name or str(getattr(self.client, "robot", "robot"))
+    margin: float = 3.0  # x the slowest measured pace
+    floor_s: float = 5.0  # the emulator's budget for a short trajectory (REQUEST_BUDGET_S)
+    slack_s: float = 5.0  # transport, the reset to the start pose, a loaded host's scheduling
+    slowest_pace: float = 0.0  # measured wall s per motion s; 0 until the first trajectory
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
-    def deadline_s(self, rows: int) -> float:
-        speed = self.rows_per_s or self.rate_hz
-        return self.margin * rows / speed + self.slack_s
+    def seconds(self, duration_s: float) -> float:
+        pace = self.slowest_pace or 1.0
+        return self.slack_s + max(self.floor_s, duration_s, self.margin * duration_s * pace)
 
-    def run_trajectory(self, command: np.ndarray, start: np.ndarray | None = None) -> object:
-        t0 = time.monotonic()
-        client = self.client
-        resp = client.run_trajectory(command, start=start, reset=True)  # type: ignore[attr-defined]
-        self.rows_per_s = max(self.rows_per_s, len(command) / max(time.monotonic() - t0, 1e-6))
-        return resp
+    def measured(self, duration_s: float, wall_s: float) -> None:
+        """One trajectory of `duration_s` s of motion took `wall_s` s, request to reply."""
+        with self._lock:
+            self.slowest_pace = max(self.slowest_pace, wall_s / max(duration_s, 1e-9))
 
 
 class EndpointLost(FlextrackError, RuntimeError):
-    """The endpoint stopped announcing itself mid-trajectory."""
+    """The robot stopped announcing itself mid-trajectory."""
 
 
-def _run_watched(ep: Endpoint, q_d: np.ndarray, poll_s: float = 0.1) -> object:
-    """ep.run_trajectory on a thread of its own, abandoned if the endpoint dies or is late
+def _run_watched(
+    robot: Robot, q_d: np.ndarray, alive: Callable[[], bool], deadline_s: float,
+    poll_s: float = 0.1,
+) -> object:  # fmt: skip
+    """robot.run_trajectory on a thread of its own, abandoned if the robot dies or is late
     (its late reply, if any, is dropped with the thread)."""
     box: dict[str, object] = {}
     done = threading.Event()
 
     def call() -> None:
         try:
-            box["ok"] = ep.run_trajectory(q_d, start=q_d[0])
+            box["ok"] = robot.run_trajectory(q_d, start=q_d[0], reset=True)
         except BaseException as e:  # handed to the worker below
             box["err"] = e
         done.set()
 
     threading.Thread(target=call, daemon=True, name="collect-request").start()
-    alive = getattr(ep, "alive", None)
-    deadline_fn = getattr(ep, "deadline_s", None)
-    deadline_s = deadline_fn(len(q_d)) if deadline_fn is not None else float("inf")
     limit = time.monotonic() + deadline_s
     while not done.wait(poll_s):
-        if alive is not None and not alive():
+        if not alive():
             raise EndpointLost("endpoint no longer announced (liveliness token gone)")
         if time.monotonic() > limit:
             raise TimeoutError(f"no reply within its {deadline_s:.1f} s deadline")
@@ -137,50 +134,60 @@ class CollectReport:
 def _response_arrays(
     resp: object, n: int, J: int
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    if hasattr(resp, "position"):
-        q = np.asarray(resp.position, float)  # type: ignore[attr-defined]
-        applied = getattr(resp, "applied", None)
-        flags = getattr(resp, "flags", None)
-    else:
-        q, applied, flags = np.asarray(resp, float), None, None
+    """position, applied, flags of a TrajectoryResponse (a fake may leave out the last two)."""
+    q = np.asarray(resp.position, float)  # type: ignore[attr-defined]
     if q.shape != (n, J):
         raise ValueError(f"endpoint returned a {q.shape} response for a ({n}, {J}) command")
-    return q, applied, flags
+    return q, getattr(resp, "applied", None), getattr(resp, "flags", None)
 
 
 def collect(
     dataset: Dataset,
     trajectories: Mapping[str, np.ndarray] | Callable[[str], np.ndarray],
-    endpoints: list[Endpoint],
+    robots: Sequence[Robot],
     progress: bool | Callable[[int, int], None] = True,
     max_attempts: int = 3,
     max_endpoint_failures: int = 2,
+    alive: Callable[[str], bool] | None = None,
+    deadline: Deadline | None = None,
 ) -> CollectReport:
     """Collect every planned trajectory of `dataset` that is not on disk yet.
 
     `trajectories` gives q_d (N, J) rad for an id. `progress`: True for a rich progress bar,
-    or a callback(done, total) (done counts trajectories on disk). Returns a CollectReport;
-    Ctrl-C returns with `interrupted=True` after the trajectories in flight are finished
-    (a second Ctrl-C abandons them; they are then simply not written)."""
-    if not endpoints:
+    or a callback(done, total) (done counts trajectories on disk). `alive(robot_id)`: is that
+    robot still announced (default: always). Returns a CollectReport; Ctrl-C returns with
+    `interrupted=True` after the trajectories in flight are finished (a second Ctrl-C
+    abandons them; they are then simply not written)."""
+    if not robots:
         raise ValueError("collect needs at least one endpoint (is an emulator running?)")
     get = trajectories.__getitem__ if isinstance(trajectories, Mapping) else trajectories
-    run = _Collection(dataset, get, endpoints, max_attempts, max_endpoint_failures)
+    run = _Collection(dataset, get, list(robots), max_attempts, max_endpoint_failures)
+    run.alive = alive or (lambda _robot: True)
+    run.deadline = deadline or Deadline()
     return run.run(progress)
 
 
+def _names(robots: Sequence[Robot]) -> list[str]:
+    """Each robot's id, made unique (`endpoint-<i>` for a fake without one)."""
+    names: list[str] = []
+    for i, r in enumerate(robots):
+        name = str(getattr(r, "robot", "") or f"endpoint-{i}")
+        names.append(name if name not in names else f"{name}-{i}")
+    return names
+
+
 class _Collection:
-    """One collect() call: the shared queue, the report, one worker thread per endpoint."""
+    """One collect() call: the shared queue, the report, one worker thread per robot."""
 
     def __init__(
         self,
         dataset: Dataset,
         get: Callable[[str], np.ndarray],
-        endpoints: list[Endpoint],
+        robots: list[Robot],
         max_attempts: int,
         max_endpoint_failures: int,
     ) -> None:
-        self.dataset, self.get, self.endpoints = dataset, get, endpoints
+        self.dataset, self.get, self.robots = dataset, get, robots
         self.max_attempts, self.max_endpoint_failures = max_attempts, max_endpoint_failures
         dataset.clean_temporaries()
         self.todo = dataset.missing()
@@ -188,6 +195,7 @@ class _Collection:
             total=len(dataset.items), skipped=len(dataset.items) - len(self.todo)
         )
         self.J = len(dataset.robot.joint_names)
+        self.rate_hz = float(dataset.meta["rate_hz"])
         self.work: queue.Queue[str] = queue.Queue()
         for tid in self.todo:
             self.work.put(tid)
@@ -195,16 +203,24 @@ class _Collection:
         self.fatal: list[BaseException] = []  # non-Exception raised in a worker, re-raised
         self.lock = threading.Lock()
         self.stop = threading.Event()
-        self.names = [getattr(e, "name", "") or f"endpoint-{i}" for i, e in enumerate(endpoints)]
+        self.names = _names(robots)
+        self.alive: Callable[[str], bool] = lambda _robot: True  # set by collect()
+        self.deadline = Deadline()
         self.report.per_endpoint = dict.fromkeys(self.names, 0)
         self.running = len(self.names)
 
     def unfinished(self) -> bool:
         return len(self.report.written) + len(self.report.failed) < len(self.todo)
 
-    def play(self, ep: Endpoint, tid: str) -> None:
+    def play(self, k: int, tid: str) -> None:
         q_d = np.asarray(self.get(tid), float)
-        resp = _run_watched(ep, q_d)
+        duration = len(q_d) / self.rate_hz
+        robot_id = str(getattr(self.robots[k], "robot", ""))
+        t0 = time.monotonic()
+        resp = _run_watched(
+            self.robots[k], q_d, lambda: self.alive(robot_id), self.deadline.seconds(duration)
+        )
+        self.deadline.measured(duration, time.monotonic() - t0)
         q, applied, flags = _response_arrays(resp, len(q_d), self.J)
         self.dataset.write(tid, q_d=q_d, q=q, applied=applied, flags=flags)
 
@@ -224,14 +240,14 @@ class _Collection:
         return strikes
 
     def worker(self, k: int) -> None:
-        ep, name, strikes = self.endpoints[k], self.names[k], 0
+        name, strikes = self.names[k], 0
         while not self.stop.is_set() and self.unfinished():
             try:
                 tid = self.work.get(timeout=0.1)
             except queue.Empty:
                 continue
             try:
-                self.play(ep, tid)
+                self.play(k, tid)
             except Exception as e:
                 strikes = self.failed(name, tid, e, strikes)
                 if strikes >= self.max_endpoint_failures:

@@ -29,11 +29,11 @@ recordings and Rethink's documentation).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Protocol
 
 import numpy as np
 
 from services.coordinator.science import trajectories
+from shared.robot import Robot
 from shared.robot_description import ArmDescription
 
 RATE_HZ = 100.0
@@ -45,12 +45,6 @@ REFERENCE = {
     "static_error_rad": "< 0.0087 (0.5 deg)",
     "hysteresis_mrad": "not published",
 }
-
-
-class Robot(Protocol):
-    def run_trajectory(
-        self, command: np.ndarray, start: np.ndarray | None = None, reset: bool = True
-    ): ...
 
 
 @dataclass

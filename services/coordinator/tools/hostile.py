@@ -40,7 +40,7 @@ import msgpack
 import numpy as np
 import zenoh
 
-from services.coordinator.runs.collect import RobotEndpoint, collect
+from services.coordinator.runs.collect import collect
 from shared import keys
 from shared.codec import decode, encode
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
@@ -494,8 +494,8 @@ def _phase_kill(session, procs: Processes, arm, cfg: CampaignConfig, workdir: Pa
     killed_at: list[float] = []
     failed_at: list[float] = []
 
-    class Victim(RobotEndpoint):
-        def run_trajectory(self, command, start=None):
+    class Victim(RobotClient):
+        def run_trajectory(self, command, start=None, reset=True):
             if not killed_at:  # SIGKILL the emulator while it plays this trajectory
 
                 def kill() -> None:
@@ -505,27 +505,23 @@ def _phase_kill(session, procs: Processes, arm, cfg: CampaignConfig, workdir: Pa
 
                 threading.Thread(target=kill, daemon=True).start()
             try:
-                return super().run_trajectory(command, start)
+                return super().run_trajectory(command, start, reset)
             except Exception:
                 failed_at.append(time.monotonic())
                 raise
 
     noticed: list[float] = []
 
-    def alive(robot: str) -> Callable[[], bool]:
-        def check() -> bool:
-            up = any(s.robot == robot for s in watcher.present())
-            if not up and not noticed:
-                noticed.append(time.monotonic())
-            return up
-
-        return check
+    def alive(robot: str) -> bool:
+        up = any(s.robot == robot for s in watcher.present())
+        if not up and not noticed:
+            noticed.append(time.monotonic())
+        return up
 
     try:
-        eps = [RobotEndpoint(RobotClient(session, ROBOT), alive=alive(ROBOT)),
-               Victim(RobotClient(session, ROBOT2), alive=alive(ROBOT2))]  # fmt: skip
+        eps = [RobotClient(session, ROBOT), Victim(session, ROBOT2)]
         report = collect(ds, lambda tid: tj.generate(items[tid], arm, params), eps,
-                         progress=False, max_endpoint_failures=1)  # fmt: skip
+                         progress=False, max_endpoint_failures=1, alive=alive)  # fmt: skip
     finally:
         watcher.close()
     # the first sign: the request failing (the connection closes with the process) or the
