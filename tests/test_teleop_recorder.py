@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -15,7 +16,14 @@ import pytest
 from services.coordinator.cli.experiments import _save_live
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import RobotClient
-from services.coordinator.runs.teleop import INPUT_GONE_TICKS, LiveGate, run_compensated, settle
+from services.coordinator.runs import teleop as teleop_run
+from services.coordinator.runs.teleop import (
+    INPUT_GONE_TICKS,
+    LiveGate,
+    run_baseline_replay,
+    run_compensated,
+    settle,
+)
 from shared import keys
 from shared.codec import encode
 from shared.messages import DesiredSetpoint, Twist, now
@@ -136,6 +144,43 @@ def test_recording_survives_the_input_and_the_teleop_going_away(tmp_path):
         finally:
             stop(teleop)
             stop(emulator)
+
+
+@pytest.mark.integration
+def test_baseline_replay_moves_the_arm_after_the_coordinator_stalls(zenoh_router, tmp_path,
+                                                                    monkeypatch):  # fmt: skip
+    """The walkthrough's bug: after a live session the baseline replay did not move the arm
+    once. The replay sent sample i at its loop's tick, one per tick and never caught up, so
+    one stall of the coordinator longer than the playout delay (a loaded host) put every
+    later sample behind the index the robot was due to play: all dropped, the arm held."""
+    endpoint = zenoh_router.endpoint
+    emulator = start(["services.robot_emulator", "--robot", ROBOT, "--connect", endpoint],
+                     tmp_path / "emulator.log")  # fmt: skip
+    try:
+        with Node(zenoh_router.settings, robot=ROBOT, service="coordinator") as node:
+            wait_for_service(node.session, "robot_emulator", ROBOT, timeout=60)
+            robot = RobotClient(node.session, ROBOT, name="replay-test")
+            env = Live(node, None, robot, None)  # type: ignore[arg-type]
+            ramp = np.clip(np.arange(300) / 150.0, 0.0, 1.0)  # 1.5 s ramp, then 1.5 s still
+            q_d = ARM.home + 0.3 * ramp[:, None] * (np.arange(7) == 3)
+            calls, encode = itertools.count(), teleop_run.encode
+
+            def stalling(msg):  # the coordinator descheduled for 0.1 s at the 20th command
+                if next(calls) == 20:
+                    time.sleep(0.1)
+                return encode(msg)
+
+            monkeypatch.setattr(teleop_run, "encode", stalling)
+            robot.reset(ARM.home)
+            replay = run_baseline_replay(env, q_d, 0.4, 24)
+            robot.close()
+    finally:
+        stop(emulator)
+    rec = replay.record.arrays()
+    assert len(rec["actual"]) >= 250, len(rec["actual"])
+    held = int(rec["fallback"].sum())  # ticks the robot had no q_d for: it held
+    assert held <= 0.05 * len(rec["actual"]), held
+    assert abs(rec["actual"][-1, 3] - q_d[-1, 3]) < 0.05, (rec["actual"][-1, 3], q_d[-1, 3])
 
 
 def _sp(status: str, source: str = "a") -> DesiredSetpoint:

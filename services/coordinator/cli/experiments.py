@@ -305,7 +305,6 @@ def teleop(
     FLEXTRACK_WORKDIR; default ./runs), as for every command. To record every Zenoh
     stream too: flextrack --record run.mcap teleop.
     """
-    from services.coordinator.runs.teleop import run_compensated, settle, stream_lookahead
     from shared.realtime import realtime_section
 
     with (
@@ -318,27 +317,37 @@ def teleop(
             )
             print_study(result)
             return
-        lookahead = stream_lookahead(env)
-        out = (ctx.obj.paths.teleop / f"live-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
-        settle(env, load_arm().home)
+        out, runs, meta = _record_live(ctx.obj, env, duration, compensate, baseline, gain)
+    _save_live(out, runs, {**provenance, **meta})
+
+
+def _record_live(
+    cli: CliContext, env: Live, duration: float, compensate: bool, baseline: bool, gain: float
+) -> tuple[Path, dict, dict]:
+    """A person drives, this records (then replays the baseline); returns where the
+    recording goes, the runs by method, and their provenance."""
+    from services.coordinator.runs.teleop import run_compensated, settle, stream_lookahead
+
+    lookahead = stream_lookahead(env)
+    out = (cli.paths.teleop / f"live-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    settle(env, load_arm().home)
+    console.print(
+        f"recording up to {duration:.0f} s into {out.parent}: drive the arm with "
+        "`python -m services.teleop --keyboard` in another terminal (Ctrl-C here ends)"
+    )
+    run = run_compensated(
+        env, None, gain, lookahead, log=console.print, duration_s=duration,
+        use_feedforward=compensate, rt_priority=cli.rt_priority or None,
+    )  # fmt: skip
+    runs = {"brnn_realtime" if compensate else "baseline": run}
+    if compensate and baseline and len(run.record.command) > 1:
         console.print(
-            f"recording up to {duration:.0f} s into {out.parent}: drive the arm with "
-            "`python -m services.teleop --keyboard` in another terminal (Ctrl-C here ends)"
+            f"replaying the recorded q_d without compensation (baseline, "
+            f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
         )
-        run = run_compensated(
-            env, None, gain, lookahead, log=console.print, duration_s=duration,
-            use_feedforward=compensate,
-            rt_priority=ctx.obj.rt_priority or None,
-        )  # fmt: skip
-        runs = {"brnn_realtime" if compensate else "baseline": run}
-        if compensate and baseline and len(run.record.command) > 1:
-            console.print(
-                f"replaying the recorded q_d without compensation (baseline, "
-                f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
-            )
-            _baseline_replay(env, run, runs, gain, lookahead)
-    _save_live(out, runs, {**provenance, "gain": gain, "lookahead": lookahead,
-                           "source": run.source, "ended": run.ended})  # fmt: skip
+        _baseline_replay(env, run, runs, gain, lookahead)
+    return out, runs, {"gain": gain, "lookahead": lookahead, "source": run.source,
+                       "ended": run.ended}  # fmt: skip
 
 
 def _baseline_replay(env: Live, run, runs: dict, gain: float, lookahead: int) -> None:
@@ -352,6 +361,12 @@ def _baseline_replay(env: Live, run, runs: dict, gain: float, lookahead: int) ->
         return
     if replay.ended == "Ctrl-C":
         console.print("baseline replay stopped by Ctrl-C: compared over the replayed part")
+    held = sum(replay.record.fallback)
+    if held:
+        console.print(
+            f"[yellow]baseline replay: the robot held the arm on {held} of "
+            f"{len(replay.record.fallback)} ticks (their q_d came too late)[/]"
+        )
     runs["baseline"] = replay
 
 

@@ -11,8 +11,10 @@ q_c(n) = q_f(n) - k (q - q_d(n - 1)) L + D ticks after q_d(n) reached it (L = T/
 BRNN's lookahead, D = the jitter buffer's slack), with its freshest q; a q_f that misses its
 tick is a baseline tick, flagged in JointState. An endpoint without the feedforward mode
 gets position commands from `CompensatedTracker` run here, on the same delayed reference.
-The baseline run replays the very same q_d at 100 Hz with q_f = q_d, so both runs are
-measured against one reference.
+The baseline run replays the very same q_d at 100 Hz with q_f = q_d on the same delayed
+reference, so both runs are measured against one reference; after a stall it sends the
+samples it owes at once (the robot buffers them by index), so the robot never waits for
+samples that are already overdue.
 
 Live (no script): a person drives the teleop service. The recording never dies with its
 input: the teleop service going away (no q_d for 1 s) or its input going away (input lost
@@ -251,15 +253,18 @@ def _record_from_states(
             applied[s.command_seq] = s
     record = RealtimeRecord()
     falling_back = False
+    # the robot flags a tick that lacked q_f (baseline law) or q_d too (it held); a baseline
+    # run sends q_f = q_d, so there the flag means the robot held the arm
+    missing, back = (
+        ("no q_f, baseline feedback", "q_f back, compensation resumed")
+        if use_feedforward
+        else ("no q_d in time, the robot held", "q_d back")
+    )
     for n in sorted(applied):
         s = applied[n]
-        late = bool(s.flags & FLAG_FEEDFORWARD_LATE) and use_feedforward
+        late = bool(s.flags & FLAG_FEEDFORWARD_LATE)
         if late != falling_back:
-            record.events.append(
-                f"sample {n}: no q_f, baseline feedback"
-                if late
-                else f"sample {n}: q_f back, compensation resumed"
-            )
+            record.events.append(f"sample {n}: {missing if late else back}")
             falling_back = late
         q_f = feedforward.get(n) if use_feedforward and not late else None
         record.desired.append(desired[n])
@@ -467,45 +472,10 @@ def run_compensated(
     run = _CompensatedRun(
         env, gain, lookahead, slack, use_feedforward, robot_mode(env), rt_priority, gate
     )
-    ended = "script"
     stop = threading.Event()
-    player = None
-    if script is not None:
-        published = twists if twists is not None else []
-        player = threading.Thread(
-            target=_play_twists,
-            args=(env.node.session, env.robot.robot, script, stop, published, rt_priority),
-            daemon=True,
-        )
-    t_end = None if duration_s is None else time.monotonic() + duration_s
-    end_at = None
-    if player is not None:
-        player.start()
+    player = _start_player(env, script, stop, twists, rt_priority)
     try:
-        while True:
-            if not run.tick.wait(QD_TIMEOUT_S):  # the teleop's 100 Hz q_d drives everything
-                if script is not None:
-                    raise RuntimeError("no q_d from the teleop service for 1 s: is it running?")
-                ended = (
-                    f"the teleop service stopped sending q_d ({QD_TIMEOUT_S:g} s without any)"
-                    if run.order
-                    else f"no q_d from a teleop service for {QD_TIMEOUT_S:g} s"
-                )
-                break
-            run.tick.clear()
-            if run.input_gone:
-                ended = f"the teleop input stopped (no twists for {INPUT_GONE_TICKS} ticks)"
-                break
-            t = max(run.order, default=0)  # the teleop's tick: skipped ticks still count
-            check_commander(run.states.commander, env.robot, len(run.order))
-            if t_end is not None and time.monotonic() >= t_end:
-                ended = "duration"
-                break
-            if end_at is None and player is not None and not player.is_alive():
-                end_at = t + run.delay + int(tail_s * RATE_HZ)
-                log(f"teleop script finished at sample {t}; recording {end_at - t} more ticks")
-            if end_at is not None and t >= end_at:
-                break
+        ended = _relay_until_end(run, env, player, script is not None, duration_s, tail_s, log)
         run.finish()
     except KeyboardInterrupt:
         ended = "Ctrl-C"
@@ -524,6 +494,60 @@ def run_compensated(
     return result
 
 
+def _start_player(
+    env: Live,
+    script: TwistScript | None,
+    stop: threading.Event,
+    twists: list[float] | None,
+    rt_priority: int | None,
+) -> threading.Thread | None:
+    """The coordinator as the input device: a thread publishing the script's twists."""
+    if script is None:
+        return None
+    published = twists if twists is not None else []
+    player = threading.Thread(
+        target=_play_twists,
+        args=(env.node.session, env.robot.robot, script, stop, published, rt_priority),
+        daemon=True,
+    )
+    player.start()
+    return player
+
+
+def _relay_until_end(
+    run: _CompensatedRun,
+    env: Live,
+    player: threading.Thread | None,
+    scripted: bool,
+    duration_s: float | None,
+    tail_s: float,
+    log: Callable[[str], None],
+) -> str:
+    """Wake on every q_d (the drain threads relay it) until the run is over; returns why:
+    the script played out plus its tail, the duration, the input or the teleop gone."""
+    t_end = None if duration_s is None else time.monotonic() + duration_s
+    end_at = None
+    while True:
+        if not run.tick.wait(QD_TIMEOUT_S):  # the teleop's 100 Hz q_d drives everything
+            if scripted:
+                raise RuntimeError("no q_d from the teleop service for 1 s: is it running?")
+            if run.order:
+                return f"the teleop service stopped sending q_d ({QD_TIMEOUT_S:g} s without any)"
+            return f"no q_d from a teleop service for {QD_TIMEOUT_S:g} s"
+        run.tick.clear()
+        if run.input_gone:
+            return f"the teleop input stopped (no twists for {INPUT_GONE_TICKS} ticks)"
+        t = max(run.order, default=0)  # the teleop's tick: skipped ticks still count
+        check_commander(run.states.commander, env.robot, len(run.order))
+        if t_end is not None and time.monotonic() >= t_end:
+            return "duration"
+        if end_at is None and player is not None and not player.is_alive():
+            end_at = t + run.delay + int(tail_s * RATE_HZ)
+            log(f"teleop script finished at sample {t}; recording {end_at - t} more ticks")
+        if end_at is not None and t >= end_at:
+            return "script"
+
+
 def run_baseline_replay(
     env: Live,
     desired_stream: np.ndarray,
@@ -533,66 +557,118 @@ def run_baseline_replay(
     feedforward: np.ndarray | None = None,
 ) -> RealtimeRun:
     """The same q_d stream at 100 Hz with q_f = q_d, the law where the compensated run had
-    it (same delayed reference), paced by the drift-free loop (every sample once: a stall
-    costs time, never a burst). Ctrl-C stops it early and keeps what was replayed (`ended`
-    says so). With `feedforward` (row n for q_d row n, computed beforehand) the replay plays
-    that q_f instead."""
+    it, on the same delayed reference (lookahead + `slack` ticks), paced by the drift-free
+    loop. Ctrl-C stops it early and keeps what was replayed (`ended` says so). With
+    `feedforward` (row n for q_d row n, computed beforehand) the replay plays that q_f
+    instead. Ticks the robot had no q_d for (it held) are the record's fallback ticks."""
     robot = robot_mode(env)
     delay = lookahead + slack
     joints = len(env.robot.info().joint_names)
     states = _States(env.node.session, env.robot.robot, joints)
-    use_ff = feedforward is not None
-    tracker = CompensatedTracker(gain, delay, use_feedforward=use_ff)
+    tracker = CompensatedTracker(gain, delay, use_feedforward=feedforward is not None)
     pub = env.node.session.declare_publisher(
         keys.robot_feedforward(env.robot.robot), priority=zenoh.Priority.REAL_TIME, express=True
     )
-    played = iter(range(len(desired_stream)))
-    client = env.robot.commander_id()
+    if robot:
+        work = _send_ahead(env, pub, states, desired_stream, feedforward, gain, delay)
+    else:
+        work = _command_each_tick(env, states, tracker, desired_stream, feedforward)
     ended = "replayed"
-
-    def work(_k: int, _now: float) -> bool:
-        i = next(played)
-        q_d = desired_stream[i]
-        if robot:
-            q_f = feedforward[i] if use_ff else q_d
-            msg = FeedforwardCommand(
-                seq=i + 1, stamp=now(), index=i, desired=q_d, feedforward=q_f, gain=gain,
-                delay=slack, client=client,
-            )  # fmt: skip
-            pub.put(encode(msg))
-        else:
-            tracker.add_desired(q_d)
-            a = tracker.reference_index()
-            if use_ff and a >= 0:
-                tracker.add_feedforward(a, feedforward[a])
-            measured = states.position if states.position is not None else q_d
-            q_c = tracker.command(measured)
-            env.robot.send_command(desired_stream[0] if q_c is None else q_c)
-        check_commander(states.commander, env.robot, i)
-        return i + 1 >= len(desired_stream)
-
     try:
         if len(desired_stream):
             run_periodic(work, 1.0 / RATE_HZ, lambda: False)
-            time.sleep(1.0 / RATE_HZ)  # the last sample's own period
-        time.sleep((slack + 3) / RATE_HZ)
+        # the last sample's own period, then (robot mode) the robot's playout delay
+        time.sleep(((delay if robot else slack) + 4) / RATE_HZ)
     except KeyboardInterrupt:
         ended = "Ctrl-C"
     finally:
         pub.undeclare()
         states.close()
-    if robot:
-        ff = dict(enumerate(feedforward)) if use_ff else {}
-        record, _ = _record_from_states(states.log, dict(enumerate(desired_stream)), ff, use_ff)
-    else:
-        if len(desired_stream):
-            last = desired_stream[-1]
-            tracker.finish(states.position if states.position is not None else last)
-        record = tracker.record
+    record = _replay_record(robot, states, tracker, desired_stream, feedforward)
     return RealtimeRun(
         record, desired_stream, np.array([]), mode="robot" if robot else "coordinator",
         delay_ticks=delay, ended=ended,
     )  # fmt: skip
+
+
+def _send_ahead(
+    env: Live,
+    pub: zenoh.Publisher,
+    states: _States,
+    desired: np.ndarray,
+    feedforward: np.ndarray | None,
+    gain: float,
+    delay: int,
+) -> Callable[[int, float], bool]:
+    """The replay's tick in robot mode: at loop tick k every sample up to index k is sent.
+
+    The robot plays index i at a fixed tick, `delay` ticks after the stream's first command
+    (shared/feedforward_mode.py), and drops a sample that comes after it. Sending one sample
+    per tick and never catching up (as the replay did) left every sample after a stall of
+    the coordinator longer than that behind: the robot held the arm to the end of the
+    replay (the walkthrough's "baseline did not move"). Here the samples a stall delayed go
+    out at once: the robot buffers them by index and plays each at its own tick, so this
+    burst is never applied as one, and every later sample is on time again."""
+    sent = 0
+    client = env.robot.commander_id()
+
+    def work(k: int, _now: float) -> bool:
+        nonlocal sent
+        while sent <= min(k, len(desired) - 1):
+            i, sent = sent, sent + 1
+            q_f = desired[i] if feedforward is None else feedforward[i]
+            msg = FeedforwardCommand(
+                seq=i + 1, stamp=now(), index=i, desired=desired[i], feedforward=q_f, gain=gain,
+                delay=delay, client=client,
+            )  # fmt: skip
+            pub.put(encode(msg))
+        check_commander(states.commander, env.robot, sent)
+        return sent >= len(desired)
+
+    return work
+
+
+def _command_each_tick(
+    env: Live,
+    states: _States,
+    tracker: CompensatedTracker,
+    desired: np.ndarray,
+    feedforward: np.ndarray | None,
+) -> Callable[[int, float], bool]:
+    """The replay's tick in coordinator mode (an endpoint without the feedforward mode):
+    the law here, one sample per tick. A position command is applied when it arrives, so a
+    stall costs time, never a burst."""
+    played = iter(range(len(desired)))
+
+    def work(_k: int, _now: float) -> bool:
+        i = next(played)
+        tracker.add_desired(desired[i])
+        a = tracker.reference_index()
+        if feedforward is not None and a >= 0:
+            tracker.add_feedforward(a, feedforward[a])
+        measured = states.position if states.position is not None else desired[i]
+        q_c = tracker.command(measured)
+        env.robot.send_command(desired[0] if q_c is None else q_c)
+        check_commander(states.commander, env.robot, i)
+        return i + 1 >= len(desired)
+
+    return work
+
+
+def _replay_record(
+    robot: bool,
+    states: _States,
+    tracker: CompensatedTracker,
+    desired: np.ndarray,
+    feedforward: np.ndarray | None,
+) -> RealtimeRecord:
+    if robot:
+        use_ff = feedforward is not None
+        ff = dict(enumerate(feedforward)) if use_ff else {}
+        return _record_from_states(states.log, dict(enumerate(desired)), ff, use_ff)[0]
+    if len(desired):
+        tracker.finish(states.position if states.position is not None else desired[-1])
+    return tracker.record
 
 
 def stream_lookahead(env: Live) -> int:
