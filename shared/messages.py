@@ -190,6 +190,8 @@ class FeedforwardResponse:
     )  # ILC: model-predicted error per iteration
     seconds: float = 0.0
     model_fingerprint: str = ""
+    stopped: str = ""  # "time_budget": the ILC ran out of time; feedforward is its best u
+    # so far (len(error_history) - 1 iterations done). "" otherwise
 
 
 @message("IlcRequest", 1)

@@ -185,8 +185,7 @@ def test_core_long_trajectory_is_bounded_and_others_are_told_busy(core, monkeypa
 
     with pytest.raises(RequestRejected, match=r"1\.\.10000 rows"):
         core.trajectory(TrajectoryRequest(1, 0.0, np.tile(ARM.home, (10_001, 1)), client=CLIENT))
-    monkeypatch.setattr(service, "REQUEST_BUDGET_S", 0.3)
-    monkeypatch.setattr(service, "MIN_SPEEDUP", 1e6)  # the budget: 0.3 s whatever the length
+    monkeypatch.setattr(service, "REQUEST_BUDGET_S", 0.3)  # whatever the length
     errors: list[RequestRejected] = []
 
     def long_run() -> None:

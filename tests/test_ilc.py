@@ -10,7 +10,15 @@ import torch
 from inference_fixtures import FirForwardModel, fir_plant, fir_response, random_model
 from inference_fixtures import smooth_trajectory as traj
 
-from services.inference.ilc import IlcConfig, error_weights, model_gradient, predict, run_ilc
+from services.inference import ilc
+from services.inference.ilc import (
+    TIME_BUDGET,
+    IlcConfig,
+    error_weights,
+    model_gradient,
+    predict,
+    run_ilc,
+)
 from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
 
 
@@ -94,13 +102,30 @@ def test_iteration_cap_and_zero_iterations():
     assert res.iterations == 1 and res.reason == "iteration cap" and not res.converged
 
 
-def test_time_budget_stops_after_the_iteration_that_used_it_up():
-    model = FirForwardModel(T=10)
+class _SlowModel(FirForwardModel):
+    """A forward pass that takes 0.1 s of a fake clock, like a big model on a loaded host."""
+
+    clock = 0.0
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        _SlowModel.clock += 0.1
+        return super().forward(window)
+
+
+def test_time_budget_is_never_overrun_and_keeps_the_best_u(monkeypatch):
     q_d = traj(np.random.default_rng(5), 100)
     cfg = IlcConfig(max_iterations=50, tolerance=0.0, floor=0.0, time_budget_s=1e-9)
-    res = run_ilc(model, q_d, config=cfg)
-    assert res.iterations == 1 and "time budget" in res.reason and not res.converged
-    assert res.error_history[1] < res.error_history[0]  # the iteration done is kept
+    res = run_ilc(FirForwardModel(T=10), q_d, config=cfg)
+    assert res.iterations == 0 and res.reason.startswith(TIME_BUDGET) and not res.converged
+    np.testing.assert_allclose(res.u, q_d, atol=1e-6)  # nothing done: the initial u
+    # N = 100 is one chunk: a pass (and an accepted iteration) takes 0.1 s. Passes end at
+    # 0.1, 0.2, 0.3, 0.4 s; the next would end at 0.5 > 0.45, so the loop stops at 0.4 s
+    # (checking only after an iteration, it would overrun to 0.5 s)
+    monkeypatch.setattr(ilc.time, "perf_counter", lambda: _SlowModel.clock)
+    cfg = IlcConfig(max_iterations=50, tolerance=0.0, floor=0.0, time_budget_s=0.45)
+    res = run_ilc(_SlowModel(T=10), q_d, config=cfg)
+    assert res.reason.startswith(TIME_BUDGET) and res.seconds == pytest.approx(0.4)
+    assert res.iterations == 3 and res.error_history[-1] < res.error_history[0]
     with pytest.raises(ValueError, match="time_budget_s"):
         IlcConfig(time_budget_s=0.0)
 

@@ -214,6 +214,41 @@ def test_ilc_reports_progress_and_reduces_error(net):
 
 
 @pytest.mark.integration
+def test_a_request_at_the_caps_takes_at_most_the_budget_and_info_still_answers(net):
+    """No single request occupies the service for more than request_budget_s (5 s): an ILC
+    of N = max_samples at the work cap stops in time (flagged if it ran out), and info is
+    answered meanwhile."""
+    session, _, _ = net
+    cfg = InferenceConfig(robot=ROBOT, models_dir=Path())
+    n = cfg.max_samples
+    q_d = traj(np.random.default_rng(6), n)
+    req = IlcRequest(1, 0.0, q_d, max_iterations=cfg.max_ilc_work // n, tolerance=0.0)
+    info_s: list[float] = []
+    done = threading.Event()
+
+    def probe() -> None:
+        while not done.wait(0.2):
+            t0 = time.monotonic()
+            ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo, timeout=3.0)
+            info_s.append(time.monotonic() - t0)
+
+    prober = threading.Thread(target=probe)
+    prober.start()
+    t0 = time.monotonic()
+    try:
+        rep = ask(session, keys.inference_ilc(ROBOT), req, FeedforwardResponse)
+    finally:
+        seconds = time.monotonic() - t0
+        done.set()
+        prober.join()
+    # + transport of 2 x 1.1 MB on a loaded host; the service's own clock says rep.seconds
+    assert rep.seconds <= cfg.request_budget_s and seconds < cfg.request_budget_s + 1.0
+    assert rep.stopped in ("", "time_budget") and rep.feedforward.shape == q_d.shape
+    assert len(rep.error_history) - 1 <= req.max_iterations
+    assert info_s and max(info_s) < 1.0  # answered throughout (loose: a loaded host)
+
+
+@pytest.mark.integration
 def test_bad_requests_are_refused_and_service_keeps_serving(net):
     session, _, _ = net
     q_d = traj(np.random.default_rng(3), 40)
@@ -375,3 +410,11 @@ def test_request_size_caps_and_busy_refusals_without_zenoh(tmp_path):
             svc.handle_filter(FilterRequest(1, 0.0, q))
         assert exc.value.code == "busy" and time.monotonic() - t0 < 0.5
     assert svc.handle_filter(FilterRequest(1, 0.0, q)).feedforward.shape == q.shape
+    # an ILC out of time answers with its best u so far, flagged
+    cfg = InferenceConfig(robot=ROBOT, models_dir=tmp_path, ilc_time_budget_s=1e-9)
+    rep = InferenceService(FakeNode(), cfg, registry).handle_ilc(IlcRequest(1, 0.0, q))
+    assert rep.stopped == "time_budget" and len(rep.error_history) == 1
+    np.testing.assert_allclose(rep.feedforward, q, atol=1e-6)  # 0 iterations: u0 = q_d
+    assert svc.handle_ilc(IlcRequest(1, 0.0, q, max_iterations=1)).stopped == ""
+    with pytest.raises(ValueError, match="ilc_time_budget_s"):
+        InferenceConfig(robot=ROBOT, models_dir=tmp_path, ilc_time_budget_s=5.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -60,3 +61,26 @@ def test_refusals_keep_the_worker_and_a_dead_child_is_replaced(worker) -> None:
     w._proc.join(timeout=5.0)  # dead: the next request starts a new child
     out = w.call("filter", {"model": "inverse", "desired": traj(20, seed=2)})
     assert out.shape == (20, 7) and w.pid != first
+
+
+def test_a_request_past_its_deadline_is_ended_and_the_worker_comes_back(worker) -> None:
+    w, _ = worker
+    first = w.pid
+    q_d = traj(20_000, seed=3)  # seconds of filtering: far past a 0.05 s deadline
+    t0 = time.monotonic()
+    with pytest.raises(WorkerError) as exc:
+        w.call("filter", {"model": "inverse", "desired": q_d}, deadline_s=0.05)
+    assert exc.value.code == "time_budget" and "0.05 s" in str(exc.value)
+    assert time.monotonic() - t0 < 1.0  # ended at the deadline (+ the kill), not after the work
+    # the replacement starts in the background: meanwhile requests are told busy at once
+    deadline = time.monotonic() + 120.0
+    while True:
+        t0 = time.monotonic()
+        try:
+            out = w.call("filter", {"model": "inverse", "desired": q_d[:30]}, wait_s=0.1)
+            break
+        except WorkerError as busy:
+            assert busy.code == "busy" and time.monotonic() - t0 < 1.0
+            assert time.monotonic() < deadline, "the worker never came back"
+            time.sleep(0.2)
+    assert out.shape == (30, 7) and w.pid not in (None, first)

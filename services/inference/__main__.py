@@ -51,6 +51,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="N cap of one filter/gradient/ILC request")  # fmt: skip
     p.add_argument("--ilc-time-budget", type=float, default=d.ilc_time_budget_s,
                    help="s: an ILC request stops here with its best result")  # fmt: skip
+    p.add_argument("--request-budget", type=float, default=d.request_budget_s,
+                   help="s: any request still computing then is ended (time_budget)")  # fmt: skip
     p.add_argument("--ilc-adjoint", choices=["exact", "lti"], default="exact",
                    help="ILC direction: exact VJP of the GRU (default) or the paper's "
                    "time-reversed LTI adjoint (forward passes only)")  # fmt: skip
@@ -85,6 +87,7 @@ def main(argv: list[str] | None = None) -> None:
         max_ilc_iterations=args.max_ilc_iterations,
         max_samples=args.max_samples,
         ilc_time_budget_s=args.ilc_time_budget,
+        request_budget_s=args.request_budget,
         ilc_adjoint=args.ilc_adjoint,
         ilc_floor=args.ilc_floor,
     )

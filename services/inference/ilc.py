@@ -51,6 +51,7 @@ from services.inference.lti import identify_impulse_response, lti_adjoint, lti_r
 from services.inference.models import forward_windows
 
 ADJOINTS = ("exact", "lti")
+TIME_BUDGET = "time budget"  # IlcResult.reason starts with this when the budget stopped it
 ProgressFn = Callable[[int, float], None]  # (iteration, l2 error in rad)
 
 
@@ -73,8 +74,8 @@ class IlcConfig:
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
     chunk: int = 512  # windows per batched pass: bounds autograd memory, and measured faster
     # than one 2500-window pass (cache)
-    time_budget_s: float | None = None  # stop (keeping the best u) once this much wall time
-    # has passed after an iteration: bounds one request on a slower or loaded machine
+    time_budget_s: float | None = None  # wall time: an iteration that would end past it (as
+    # long as the slowest pass so far) is not started; the best u so far is returned
 
     def __post_init__(self) -> None:
         if self.adjoint not in ADJOINTS:
@@ -293,9 +294,15 @@ def run_ilc(
         progress(0, history[0])
     trial, reason, converged = cfg.initial_step, "iteration cap", False
     floor_l2 = cfg.floor * math.sqrt(q_d.size)
+    t_iter = time.perf_counter()
+    longest = t_iter - t0  # the slowest pass so far: what the next iteration may take
     for k in range(1, cfg.max_iterations + 1):
         if history[-1] <= floor_l2:
             reason, converged = f"error below the floor {cfg.floor} rad RMS", True
+            break
+        spent = time.perf_counter() - t0
+        if cfg.time_budget_s is not None and spent + longest > cfg.time_budget_s:
+            reason = f"{TIME_BUDGET}: {cfg.time_budget_s:g} s used up after {k - 1} iterations"
             break
         if cfg.adjoint == "lti":  # approximate gradient: the time-reversed LTI adjoint
             g = torch.as_tensor(lti_adjoint(h, (obj.w * e).double().numpy()), dtype=dt)
@@ -314,12 +321,11 @@ def run_ilc(
         steps.append(alpha)
         if progress:
             progress(k, history[-1])
+        longest = max(longest, time.perf_counter() - t_iter)
+        t_iter = time.perf_counter()
         rel = (history[-2] - history[-1]) / history[-2]
         if rel < cfg.tolerance:
             reason, converged = f"relative decrease {rel:.2e} < tolerance {cfg.tolerance}", True
-            break
-        if cfg.time_budget_s is not None and time.perf_counter() - t0 > cfg.time_budget_s:
-            reason = f"time budget {cfg.time_budget_s:g} s used up after {k} iterations"
             break
     return IlcResult(
         u=u.double().numpy(),

@@ -28,6 +28,7 @@ import numpy as np
 import zenoh
 
 from services.inference.feedforward import StreamingFilter
+from services.inference.ilc import TIME_BUDGET
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
 from shared import keys
@@ -48,6 +49,7 @@ from shared.messages import (
 from shared.transport import Node, RequestRejected
 
 log = logging.getLogger("flextrack.inference")
+REPLY_MARGIN_S = 0.3  # of a request's budget, kept for encoding and sending the reply
 
 
 @dataclass(frozen=True)
@@ -58,16 +60,27 @@ class InferenceConfig:
     models_dir: Path  # where forward.pt / inverse.pt are (re)loaded from
     models_root: Path | None = None  # reload only from here or below (default: models_dir)
     max_ilc_iterations: int = 200  # refuse requests above this: bounds one request's time
-    max_samples: int = 30_000  # N cap of filter/gradient/ILC (5 min at 100 Hz; the studies
-    # use 2500): bounds memory and the time of one request
-    max_ilc_work: int = 250_000  # N x max_iterations cap: twice the paper's 2500 x 50, which
-    # took 23.6 s (exact adjoint) on the reference machine
-    ilc_time_budget_s: float = 120.0  # an ILC stops here with its best u (slow/loaded host)
+    max_samples: int = 20_000  # N cap of filter/gradient/ILC (200 s at 100 Hz; the studies
+    # use 2500): bounds memory and the time of one request. Measured at N = 30,000 on the
+    # loaded 2-core host (load 4.6, paper-size models, 1 thread): filter 3.5 s, gradient 4.2 s,
+    # too close to request_budget_s; 20,000 keeps both near 3 s there
+    max_ilc_work: int = 250_000  # N x max_iterations cap: twice the paper's 2500 x 50
+    request_budget_s: float = 5.0  # no request holds the compute worker longer: one still
+    # running then is ended (the worker is killed and restarts) with code "time_budget"
+    ilc_time_budget_s: float = 4.0  # an ILC stops before this with its best u so far
+    # (FeedforwardResponse.stopped = "time_budget"), inside request_budget_s
     busy_wait_s: float = 0.1  # a request finding the compute worker busy this long: "busy"
     ilc_adjoint: str = "exact"  # "exact" (autograd VJP) or "lti" (paper's variant, ~3x faster)
     ilc_floor: float = 1e-4  # rad RMS: ILC stops below this model-predicted error
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
+
+    def __post_init__(self) -> None:
+        if not 0 < self.ilc_time_budget_s < self.request_budget_s - REPLY_MARGIN_S:
+            raise ValueError(
+                f"need 0 < ilc_time_budget_s < request_budget_s - {REPLY_MARGIN_S} s, got "
+                f"{self.ilc_time_budget_s} and {self.request_budget_s}"
+            )
 
 
 @dataclass
@@ -128,7 +141,12 @@ class InferenceService:
             )
 
     def _reply(
-        self, q: np.ndarray, t0: float, model: LoadedModel, history: tuple | list = ()
+        self,
+        q: np.ndarray,
+        t0: float,
+        model: LoadedModel,
+        history: tuple | list = (),
+        stopped: str = "",
     ) -> FeedforwardResponse:
         return FeedforwardResponse(
             seq=self.node.next_seq(),
@@ -137,11 +155,21 @@ class InferenceService:
             error_history=[float(e) for e in history],
             seconds=time.perf_counter() - t0,
             model_fingerprint=model.fingerprint,
+            stopped=stopped,
         )
 
-    def _compute(self, kind: str, args: dict, progress=None):
+    def _budget_left(self, t0: float) -> float:
+        """s left of a request that arrived at `t0` (perf_counter), the reply's margin kept."""
+        spent = time.perf_counter() - t0
+        return max(0.1, self.config.request_budget_s - REPLY_MARGIN_S - spent)
+
+    def _compute(self, kind: str, args: dict, t0: float, progress=None):
+        """Run one request on the worker; it ends (killed) at the request's budget, counted
+        from `t0` (perf_counter at arrival), with REPLY_MARGIN_S left to send the reply."""
         try:
-            return self.worker.call(kind, args, progress, wait_s=self.config.busy_wait_s)
+            return self.worker.call(
+                kind, args, progress, self.config.busy_wait_s, self._budget_left(t0)
+            )
         except WorkerError as exc:
             raise RequestRejected(str(exc), code=exc.code) from exc
 
@@ -154,7 +182,7 @@ class InferenceService:
             )
         m = self._model(req.model)
         self._check_length("desired", len(req.desired), m)
-        q_f = self._compute("filter", {"model": m.name, "desired": req.desired})
+        q_f = self._compute("filter", {"model": m.name, "desired": req.desired}, t0)
         return self._reply(q_f, t0, m)
 
     def handle_ilc(self, req: IlcRequest) -> FeedforwardResponse:
@@ -204,20 +232,21 @@ class InferenceService:
             "time_budget_s": self.config.ilc_time_budget_s,
         }
         args = {"model": m.name, "desired": req.desired, "initial": req.initial, "config": cfg}
-        res = self._compute("ilc", args, progress)
+        res = self._compute("ilc", args, t0, progress)
         log.info(
             "ILC N=%d: %d iterations, %.2f s, error %.4g -> %.4g rad (%s)",
             len(req.desired), res.iterations, res.seconds,
             res.error_history[0], res.error_history[-1], res.reason,
         )  # fmt: skip
-        return self._reply(res.u, t0, m, res.error_history)
+        stopped = "time_budget" if res.reason.startswith(TIME_BUDGET) else ""
+        return self._reply(res.u, t0, m, res.error_history, stopped)
 
     def handle_gradient(self, req: GradientRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()
         m = self._model("forward")
         self._check_length("command", len(req.command), m)
         args = {"model": m.name, "command": req.command, "error": req.error}
-        return self._reply(self._compute("gradient", args), t0, m)
+        return self._reply(self._compute("gradient", args, t0), t0, m)
 
     def reload_directory(self, spec: str) -> Path:
         """Where a ReloadRequest may load from: "" is the start directory, a name is a
@@ -243,6 +272,7 @@ class InferenceService:
         return resolved
 
     def handle_reload(self, req: ReloadRequest) -> ModelInfo:
+        t0 = time.perf_counter()
         directory = self.reload_directory(req.models_dir)
         report = self.registry.scan(directory)
         lost = sorted(set(self.registry.info()) - set(report.models))
@@ -256,14 +286,18 @@ class InferenceService:
                 f"not reloading from {directory}: {why}; the current models stay",
                 code="unknown_model",
             )
+        # the child first: busy (or failing), it refuses and both keep the old weights
+        try:
+            self.worker.reload(
+                directory, wait_s=self.config.busy_wait_s, deadline_s=self._budget_left(t0)
+            )
+        except WorkerError as exc:
+            code = exc.code if exc.code in ("busy", "time_budget") else "internal"
+            raise RequestRejected(f"compute worker: {exc}", code=code) from exc
         try:
             self.registry.load(directory, strict=True)
         except ValueError as exc:
             raise RequestRejected(str(exc), code="unknown_model") from exc
-        try:
-            self.worker.reload(directory)  # the child answers with the same weights
-        except WorkerError as exc:
-            raise RequestRejected(f"compute worker: {exc}", code="internal") from exc
         return self.handle_info(InfoRequest())
 
     def handle_info(self, _req: InfoRequest) -> ModelInfo:

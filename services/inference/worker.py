@@ -13,9 +13,12 @@ seconds-long ILC competes for the CPU like any batch job.
 
 Requests are served one at a time (one child, one lock); a request that finds the child busy
 for longer than its `wait_s` is refused with code "busy" (saying what runs and for how long)
-instead of queueing behind a long ILC. The child loads the
-same checkpoint directory as the service (and reloads it with it), so both answer with the same
-weights; a child that dies is restarted for the next request.
+instead of queueing behind a long ILC. A request still running at its `deadline_s` is ended
+by killing the child (code "time_budget"): the hard bound behind the service's 5 s per request,
+for work that cannot stop itself (a filter or gradient pass; ILC stops on its own budget
+first). The child loads the same checkpoint directory as the service (and reloads it with it),
+so both answer with the same weights; a child that dies or is killed is restarted, in the
+background after a kill (requests meanwhile are told "busy").
 """
 
 from __future__ import annotations
@@ -139,12 +142,15 @@ class LocalCompute:
         args: dict[str, Any],
         progress: Callable[[int, float], None] | None = None,
         wait_s: float | None = None,
+        deadline_s: float | None = None,  # not enforced in process (nothing to kill)
     ) -> Any:
         with self._slot.hold(kind, wait_s):
             return compute(self.registry, kind, args, progress)
 
-    def reload(self, models_dir: Path) -> None:
-        pass  # shares the service's registry: already reloaded
+    def reload(
+        self, models_dir: Path, wait_s: float | None = None, deadline_s: float | None = None
+    ) -> None:
+        pass  # shares the service's registry, which the service reloads itself
 
     def close(self) -> None:
         pass
@@ -165,6 +171,7 @@ class ComputeWorker:
         self._args = (str(models_dir), fingerprint, joints, threads)
         self._lock = threading.Lock()
         self._slot = _Slot()
+        self._restarting = threading.Event()  # a killed child is being replaced
         self._ctx = multiprocessing.get_context("spawn")  # no fork of a threaded process
         self._proc: multiprocessing.process.BaseProcess | None = None
         self._conn: Connection | None = None
@@ -193,33 +200,94 @@ class ComputeWorker:
         args: dict[str, Any],
         progress: Callable[[int, float], None] | None = None,
         wait_s: float | None = None,
+        deadline_s: float | None = None,
     ) -> Any:
         """Run one request in the child (blocking; the GIL is free meanwhile). WorkerError
-        "busy" if another request still holds the child after `wait_s` (None: wait)."""
-        with self._slot.hold(kind, wait_s), self._lock:
-            if self._proc is None or not self._proc.is_alive():
-                log.warning("compute worker not running: starting a new one")
-                self._start()
-            assert self._conn is not None
-            try:
-                self._conn.send((kind, args))
-                while True:
-                    reply = self._conn.recv()
-                    if reply[0] == "progress":
-                        if progress is not None:
-                            progress(reply[1], reply[2])
-                        continue
-                    break
-            except (EOFError, OSError, BrokenPipeError) as exc:
-                self._proc = None  # restarted on the next request
-                raise WorkerError("internal", f"compute worker died: {exc}") from exc
+        "busy" if another request still holds the child after `wait_s` (None: wait),
+        "time_budget" if it is not done `deadline_s` after it started (the child is killed)."""
+        with self._slot.hold(kind, wait_s):
+            if self._restarting.is_set():  # never wait for the restart's torch import
+                raise WorkerError("busy", "busy: the compute worker is restarting; retry")
+            reply = self._run(kind, args, progress, deadline_s)
+        if reply is None:
+            raise WorkerError(
+                "time_budget",
+                f"{kind} stopped at its time budget of {deadline_s:g} s (the compute worker "
+                "restarts): send a shorter trajectory or fewer iterations",
+            )
         if reply[0] == "error":
             raise WorkerError(reply[1], reply[2])
         return reply[1]
 
-    def reload(self, models_dir: Path) -> None:
-        self._args = (str(models_dir), *self._args[1:])
-        self.call("reload", {"models_dir": str(models_dir)})
+    def _run(
+        self,
+        kind: str,
+        args: dict[str, Any],
+        progress: Callable[[int, float], None] | None,
+        deadline_s: float | None,
+    ) -> tuple | None:
+        """Send one request to the child (slot held); its reply, None if killed at the deadline."""
+        with self._lock:
+            if self._proc is None or not self._proc.is_alive():
+                log.warning("compute worker not running: starting a new one")
+                self._start()
+            assert self._conn is not None
+            end = None if deadline_s is None else time.monotonic() + deadline_s
+            try:
+                self._conn.send((kind, args))
+                reply = self._receive(progress, end)
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                self._proc = None  # restarted on the next request
+                raise WorkerError("internal", f"compute worker died: {exc}") from exc
+            if reply is None:
+                self._kill()
+                self._restart_in_background()
+            return reply
+
+    def _receive(self, progress: Callable[[int, float], None] | None, end: float | None):
+        """The child's final reply, relaying progress; None if `end` (monotonic) passed."""
+        assert self._conn is not None
+        while True:
+            left = None if end is None else end - time.monotonic()
+            if left is not None and (left <= 0 or not self._conn.poll(left)):
+                return None
+            reply = self._conn.recv()
+            if reply[0] != "progress":
+                return reply
+            if progress is not None:
+                progress(reply[1], reply[2])
+
+    def _kill(self) -> None:
+        """End the child now (lock held): its request is over its budget."""
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(timeout=5.0)
+        if self._conn is not None:
+            self._conn.close()
+        self._proc = self._conn = None
+
+    def _restart_in_background(self) -> None:
+        """A new child, started on a thread of its own: requests meanwhile are told "busy" at
+        once instead of waiting for the torch import."""
+
+        def restart() -> None:
+            try:
+                with self._lock:
+                    if self._proc is None:
+                        self._start()
+            except Exception:
+                log.exception("compute worker restart failed (the next request retries)")
+            finally:
+                self._restarting.clear()
+
+        self._restarting.set()  # before the slot is free: nobody starts a child meanwhile
+        threading.Thread(target=restart, name="inference-worker-restart", daemon=True).start()
+
+    def reload(
+        self, models_dir: Path, wait_s: float | None = None, deadline_s: float | None = None
+    ) -> None:
+        self.call("reload", {"models_dir": str(models_dir)}, wait_s=wait_s, deadline_s=deadline_s)
+        self._args = (str(models_dir), *self._args[1:])  # a restarted child loads these
 
     def close(self) -> None:
         with self._lock:

@@ -79,12 +79,11 @@ log = logging.getLogger("flextrack.robot_emulator")
 
 # Bounds of one request, so that no client holds the arm for long: 10,000 rows (100 s of motion;
 # the studies send 2500) take ~2.3 s at the 4400 rows/s measured by the issue's campaign. A
-# trajectory still running after its time budget stops there with a clear error: 5 s, or its
-# own duration at real time if longer (an emulator slower than the real arm is overloaded; on a
-# starved host 300 rows took 6.5 s). Others are told "busy" after BUSY_WAIT_S meanwhile.
+# trajectory still running after REQUEST_BUDGET_S stops there with a clear error (code
+# "time_budget"), whatever its length: no request holds the arm longer (issue 12). At 2500 rows
+# that needs >= 500 rows/s, 1/9 of the measured speed. Others are told "busy" after BUSY_WAIT_S.
 MAX_TRAJECTORY_TICKS = 10_000
 REQUEST_BUDGET_S = 5.0
-MIN_SPEEDUP = 1.0  # the budget assumes at least real time (rows / rate_hz seconds)
 BUSY_WAIT_S = 0.1
 MODES = ["realtime", "step", "trajectory", "feedforward"]
 
@@ -268,9 +267,9 @@ class EmulatorCore:
                 self._reset_locked(start)
             Q, QD, A = (np.empty((n, self.arm.dof)) for _ in range(3))
             flags = np.zeros(n, dtype=np.int64)
-            budget = max(REQUEST_BUDGET_S, n / (self.config.rate_hz * MIN_SPEEDUP))
+            budget = REQUEST_BUDGET_S
             for i in range(n):
-                if i % 100 == 0 and i and time.perf_counter() - t0 > budget:
+                if i % 50 == 0 and i and time.perf_counter() - t0 > budget:
                     self._q = Q[i - 1]
                     raise RequestRejected(
                         f"time budget: {i} of {n} rows played in {time.perf_counter() - t0:.1f}"
