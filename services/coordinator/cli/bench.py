@@ -17,6 +17,7 @@ from pathlib import Path
 
 import typer
 
+from services.coordinator.cli.experiments import MODELS, models_dir  # one --models option
 from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
 from services.coordinator.runs.collect import collect
@@ -136,10 +137,10 @@ def bench_train(
 def bench_ilc(
     ctx: typer.Context,
     json_output: bool = JSON,
-    models: Path = typer.Option(None, "--models", help="checkpoints (default WORKDIR/models)"),
+    models: Path = MODELS,
 ) -> None:
     """Wall time for RNN + ILC to converge on a 2500-step trajectory, error per iteration."""
-    directory = (models or ctx.obj.paths.models).resolve()
+    directory = models_dir(ctx.obj, models)
     res = _run_json(["services.inference.bench", "ilc", "--models", str(directory), "--json"])
     emit(res, json_output, "bench ilc")
 
@@ -149,7 +150,7 @@ def bench_realtime(
     ctx: typer.Context,
     json_output: bool = JSON,
     seconds: float = typer.Option(60.0, "--seconds", help="length of each phase (idle, hog)"),
-    models: Path = typer.Option(None, "--models", help="checkpoints (default WORKDIR/models)"),
+    models: Path = MODELS,
     slack: int = typer.Option(DEFAULT_SLACK, help="jitter-buffer slack D, ticks"),
     gain: float = typer.Option(DEFAULT_GAIN, help="feedback gain k"),
     hog_core: int = typer.Option(0, help="core the CPU hog is pinned to"),
@@ -162,7 +163,7 @@ def bench_realtime(
     latencies, and the fallback share every slack D would have given."""
     from services.coordinator.tools.bench_realtime import bench_realtime as run_bench
 
-    directory = (models or ctx.obj.paths.models).resolve()
+    directory = models_dir(ctx.obj, models)
     if not (directory / "inverse.pt").is_file():
         raise typer.BadParameter(f"no inverse model in {directory}: run `flextrack train inverse`")
     ctx.obj.rt_priority = ctx.obj.rt_priority or rt_priority  # for the services it starts
@@ -179,7 +180,7 @@ def bench_realtime(
 def bench_inference(
     ctx: typer.Context,
     json_output: bool = JSON,
-    models: Path = typer.Option(None, "--models", help="checkpoints (default WORKDIR/models)"),
+    models: Path = MODELS,
     streams: int = typer.Option(4, help="concurrent streams for the throughput test"),
     rt_priority: int = typer.Option(
         RT_PRIORITY, min=0, max=99, help="SCHED_FIFO for the service and client (0: off)"
@@ -187,7 +188,7 @@ def bench_inference(
 ) -> None:
     """Streaming latency over Zenoh (p50/p99, 1 and N streams, 1 stream while RNN + ILC
     requests run on the same service), whole-trajectory filter time."""
-    directory = (models or ctx.obj.paths.models).resolve()
+    directory = models_dir(ctx.obj, models)
     local = _run_json(
         ["services.inference.bench", "inference", "--models", str(directory), "--json"]
     )
