@@ -17,8 +17,10 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import typer
@@ -231,6 +233,22 @@ def record(
         console.print(f"skipped {recorder.undecodable} undecodable, {recorder.dropped} dropped")
 
 
+def _watch(
+    cli: CliContext, key: str, duration: float | None, poll_s: float,
+    handle: Callable[[Any], bool | None],
+) -> None:  # fmt: skip
+    """Subscribe to `key` and call `handle(sample)` (None: nothing within `poll_s`) until it
+    returns False, Ctrl-C, SIGTERM or `duration` s; the subscriber and session then close."""
+    from services.coordinator.tools.observe import SampleQueue
+
+    with _zenoh_session(cli) as session:
+        samples = SampleQueue(session, key)
+        try:
+            _loop(duration, lambda: handle(samples.get(timeout=poll_s)))
+        finally:
+            samples.close()
+
+
 @commands.command()
 def echo(
     ctx: typer.Context,
@@ -239,13 +257,12 @@ def echo(
     duration: float = typer.Option(None, "--duration", help="stop after this many s"),
 ) -> None:
     """Print each message on KEY, decoded (one JSON line per message)."""
-    from services.coordinator.tools.observe import SampleQueue, decode_any, summarize, to_jsonable
+    from services.coordinator.tools.observe import decode_any, summarize, to_jsonable
 
     seen = 0
 
-    def show_one(samples: SampleQueue) -> bool:
+    def show_one(s) -> bool:
         nonlocal seen
-        s = samples.get(timeout=0.1)
         if s is None:
             return True
         try:
@@ -258,12 +275,7 @@ def echo(
         seen += 1
         return not (count and seen >= count)
 
-    with _zenoh_session(ctx.obj) as session:
-        samples = SampleQueue(session, key)
-        try:
-            _loop(duration, lambda: show_one(samples))
-        finally:
-            samples.close()
+    _watch(ctx.obj, key, duration, 0.1, show_one)
 
 
 @commands.command()
@@ -274,26 +286,20 @@ def hz(
     duration: float = typer.Option(None, "--duration", help="stop after this many s"),
 ) -> None:
     """Print the rate of each key matching KEY every second (rate, gap min/max/std)."""
-    from services.coordinator.tools.observe import SampleQueue, rate_stats
+    from services.coordinator.tools.observe import rate_stats
 
     arrivals: dict[str, list[float]] = {}
     next_print = time.monotonic() + 1.0
 
-    def take_one(samples: SampleQueue) -> None:
+    def take_one(s) -> None:
         nonlocal next_print
-        s = samples.get(timeout=0.05)
         if s is not None:
             arrivals.setdefault(s.key, []).append(s.t_ns * 1e-9)
         if time.monotonic() >= next_print:
             next_print += 1.0
             _print_rates(arrivals, window, rate_stats)
 
-    with _zenoh_session(ctx.obj) as session:
-        samples = SampleQueue(session, key)
-        try:
-            _loop(duration, lambda: take_one(samples))
-        finally:
-            samples.close()
+    _watch(ctx.obj, key, duration, 0.05, take_one)
     _print_rates(arrivals, window, rate_stats)
 
 
