@@ -383,6 +383,80 @@ def _bad_command_points(
     return out
 
 
+@dataclass(frozen=True)
+class _FeedforwardPlan:
+    """What the feedforward point streams: q_d(n), q_f(n) by index, q_f withheld on `late`."""
+
+    q_d: np.ndarray  # (n_ticks, J) rad: joint 0 ramps by move_rad / 2 from the hold pose
+    q_f: np.ndarray  # (n_ticks, J) rad: a feedforward that leads the reference a little
+    gain: float = 0.3  # k of the law q_c(n) = q_f(n) - k (q - q_d(n - 1))
+    delay: int = 3  # ticks the robot holds each index before playing it
+    late: frozenset[int] = frozenset({30, 31})  # indices sent without q_f (baseline ticks)
+
+    @property
+    def n_ticks(self) -> int:
+        return len(self.q_d)
+
+    @staticmethod
+    def around(hold: np.ndarray, move_rad: float, n_ticks: int = 60) -> _FeedforwardPlan:
+        ramp = np.clip(np.arange(n_ticks) / 20.0, 0.0, 1.0)
+        q_d = hold + np.outer(ramp, np.eye(len(hold))[0]) * move_rad / 2
+        return _FeedforwardPlan(q_d=q_d, q_f=q_d + 0.2 * (q_d - hold))
+
+    def law(self, n: int, q: np.ndarray) -> np.ndarray:
+        """The q_c(n) the robot must apply at measured q (q_d(n) in place of a withheld q_f)."""
+        q_f = self.q_d[n] if n in self.late else self.q_f[n]
+        return q_f - self.gain * (q - self.q_d[n - 1])
+
+
+def _stream_feedforward(
+    session: zenoh.Session, robot: str, plan: _FeedforwardPlan, rate_hz: float, client: str
+) -> tuple[float, dict[int, float]]:
+    """Publish one FeedforwardCommand per index at `rate_hz`; returns the monotonic time the
+    stream began and the send time of each index."""
+    pub = session.declare_publisher(
+        keys.robot_feedforward(robot), priority=zenoh.Priority.REAL_TIME, express=True
+    )
+    sent: dict[int, float] = {}
+
+    def work(n: int, _now: float) -> bool:
+        ff = None if n in plan.late else plan.q_f[n]
+        msg = FeedforwardCommand(
+            seq=n + 1, stamp=time.time(), index=n, desired=plan.q_d[n], feedforward=ff,
+            gain=plan.gain, delay=plan.delay, client=client,
+        )  # fmt: skip
+        sent[n] = time.monotonic()
+        pub.put(encode(msg))
+        return n + 1 >= plan.n_ticks
+
+    t0 = time.monotonic()
+    try:
+        run_periodic(work, 1.0 / rate_hz, lambda: False)
+        time.sleep((plan.delay + 5) / rate_hz)  # the last indices are played `delay` later
+    finally:
+        pub.undeclare()
+    return t0, sent
+
+
+def _law_violations(
+    states: list[JointState], played: list[tuple[int, JointState]], plan: _FeedforwardPlan
+) -> tuple[list[int], int]:
+    """Indices whose applied q_c breaks the law, and how many could be checked: those with
+    their predecessor's state right before them and no safety flag."""
+    wrong, checked = [], 0
+    for i, s in played:
+        n = s.command_seq
+        if n == 0 or i == 0 or s.flags & (FLAG_CLAMPED | FLAG_RATE_LIMITED):
+            continue
+        if states[i - 1].command_seq != n - 1:
+            continue  # a tick or a state missing before n: which q the robot had is unknown
+        candidates = (s.position, states[i - 1].position)  # reads first / measures after
+        if not any(np.allclose(s.applied, plan.law(n, q), atol=1e-9) for q in candidates):
+            wrong.append(n)
+        checked += 1
+    return wrong, checked
+
+
 def _feedforward_point(
     session: zenoh.Session,
     robot: str,
@@ -399,50 +473,15 @@ def _feedforward_point(
     baseline ticks."""
     if "feedforward" not in info.modes:
         return _ok("feedforward", True, "not offered (optional)")
-    J, n_ticks, k, delay, late = len(hold), 60, 0.3, 3, {30, 31}
-    ramp = np.clip(np.arange(n_ticks) / 20.0, 0.0, 1.0)
-    q_d = hold + np.outer(ramp, np.eye(J)[0]) * cfg.move_rad / 2
-    q_f = q_d + 0.2 * (q_d - hold)  # a feedforward that leads the reference a little
-    pub = session.declare_publisher(
-        keys.robot_feedforward(robot), priority=zenoh.Priority.REAL_TIME, express=True
-    )
-    sent: dict[int, float] = {}
-
-    def work(n: int, _now: float) -> bool:
-        ff = None if n in late else q_f[n]
-        msg = FeedforwardCommand(
-            seq=n + 1, stamp=time.time(), index=n, desired=q_d[n], feedforward=ff, gain=k,
-            delay=delay, client=client,
-        )  # fmt: skip
-        sent[n] = time.monotonic()
-        pub.put(encode(msg))
-        return n + 1 >= n_ticks
-
-    t0 = time.monotonic()
-    try:
-        run_periodic(work, 1.0 / cfg.rate_hz, lambda: False)
-        time.sleep((delay + 5) / cfg.rate_hz)
-    finally:
-        pub.undeclare()
+    J, plan = len(hold), _FeedforwardPlan.around(hold, cfg.move_rad)
+    n_ticks, delay, late = plan.n_ticks, plan.delay, plan.late
+    t0, sent = _stream_feedforward(session, robot, plan, cfg.rate_hz, client)
     states = [s for _, s in rec.since(t0, J)]
     arrivals = {s.command_seq: t for t, s in rec.since(t0, J) if 0 <= s.command_seq < n_ticks}
     played = [(i, s) for i, s in enumerate(states) if 0 <= s.command_seq < n_ticks]
     if len(played) < n_ticks // 2:
         return _ok("feedforward", False, f"only {len(played)} of {n_ticks} indices played")
-    wrong, checked = [], 0
-    for i, s in played:
-        n = s.command_seq
-        if n == 0 or i == 0 or s.flags & (FLAG_CLAMPED | FLAG_RATE_LIMITED):
-            continue
-        if states[i - 1].command_seq != n - 1:
-            continue  # a tick or a state missing before n: which q the robot had is unknown
-        law_f = q_d[n] if n in late else q_f[n]
-        candidates = (s.position, states[i - 1].position)  # reads first / measures after
-        if not any(
-            np.allclose(s.applied, law_f - k * (q - q_d[n - 1]), atol=1e-9) for q in candidates
-        ):
-            wrong.append(n)
-        checked += 1
+    wrong, checked = _law_violations(states, played, plan)
     flagged = {s.command_seq for _, s in played if s.flags & FLAG_FEEDFORWARD_LATE}
     seen_late = late & {s.command_seq for _, s in played}
     lag = [(arrivals[n] - sent[n]) * cfg.rate_hz for n in arrivals if n in sent]
