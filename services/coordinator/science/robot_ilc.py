@@ -73,6 +73,34 @@ def model_free_gradient(
     return (plant(probe_input) - y)[::-1] / epsilon
 
 
+class _CountedPlant:
+    """The plant, counting its trials (robot runs)."""
+
+    def __init__(self, plant: Plant) -> None:
+        self.plant, self.trials = plant, 0
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        self.trials += 1
+        return self.plant(u)
+
+
+def _line_search(
+    plant: Plant,
+    q_d: np.ndarray,
+    u: np.ndarray,
+    g: np.ndarray,
+    alphas: np.ndarray,
+    clamp: Callable[[np.ndarray], np.ndarray],
+) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """One trial of u - a g for each candidate a; (error, a, input, output) of the best."""
+    candidates = []
+    for a in alphas:
+        u_try = clamp(u - a * g)
+        y_try = plant(u_try)
+        candidates.append((error_norm(y_try, q_d), a, u_try, y_try))
+    return min(candidates, key=lambda c: c[0])
+
+
 def robot_ilc(
     plant: Plant,
     desired: np.ndarray,
@@ -86,14 +114,11 @@ def robot_ilc(
     `clamp` keeps candidate inputs inside the joint limits before they are sent."""
     cfg = config or RobotIlcConfig()
     clamp = clamp or (lambda v: v)
+    plant = _CountedPlant(plant)
     q_d = np.asarray(desired, float)
     u = clamp(q_d.copy() if initial is None else np.asarray(initial, float).copy())
     y = plant(u)
-    trials = 1
-    repeat = 0.0
-    if cfg.repeat_check:
-        repeat = error_norm(plant(u), y) / np.sqrt(2.0)
-        trials += 1
+    repeat = error_norm(plant(u), y) / np.sqrt(2.0) if cfg.repeat_check else 0.0
     best = error_norm(y, q_d)
     result = RobotIlcResult(input=u, output=y, errors=[best], repeat_l2=repeat)
     if progress:
@@ -104,20 +129,13 @@ def robot_ilc(
         e = y - q_d
         if gradient is None:
             g = model_free_gradient(plant, u, y, e, cfg.epsilon, clamp)
-            trials += 1
         else:
             g = gradient(u, e)
         scale = np.max(np.abs(g))
         if not np.isfinite(scale) or scale == 0:
             break
         cap = cfg.max_step / scale  # alpha beyond this moves some sample by more than max_step
-        candidates = []
-        for a in np.minimum(alphas, cap):
-            u_try = clamp(u - a * g)
-            y_try = plant(u_try)
-            trials += 1
-            candidates.append((error_norm(y_try, q_d), a, u_try, y_try))
-        err, a_best, u_best, y_best = min(candidates, key=lambda c: c[0])
+        err, a_best, u_best, y_best = _line_search(plant, q_d, u, g, np.minimum(alphas, cap), clamp)
         accepted = err < best - repeat  # a real improvement, not a lucky trial
         if accepted:
             improvement = (best - err) / best
@@ -133,5 +151,5 @@ def robot_ilc(
             progress(it, best)
         if (accepted and improvement < cfg.tolerance) or failures >= 3:
             break
-    result.input, result.output, result.trials = u, y, trials
+    result.input, result.output, result.trials = u, y, plant.trials
     return result
