@@ -11,10 +11,8 @@ COORDINATOR = Path(__file__).resolve().parents[1] / "services" / "coordinator"
 MAX_LINES = 60  # no function over ~60 lines in the coordinator: each reads in one screen
 
 # Work in flight this session on these, by others: to be removed when they land.
-ALLOWED = (
+ALLOWED = (  # paths under services/coordinator, fnmatch patterns
     "cli/demo.py",  # demo (the lead)
-    "runs/teleop.py",  # run_compensated, run_baseline_replay (issue 16)
-    "cli/experiments.py::teleop",  # the teleop command (issue 16)
     "tools/hostile*.py",  # the hostile-input campaign (issue 12)
 )
 
@@ -31,15 +29,15 @@ def long_functions(root: Path, max_lines: int = MAX_LINES) -> Iterator[tuple[str
                     yield rel, node.name, lines
 
 
-def _allowed(rel: str, name: str) -> bool:
-    return any(fnmatch(rel, entry) or entry == f"{rel}::{name}" for entry in ALLOWED)
+def _allowed(rel: str) -> bool:
+    return any(fnmatch(rel, pattern) for pattern in ALLOWED)
 
 
 def test_no_function_in_the_coordinator_is_over_60_lines() -> None:
     offenders = [
         f"services/coordinator/{rel}: {name} ({lines} lines)"
         for rel, name, lines in long_functions(COORDINATOR)
-        if not _allowed(rel, name)
+        if not _allowed(rel)
     ]
     assert not offenders, f"split these into steps (max {MAX_LINES} lines): {offenders}"
 
@@ -57,5 +55,5 @@ def test_the_length_check_counts_def_to_last_line(tmp_path: Path) -> None:
     (tmp_path / "pkg" / "m.py").write_text("".join(source))
     found = {(rel, name): n for rel, name, n in long_functions(tmp_path)}
     assert found == {("pkg/m.py", "long"): 61, ("pkg/m.py", "outer"): 61}
-    assert _allowed("tools/hostile_flood.py", "x") and _allowed("cli/experiments.py", "teleop")
-    assert not _allowed("cli/experiments.py", "study") and not _allowed("cli/bench.py", "x")
+    assert _allowed("tools/hostile_flood.py") and _allowed("cli/demo.py")
+    assert not _allowed("cli/deploy.py") and not _allowed("tools/conformance.py")
