@@ -46,17 +46,18 @@ class Deadline:
 
         deadline = slack_s + max(floor_s, duration, margin x duration x slowest pace)
 
-    max(floor_s, duration) is the robot's own limit: the emulator stops a trajectory there
-    with `time_budget` (docs/security.md), a real arm streams it in real time. pace is wall
-    seconds per second of motion (1 / realtime factor), the SLOWEST measured so far over all
-    robots of this collection (they share the host and its load); real time (1) before the
-    first measurement. Not the fastest: on a loaded host one trajectory can take many times
-    another, and one given up on while its robot still plays it is re-queued for nothing
-    while that robot answers the next request busy (the containerised demo lost its
-    emulators that way). One Deadline per collection: it keeps the measurements."""
+    Never before the robot's own limits: the emulator stops any trajectory at 5 s with
+    `time_budget` (docs/security.md), a real arm streams it in real time (duration). pace is
+    wall seconds per second of motion (1 / realtime factor), the SLOWEST measured so far over
+    all robots of this collection (they share the host and its load); real time (1) before
+    the first measurement. Not the fastest (3 x the fastest + 5 s, before): on a loaded host
+    one trajectory can take many times another, and one given up on while its robot still
+    plays it is re-queued for nothing (the containerised demo re-queued trajectories that
+    way) while that robot answers the next request busy. One Deadline per collection: it
+    keeps the measurements."""
 
     margin: float = 3.0  # x the slowest measured pace
-    floor_s: float = 5.0  # the emulator's budget for a short trajectory (REQUEST_BUDGET_S)
+    floor_s: float = 5.0  # the emulator's trajectory budget (its REQUEST_BUDGET_S)
     slack_s: float = 5.0  # transport, the reset to the start pose, a loaded host's scheduling
     slowest_pace: float = 0.0  # measured wall s per motion s; 0 until the first trajectory
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
