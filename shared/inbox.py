@@ -8,6 +8,9 @@ wants), served round-robin with a token bucket per key. One key flooding at 5000
 most `rate_hz` of the worker's time; the other keys of the same subscription (other stream
 sessions) keep their share.
 
+`LatestByKey` is the variant for state (liveliness): the newest value per key, nothing
+superseded kept, nothing else dropped.
+
     inbox = Inbox(depth=256, rate_hz=1000.0)
     inbox.offer("flextrack/baxter/inference/stream/a/desired", sample)   # drain thread
     key, sample = inbox.take(timeout=0.1)                                # worker thread
@@ -155,6 +158,50 @@ class Inbox:
     def pending(self) -> int:
         with self._cond:
             return sum(len(v.items) for v in self._lanes.values())
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class LatestByKey:
+    """The newest value per key, handed out oldest-pending-key first; `offer` never blocks.
+
+    For state that only its latest value matters for, such as liveliness (a token is there or
+    not): a burst of changes on one key costs one entry, and nothing but superseded values is
+    ever dropped, so a departure is never lost behind a flood of arrivals (a drop-oldest ring
+    would lose it). Beyond `max_keys` pending keys new keys are refused (counted)."""
+
+    def __init__(self, max_keys: int = 65_536) -> None:
+        if max_keys < 1:
+            raise ValueError(f"max_keys must be >= 1, got {max_keys}")
+        self.max_keys = max_keys
+        self._items: OrderedDict[str, Any] = OrderedDict()
+        self._cond = threading.Condition()
+        self._closed = False
+        self.refused = 0
+
+    def offer(self, key: str, value: Any) -> bool:
+        """Set `key`'s pending value (keeping its place in line); False if refused/closed."""
+        with self._cond:
+            if self._closed:
+                return False
+            if key not in self._items and len(self._items) >= self.max_keys:
+                self.refused += 1
+                return False
+            self._items[key] = value
+            self._cond.notify()
+        return True
+
+    def take(self, timeout: float | None = None) -> tuple[str, Any] | None:
+        """The oldest pending (key, newest value); None on timeout or close."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._items or self._closed, timeout):
+                return None
+            if self._closed:
+                return None
+            return self._items.popitem(last=False)
 
     def close(self) -> None:
         with self._cond:

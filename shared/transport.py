@@ -39,7 +39,7 @@ import zenoh
 from shared import keys
 from shared.codec import DecodeError, decode, encode
 from shared.errors import FlextrackError
-from shared.inbox import Inbox
+from shared.inbox import Inbox, LatestByKey
 from shared.messages import ErrorReply, now
 from shared.realtime import drop_realtime_priority
 
@@ -555,7 +555,9 @@ def discover(
 class ServiceWatcher:
     """The live set of announced services, kept by a liveliness subscriber with history:
     a late joiner first receives every token already declared, then each arrival (PUT) and
-    departure (DELETE). Samples are handed to our own thread, never processed in Zenoh's."""
+    departure (DELETE). Zenoh's callback only records the newest state per token key
+    (shared.inbox.LatestByKey, never blocking: a full FIFO channel behind a slow `on_change`
+    stalled the whole session's receive path); our own thread applies it."""
 
     def __init__(
         self,
@@ -567,20 +569,25 @@ class ServiceWatcher:
         self._on_change = on_change  # (instance, present), called on the watcher's thread
         self._present: set[ServiceInstance] = set()
         self._changed = threading.Condition()
+        self._pending = LatestByKey()
         self._sub = session.liveliness().declare_subscriber(
-            keys.alive_any(service, robot), zenoh.handlers.FifoChannel(256), history=True
+            keys.alive_any(service, robot), self._offer, history=True
         )
         self._thread = threading.Thread(target=self._drain, name="liveliness", daemon=True)
         self._thread.start()
 
+    def _offer(self, sample: zenoh.Sample) -> None:
+        """Zenoh's thread: record the token's state, nothing else."""
+        self._pending.offer(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE)
+
     def _drain(self) -> None:
         drop_realtime_priority()  # bookkeeping: never competes with a SCHED_FIFO tick
-        for sample in self._sub:
+        while (item := self._pending.take()) is not None:
+            key, present = item
             try:
-                inst = ServiceInstance(*keys.parse_alive(str(sample.key_expr)))
+                inst = ServiceInstance(*keys.parse_alive(key))
             except ValueError:
                 continue
-            present = sample.kind != zenoh.SampleKind.DELETE
             with self._changed:
                 if present:
                     self._present.add(inst)
@@ -610,6 +617,7 @@ class ServiceWatcher:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self._pending.close()
         self._thread.join(timeout=2.0)
 
 

@@ -1,4 +1,5 @@
-"""Per-key drop-oldest queues with rate limits (shared.inbox), on a fake clock."""
+"""Per-key drop-oldest queues with rate limits and latest-per-key state (shared.inbox), on a fake
+clock."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import threading
 
 import pytest
 
-from shared.inbox import Inbox, TokenBucket
+from shared.inbox import Inbox, LatestByKey, TokenBucket
 from shared.transport import is_concrete, key_accepted
 
 
@@ -123,3 +124,15 @@ def test_token_bucket_refills_at_its_rate() -> None:
 def test_only_exact_keys_are_accepted(pattern: str, key: str, ok: bool) -> None:
     assert key_accepted(pattern, key) is ok
     assert is_concrete(key) is ("*" not in key and "$" not in key)
+
+
+def test_latest_by_key_keeps_the_newest_value_per_key_and_never_loses_a_key() -> None:
+    box = LatestByKey(max_keys=3)
+    assert box.offer("a", True) and box.offer("b", True) and box.offer("a", False)
+    assert box.offer("c", True) and not box.offer("d", True)  # 3 keys pending: refused
+    assert box.refused == 1
+    # oldest pending key first, each with its newest value: a's departure is not lost
+    assert [box.take(0.1) for _ in range(3)] == [("a", False), ("b", True), ("c", True)]
+    assert box.take(0.01) is None and box.offer("d", True)
+    box.close()
+    assert box.take() is None and not box.offer("e", True)

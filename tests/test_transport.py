@@ -229,3 +229,40 @@ def test_a_flood_on_one_key_never_stalls_the_node(network) -> None:
         flooder.join()
     assert latencies and max(latencies) < 0.1, f"info latencies {max(latencies):.3f} s"
     assert len(handled) < 200 * 1.5 + 50  # rate-limited to 200/s (+ the burst), not 5000
+
+
+def test_a_liveliness_flood_with_a_stuck_callback_never_blocks_the_session(network) -> None:
+    """A watcher's on_change that does not return (or a flood of tokens) must not stall the
+    receive path of the session it watches on: its queryable still answers while 600 tokens
+    come and go, and once the callback returns the watcher ends with exactly the real one."""
+    release = threading.Event()
+
+    def stuck(_inst, _present) -> None:
+        release.wait(20.0)
+
+    with Node(network, "bot", "robot_emulator", "w") as server, Node(network, "bot", "c") as client:
+        server.serve(
+            keys.robot_info("bot"), JointCommand, lambda m: JointState(1, 0.0, 1, *[m.position] * 3)
+        )
+        watcher = server.watch("teleop", on_change=stuck)
+        try:
+            time.sleep(0.3)
+            real = client.session.liveliness().declare_token(keys.alive("bot", "teleop", "real"))
+            fake = [
+                client.session.liveliness().declare_token(keys.alive("bot", "teleop", f"f{i}"))
+                for i in range(600)
+            ]
+            for token in fake:
+                token.undeclare()
+            cmd = JointCommand(seq=1, stamp=now(), position=np.zeros(7))
+            t = time.monotonic()
+            client.request(keys.robot_info("bot"), cmd, JointState, timeout=3.0)
+            assert time.monotonic() - t < 1.0  # answered with the callback still stuck
+            release.set()
+            deadline = time.monotonic() + 10
+            while [s.instance for s in watcher.present()] != ["real"]:
+                assert time.monotonic() < deadline, f"{len(watcher.present())} present"
+                time.sleep(0.05)
+            real.undeclare()
+        finally:
+            release.set()
