@@ -153,9 +153,13 @@ def train(
     dataset: Dataset,
     model_config: ModelConfig,
     config: TrainConfig = TrainConfig(),
-    progress: bool = True,
+    progress: bool | str = True,
 ) -> TrainResult:
-    """Train one model on `dataset`; returns the model (eval mode) and its checkpoint meta."""
+    """Train one model on `dataset`; returns the model (eval mode) and its checkpoint meta.
+
+    `progress`: True or "bar" draws a rich bar; "lines" prints `progress IT TOTAL TEST_MSE` lines
+    on stdout (a parent that trains several models at once draws one bar for all); False: none.
+    """
     torch.set_num_threads(max(1, config.threads))
     torch.manual_seed(config.seed)
     trajs = dataset.load_arrays()
@@ -303,9 +307,11 @@ def _time_training(
 
 
 class _Progress:
-    def __init__(self, enabled: bool, total: int, kind: str) -> None:
+    def __init__(self, mode: bool | str, total: int, kind: str) -> None:
         self.rich = None
-        if enabled:
+        self.lines = mode == "lines"
+        self.total = total
+        if mode and not self.lines:
             from rich.progress import (
                 BarColumn,
                 MofNCompleteColumn,
@@ -323,6 +329,8 @@ class _Progress:
             self.rich.start()
 
     def update(self, it: int, last: tuple[int, float, float] | None) -> None:
+        if self.lines and last and last[0] == it:
+            print(f"progress {it} {self.total} {last[2]:.6e}", flush=True)
         if self.rich is not None and (it % 10 == 0 or (last and last[0] == it)):
             mse = f"train MSE {last[1]:.3e}  test MSE {last[2]:.3e} rad²" if last else ""
             self.rich.update(self.task, completed=it, mse=mse)
@@ -358,6 +366,11 @@ def _parser() -> argparse.ArgumentParser:
         "--reference-gru", action="store_true", help="train with torch's nn.GRU, not fused_gru"
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--progress-lines",
+        action="store_true",
+        help="progress as `progress IT TOTAL TEST_MSE` lines on stdout instead of a bar",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object with the result")
     return p
 
@@ -406,7 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{args.kind} model {cfg}: {build_model(cfg).parameter_count()} parameters", file=sys.stderr
     )
-    result = train(dataset, cfg, tc, progress=not args.quiet)
+    progress = "lines" if args.progress_lines else not args.quiet
+    result = train(dataset, cfg, tc, progress=progress)
     out = args.out or Path("runs/models") / f"{args.kind}.pt"
     save_checkpoint(out, result.model, result.meta)
     m = result.meta

@@ -13,9 +13,6 @@ trajectories are played. `train` runs `python -m services.inference.train` as a 
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -25,6 +22,7 @@ from rich.table import Table
 
 from services.coordinator.cli.output import JSON, console
 from services.coordinator.runs.collect import collect
+from services.coordinator.runs.training import TrainingJob, run_training_job
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.manipulability import plot_manipulability
 from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
@@ -32,7 +30,6 @@ from shared.robot_description import load_arm
 from shared.transport import ServiceWatcher
 
 commands = typer.Typer()
-REPO_ROOT = Path(__file__).resolve().parents[3]
 
 
 def default_dataset(ctx_obj) -> Path:
@@ -165,25 +162,12 @@ def run_training(
     """`python -m services.inference.train ...` as a child process; raises typer.Exit on failure."""
     if kind not in TRAINABLE:
         raise typer.BadParameter(f"kind must be one of {', '.join(TRAINABLE)}, got {kind!r}")
-    root = dataset or default_dataset(ctx_obj)
-    target = out or ctx_obj.paths.checkpoint(kind)
-    argv = [sys.executable, "-m", "services.inference.train", kind]
-    argv += ["--dataset", str(Path(root).resolve()), "--out", str(Path(target).resolve())]
-    argv += ["--iterations", str(iterations), "--seed", str(seed)]
-    options = (("--hidden", hidden), ("--layers", layers), ("--dropout", dropout))
-    for flag, value in (*options, ("--threads", threads)):
-        if value is not None:
-            argv += [flag, str(value)]
-    if not linear_skip:
-        argv += ["--no-linear-skip"]
-    if json_out:
-        argv += ["--json", "--quiet"]
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")])),
-    }
+    job = TrainingJob(
+        kind, dataset or default_dataset(ctx_obj), out or ctx_obj.paths.checkpoint(kind),
+        iterations, hidden, layers, dropout, linear_skip, seed, threads,
+    )  # fmt: skip
     # inherits the terminal: the child's progress bar draws directly
-    rc = subprocess.call(argv, cwd=REPO_ROOT, env=env)
+    rc = run_training_job(job, json_out=json_out)
     if rc:
         raise typer.Exit(rc)
 

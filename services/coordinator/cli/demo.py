@@ -5,7 +5,8 @@
     flextrack demo --fresh    # redo every step instead of reusing what is on disk
 
 Steps: start (or reuse) the services; Fig. 2 coupling test; collect the training set on every
-emulator; train the forward GRU and the bidirectional GRU; load them into the inference
+emulator; fit the linear FIR baseline; train the forward GRU and the bidirectional GRU side by
+side (one torch thread each); load them into the inference
 service; run the four studies; Fig. 5; write the report. Each step's output lands in
 WORKDIR and is reused on a re-run (the dataset resumes, trained checkpoints and finished
 studies are kept unless --fresh).
@@ -36,6 +37,7 @@ from services.coordinator.cli.output import console
 from services.coordinator.clients.live import live
 from services.coordinator.results.report import write_report
 from services.coordinator.results.study_store import load_study
+from services.coordinator.runs.training import TrainingJob, train_concurrently
 from services.coordinator.science.experiments import ExperimentConfig
 from services.coordinator.science.manipulability import plot_manipulability
 from services.coordinator.science.studies import STUDIES
@@ -123,85 +125,123 @@ def demo(
         forward_iterations=base.forward_iterations if iterations is None else iterations,
         inverse_iterations=base.inverse_iterations if iterations is None else iterations,
     )
-    workdir, paths = c.workdir, c.paths
+    paths = c.paths
     if fresh:
         for sub in (paths.train_dataset.parent, paths.models, paths.studies, paths.report):
             shutil.rmtree(sub, ignore_errors=True)
     dataset_dir = default_dataset(c)
     models = paths.models.resolve()
     models.mkdir(parents=True, exist_ok=True)
-    report_dir = paths.report
-    report_dir.mkdir(parents=True, exist_ok=True)
+    paths.report.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     console.print(
-        f"flextrack demo ({'paper' if full else 'reduced'} scale): {scale}; workdir {workdir}"
+        f"flextrack demo ({'paper' if full else 'reduced'} scale): {scale}; workdir {c.workdir}"
     )
-    with live(
-        c, ["robot_emulator", "inference", "teleop"], emulators=emulators, models_dir=models
-    ) as env:
+    cfg = ExperimentConfig(gain=gain, robot_ilc_iterations=robot_ilc, limit_iterations=limit)
+    services = ["robot_emulator", "inference", "teleop"]
+    with live(c, services, emulators=emulators, models_dir=models) as env:
         _step("1/7 coupling test (Fig. 2)")
-        run_coupling(env, report_dir / "fig2_coupling.png")
-
-        counts = f"{scale.n_random} random + {scale.n_sinusoid} sinusoid x {scale.length}"
-        t = _step(f"2/7 data collection: {counts}")
-        collect_cmd(
-            ctx,
-            dataset=dataset_dir,
-            n_random=scale.n_random,
-            n_sinusoid=scale.n_sinusoid,
-            length=scale.length,
-            seed=0,
-            emulators=emulators,
-        )
-        dataset_fp = Dataset.open(dataset_dir).fingerprint()
-        console.print(
-            f"collection step: {time.perf_counter() - t:.0f} s; dataset fingerprint {dataset_fp}"
-        )
-
-        state_file = paths.demo_state
-        kinds = (
-            ("forward", scale.forward_iterations),
-            ("inverse", scale.inverse_iterations),
-            ("linear", 0),  # the least-squares FIR baseline: no iterations, seconds
-        )
-        for i, (kind, iters) in enumerate(kinds):
-            what = "fit the linear FIR baseline" if kind == "linear" else f"train {kind} model"
-            t = _step(f"{3 + i}/7 {what}" + (f", {iters} iterations" if iters else ""))
-            checkpoint = paths.checkpoint(kind)
-            if _trained(state_file, kind, dataset_fp, iters, checkpoint):
-                console.print(
-                    f"{checkpoint} is trained on this dataset already: reused (--fresh to retrain)"
-                )
-                continue
-            run_training(c, kind, dataset=dataset_dir, out=checkpoint, iterations=iters)
-            _mark_trained(state_file, kind, dataset_fp, iters)
-            console.print(f"train {kind}: {time.perf_counter() - t:.0f} s")
-
+        run_coupling(env, paths.report / "fig2_coupling.png")
+        dataset_fp = _collect(ctx, dataset_dir, scale, emulators)
+        _train_models(c, dataset_dir, dataset_fp, scale)
         t = _step("6/7 tracking studies")
         provenance = use_models(env, models) | {
             "dataset": str(dataset_dir),
             "dataset_fingerprint": dataset_fp,
             "plant": env.robot.info().parameters.get("plant", "unknown"),
         }
-        cfg = ExperimentConfig(gain=gain, robot_ilc_iterations=robot_ilc, limit_iterations=limit)
-        results = []
-        for name in STUDIES:
-            saved = load_study(paths.studies, name)
-            complete = saved is not None and (
-                name == "teleop" or set(cfg.methods) <= set(saved.runs)
-            )
-            if complete and saved.provenance.get("dataset_fingerprint") == dataset_fp:
-                console.print(f"study {name}: reusing the saved run ({paths.studies / name}.json)")
-                results.append(saved)
-                continue
-            console.rule(STUDIES[name].title)
-            results.append(
-                run_named_study(c, env, name, cfg, provenance, study_samples, teleop_script)
-            )
+        results = _studies(c, env, cfg, provenance, study_samples, teleop_script)
         console.print(f"studies: {time.perf_counter() - t:.0f} s")
+    scale_name = "paper" if full else "reduced"
+    _report(c, dataset_dir, results, provenance | {"scale": scale_name, "gain": gain})
+    minutes = (time.perf_counter() - t_start) / 60
+    console.print(f"demo finished in {minutes:.1f} min; report: {paths.report / 'tables.md'}")
 
+
+def _collect(ctx: typer.Context, dataset_dir: Path, scale: Scale, emulators: int) -> str:
+    """Step 2: collect (or resume) the training set; its fingerprint."""
+    counts = f"{scale.n_random} random + {scale.n_sinusoid} sinusoid x {scale.length}"
+    t = _step(f"2/7 data collection: {counts}")
+    collect_cmd(
+        ctx,
+        dataset=dataset_dir,
+        n_random=scale.n_random,
+        n_sinusoid=scale.n_sinusoid,
+        length=scale.length,
+        seed=0,
+        emulators=emulators,
+    )
+    dataset_fp = Dataset.open(dataset_dir).fingerprint()
+    console.print(
+        f"collection step: {time.perf_counter() - t:.0f} s; dataset fingerprint {dataset_fp}"
+    )
+    return dataset_fp
+
+
+def _train_models(c, dataset_dir: Path, dataset_fp: str, scale: Scale) -> None:
+    """Steps 3-5: the linear FIR baseline (seconds), then both GRUs side by side.
+
+    Training uses one torch thread per model, so forward and inverse train at the same time on
+    two cores in about the time of one (`runs/training.py`). Checkpoints already trained on this
+    dataset with these iterations are reused.
+    """
+    paths, state_file = c.paths, c.paths.demo_state
+    t = _step("3/7 fit the linear FIR baseline")
+    if not _reuse(state_file, "linear", dataset_fp, 0, paths.checkpoint("linear")):
+        run_training(c, "linear", dataset=dataset_dir, out=paths.checkpoint("linear"), iterations=0)
+        _mark_trained(state_file, "linear", dataset_fp, 0)
+        console.print(f"fit linear: {time.perf_counter() - t:.1f} s")
+    wanted = {"forward": scale.forward_iterations, "inverse": scale.inverse_iterations}
+    jobs = [
+        TrainingJob(kind, dataset_dir, paths.checkpoint(kind), iters)
+        for kind, iters in wanted.items()
+        if not _reuse(state_file, kind, dataset_fp, iters, paths.checkpoint(kind))
+    ]
+    if not jobs:
+        return
+    what = " and ".join(f"{j.kind} ({j.iterations} iterations)" for j in jobs)
+    t = _step(f"4-5/7 train {what}" + (", side by side" if len(jobs) > 1 else ""))
+    if len(jobs) == 1:
+        job = jobs[0]
+        run_training(c, job.kind, dataset=dataset_dir, out=job.out, iterations=job.iterations)
+    else:
+        console.print(
+            f"logs: {paths.logs / 'train-forward.log'}, {paths.logs / 'train-inverse.log'}"
+        )
+        train_concurrently(jobs, paths.logs, console=console)
+    for job in jobs:
+        _mark_trained(state_file, job.kind, dataset_fp, job.iterations)
+    console.print(f"training: {time.perf_counter() - t:.0f} s")
+
+
+def _reuse(state_file: Path, kind: str, dataset_fp: str, iterations: int, checkpoint: Path) -> bool:
+    if _trained(state_file, kind, dataset_fp, iterations, checkpoint):
+        console.print(
+            f"{checkpoint} is trained on this dataset already: reused (--fresh to retrain)"
+        )
+        return True
+    return False
+
+
+def _studies(c, env, cfg: ExperimentConfig, provenance: dict, samples: int, teleop_script) -> list:
+    """Step 6: the four studies; a saved study on this dataset with every method is reused."""
+    results, fingerprint = [], provenance["dataset_fingerprint"]
+    for name in STUDIES:
+        saved = load_study(c.paths.studies, name)
+        complete = saved is not None and (name == "teleop" or set(cfg.methods) <= set(saved.runs))
+        if complete and saved.provenance.get("dataset_fingerprint") == fingerprint:
+            console.print(f"study {name}: reusing the saved run ({c.paths.studies / name}.json)")
+            results.append(saved)
+            continue
+        console.rule(STUDIES[name].title)
+        results.append(run_named_study(c, env, name, cfg, provenance, samples, teleop_script))
+    return results
+
+
+def _report(c, dataset_dir: Path, results: list, provenance: dict) -> None:
+    """Step 7: Fig. 5 against the studies' own q_d, then the report."""
     _step("7/7 manipulability (Fig. 5) and report")
-    # The four test trajectories are the studies' own q_d (the teleop one as recorded live).
+    report_dir = c.paths.report
     train = [d.q_d for d in Dataset.open(dataset_dir).load_arrays()]
     tests = {s.name: s.desired for s in results}
     stats = plot_manipulability(load_arm(), train, tests, report_dir / "fig5_manipulability.png")
@@ -211,16 +251,6 @@ def demo(
         "Fig. 2: joint coupling": "fig2_coupling.png",
         "Fig. 5: manipulability": "fig5_manipulability.png",
     }
-    scale_name = "paper" if full else "reduced"
-    write_report(
-        results,
-        report_dir,
-        load_arm(),
-        provenance | {"scale": scale_name, "gain": gain},
-        figures,
-        relative=paths.relative,
-    )
+    write_report(results, report_dir, load_arm(), provenance, figures, relative=c.paths.relative)
     for s in results:
         print_study(s)
-    minutes = (time.perf_counter() - t_start) / 60
-    console.print(f"demo finished in {minutes:.1f} min; report: {report_dir / 'tables.md'}")

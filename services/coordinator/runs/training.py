@@ -1,0 +1,143 @@
+"""Training as child processes: one model at a time on the terminal, or several at once.
+
+The coordinator never imports the inference service: it runs `python -m services.inference.train`.
+Training uses one torch thread per model (measured as fast as two on this 2-core class of
+machine, `services/inference/train.py`), so two models trained side by side take about as long as
+one: `train_concurrently` does that, draws one progress bar per model from the children's
+`progress IT TOTAL TEST_MSE` lines, and keeps each child's full output in a log file.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+from services.coordinator.orchestration.compose_file import REPO_ROOT
+from shared.errors import FlextrackError
+
+
+class TrainingFailed(FlextrackError):
+    """A training child process exited with an error."""
+
+    def __init__(self, message: str, returncode: int) -> None:
+        super().__init__(message)
+        self.returncode = returncode
+
+
+@dataclass(frozen=True)
+class TrainingJob:
+    """One `services.inference.train` run; None options take the trainer's defaults."""
+
+    kind: str
+    dataset: Path
+    out: Path
+    iterations: int = 10000
+    hidden: int | None = None
+    layers: int | None = None
+    dropout: float | None = None
+    linear_skip: bool = True
+    seed: int = 0
+    threads: int | None = None
+
+    def argv(self) -> list[str]:
+        argv = [sys.executable, "-m", "services.inference.train", self.kind]
+        argv += ["--dataset", str(Path(self.dataset).resolve())]
+        argv += ["--out", str(Path(self.out).resolve())]
+        argv += ["--iterations", str(self.iterations), "--seed", str(self.seed)]
+        options = (("--hidden", self.hidden), ("--layers", self.layers))
+        for flag, value in (*options, ("--dropout", self.dropout), ("--threads", self.threads)):
+            if value is not None:
+                argv += [flag, str(value)]
+        if not self.linear_skip:
+            argv += ["--no-linear-skip"]
+        return argv
+
+
+def _child_env() -> dict[str, str]:
+    path = os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path}
+
+
+def run_training_job(job: TrainingJob, json_out: bool = False) -> int:
+    """Run one job with the terminal inherited (the child draws its own bar); its exit code."""
+    argv = [*job.argv(), *(["--json", "--quiet"] if json_out else [])]
+    return subprocess.call(argv, cwd=REPO_ROOT, env=_child_env())
+
+
+def train_concurrently(jobs: list[TrainingJob], log_dir: Path, console=None) -> dict[str, float]:
+    """Train every job at the same time; seconds per kind. Raises TrainingFailed on any failure.
+
+    Ctrl-C stops every child (their checkpoints are written only at the end, so nothing
+    half-written is left behind).
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
+    progress = Progress(
+        TextColumn("train {task.fields[kind]:8s}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[mse]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=console,
+    )  # fmt: skip
+    children, readers, tails, seconds = [], [], {}, {}
+    t0 = time.perf_counter()
+    with progress:
+        try:
+            for job in jobs:
+                task = progress.add_task(job.kind, total=job.iterations, kind=job.kind, mse="")
+                child = subprocess.Popen(
+                    [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=_child_env(),
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                )  # fmt: skip
+                tails[job.kind] = deque(maxlen=5)
+                log = log_dir / f"train-{job.kind}.log"
+                relay_args = (child, log, progress, task, tails[job.kind])
+                reader = threading.Thread(target=_relay, args=relay_args, daemon=True)
+                reader.start()
+                children.append((job, child))
+                readers.append(reader)
+            for job, child in children:
+                child.wait()
+                seconds[job.kind] = time.perf_counter() - t0
+        finally:
+            for _, child in children:
+                if child.poll() is None:
+                    child.terminate()
+                    child.wait(timeout=10)
+            for reader in readers:
+                reader.join(timeout=5)
+    for job, child in children:
+        if child.returncode:
+            log = log_dir / f"train-{job.kind}.log"
+            last = " | ".join(tails[job.kind]) or "no output"
+            raise TrainingFailed(
+                f"training {job.kind} failed (exit {child.returncode}): {last}; full log: {log}",
+                child.returncode,
+            )
+    return seconds
+
+
+def _relay(child: subprocess.Popen, log: Path, progress: Progress, task, tail: deque) -> None:
+    """Copy a child's output to its log; its progress lines move its bar."""
+    with log.open("w") as f:
+        for line in child.stdout:
+            f.write(line)
+            f.flush()
+            parts = line.split()
+            if len(parts) == 4 and parts[0] == "progress":
+                mse = f"test MSE {float(parts[3]):.3e} rad²"
+                progress.update(task, completed=int(parts[1]), mse=mse)
+            elif line.strip():
+                tail.append(line.strip())
