@@ -90,8 +90,17 @@ def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> N
     assert run.mode == "robot"  # the emulator runs the law itself (feedforward mode)
     span = max(run.timing["applied_stamp"]) + 1  # teleop ticks; a loaded host skips some
     assert span > 400 and len(fallback) > 0.5 * span
-    assert not fallback[:100].any() or fallback[:100].mean() < 0.2  # compensating at first
-    assert fallback[-150:].all()  # after the stream died: baseline on every tick
+    # Counted at the robot, per tick (not wall time, which a loaded host stretches): the index
+    # each record row played, and the q_f that ever reached the coordinator (the only way one
+    # reaches the robot). A tick whose q_f never came must run the baseline law on that very
+    # tick (flagged fallback by the robot), never a hold or a stale q_f.
+    played = np.array(sorted(run.timing["applied_stamp"]))
+    got_qf = set(run.timing["feedforward_at"])
+    never = np.array([n not in got_qf for n in played])
+    assert fallback[never].all(), f"ticks {played[never & ~fallback][:5]} lacked q_f, no fallback"
+    after = played > max(got_qf)  # the stream died: every later tick
+    assert after.sum() > 100 and fallback[after].all() and fallback[-150:].all()
+    assert (~fallback).sum() > 50  # before the kill the robot compensated (0.5 s at least)
     assert any("no q_f, baseline feedback" in e for e in run.record.events)
     assert np.all(np.isfinite(data["actual"]))
     assert np.all(data["actual"] >= arm.lower - 1e-9) and np.all(data["actual"] <= arm.upper + 1e-9)
