@@ -436,3 +436,40 @@ def test_any_start_order_service_before_router_then_coordinator_waits(ctx, fake_
         for r in routers:
             r.close()
     assert "announced" in out and "stopped cleanly" in out
+
+
+def test_one_zenoh_config_gives_every_process_its_side_of_it(tmp_path: Path):
+    """With authentication the router gets the router config and each service logs in as
+    itself (its identity file), the command as the operator; without, one file for all."""
+    config = REPO_ROOT / "config"
+    ident = config / "identities"
+
+    def configs(config_file: Path | None) -> tuple[dict[str, str | None], CliContext]:
+        settings = ZenohSettings(config_file=None if config_file is None else str(config_file))
+        ctx = CliContext(settings=settings, robot="baxter", workdir=tmp_path)
+        services = EmbeddedServices(ctx, ["robot_emulator", "inference", "teleop"], emulators=2)
+        got = {i.name: services._settings(i).config_file for i in services.instances}
+        return got, ctx
+
+    got, ctx = configs(config / "zenoh-secure.json5")
+    assert got == {
+        "router": str(config / "zenoh-secure.json5"),
+        "robot_emulator": str(ident / "robot_emulator.json5"),
+        "robot_emulator-2": str(ident / "robot_emulator.json5"),
+        "inference": str(ident / "inference.json5"),
+        "teleop": str(ident / "teleop.json5"),
+    }
+    assert ctx.settings.config_file == str(ident / "operator.json5")
+    # a client identity: its siblings for the services; no router started from it
+    settings = ZenohSettings(config_file=str(ident / "operator.json5"))
+    ctx = CliContext(settings=settings, robot="baxter", workdir=tmp_path)
+    services = EmbeddedServices(ctx, ["inference"])
+    with pytest.raises(ServiceStartError, match="no authentication"):
+        services._settings(services.instances[0])
+    got_services = services._settings(services.instances[1]).config_file
+    assert got_services == str(ident / "inference.json5")
+    # no credentials: the same file (or none) for every process
+    plain = tmp_path / "plain.json5"
+    plain.write_text("{ scouting: { multicast: { enabled: false } } }")
+    assert set(configs(plain)[0].values()) == {str(plain.resolve())}
+    assert set(configs(None)[0].values()) == {None}

@@ -49,6 +49,7 @@ from services.coordinator.orchestration.procs import (
     stop_processes,
     wait_ready,
 )
+from services.coordinator.orchestration.zenoh_configs import ConfigError, ZenohConfigs
 from shared import transport
 from shared.transport import ZenohSettings
 
@@ -175,6 +176,15 @@ class EmbeddedServices:
         self.instances = plan(self.compose, needed, ctx.robot, emulators)
         self.models_dir = models_dir
         self.detach = detach  # True for `flextrack up`: children outlive this process
+        # one --zenoh-config for the whole deployment; with authentication each process gets
+        # its side of it (zenoh_configs.py), and this command logs in as the operator
+        try:
+            self.configs = ZenohConfigs.of(ctx.settings.config_file)
+            own = self.configs.coordinator()
+        except ConfigError as exc:
+            raise ServiceStartError(ROUTER, str(exc)) from exc
+        if own != ctx.settings.config_file:
+            ctx.settings = replace(ctx.settings, config_file=own)
         self.settings = ctx.settings
         self.robots = [i.robot for i in self.instances if i.spec.name == EMULATOR]
         self.started: list[ProcessHandle] = []  # what stop() terminates, in start order
@@ -289,13 +299,25 @@ class EmbeddedServices:
             ready |= {i.spec.name for i in wave}
             todo = [i for i in todo if i not in wave]
 
+    def _settings(self, inst: Instance) -> ZenohSettings:
+        """The network settings of one process: its own config file (zenoh_configs.py)."""
+        try:
+            if inst.spec.is_router:
+                config = self.configs.router()
+            else:
+                config = self.configs.service(inst.spec.liveliness or inst.spec.name)
+        except ConfigError as exc:
+            raise ServiceStartError(inst.name, str(exc)) from exc
+        return replace(self.settings, config_file=config)
+
     def _spawn(self, inst: Instance) -> ProcessHandle:
         workdir = self.ctx.workdir.resolve()
+        settings = self._settings(inst)
         argv = local_argv(
             inst.spec,
             self.compose,
             robot=inst.robot,
-            settings=self.settings,
+            settings=settings,
             workdir=workdir,
             models_dir=self.models_dir,
             rt_priority=self.ctx.rt_priority,
@@ -308,7 +330,7 @@ class EmbeddedServices:
             robot=inst.robot,
             liveliness=inst.spec.liveliness,
             argv=argv,
-            env=local_env(inst.spec, self.settings),
+            env=local_env(inst.spec, settings),
             log=Workdir(workdir).logs / f"{inst.name}.log",
             cwd=REPO_ROOT,
             start_timeout=inst.spec.start_timeout,
