@@ -26,6 +26,7 @@ from services.teleop.inputs import (
     gamepad_twist,
 )
 from services.teleop.qp import STATUS_OK
+from services.teleop.session import OtherInputs
 from shared.robot_description import load_arm
 from shared.teleop_script import (
     RANDOM_USER_PATH,
@@ -268,3 +269,18 @@ def test_run_script_is_deterministic() -> None:
     assert a.q_d.shape == (int(np.floor(script.duration_s * 100 + 1e-9)) + 1, 7)
     assert np.array_equal(a.q_d, b.q_d) and a.status == b.status
     assert np.allclose(a.t[1] - a.t[0], CFG.dt)
+
+
+def test_other_inputs_counts_only_twists_this_process_did_not_send() -> None:
+    from shared.codec import decode, encode
+    from shared.messages import Twist, now
+
+    others = OtherInputs(memory=3)
+    mine = [Twist(seq=k, stamp=now() + k, twist=np.zeros(6), deadman=False) for k in range(4)]
+    for msg in mine:
+        others.sent(msg.stamp)
+    echoed = [decode(encode(m), Twist, {}) for m in mine[1:]]  # our own, back off the wire
+    assert not any(others.received(m.stamp, 5.0) for m in echoed) and others.seen == 0
+    assert others.received(mine[0].stamp, 6.0)  # forgotten: older than the memory
+    assert others.received(mine[-1].stamp + 0.5, 7.0) and others.seen == 2
+    assert others.first_s == 6.0

@@ -148,6 +148,13 @@ class Pty:
     def type(self, data: bytes) -> None:
         os.write(self.master, data)
 
+    def wait(self, timeout: float) -> int | None:
+        """The exit code, reading the screen meanwhile (a full terminal blocks the child)."""
+        end = time.monotonic() + timeout
+        while self.proc.poll() is None and time.monotonic() < end:
+            self.read(0.1)
+        return self.proc.poll()
+
     def close(self) -> int:
         rc = stop(self.proc)
         os.close(self.master)
@@ -158,7 +165,8 @@ class Pty:
 def test_keyboard_screen_in_a_pty_feeds_the_running_teleop(network, tmp_path):
     """With a teleop service running (as `flextrack up` starts one), the keyboard teleop
     becomes its input: the screen says so and shows keys, speed, deadman and the arm's
-    state; the Up arrow moves the tool along +x (not +y), and q quits cleanly."""
+    state; the Up arrow moves the tool along +x (not +y); a second keyboard is refused
+    (one input at a time), and q quits cleanly."""
     endpoint, session = network
     service = teleop(endpoint, tmp_path / "service.log", "--instance", "svc")
     term = None
@@ -181,8 +189,21 @@ def test_keyboard_screen_in_a_pty_feeds_the_running_teleop(network, tmp_path):
         assert np.allclose(v[:, 3], 0.04) and np.allclose(v[:, 4], 0.0)  # +x, never +y
         term.type(b"+")
         term.expect("linear 0.060 m/s", 10)
+        # a second keyboard for the same service would interleave its twists: refused
+        second = Pty([sys.executable, "-m", "services.teleop", "--robot", ROBOT,
+                      "--connect", endpoint, "--keyboard"])  # fmt: skip
+        try:
+            second.expect("one input at a time", 60)
+            assert second.wait(15) == 1
+        finally:
+            second.close()
+        n1 = sp.count()
+        for _ in range(40):  # the first keyboard still drives, alone
+            term.type(b"\x1b[A")
+            term.read(0.025)
+        assert any(m.status == "ok" for m in sp.since(n1))
         term.type(b"q")
-        assert term.proc.wait(timeout=15) == 0
+        assert term.wait(15) == 0
         assert service.poll() is None  # the service keeps running for the next input
     finally:
         if term is not None:

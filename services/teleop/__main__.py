@@ -16,7 +16,8 @@ python -m services.teleop --keyboard --speed 0.03
 
 One q_d source per robot: if a teleop service already runs for the robot (`flextrack up`
 starts one), --keyboard / --gamepad become its input (they send it twists) and a second
-network or script teleop stands by until the first one stops. Record what you drive with
+network or script teleop stands by until the first one stops. One input per teleop
+service: a second --keyboard / --gamepad for it is refused in one line. Record what you drive with
 `flextrack teleop` in another terminal: it forwards q_d to the robot and saves the run.
 
 # on a loaded machine SCHED_FIFO keeps the 10 ms ticks on time (root or CAP_SYS_NICE)

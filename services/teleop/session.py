@@ -14,11 +14,18 @@ for the same robot (liveliness `flextrack/<robot>/alive/teleop/*`):
 - another one runs and this process has no local device (network twists or a script): it
   **stands by**, says so, and starts driving when the other one stops.
 
+One input per teleop service, too: two keyboards feeding one service would interleave
+their twists (one held key, the other's "no key" every few ticks). Twists carry no sender,
+so an input listens on `teleop/twist` for twists it did not send (`OtherInputs`): seen
+before it starts, or in its own first second (two started together), it refuses in one
+line; seen later, the screen warns.
+
 The live screen (`screen.py`) shows which of these it is doing.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import sys
@@ -38,6 +45,8 @@ from shared.transport import Node, discover
 
 log = logging.getLogger("flextrack.teleop")
 MATCH_WAIT_S = 1.5  # how long an input waits to see the running service subscribe
+LISTEN_S = 0.5  # an input listens this long for another input before it sends: 50 ticks
+WITHDRAW_S = 1.0  # another input seen within this much of our start: we came second
 
 
 class TeleopRefused(RuntimeError):
@@ -85,13 +94,56 @@ def watch_robot(node: Node, monitor: Monitor) -> None:
     )  # fmt: skip
 
 
+class OtherInputs:
+    """Counts twists on the robot's teleop/twist that this process did not send (pure: fed
+    the stamps we sent and the stamps seen; a stamp survives the codec exactly)."""
+
+    def __init__(self, memory: int = 4096) -> None:
+        self._lock = threading.Lock()
+        self._mine: collections.deque[float] = collections.deque(maxlen=memory)
+        self._mine_set: set[float] = set()
+        self.seen = 0  # foreign twists so far
+        self.first_s: float | None = None  # when the first one arrived (monotonic s)
+
+    def sent(self, stamp: float) -> None:
+        with self._lock:
+            if len(self._mine) == self._mine.maxlen:
+                self._mine_set.discard(self._mine[0])
+            self._mine.append(stamp)
+            self._mine_set.add(stamp)
+
+    def received(self, stamp: float, now_s: float) -> bool:
+        """True (and counted) if this twist is not one of ours."""
+        with self._lock:
+            if stamp in self._mine_set:
+                return False
+            self.seen += 1
+            if self.first_s is None:
+                self.first_s = now_s
+            return True
+
+
+def _refuse_second_input(service: str, robot: str) -> TeleopRefused:
+    return TeleopRefused(
+        f"teleop service {service} of robot {robot!r} already gets twists from another "
+        "input (a keyboard, gamepad or script player): one input at a time; quit that one "
+        "first"
+    )
+
+
 def run_as_input(
     node: Node, source: InputSource, service: str, monitor: Monitor | None, rate_hz: float,
     duration_s: float | None = None,
 ) -> int:  # fmt: skip
     """Publish the local device's twists to the running teleop `service` at rate_hz until
-    quit, stop, or that service leaves. TeleopRefused if it takes no network twists."""
+    quit, stop, or that service leaves. TeleopRefused if it takes no network twists or
+    another input already feeds it."""
     pub = node.publisher(keys.teleop_twist(node.robot))
+    others = OtherInputs()
+    node.subscribe(
+        keys.teleop_twist(node.robot), Twist,
+        lambda msg, _k: others.received(msg.stamp, time.monotonic()), dims=None,
+    )  # fmt: skip
     deadline = time.monotonic() + MATCH_WAIT_S
     while not pub.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -101,6 +153,9 @@ def run_as_input(
             "network twists (it plays a script or reads its own device): stop it first, or "
             "drive that one"
         )
+    time.sleep(LISTEN_S)
+    if others.seen:
+        raise _refuse_second_input(service, node.robot)
     gone = threading.Event()
 
     def on_teleop(inst, present: bool) -> None:
@@ -117,11 +172,22 @@ def run_as_input(
         watch_robot(node, monitor)
     log.info("input for teleop service %s: twists -> %s", service, keys.teleop_twist(node.robot))
 
+    started = time.monotonic()
+    warned = False
+
     def tick(index: int, now_s: float) -> bool:
+        nonlocal warned
+        if others.seen and others.first_s is not None:
+            if others.first_s - started < WITHDRAW_S:  # started together: this one yields
+                raise _refuse_second_input(service, node.robot)
+            if not warned:
+                warned = True
+                log.warning("another input also sends twists to teleop service %s", service)
         sample = source.read(now_s)
         if sample is not None:
             msg = Twist(seq=index + 1, stamp=now(), twist=np.asarray(sample.twist, float),
                         deadman=bool(sample.deadman))  # fmt: skip
+            others.sent(msg.stamp)
             pub.put(encode(msg))
         return bool(getattr(source, "quit_requested", False)) or gone.is_set()
 
