@@ -17,6 +17,7 @@ finiteness and schema version, and raises `DecodeError` saying what was expected
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -182,6 +183,13 @@ def _unpack_map(data: bytes) -> dict[str, Any]:
     return body
 
 
+@functools.cache
+def _schema(cls: type) -> tuple[dict[str, Any], dict[str, dataclasses.Field]]:
+    """Type hints and fields of a message class, once: get_type_hints re-evaluates every
+    annotation string, which was most of decode's time (profiled under a 5000 msg/s flood)."""
+    return typing.get_type_hints(cls), {f.name: f for f in dataclasses.fields(cls)}
+
+
 def decode(data: bytes, cls: type[T], dims: dict[str, int] | None = None) -> T:
     """Parse and validate bytes as message `cls`. Raises DecodeError on anything wrong."""
     body = _unpack_map(bytes(data))
@@ -194,10 +202,9 @@ def decode(data: bytes, cls: type[T], dims: dict[str, int] | None = None) -> T:
         raise DecodeError(
             f"{name} schema version {version!r} unsupported (this build speaks v{want_version})"
         )
-    hints = typing.get_type_hints(cls)
+    hints, fields = _schema(cls)
     bound = dict(dims or {})
     kwargs: dict[str, Any] = {}
-    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = set(body) - set(fields)
     if unknown:
         raise DecodeError(f"{name}: unknown fields {sorted(unknown)}")

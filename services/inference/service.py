@@ -50,6 +50,10 @@ from shared.transport import Node, RequestRejected
 
 log = logging.getLogger("flextrack.inference")
 REPLY_MARGIN_S = 0.3  # of a request's budget, kept for encoding and sending the reply
+# Per stream session: 3x its 100 Hz (a stalled client catches up at 3x, after a burst of 30).
+# Profiled under a 5000 msg/s flood on one session: at the default 1000/s the filter steps of
+# the flooded session held the GIL half the time; here a flood costs at most 300 steps/s.
+STREAM_RATE_LIMIT_HZ = 300.0
 
 
 @dataclass(frozen=True)
@@ -120,7 +124,10 @@ class InferenceService:
         self.node.serve(
             keys.inference_info(r), InfoRequest, self.handle_info, cache_s=0.02, depth=1024
         )
-        self.node.subscribe(keys.stream_desired_any(r), StreamSample, self.handle_stream, dims)
+        self.node.subscribe(
+            keys.stream_desired_any(r), StreamSample, self.handle_stream, dims,
+            rate_hz=STREAM_RATE_LIMIT_HZ,
+        )  # fmt: skip
 
     # helpers -----------------------------------------------------------------------------
     def _model(self, name: str) -> LoadedModel:
