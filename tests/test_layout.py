@@ -13,7 +13,6 @@ MAX_LINES = 60  # no function over ~60 lines in the coordinator: each reads in o
 # Work in flight this session on these, by others: to be removed when they land.
 ALLOWED = (  # paths under services/coordinator, fnmatch patterns
     "cli/demo.py",  # demo (the lead)
-    "tools/hostile*.py",  # the hostile-input campaign (issue 12)
 )
 
 
@@ -55,5 +54,5 @@ def test_the_length_check_counts_def_to_last_line(tmp_path: Path) -> None:
     (tmp_path / "pkg" / "m.py").write_text("".join(source))
     found = {(rel, name): n for rel, name, n in long_functions(tmp_path)}
     assert found == {("pkg/m.py", "long"): 61, ("pkg/m.py", "outer"): 61}
-    assert _allowed("tools/hostile_flood.py") and _allowed("cli/demo.py")
+    assert _allowed("cli/demo.py")
     assert not _allowed("cli/deploy.py") and not _allowed("tools/conformance.py")
