@@ -192,6 +192,9 @@ class FeedforwardResponse:
     model_fingerprint: str = ""
     stopped: str = ""  # "time_budget": the ILC ran out of time; feedforward is its best u
     # so far (len(error_history) - 1 iterations done). "" otherwise
+    next_step: float = 1.0  # ILC: the line search's next trial step. An IlcRequest that
+    # continues from `feedforward` with initial_step = next_step runs on exactly as if the
+    # ILC had not been stopped (how a client chains time-budgeted requests)
 
 
 @message("IlcRequest", 1)
@@ -206,6 +209,8 @@ class IlcRequest:
     max_iterations: int = 50
     tolerance: float = 1e-4  # stop when the relative error decrease is below this
     request_id: str = ""  # progress is published on keys.ilc_progress(robot, request_id)
+    initial_step: float = 1.0  # first trial step of the line search (a continuation passes
+    # the previous reply's next_step)
 
 
 @message("GradientRequest", 1)

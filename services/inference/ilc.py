@@ -104,6 +104,8 @@ class IlcResult:
     reason: str = ""  # why the loop stopped
     forward_passes: int = 0  # whole-trajectory model passes without autograd (line search)
     gradient_passes: int = 0  # whole-trajectory forward+backward passes (exact adjoint)
+    next_step: float = 1.0  # the trial alpha the next iteration would start from: a run
+    # continued from `u` with IlcConfig(initial_step=next_step) goes on as if uninterrupted
 
 
 def _check_model(model: torch.nn.Module) -> tuple[int, int]:
@@ -337,6 +339,7 @@ def run_ilc(
         reason=reason,
         forward_passes=obj.forward_passes,
         gradient_passes=obj.gradient_passes,
+        next_step=trial,
     )
 
 

@@ -54,6 +54,9 @@ REPLY_MARGIN_S = 0.3  # of a request's budget, kept for encoding and sending the
 # Profiled under a 5000 msg/s flood on one session: at the default 1000/s the filter steps of
 # the flooded session held the GIL half the time; here a flood costs at most 300 steps/s.
 STREAM_RATE_LIMIT_HZ = 300.0
+# ILC line search: alpha ~ 1 for a residual forward model; a continuation's step can only have
+# grown by the parabola fits' bounded factors, so 1e3 is far above any honest request.
+MAX_INITIAL_STEP = 1e3
 
 
 @dataclass(frozen=True)
@@ -201,6 +204,10 @@ class InferenceService:
             raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
         if not req.tolerance >= 0:
             raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
+        if not 0 < req.initial_step <= MAX_INITIAL_STEP:
+            raise RequestRejected(
+                f"initial_step must be in (0, {MAX_INITIAL_STEP:g}], got {req.initial_step}"
+            )
         work = len(req.desired) * req.max_iterations
         if work > self.config.max_ilc_work:
             raise RequestRejected(
@@ -237,6 +244,7 @@ class InferenceService:
             "adjoint": self.config.ilc_adjoint,
             "floor": self.config.ilc_floor,
             "time_budget_s": self.config.ilc_time_budget_s,
+            "initial_step": float(req.initial_step),
         }
         args = {"model": m.name, "desired": req.desired, "initial": req.initial, "config": cfg}
         res = self._compute("ilc", args, t0, progress)
@@ -246,7 +254,9 @@ class InferenceService:
             res.error_history[0], res.error_history[-1], res.reason,
         )  # fmt: skip
         stopped = "time_budget" if res.reason.startswith(TIME_BUDGET) else ""
-        return self._reply(res.u, t0, m, res.error_history, stopped)
+        reply = self._reply(res.u, t0, m, res.error_history, stopped)
+        reply.next_step = float(res.next_step)
+        return reply
 
     def handle_gradient(self, req: GradientRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()

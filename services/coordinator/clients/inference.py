@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import zenoh
@@ -29,7 +30,7 @@ from shared.messages import (
     ReloadRequest,
     now,
 )
-from shared.transport import request
+from shared.transport import RemoteError, request
 
 
 @dataclass
@@ -85,39 +86,87 @@ class InferenceClient:
         tolerance: float = 1e-4,
         progress: Callable[[IlcProgress], None] | None = None,
     ) -> FeedforwardResponse:
-        """RNN + ILC on the service; `progress` sees each iteration as it is published."""
+        """RNN + ILC on the service; `progress` sees each iteration as it is published.
+
+        The service answers every request within its time budget (5 s): an ILC that needs
+        longer comes back `stopped="time_budget"` with its best u and the line search's next
+        step, and this call goes on from there with the iterations left, so the result is that
+        of one uninterrupted run. A chunk the service had to kill (its worker restarts, `busy`
+        meanwhile) is sent again, at most `CHUNK_RETRIES` times.
+        """
         request_id = uuid.uuid4().hex[:12]
-        sub = None
-        worker = None
-        if progress is not None:
-            sub = self.session.declare_subscriber(
-                keys.ilc_progress(self.robot, request_id), zenoh.handlers.RingChannel(256)
-            )
-
-            def drain() -> None:  # our thread, not Zenoh's: the callback may redraw a bar
-                for sample in sub:
-                    try:
-                        progress(decode(sample.payload.to_bytes(), IlcProgress))
-                    except DecodeError:
-                        continue
-
-            worker = threading.Thread(target=drain, name="ilc-progress", daemon=True)
-            worker.start()
+        done = [0]  # iterations finished by earlier chunks: progress counts across chunks
+        sub, worker = self._follow_progress(request_id, done, max_iterations, progress)
         try:
-            msg = IlcRequest(
-                seq=self._next_seq(),
-                stamp=now(),
-                desired=np.asarray(desired, float),
-                initial=None if initial is None else np.asarray(initial, float),
-                max_iterations=max_iterations,
-                tolerance=tolerance,
-                request_id=request_id,
-            )
-            return request(
-                self.session, keys.inference_ilc(self.robot), msg, FeedforwardResponse, self.timeout
-            )
+            u = None if initial is None else np.asarray(initial, float)
+            step, history, seconds, reply = 1.0, [], 0.0, None
+            while reply is None or (reply.stopped == "time_budget" and done[0] < max_iterations):
+                reply = self._ilc_chunk(
+                    desired, u, max_iterations - done[0], tolerance, step, request_id
+                )
+                iterations = len(reply.error_history) - 1
+                history += reply.error_history[1:] if history else reply.error_history
+                seconds += reply.seconds
+                done[0] += iterations
+                u, step = reply.feedforward, reply.next_step
+                if reply.stopped == "time_budget" and iterations == 0:
+                    break  # not even one iteration fits the budget: more chunks cannot help
+            reply.error_history, reply.seconds = history, seconds
+            if done[0] >= max_iterations:
+                reply.stopped = ""  # every iteration asked for ran: not cut short
+            return reply
         finally:
             if sub is not None:
                 sub.undeclare()
             if worker is not None:
                 worker.join(timeout=2.0)
+
+    CHUNK_RETRIES = 3
+
+    def _ilc_chunk(
+        self, desired, initial, max_iterations: int, tolerance: float, step: float, request_id: str
+    ) -> FeedforwardResponse:
+        for attempt in range(self.CHUNK_RETRIES + 1):
+            msg = IlcRequest(
+                seq=self._next_seq(),
+                stamp=now(),
+                desired=np.asarray(desired, float),
+                initial=initial,
+                max_iterations=max_iterations,
+                tolerance=tolerance,
+                request_id=request_id,
+                initial_step=step,
+            )
+            try:
+                return request(
+                    self.session, keys.inference_ilc(self.robot), msg, FeedforwardResponse,
+                    self.timeout,
+                )  # fmt: skip
+            except RemoteError as exc:
+                if exc.code not in ("busy", "time_budget") or attempt == self.CHUNK_RETRIES:
+                    raise
+                time.sleep(1.0)  # the killed worker restarts in the background (~1 s)
+        raise AssertionError("unreachable")
+
+    def _follow_progress(self, request_id: str, done: list[int], total: int, progress):
+        """A subscriber + drain thread that hands each IlcProgress to `progress`, its
+        iteration counted from the first chunk; (None, None) without a callback."""
+        if progress is None:
+            return None, None
+        sub = self.session.declare_subscriber(
+            keys.ilc_progress(self.robot, request_id), zenoh.handlers.RingChannel(256)
+        )
+
+        def drain() -> None:  # our thread, not Zenoh's: the callback may redraw a bar
+            for sample in sub:
+                try:
+                    p = decode(sample.payload.to_bytes(), IlcProgress)
+                except DecodeError:
+                    continue
+                if p.iteration == 0 and done[0] > 0:
+                    continue  # a continuation's start is the previous chunk's end
+                progress(replace(p, iteration=p.iteration + done[0], max_iterations=total))
+
+        worker = threading.Thread(target=drain, name="ilc-progress", daemon=True)
+        worker.start()
+        return sub, worker
