@@ -17,9 +17,10 @@ samples it owes at once (the robot buffers them by index), so the robot never wa
 samples that are already overdue.
 
 Live (no script): a person drives the teleop service. The recording never dies with its
-input: the teleop service going away (no q_d for 1 s) or its input going away (input lost
-for INPUT_GONE_TICKS after it had been driving) ends the run cleanly with what was
-recorded, and so does Ctrl-C. q_d comes from one teleop service (`DesiredSetpoint.source`;
+input: the teleop service going away (no q_d for 1 s and its liveliness token gone, or no
+q_d for 10 s: a starved host stalls a live teleop for a second) or its input going away
+(input lost for INPUT_GONE_TICKS after it had been driving) ends the run cleanly with what
+was recorded, and so does Ctrl-C. q_d comes from one teleop service (`DesiredSetpoint.source`;
 another one's setpoints are ignored). Every command names this client for the robot's
 command lease; a robot commanded by another client ends the run in one line
 (`CommandRefused`).
@@ -63,7 +64,7 @@ from shared.periodic import run_periodic
 from shared.realtime import drop_realtime_priority, try_realtime_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, load_script
-from shared.transport import request
+from shared.transport import discover, request
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_SCRIPT = REPO_ROOT / "services" / "teleop" / "sessions" / "random_user.json"
@@ -75,7 +76,9 @@ DEFAULT_SLACK = 3
 # SCHED_FIFO the bench asks for (shared/realtime.py; `flextrack --rt-priority` elsewhere): on a
 # loaded host the relay otherwise waits for a core (measured, issue 11: q_d up to 216 ms late)
 RT_PRIORITY = 20
-QD_TIMEOUT_S = 1.0  # no q_d for this long: the teleop service is gone
+QD_TIMEOUT_S = 1.0  # no q_d for this long: the teleop service is gone, unless still announced
+QD_GONE_S = 10.0  # ... then this long (a starved host stalls a live teleop for seconds:
+# measured 1 s gaps at load 14 on 2 cores, which ended live runs that were still driving)
 INPUT_GONE_TICKS = 100  # live: this many q_d ticks in a row with the input lost, after
 # driving, mean the person's input is gone (ticks, not wall time: a stalled host pauses both)
 REFUSED_TICKS = 50  # ticks the robot may name another commander before we give up
@@ -494,6 +497,12 @@ def run_compensated(
     return result
 
 
+def _teleop_announced(env: Live, source: str) -> bool:
+    """Is the run's q_d source (any teleop service before the first q_d) still announced?"""
+    found = discover(env.node.session, "teleop", env.robot.robot, timeout=0.3)
+    return any(s.instance == source for s in found) if source else bool(found)
+
+
 def _start_player(
     env: Live,
     script: TwistScript | None,
@@ -527,14 +536,26 @@ def _relay_until_end(
     the script played out plus its tail, the duration, the input or the teleop gone."""
     t_end = None if duration_s is None else time.monotonic() + duration_s
     end_at = None
+    silent = 0.0  # s without q_d
     while True:
         if not run.tick.wait(QD_TIMEOUT_S):  # the teleop's 100 Hz q_d drives everything
+            silent += QD_TIMEOUT_S
+            if silent < QD_GONE_S and _teleop_announced(env, run.gate.source):
+                if silent == QD_TIMEOUT_S:
+                    log(
+                        f"teleop: no q_d for {QD_TIMEOUT_S:g} s, but the teleop service is still "
+                        f"announced (a stalled host?): waiting up to {QD_GONE_S:g} s"
+                    )
+                if t_end is not None and time.monotonic() >= t_end:
+                    return "duration"
+                continue
             if scripted:
-                raise RuntimeError("no q_d from the teleop service for 1 s: is it running?")
+                raise RuntimeError(f"no q_d from the teleop service for {silent:g} s")
             if run.order:
-                return f"the teleop service stopped sending q_d ({QD_TIMEOUT_S:g} s without any)"
-            return f"no q_d from a teleop service for {QD_TIMEOUT_S:g} s"
+                return f"the teleop service stopped sending q_d ({silent:g} s without any)"
+            return f"no q_d from a teleop service for {silent:g} s"
         run.tick.clear()
+        silent = 0.0
         if run.input_gone:
             return f"the teleop input stopped (no twists for {INPUT_GONE_TICKS} ticks)"
         t = max(run.order, default=0)  # the teleop's tick: skipped ticks still count
