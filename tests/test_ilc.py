@@ -58,7 +58,7 @@ def test_impulse_response_and_lti_adjoint_exact_for_linear_model():
     np.testing.assert_allclose(lti_adjoint(h, e), model_gradient(model, u, e), atol=1e-8)
 
 
-@pytest.mark.parametrize("adjoint", ["exact", "lti"])
+@pytest.mark.parametrize("adjoint", ["gauss-newton", "exact", "lti"])
 def test_ilc_converges_on_known_model(adjoint):
     model = FirForwardModel(T=20, nonlinearity=0.2)
     q_d = traj(np.random.default_rng(3), 400)
@@ -73,6 +73,9 @@ def test_ilc_converges_on_known_model(adjoint):
     assert res.u.shape == q_d.shape and res.iterations == len(res.step_history)
     if adjoint == "exact":  # one forward+backward pass per iteration when steps are accepted
         assert res.forward_passes == 0 and res.gradient_passes >= res.iterations + 1
+    elif adjoint == "gauss-newton":  # one forward pass per iteration, one Jacobian
+        assert res.gradient_passes == 0 and res.forward_passes >= res.iterations + 1
+        assert res.jacobians >= 1 and res.iterations <= 10
     else:
         assert res.gradient_passes == 0 and res.forward_passes >= res.iterations + 1
     # The model is the plant here: the refined input really tracks, q_f = q_d does not.
@@ -122,7 +125,8 @@ def test_time_budget_is_never_overrun_and_keeps_the_best_u(monkeypatch):
     # 0.1, 0.2, 0.3, 0.4 s; the next would end at 0.5 > 0.45, so the loop stops at 0.4 s
     # (checking only after an iteration, it would overrun to 0.5 s)
     monkeypatch.setattr(ilc.time, "perf_counter", lambda: _SlowModel.clock)
-    cfg = IlcConfig(max_iterations=50, tolerance=0.0, floor=0.0, time_budget_s=0.45)
+    cfg = IlcConfig(max_iterations=50, tolerance=0.0, floor=0.0, time_budget_s=0.45,
+                    adjoint="exact")  # fmt: skip
     res = run_ilc(_SlowModel(T=10), q_d, config=cfg)
     assert res.reason.startswith(TIME_BUDGET) and res.seconds == pytest.approx(0.4)
     assert res.iterations == 3 and res.error_history[-1] < res.error_history[0]
@@ -177,7 +181,8 @@ def test_ilc_benchmark_helper_reports_convergence():
     out = bench_ilc(FirForwardModel(T=10), q_d, IlcConfig(max_iterations=20))
     assert out["converged"] and out["iterations"] == len(out["error_history"]) - 1
     assert out["error"] == out["error_history"][-1] and out["cpu_seconds"] > 0
-    assert out["gradient_passes"] >= out["iterations"] and out["seconds_per_pass"] > 0
+    assert out["forward_passes"] + out["gradient_passes"] >= out["iterations"]
+    assert out["jacobians"] == 1 and out["seconds_per_pass"] > 0
 
 
 def test_ilc_with_a_small_trained_gru_improves_the_true_plant():

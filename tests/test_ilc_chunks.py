@@ -27,18 +27,24 @@ def q_d():
     return traj(np.random.default_rng(5), 90)
 
 
+EXACT = "exact"  # the service's adjoint: its line search is what continues across chunks
+
+
 def _uninterrupted(model, q_d, iterations: int):
     return run_ilc(
-        model, q_d, config=IlcConfig(max_iterations=iterations, tolerance=0.0, floor=0.0)
-    )
+        model, q_d,
+        config=IlcConfig(max_iterations=iterations, tolerance=0.0, floor=0.0, adjoint=EXACT),
+    )  # fmt: skip
 
 
 def test_a_continued_run_equals_the_uninterrupted_one(model, q_d) -> None:
     whole = _uninterrupted(model, q_d, 6)
-    first = run_ilc(model, q_d, config=IlcConfig(max_iterations=2, tolerance=0.0, floor=0.0))
+    first = run_ilc(model, q_d, config=IlcConfig(max_iterations=2, tolerance=0.0, floor=0.0,
+                                                 adjoint=EXACT))  # fmt: skip
     rest = run_ilc(
         model, q_d, u0=first.u,
-        config=IlcConfig(max_iterations=4, tolerance=0.0, floor=0.0, initial_step=first.next_step),
+        config=IlcConfig(max_iterations=4, tolerance=0.0, floor=0.0, initial_step=first.next_step,
+                         adjoint=EXACT),
     )  # fmt: skip
     np.testing.assert_allclose(rest.u, whole.u, rtol=0, atol=1e-9)
     np.testing.assert_allclose(first.error_history + rest.error_history[1:], whole.error_history)
@@ -60,8 +66,9 @@ class _BudgetedService:
             raise RemoteError(key, "time_budget", "ilc stopped at its time budget")
         n = min(self.per_chunk, msg.max_iterations)
         cfg = IlcConfig(
-            max_iterations=n, tolerance=msg.tolerance, floor=0.0, initial_step=msg.initial_step
-        )
+            max_iterations=n, tolerance=msg.tolerance, floor=0.0, initial_step=msg.initial_step,
+            adjoint=EXACT,
+        )  # fmt: skip
         res = run_ilc(self.model, msg.desired, u0=msg.initial, config=cfg)
         cut = res.iterations == n < msg.max_iterations
         reply = FeedforwardResponse(

@@ -4,9 +4,10 @@
     python -m services.inference.bench inference --models runs/models --json
     python -m services.inference.bench zenoh --robot baxter --streams 4 --json   # live service
 
-`ilc`: wall time for RNN + ILC (the default `IlcConfig`) to converge on a 2500-step trajectory,
-its final error, and the same for the reference, 50 exact-adjoint iterations (`seconds`,
-`error`, `reference.seconds`, `reference.error`; --no-reference skips it).
+`ilc`: wall time for RNN + ILC (the default `IlcConfig`: Gauss-Newton) to converge on a
+2500-step trajectory, its final error, and the same for the reference, 50 exact-adjoint
+iterations (`seconds`, `error`, `reference.seconds`, `reference.error`; --no-reference skips
+it; each after an untimed 300-step warm-up run, see `bench_ilc`).
 `inference`: whole-trajectory BRNN filter time and per-sample streaming latency
 in process. `zenoh`: per-sample round trip through a running service (publish q_d(t) ->
 receive q_f(t - L)), p50/p99, for several concurrent streams, and their throughput. Without
@@ -25,7 +26,7 @@ import statistics
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ import torch
 import zenoh
 
 from services.inference.feedforward import StreamingFilter, brnn_filter
-from services.inference.ilc import IlcConfig, run_ilc
+from services.inference.ilc import ADJOINTS, IlcConfig, run_ilc
 from services.inference.models import ModelConfig, build_model
 from services.inference.registry import ModelRegistry
 from shared import keys
@@ -86,10 +87,21 @@ def _percentiles_ms(seconds: list[float]) -> dict:
 REFERENCE_ILC = IlcConfig(adjoint="exact", max_iterations=50, tolerance=1e-4)
 
 
-def bench_ilc(model: torch.nn.Module, q_d: np.ndarray, config: IlcConfig | None = None) -> dict:
-    """Time RNN + ILC to convergence; error per iteration (l2, rad), `error` the final one."""
+def bench_ilc(
+    model: torch.nn.Module,
+    q_d: np.ndarray,
+    config: IlcConfig | None = None,
+    warmup: bool = True,
+) -> dict:
+    """Time RNN + ILC to convergence; error per iteration (l2, rad), `error` the final one.
+    `warmup`: one short run first, untimed: the first run in a process pays ~0.5 s CPU of
+    one-time initialisation (allocator, FFT plans, autograd), which a running inference
+    worker has long paid."""
+    cfg = config or IlcConfig()
+    if warmup:
+        run_ilc(model, q_d[:300], config=replace(cfg, max_iterations=2))
     c0 = time.process_time()
-    res = run_ilc(model, q_d, config=config or IlcConfig())
+    res = run_ilc(model, q_d, config=cfg)
     cpu = time.process_time() - c0
     passes = res.forward_passes + res.gradient_passes
     return {
@@ -101,11 +113,13 @@ def bench_ilc(model: torch.nn.Module, q_d: np.ndarray, config: IlcConfig | None 
         "error_history": res.error_history,
         "error_rms_rad": [e / np.sqrt(q_d.size) for e in res.error_history],
         "forward_passes": res.forward_passes,
+        "jacobians": res.jacobians,
         "gradient_passes": res.gradient_passes,
         "seconds_per_pass": res.seconds / max(passes, 1),
         "converged": res.converged,
         "reason": res.reason,
         "torch_threads": torch.get_num_threads(),
+        "warmup": warmup,
     }
 
 
@@ -308,7 +322,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--streams", type=int, default=1)
     p.add_argument("--rate", type=float, default=100.0, help="Hz per stream (0: flat out)")
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    p.add_argument("--adjoint", choices=["exact", "lti"], default=IlcConfig.adjoint,
+    p.add_argument("--adjoint", choices=ADJOINTS, default=IlcConfig.adjoint,
                    help="ILC variant of the timed (fast default) run")  # fmt: skip
     p.add_argument(
         "--no-reference", action="store_true", help="ilc: skip the 50-iteration exact reference"
@@ -339,7 +353,8 @@ def main(argv: list[str] | None = None) -> None:
         q_d = demo_trajectory(args.samples)
         if args.what == "ilc":
             fast = bench_ilc(forward, q_d, IlcConfig(adjoint=args.adjoint))
-            top = ("seconds", "cpu_seconds", "error", "iterations", "gradient_passes")
+            top = ("seconds", "cpu_seconds", "error", "iterations", "gradient_passes",
+                   "forward_passes", "jacobians")  # fmt: skip
             out = {"models": json.loads(source), **{k: fast[k] for k in top}, "ilc": fast}
             if not args.no_reference:
                 ref = bench_ilc(forward, q_d, REFERENCE_ILC)

@@ -9,7 +9,16 @@ row t is the state one tick after command row t was sent, compared with q_d row 
 Minimised: L(u) = 1/2 sum_t w_t |y_t(u) - q_d(t)|^2 (rad^2).
 
 Direction (`IlcConfig.adjoint`):
-- "exact" (default): d = dL/du, the vector-Jacobian product of the error through the model
+- "gauss-newton" (default): d solves the linearised least-squares problem
+  min |e - J d|_w^2 + mu^2 |d|^2 with J = dy/du at u^0, computed once and reused
+  (`gauss_newton.py`: exact window Jacobians at knots, interpolated between, conjugate
+  gradients). Steepest descent needs tens of iterations for what the model passes weakly (the
+  first T rows, whose windows hold mostly the fixed rest before t = 0); a Gauss-Newton step
+  divides by the gain instead, so 2-3 steps reach what 50 exact-adjoint iterations reach. Each
+  iteration costs one forward pass and a solve without the model; the Jacobian about one
+  forward pass. A step that does not descend is retried once with the Jacobian at the
+  current u. It stops when the linearised model predicts less than `tolerance` progress.
+- "exact": d = dL/du, the vector-Jacobian product of the error through the model
   by autograd, i.e. the exact adjoint of the learned (nonlinear, time-varying) model linearised
   at the current u. It is the true gradient, so a small enough step along it always descends,
   with no LTI approximation of a GRU whose gain depends on the pose.
@@ -19,13 +28,15 @@ Direction (`IlcConfig.adjoint`):
   |e - alpha G d|^2 in closed form and one forward pass checks it, so an iteration costs one
   forward pass (~1/3 of an exact iteration). The direction is only as good as the LTI fit.
 
-Line search (1-D, on the model): exact variant, one forward+backward pass per trial step:
-alpha = the minimiser of the previous iteration's parabola (1 at first: a residual model is
-near identity), accepted on sufficient decrease (Armijo), else the minimiser of the parabola
-through L(0), L'(0) = -<g, d> and the trial (backtracking). The pass that tests a step also
-yields the next gradient, so an iteration costs one forward+backward pass. LTI variant: see
-above, with a parabola through three forward-only evaluations as the fallback. Only steps
-that decrease L are taken, so the error history is monotone by construction.
+Line search (1-D, on the model): Gauss-Newton variant, alpha = 1 (the step the linear model
+predicts), halved until L decreases, forward passes only. Exact variant, one forward+backward
+pass per trial step: alpha = the minimiser of the previous iteration's parabola (1 at first:
+a residual model is near identity), accepted on sufficient decrease (Armijo), else the
+minimiser of the parabola through L(0), L'(0) = -<g, d> and the trial (backtracking). The
+pass that tests a step also yields the next gradient, so an iteration costs one
+forward+backward pass. LTI variant: see above, with a parabola through three forward-only
+evaluations as the fallback. Only steps that decrease L are taken, so the error history is
+monotone by construction.
 
 Start of the trajectory: for t < T-1 the window of row t reaches before t = 0. The model is told
 the robot rested at a fixed command `rest` (default q_d(0)) before the trajectory: the
@@ -47,10 +58,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from services.inference.gauss_newton import WindowJacobian, solve
 from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
 from services.inference.models import forward_windows
 
-ADJOINTS = ("exact", "lti")
+ADJOINTS = ("gauss-newton", "exact", "lti")
 TIME_BUDGET = "time budget"  # IlcResult.reason starts with this when the budget stopped it
 ProgressFn = Callable[[int, float], None]  # (iteration, l2 error in rad)
 
@@ -60,11 +72,15 @@ class IlcConfig:
     """Knobs of the offline ILC loop."""
 
     max_iterations: int = 50  # cap: the loop also stops when it no longer improves
-    tolerance: float = 1e-2  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad).
-    # Measured (bench ilc, 2500 steps): the exact adjoint's error falls 10.3 -> 1.3 -> 0.39 ->
-    # 0.24 -> 0.22 -> 0.20 -> 0.198 -> 0.197 (relative decrease 0.7 %: stop), within 4 % of
-    # what 50 iterations reach (0.189) in 8 instead of 51 gradient passes; 1e-4 runs to 50
-    adjoint: str = "exact"  # "exact" (autograd VJP, default) or "lti" (paper's variant)
+    tolerance: float = 1e-2  # stop when (e_k - e_{k+1}) / e_k < tolerance (l2 error, rad;
+    # gauss-newton: the decrease its linearised model predicts for the next step). Measured
+    # (bench ilc, 2500 steps, paper-scale baxter model, 2026-12-15): gauss-newton 10.85 ->
+    # 0.161 -> 0.0451 -> 0.0444 (next predicted 8e-5: stop) in 4 forward passes and one
+    # Jacobian, 0.8 s CPU; 50 exact-adjoint iterations reach 0.217 (74 gradient passes, 28 s
+    # CPU); the exact adjoint with this rule stops at 1.12 (11 gradient passes), the LTI
+    # adjoint at 0.193 (51 forward passes, 8 s CPU)
+    adjoint: str = "gauss-newton"  # "gauss-newton" (default), "exact" (steepest descent on the
+    # autograd VJP) or "lti" (the paper's variant)
     floor: float = 1e-4  # rad RMS: stop below this model-predicted error. It is 10x below a
     # learned model's own accuracy (test RMS ~1e-3 rad) and below encoder resolution (~4e-4
     # rad at 14 bit), so further passes only polish the model, not the robot's tracking; it
@@ -74,6 +90,13 @@ class IlcConfig:
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
     chunk: int = 512  # windows per batched pass: bounds autograd memory, and measured faster
     # than one 2500-window pass (cache)
+    jacobian_stride: int = 25  # gauss-newton: exact window Jacobians every this many rows
+    # (interpolated between). Measured (bench ilc): 10, 25 and 50 give the same error to 3
+    # digits after two steps
+    damping: float = 1e-3  # gauss-newton: mu, the model gain below which a direction is left
+    # alone (J is dimensionless: rad out per rad in); 3e-4 .. 1e-2 measured alike
+    cg_iterations: int = 10  # gauss-newton: conjugate-gradient iterations per step (the
+    # residual is ~3e-4 of the right-hand side after 10 with the LTI preconditioner)
     time_budget_s: float | None = None  # wall time: an iteration that would end past it (as
     # long as the slowest pass so far) is not started; the best u so far is returned
 
@@ -86,6 +109,11 @@ class IlcConfig:
             raise ValueError(
                 "need max_iterations >= 0, tolerance >= 0, chunk >= 1, got "
                 f"{self.max_iterations}, {self.tolerance}, {self.chunk}"
+            )
+        if self.jacobian_stride < 1 or self.cg_iterations < 1 or not self.damping >= 0:
+            raise ValueError(
+                "need jacobian_stride >= 1, cg_iterations >= 1, damping >= 0, got "
+                f"{self.jacobian_stride}, {self.cg_iterations}, {self.damping}"
             )
         if not 0.0 <= self.start_weight <= 1.0:
             raise ValueError(f"start_weight must be in [0, 1], got {self.start_weight}")
@@ -104,6 +132,7 @@ class IlcResult:
     reason: str = ""  # why the loop stopped
     forward_passes: int = 0  # whole-trajectory model passes without autograd (line search)
     gradient_passes: int = 0  # whole-trajectory forward+backward passes (exact adjoint)
+    jacobians: int = 0  # Gauss-Newton Jacobian evaluations (~ one forward pass each)
     next_step: float = 1.0  # the trial alpha the next iteration would start from: a run
     # continued from `u` with IlcConfig(initial_step=next_step) goes on as if uninterrupted
 
@@ -177,6 +206,7 @@ class _Objective:
         self.rest = torch.as_tensor(rest, dtype=dt)
         self.forward_passes = 0  # whole-trajectory passes without autograd
         self.gradient_passes = 0  # whole-trajectory forward+backward passes
+        self.jacobians = 0
 
     def _run(self, windows: Tensor) -> Tensor:
         c = self.chunk
@@ -188,6 +218,13 @@ class _Objective:
         with torch.no_grad():
             e = self._run(rest_windows(u, self.rest, self.T)) - self.q_d
             return 0.5 * float((self.w * e * e).sum()), e
+
+    def jacobian(self, u: Tensor, stride: int) -> WindowJacobian:
+        """dy/du at u (`gauss_newton.WindowJacobian`)."""
+        self.jacobians += 1
+        with torch.no_grad():
+            windows = rest_windows(u, self.rest, self.T)
+        return WindowJacobian.at(self.model, windows, stride, self.chunk)
 
     def gradient(self, u: Tensor, error: Tensor | None = None) -> tuple[float, Tensor, Tensor]:
         """(L, dL/du, e). With `error` given, back-propagates that (N, J) error instead of
@@ -285,12 +322,14 @@ def run_ilc(
     obj = _Objective(model, q_d, error_weights(len(q_d), T, cfg.start_weight), rest, cfg.chunk)
     dt = _dtype(model)
     u = torch.as_tensor(u_np, dtype=dt)
+    jac = None
     if cfg.adjoint == "exact":
         L, g, e = obj.gradient(u)
     else:
-        h = identify_impulse_response(model, rest)
         L, e = obj.error(u)
         g = None
+        if cfg.adjoint == "lti":
+            h = identify_impulse_response(model, rest)
     history, steps = [math.sqrt(2 * L)], []
     if progress:
         progress(0, history[0])
@@ -306,13 +345,27 @@ def run_ilc(
         if cfg.time_budget_s is not None and spent + longest > cfg.time_budget_s:
             reason = f"{TIME_BUDGET}: {cfg.time_budget_s:g} s used up after {k - 1} iterations"
             break
-        if cfg.adjoint == "lti":  # approximate gradient: the time-reversed LTI adjoint
+        if cfg.adjoint == "gauss-newton":
+            fresh = jac is None
+            if fresh:  # in iteration 1, so that the time budget sees its cost
+                jac = obj.jacobian(u, cfg.jacobian_stride)
+            d, L_lin = _gauss_newton_direction(obj, jac, e, cfg)
+            rel = 1.0 - math.sqrt(L_lin / L) if L > 0 else 0.0
+            if rel < cfg.tolerance:  # the linearised model's prediction: measured within
+                # 0.1 % of the model after the first step, so the forward pass is not spent
+                reason = f"predicted relative decrease {rel:.2e} < tolerance {cfg.tolerance}"
+                converged = True
+                break
+            step = _gauss_newton_step(obj, u, d, L, cfg)
+            if step is None and not fresh:  # u moved away from where J was taken
+                jac = obj.jacobian(u, cfg.jacobian_stride)
+                d = _gauss_newton_direction(obj, jac, e, cfg)[0]
+                step = _gauss_newton_step(obj, u, d, L, cfg)
+        elif cfg.adjoint == "exact":
+            step = _armijo_step(obj, u, g, L, -float((g * g).sum()), trial, cfg)
+        else:  # approximate gradient: the time-reversed LTI adjoint
             g = torch.as_tensor(lti_adjoint(h, (obj.w * e).double().numpy()), dtype=dt)
-        d = g
-        if cfg.adjoint == "exact":
-            step = _armijo_step(obj, u, d, L, -float((g * d).sum()), trial, cfg)
-        else:
-            step = _lti_step(obj, u, d, L, e, h, trial, cfg)
+            step = _lti_step(obj, u, g, L, e, h, trial, cfg)
         if step is None:
             reason, converged = "no descent along the direction (local minimum)", True
             break
@@ -339,6 +392,7 @@ def run_ilc(
         reason=reason,
         forward_passes=obj.forward_passes,
         gradient_passes=obj.gradient_passes,
+        jacobians=obj.jacobians,
         next_step=trial,
     )
 
@@ -363,6 +417,31 @@ def _armijo_step(
         if armijo >= L1:
             return a, float(np.clip(a_star, a / 4, 4 * a)), u_new, L1, g1, e1
         a = float(np.clip(a_star, 0.1 * a, 0.5 * a))
+    return None
+
+
+def _gauss_newton_direction(
+    obj: _Objective, jac: WindowJacobian, e: Tensor, cfg: IlcConfig
+) -> tuple[Tensor, float]:
+    """(d, L_lin): the Gauss-Newton step for the error e (N, J) and the objective the
+    linearised model predicts after it, 1/2 |e - J d|_w^2 (<= L: CG from d = 0 descends)."""
+    d = solve(jac, e, obj.w, cfg.damping, cfg.cg_iterations)
+    r = e.double() - jac.matvec(d)
+    return d.to(e.dtype), 0.5 * float((obj.w.double() * r * r).sum())
+
+
+def _gauss_newton_step(
+    obj: _Objective, u: Tensor, d: Tensor, L0: float, cfg: IlcConfig
+) -> Step | None:
+    """u - alpha d, alpha = 1 (what the linearised model predicts), halved until L decreases;
+    forward passes only."""
+    a = 1.0
+    for _ in range(cfg.max_backtracks + 1):
+        u_new = u - a * d
+        L1, e1 = obj.error(u_new)
+        if L1 < L0:
+            return a, 1.0, u_new, L1, None, e1
+        a *= 0.5
     return None
 
 
