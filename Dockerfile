@@ -29,23 +29,30 @@ FROM ${BASE} AS build
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 COPY --from=reqs /tmp/slim.txt /tmp/slim.txt
 RUN python -m venv /opt/venv && /opt/venv/bin/pip install -r /tmp/slim.txt
-# Prune what no service loads (~0.6 GB): the other robots of example-robot-data (Baxter's URDF
-# and meshes stay), pybullet's bundled sample data and gym envs, and the debug info of the
-# extension modules built with it (pybullet alone carries 126 MB of it). Only files with a
-# .debug_info section are stripped, never the auditwheel-patched libraries in *.libs/.
+# Prune what no service loads (~0.8 GB): the other robots of example-robot-data (Baxter's URDF
+# and meshes stay), pybullet's bundled sample data and gym envs, the debug info of the
+# extension modules built with it (pybullet alone carries 126 MB of it), SCS's MKL backend
+# (105 MB; cvxpy pulls SCS in, teleop solves with Clarabel, and SCS's "auto" backend falls
+# back to its bundled QDLDL when _scs_mkl is missing) and the packages' own test suites
+# (`tests` folders, 70 MB; never imported at run time, `numpy.testing` etc. stay). Only
+# files with a .debug_info section are stripped, never the auditwheel-patched libraries in
+# *.libs/. The check at the end imports and runs what the slim services use.
 RUN set -eu; sp=$(/opt/venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])'); \
     robots="$sp/cmeel.prefix/share/example-robot-data/robots"; \
     find "$robots" -mindepth 1 -maxdepth 1 ! -name baxter_description -exec rm -rf {} +; \
     rm -rf "$sp/pybullet_data" "$sp/pybullet_envs" "$sp/pybullet_examples" "$sp/pybullet_robots"; \
+    rm -f "$sp"/scs/_scs_mkl*.so "$sp/scs/LICENSE-INTEL-MKL.txt"; \
+    find "$sp" -type d -name tests -prune -exec rm -rf {} +; \
     if ! command -v strip >/dev/null; then \
       apt-get update -qq && apt-get install -y -qq --no-install-recommends binutils >/dev/null; fi; \
     find /opt/venv -name '*.so*' -type f ! -path '*.libs/*' | while read -r f; do \
       if readelf -S "$f" 2>/dev/null | grep -q '\.debug_info'; then strip --strip-debug "$f"; fi; \
     done; \
-    /opt/venv/bin/python -c "import zenoh, pybullet, cvxpy, scipy, msgpack, RobotRaconteur; \
+    /opt/venv/bin/python -c "import zenoh, pybullet, cvxpy, scipy, msgpack, RobotRaconteur, numba; \
 import numpy as np; x = cvxpy.Variable(2); \
-cvxpy.Problem(cvxpy.Minimize(cvxpy.sum_squares(x - 1)), [x <= 0.5]).solve(solver='CLARABEL'); \
-assert np.allclose(x.value, 0.5, atol=1e-6)"; \
+p = cvxpy.Problem(cvxpy.Minimize(cvxpy.sum_squares(x - 1)), [x <= 0.5]); \
+[p.solve(solver=s) or np.testing.assert_allclose(x.value, 0.5, atol=1e-3) for s in ('CLARABEL', 'SCS')]; \
+assert numba.njit(lambda a: a.sum())(np.ones(3)) == 3.0"; \
     ls "$robots/baxter_description/urdf/baxter.urdf" >/dev/null
 
 # --- os: the base without its compilers and docs. A base made from Debian packages (see
