@@ -2,7 +2,7 @@
 #
 #   flextrack-slim:latest  router, robot emulator, teleop, rr_bridge   (no torch, no plotting)
 #   flextrack:latest       inference and the coordinator: the slim image's layers + torch,
-#                          matplotlib, typer, rich, mcap (the default, last stage)
+#                          matplotlib, typer, mcap (the default, last stage)
 #
 #   docker compose build                      # both, as compose.yaml names them
 #   docker build --target slim -t flextrack-slim:latest .
@@ -15,7 +15,8 @@ ARG BASE=python:3.11-slim
 # --- reqs: the two requirement lists from pyproject.toml, so that only a change of its
 # dependencies (not of its tool settings) rebuilds the layers below
 FROM ${BASE} AS reqs
-ARG FULL_ONLY="torch matplotlib typer rich mcap"
+# (rich stays in slim: the teleop service draws its screen with it)
+ARG FULL_ONLY="torch matplotlib typer mcap"
 COPY pyproject.toml /tmp/pyproject.toml
 RUN python -c "import re, sys, tomllib; \
 deps = tomllib.load(open('/tmp/pyproject.toml', 'rb'))['project']['dependencies']; \
@@ -108,6 +109,8 @@ COPY config ./config
 COPY shared ./shared
 COPY services ./services
 USER flextrack
+# every service of this image imports (a package left out of slim.txt fails the build here)
+RUN for s in router robot_emulator teleop rr_bridge; do python -m services.$s --help >/dev/null; done
 CMD ["python", "-m", "services.router", "--help"]
 
 FROM torch AS full
@@ -118,4 +121,5 @@ COPY compose.yaml compose.multihost.yaml ./
 COPY config ./config
 COPY shared ./shared
 COPY services ./services
+RUN for s in inference coordinator; do python -m services.$s --help >/dev/null; done
 CMD ["python", "-m", "services.coordinator", "--help"]
