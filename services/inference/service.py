@@ -289,7 +289,6 @@ class InferenceService:
         return resolved
 
     def handle_reload(self, req: ReloadRequest) -> ModelInfo:
-        t0 = time.perf_counter()
         directory = self.reload_directory(req.models_dir)
         report = self.registry.scan(directory)
         lost = sorted(set(self.registry.info()) - set(report.models))
@@ -303,11 +302,11 @@ class InferenceService:
                 f"not reloading from {directory}: {why}; the current models stay",
                 code="unknown_model",
             )
-        # the child first: busy (or failing), it refuses and both keep the old weights
+        # the child first: busy (or failing), it refuses and both keep the old weights. No
+        # deadline: killing a child mid-load only makes its replacement load again (measured:
+        # on the loaded host the scan alone used up the 5 s); the stream is not held meanwhile
         try:
-            self.worker.reload(
-                directory, wait_s=self.config.busy_wait_s, deadline_s=self._budget_left(t0)
-            )
+            self.worker.reload(directory, wait_s=self.config.busy_wait_s)
         except WorkerError as exc:
             code = exc.code if exc.code in ("busy", "time_budget") else "internal"
             raise RequestRejected(f"compute worker: {exc}", code=code) from exc
