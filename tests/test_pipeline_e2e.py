@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -55,6 +56,17 @@ def demo_run(tmp_path_factory):
     proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, f"demo failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
     return work, proc
+
+
+@pytest.mark.integration
+def test_collection_uses_every_emulator(demo_run) -> None:
+    """The coupling test's command lease must not lock collect out of the first emulator."""
+    _, proc = demo_run
+    out = " ".join(proc.stderr.split())  # progress and logs go to stderr
+    assert "does not hold the command lease" not in out
+    per_robot = re.search(r"per robot \{'baxter': (\d+), 'baxter-2': (\d+)\}", out)
+    assert per_robot, out[-2000:]
+    assert min(int(n) for n in per_robot.groups()) > 0
 
 
 @pytest.mark.integration

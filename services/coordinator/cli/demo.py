@@ -142,6 +142,9 @@ def demo(
     with live(c, services, emulators=emulators, models_dir=models) as env:
         _step("1/7 coupling test (Fig. 2)")
         run_coupling(env, paths.report / "fig2_coupling.png")
+        # Release our command lease: collect commands every emulator through its own clients,
+        # and the robot grants one commander at a time (the studies take the lease back).
+        env.robot.close()
         dataset_fp = _collect(ctx, dataset_dir, scale, emulators)
         _train_models(c, dataset_dir, dataset_fp, scale)
         t = _step("6/7 tracking studies")

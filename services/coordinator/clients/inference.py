@@ -91,8 +91,8 @@ class InferenceClient:
         The service answers every request within its time budget (5 s): an ILC that needs
         longer comes back `stopped="time_budget"` with its best u and the line search's next
         step, and this call goes on from there with the iterations left, so the result is that
-        of one uninterrupted run. A chunk the service had to kill (its worker restarts, `busy`
-        meanwhile) is sent again, at most `CHUNK_RETRIES` times.
+        of one uninterrupted run. A chunk the service had to kill is sent again (at most
+        `CHUNK_RETRIES` times), after waiting out `busy` while its worker restarts.
         """
         request_id = uuid.uuid4().hex[:12]
         done = [0]  # iterations finished by earlier chunks: progress counts across chunks
@@ -121,12 +121,14 @@ class InferenceClient:
             if worker is not None:
                 worker.join(timeout=2.0)
 
-    CHUNK_RETRIES = 3
+    CHUNK_RETRIES = 3  # chunks the service killed (time_budget) that are sent again
+    BUSY_WAIT_S = 120.0  # how long a chunk waits for a busy (e.g. restarting) compute worker
 
     def _ilc_chunk(
         self, desired, initial, max_iterations: int, tolerance: float, step: float, request_id: str
     ) -> FeedforwardResponse:
-        for attempt in range(self.CHUNK_RETRIES + 1):
+        killed, waited = 0, 0.0
+        while True:
             msg = IlcRequest(
                 seq=self._next_seq(),
                 stamp=now(),
@@ -143,10 +145,13 @@ class InferenceClient:
                     self.timeout,
                 )  # fmt: skip
             except RemoteError as exc:
-                if exc.code not in ("busy", "time_budget") or attempt == self.CHUNK_RETRIES:
+                killed += exc.code == "time_budget"
+                if exc.code not in ("busy", "time_budget") or killed > self.CHUNK_RETRIES:
                     raise
-                time.sleep(1.0)  # the killed worker restarts in the background (~1 s)
-        raise AssertionError("unreachable")
+                if exc.code == "busy" and waited >= self.BUSY_WAIT_S:
+                    raise
+                time.sleep(0.5)  # a killed worker restarts in the background (seconds)
+                waited += 0.5
 
     def _follow_progress(self, request_id: str, done: list[int], total: int, progress):
         """A subscriber + drain thread that hands each IlcProgress to `progress`, its
