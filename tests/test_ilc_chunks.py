@@ -93,3 +93,19 @@ def test_the_client_chains_budgeted_chunks_into_one_run(model, q_d, monkeypatch)
     for reply_k, next_request in zip(service.replies, service.requests[2:], strict=False):
         assert next_request.initial_step == reply_k.next_step
         np.testing.assert_array_equal(next_request.initial, reply_k.feedforward)
+
+
+def test_no_iteration_within_the_budget_is_an_error_not_q_d(q_d, monkeypatch) -> None:
+    """A loaded host where the first pass alone eats the budget must not pass q_d off as the
+    ILC's result (a study would record it as RNN + ILC)."""
+
+    def out_of_time(session, key, msg, cls, timeout):
+        return FeedforwardResponse(
+            seq=msg.seq, stamp=0.0, feedforward=msg.desired, error_history=[1.0], seconds=3.8,
+            stopped="time_budget",
+        )  # fmt: skip
+
+    monkeypatch.setattr(client_module, "request", out_of_time)
+    with pytest.raises(RemoteError, match="not one ILC iteration fits") as err:
+        InferenceClient(session=None, robot="r").ilc(q_d, max_iterations=5)
+    assert err.value.code == "time_budget" and "\n" not in str(err.value)

@@ -110,7 +110,15 @@ class InferenceClient:
                 done[0] += iterations
                 u, step = reply.feedforward, reply.next_step
                 if reply.stopped == "time_budget" and iterations == 0:
-                    break  # not even one iteration fits the budget: more chunks cannot help
+                    # Not one iteration fits the service's budget: q_d back as "RNN + ILC"
+                    # would be a silently wrong result, so say so instead.
+                    raise RemoteError(
+                        keys.inference_ilc(self.robot), "time_budget",
+                        f"not one ILC iteration fits the service's time budget "
+                        f"({reply.seconds:.1f} s spent on the first pass alone): the host is "
+                        "too loaded or the trajectory too long; retry on a quieter host or "
+                        "split the trajectory",
+                    )  # fmt: skip
             reply.error_history, reply.seconds = history, seconds
             if done[0] >= max_iterations:
                 reply.stopped = ""  # every iteration asked for ran: not cut short
