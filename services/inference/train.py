@@ -134,9 +134,14 @@ def split_by_trajectory(ids: list[str], test_fraction: float, seed: int) -> tupl
     return [i for i in ids if i not in set(test)], test
 
 
+EVAL_CHUNK = 1024  # windows per evaluation pass. Measured (CPU ms per 1000 windows, 1
+# thread, loaded host): forward 61 / 52 / 47 / 58, inverse 103 / 79 / 87 / 120 at 256 / 512 /
+# 1024 / 4096: bigger batches outgrow the cache, smaller ones pay per-op overhead
+
+
 @torch.no_grad()
 def evaluate(
-    model: torch.nn.Module, data: WindowSet, idx: torch.Tensor, chunk: int = 4096
+    model: torch.nn.Module, data: WindowSet, idx: torch.Tensor, chunk: int = EVAL_CHUNK
 ) -> float:
     """MSE (rad^2) of the model in eval mode over the windows idx."""
     was_training = model.training
@@ -297,11 +302,12 @@ def _time_training(
     wall = (time.perf_counter() - t0) / iterations
     cpu = (time.process_time() - c0) / iterations
     model.eval()
-    windows = torch.randn(4096, cfg.window, cfg.joints)
+    windows = torch.randn(4 * EVAL_CHUNK, cfg.window, cfg.joints)
     with torch.no_grad():
         model(windows[:256])
         t0 = time.perf_counter()
-        model(windows)
+        for i in range(0, len(windows), EVAL_CHUNK):  # as `evaluate` does
+            model(windows[i : i + EVAL_CHUNK])
         per_window = (time.perf_counter() - t0) / len(windows)
     return wall, cpu, per_window
 
