@@ -394,11 +394,16 @@ def _save_live(out: Path, runs: dict, provenance: dict) -> None:
     study = teleop_study(runs, provenance["gain"], provenance, title)
     figure = plot_joint_study(study, out.with_suffix(".png"))
     out.with_suffix(".md").write_text(markdown_table(study))
-    out.with_suffix(".json").write_text(json.dumps(study_table(study), indent=2, default=str))
+    # the runs' notes too: fallback ticks, stream latency, lost samples, reference delay
+    notes = {n: {k: v for k, v in r.notes.items() if k != "events"} for n, r in study.runs.items()}
+    table = {**study_table(study), "notes": notes}
+    out.with_suffix(".json").write_text(json.dumps(table, indent=2, default=str))
     print_study(study)
     fallback = {n: r.notes.get("fallback_ticks", 0) for n, r in study.runs.items()}
+    latency = notes.get("brnn_realtime", {}).get("stream_latency_p99_ms")
     console.print(
         f"{len(data['actual'])} ticks ({provenance.get('ended')}), fallback ticks "
-        f"{fallback}; data: {out.with_suffix('.npz')}; figure: {figure}; table: "
-        f"{out.with_suffix('.md')}"
+        f"{fallback}"
+        + ("" if latency is None else f", BRNN stream latency p99 {latency:.0f} ms")
+        + f"; data: {out.with_suffix('.npz')}; figure: {figure}; table: {out.with_suffix('.md')}"
     )
