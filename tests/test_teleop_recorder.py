@@ -206,3 +206,32 @@ def test_live_gate_one_source_and_the_input_going_away():
     assert not scripted.input_gone(_sp("ok")) and not any(
         scripted.input_gone(_sp("input_lost")) for _ in range(2 * INPUT_GONE_TICKS)
     )
+
+
+def test_teleop_study_compares_runs_on_the_same_q_d_samples():
+    """Two runs of one stream that lost different samples (robot ticks skipped on a loaded
+    host) are compared sample by sample, not row by row (the walkthrough's table compared
+    the baseline against q_d shifted by up to 1.3 s)."""
+    from services.coordinator.runs.teleop import RealtimeRun, teleop_study
+    from services.coordinator.science.realtime import RealtimeRecord
+
+    q_d = ARM.home + np.linspace(0, 0.5, 200)[:, None] * (np.arange(7) == 3)
+
+    def run(played: list[int], lag: int) -> RealtimeRun:
+        rec = RealtimeRecord()
+        for n in played:  # this run tracks q_d `lag` samples late
+            rec.desired.append(q_d[n]), rec.feedforward.append(q_d[n])
+            rec.command.append(q_d[n]), rec.actual.append(q_d[max(n - lag, 0)])
+            rec.fallback.append(False), rec.index.append(n)
+        return RealtimeRun(rec, q_d, np.array([]))
+
+    runs = {
+        "brnn_realtime": run([n for n in range(200) if n % 7], lag=0),  # every 7th lost
+        "baseline": run(list(range(30)) + list(range(60, 200)), lag=2),  # 30 lost in a row
+    }
+    study = teleop_study(runs, 0.4, {}, "t")
+    common = [n for n in range(200) if n % 7 and not 30 <= n < 60]
+    assert np.array_equal(study.desired, q_d[common])
+    assert study.runs["brnn_realtime"].error.linf.max() == 0.0  # compared with its own q_d
+    step = 0.5 / 199
+    assert np.isclose(study.runs["baseline"].error.linf[3], 2 * step)  # its lag, no more

@@ -355,7 +355,9 @@ def _baseline_replay(env: Live, run, runs: dict, gain: float, lookahead: int) ->
 
     try:
         env.robot.reset(load_arm().home)
-        replay = run_baseline_replay(env, run.desired_stream, gain, lookahead)
+        replay = run_baseline_replay(
+            env, run.desired_stream, gain, lookahead, stream_index=run.stream_index
+        )
     except KeyboardInterrupt:
         console.print("baseline replay skipped (Ctrl-C)")
         return

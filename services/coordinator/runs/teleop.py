@@ -96,6 +96,7 @@ class RealtimeRun:
     lost: dict = field(default_factory=dict)  # samples lost per hop
     ended: str = ""  # why the run ended ("script", "duration", "Ctrl-C", "teleop gone", ...)
     source: str = ""  # the teleop instance whose q_d was recorded
+    stream_index: np.ndarray | None = None  # the teleop's tick of each desired_stream row
 
 
 @dataclass
@@ -246,10 +247,12 @@ def _record_from_states(
     desired: dict[int, np.ndarray],
     feedforward: dict[int, np.ndarray],
     use_feedforward: bool,
+    sample_of: Callable[[int], int] = int,
 ) -> tuple[RealtimeRecord, dict[int, JointState]]:
     """The run as the robot played it: the first state that applied index n (command_seq)
     gives q_c(n) (after safety) and the response q one tick later. Indices whose q_d never
-    arrived (the robot held) have no row, so rows follow the received q_d stream."""
+    arrived (the robot held) have no row, so rows follow the received q_d stream; each
+    row's `index` is sample_of(n), the q_d sample it played."""
     applied: dict[int, JointState] = {}
     for _, s in states:
         if s.command_seq in desired and s.command_seq not in applied:
@@ -275,6 +278,7 @@ def _record_from_states(
         record.command.append(s.applied)
         record.actual.append(s.position)
         record.fallback.append(late)
+        record.index.append(sample_of(n))
     return record, applied
 
 
@@ -447,6 +451,7 @@ class _CompensatedRun:
             record, stream, np.array(self.latencies),
             mode="robot" if self.robot else "coordinator", delay_ticks=self.delay,
             timing=timing, lost=lost, source=self.gate.source,
+            stream_index=np.array(self.order, dtype=np.int64),
         )  # fmt: skip
 
 
@@ -576,12 +581,14 @@ def run_baseline_replay(
     lookahead: int,
     slack: int = DEFAULT_SLACK,
     feedforward: np.ndarray | None = None,
+    stream_index: np.ndarray | None = None,
 ) -> RealtimeRun:
     """The same q_d stream at 100 Hz with q_f = q_d, the law where the compensated run had
     it, on the same delayed reference (lookahead + `slack` ticks), paced by the drift-free
     loop. Ctrl-C stops it early and keeps what was replayed (`ended` says so). With
     `feedforward` (row n for q_d row n, computed beforehand) the replay plays that q_f
-    instead. Ticks the robot had no q_d for (it held) are the record's fallback ticks."""
+    instead. Ticks the robot had no q_d for (it held) are the record's fallback ticks.
+    `stream_index` (the compensated run's) names each row's q_d sample in the record."""
     robot = robot_mode(env)
     delay = lookahead + slack
     joints = len(env.robot.info().joint_names)
@@ -605,7 +612,7 @@ def run_baseline_replay(
     finally:
         pub.undeclare()
         states.close()
-    record = _replay_record(robot, states, tracker, desired_stream, feedforward)
+    record = _replay_record(robot, states, tracker, desired_stream, feedforward, stream_index)
     return RealtimeRun(
         record, desired_stream, np.array([]), mode="robot" if robot else "coordinator",
         delay_ticks=delay, ended=ended,
@@ -682,11 +689,13 @@ def _replay_record(
     tracker: CompensatedTracker,
     desired: np.ndarray,
     feedforward: np.ndarray | None,
+    stream_index: np.ndarray | None,
 ) -> RealtimeRecord:
     if robot:
         use_ff = feedforward is not None
         ff = dict(enumerate(feedforward)) if use_ff else {}
-        return _record_from_states(states.log, dict(enumerate(desired)), ff, use_ff)[0]
+        sample_of = int if stream_index is None else (lambda i: int(stream_index[i]))
+        return _record_from_states(states.log, dict(enumerate(desired)), ff, use_ff, sample_of)[0]
     if len(desired):
         tracker.finish(states.position if states.position is not None else desired[-1])
     return tracker.record
@@ -762,7 +771,8 @@ def run_teleop_study(
         + "; replaying baseline"
     )  # fmt: skip
     env.robot.reset(arm.home)
-    baseline = run_baseline_replay(env, compensated.desired_stream, gain, lookahead, slack)
+    stream, index = compensated.desired_stream, compensated.stream_index
+    baseline = run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
     runs = {"baseline": baseline}
     if "linear" in env.inference.info().models:
         # The linear FIR sees the same centred window as the streaming BRNN, so filtering the
@@ -772,7 +782,7 @@ def run_teleop_study(
         q_f = env.inference.filter(compensated.desired_stream, model="linear").feedforward
         env.robot.reset(arm.home)
         runs["linear"] = run_baseline_replay(
-            env, compensated.desired_stream, gain, lookahead, slack, feedforward=q_f
+            env, stream, gain, lookahead, slack, feedforward=q_f, stream_index=index
         )
     runs["brnn_realtime"] = compensated
     provenance = {
@@ -787,6 +797,20 @@ def run_teleop_study(
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
 
 
+def _aligned(arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
+    """Every run's rows at the q_d samples all of them played (by `index`), so row i of each
+    is one and the same q_d sample; runs without indices are left as they are (rows)."""
+    if any(len(a["index"]) != len(a["actual"]) or not len(a["index"]) for a in arrays.values()):
+        return arrays
+    common = set.intersection(*(set(a["index"].tolist()) for a in arrays.values()))
+    out = {}
+    for name, a in arrays.items():
+        keep = np.isin(a["index"], list(common))
+        order = np.argsort(a["index"][keep], kind="stable")
+        out[name] = {k: v[keep][order] for k, v in a.items()}
+    return out
+
+
 def teleop_study(
     runs: dict[str, RealtimeRun], gain: float, provenance: dict, title: str
 ) -> StudyResult:
@@ -794,7 +818,7 @@ def teleop_study(
     to the shortest; the compensated run adds its lost samples, reference delay, stream
     latency and events. The scripted study and the live session both use it."""
     arm = load_arm()
-    arrays = {name: run.record.arrays() for name, run in runs.items()}
+    arrays = _aligned({name: run.record.arrays() for name, run in runs.items()})
     n = min(len(a["actual"]) for a in arrays.values())
     desired = next(iter(arrays.values()))["desired"][:n]
     study = StudyResult(

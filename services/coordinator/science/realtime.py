@@ -32,6 +32,9 @@ class RealtimeRecord:
     actual: list[np.ndarray] = field(default_factory=list)  # q measured one tick after
     fallback: list[bool] = field(default_factory=list)  # True: q_f(a) missing, baseline used
     events: list[str] = field(default_factory=list)  # human-readable fallback / resume log
+    # which q_d sample each row is (the teleop's tick), where known: runs of one stream
+    # that lost different samples (a robot tick skipped on a loaded host) align on it
+    index: list[int] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         n = len(self.actual)  # the last command may not have a measurement yet
@@ -41,6 +44,7 @@ class RealtimeRecord:
             "command": np.array(self.command[:n]),
             "actual": np.array(self.actual[:n]),
             "fallback": np.array(self.fallback[:n], bool),
+            "index": np.array(self.index[:n], dtype=np.int64),
         }
 
 
