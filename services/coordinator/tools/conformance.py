@@ -420,6 +420,8 @@ def _stream_feedforward(
     sent: dict[int, float] = {}
 
     def work(n: int, _now: float) -> bool:
+        if n >= plan.n_ticks:  # a stall longer than run_periodic's catch-up skipped past the end
+            return True
         ff = None if n in plan.late else plan.q_f[n]
         msg = FeedforwardCommand(
             seq=n + 1, stamp=time.time(), index=n, desired=plan.q_d[n], feedforward=ff,
