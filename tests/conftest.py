@@ -9,6 +9,7 @@ module, scope="module"); everything else gets a fresh router per test.
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -16,6 +17,11 @@ from dataclasses import dataclass
 import pytest
 
 from shared.transport import Router, ZenohSettings, free_port
+
+# A test run started in the background by a non-interactive shell (`pytest &`, nohup, some CI
+# runners) inherits SIGINT ignored, and Python then never raises KeyboardInterrupt; the tests
+# of what Ctrl-C does (in this process and in the children it starts) need the default.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @dataclass(frozen=True)
