@@ -10,10 +10,8 @@ from pathlib import Path
 COORDINATOR = Path(__file__).resolve().parents[1] / "services" / "coordinator"
 MAX_LINES = 60  # no function over ~60 lines in the coordinator: each reads in one screen
 
-# Work in flight this session on these, by others: to be removed when they land.
-ALLOWED = (  # paths under services/coordinator, fnmatch patterns
-    "cli/demo.py",  # demo (the lead)
-)
+# Paths under services/coordinator (fnmatch patterns) exempt from the limit: none today.
+ALLOWED: tuple[str, ...] = ()
 
 
 def long_functions(root: Path, max_lines: int = MAX_LINES) -> Iterator[tuple[str, str, int]]:
@@ -54,5 +52,4 @@ def test_the_length_check_counts_def_to_last_line(tmp_path: Path) -> None:
     (tmp_path / "pkg" / "m.py").write_text("".join(source))
     found = {(rel, name): n for rel, name, n in long_functions(tmp_path)}
     assert found == {("pkg/m.py", "long"): 61, ("pkg/m.py", "outer"): 61}
-    assert _allowed("cli/demo.py")
-    assert not _allowed("cli/deploy.py") and not _allowed("tools/conformance.py")
+    assert not _allowed("cli/demo.py") and not _allowed("tools/conformance.py")

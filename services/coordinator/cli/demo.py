@@ -117,22 +117,9 @@ def demo(
 ) -> None:
     """Start services, collect, train both models, run all four studies, write the report."""
     c = ctx.obj
-    base = FULL if full else QUICK
-    scale = Scale(
-        n_random=base.n_random if n_random is None else n_random,
-        n_sinusoid=base.n_sinusoid if n_sinusoid is None else n_sinusoid,
-        length=base.length if length is None else length,
-        forward_iterations=base.forward_iterations if iterations is None else iterations,
-        inverse_iterations=base.inverse_iterations if iterations is None else iterations,
-    )
+    scale = _scale(FULL if full else QUICK, n_random, n_sinusoid, length, iterations)
     paths = c.paths
-    if fresh:
-        for sub in (paths.train_dataset.parent, paths.models, paths.studies, paths.report):
-            shutil.rmtree(sub, ignore_errors=True)
-    dataset_dir = default_dataset(c)
-    models = paths.models.resolve()
-    models.mkdir(parents=True, exist_ok=True)
-    paths.report.mkdir(parents=True, exist_ok=True)
+    dataset_dir, models = _prepare(c, fresh)
     t_start = time.perf_counter()
     console.print(
         f"flextrack demo ({'paper' if full else 'reduced'} scale): {scale}; workdir {c.workdir}"
@@ -159,6 +146,29 @@ def demo(
     _report(c, dataset_dir, results, provenance | {"scale": scale_name, "gain": gain})
     minutes = (time.perf_counter() - t_start) / 60
     console.print(f"demo finished in {minutes:.1f} min; report: {paths.report / 'tables.md'}")
+
+
+def _scale(base: Scale, n_random, n_sinusoid, length, iterations) -> Scale:
+    """The base scale with the command line's overrides (None: keep the base's)."""
+    return Scale(
+        n_random=base.n_random if n_random is None else n_random,
+        n_sinusoid=base.n_sinusoid if n_sinusoid is None else n_sinusoid,
+        length=base.length if length is None else length,
+        forward_iterations=base.forward_iterations if iterations is None else iterations,
+        inverse_iterations=base.inverse_iterations if iterations is None else iterations,
+    )
+
+
+def _prepare(c, fresh: bool) -> tuple[Path, Path]:
+    """The dataset and models directories (created); --fresh empties every step's output."""
+    paths = c.paths
+    if fresh:
+        for sub in (paths.train_dataset.parent, paths.models, paths.studies, paths.report):
+            shutil.rmtree(sub, ignore_errors=True)
+    models = paths.models.resolve()
+    models.mkdir(parents=True, exist_ok=True)
+    paths.report.mkdir(parents=True, exist_ok=True)
+    return default_dataset(c), models
 
 
 def _collect(ctx: typer.Context, dataset_dir: Path, scale: Scale, emulators: int) -> str:
