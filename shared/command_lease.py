@@ -64,6 +64,7 @@ class CommandLease:
     _in_flight: dict[str, int] = field(default_factory=dict)  # client -> requests running
     _refused: bool = False  # a refusal since the last state (FLAG_NOT_COMMANDER)
     refusals: dict[str, int] = field(default_factory=dict)  # client -> commands refused
+    _reported: set[str] = field(default_factory=set)  # refused clients `admit` reported
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def _expire(self, now: float) -> None:
@@ -110,9 +111,23 @@ class CommandLease:
             self._expire(now)
             return self.holder
 
+    def admit(self, client: str, now: float) -> tuple[bool, str]:
+        """`claim` for streamed commands, which have no reply to refuse through: (admitted,
+        why not). The reason is given once per refused client until a commander's token goes
+        ("" after), so a refused stream is logged once, not at 100 Hz."""
+        try:
+            self.claim(client, now)
+            return True, ""
+        except ValueError as exc:  # NotCommander included: flagged on the next state
+            with self._lock:
+                first = client not in self._reported
+                self._reported.add(client)
+            return False, str(exc) if first else ""
+
     def token_gone(self, client: str) -> None:
         """A commander's liveliness token went: if it held the lease, the lease is free."""
         with self._lock:
+            self._reported.clear()
             if self.holder == client:
                 self.holder = ""
 

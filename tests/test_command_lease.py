@@ -56,3 +56,15 @@ def test_request_claims_eagerly_and_refuses_bad_ids():
         with pytest.raises(ValueError):
             lease.claim(bad, now=0.0)
     assert lease.current(0.1) == "alice"
+
+
+def test_admit_gives_a_refused_streams_reason_once_until_a_token_goes() -> None:
+    lease = CommandLease(timeout_s=1.0)
+    assert lease.admit("alpha-1", 0.0) == (True, "")
+    admitted, why = lease.admit("beta-2", 0.1)
+    assert not admitted and "alpha-1" in why
+    assert lease.admit("beta-2", 0.2) == (False, "")  # refused again, reported once
+    lease.token_gone("alpha-1")
+    assert lease.admit("beta-2", 0.3) == (True, "")
+    admitted, why = lease.admit("alpha-1", 0.4)
+    assert not admitted and "beta-2" in why  # the report was re-armed by the token's departure

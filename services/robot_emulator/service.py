@@ -102,7 +102,6 @@ class EmulatorCore:
         )  # fmt: skip
         self.lease = CommandLease(c.lease_timeout_s)
         self._fallback = False  # JointCommand.fallback of the current real-time target
-        self._refusal_logged: set[str] = set()  # log each refused client once per lease
         self.lock = threading.Lock()
         self._busy, self._busy_since = "", 0.0  # what holds the lock in lockstep, since when
         self.mode = "realtime"
@@ -187,20 +186,15 @@ class EmulatorCore:
 
     def _claim(self, client: str, what: str) -> bool:
         """A streamed command's lease check; False (logged once per client) if refused."""
-        try:
-            self.lease.claim(client, time.monotonic())
-            return True
-        except ValueError as exc:  # NotCommander included: flagged on the next state
-            if client not in self._refusal_logged:
-                self._refusal_logged.add(client)
-                log.warning("%s %s", what, exc)
-            return False
+        admitted, why = self.lease.admit(client, time.monotonic())
+        if why:
+            log.warning("%s %s", what, why)
+        return admitted
 
     def commander_token(self, client: str, present: bool) -> None:
         """A commander's liveliness token came or went (ServiceWatcher callback)."""
         if not present:
             self.lease.token_gone(client)
-            self._refusal_logged.clear()
 
     # handlers ----------------------------------------------------------------------------
     def info(self, _req: InfoRequest) -> RobotInfo:

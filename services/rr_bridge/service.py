@@ -52,7 +52,6 @@ class Handlers:
 
     def __init__(self, bridge: Bridge, desc: ArmDescription):
         self.bridge, self.desc = bridge, desc
-        self._refusal_logged: set[str] = set()  # log each refused client once per lease
 
     def _lease(self, client: str, what: str):
         """The command lease held for one request; RequestRejected("busy") if another has it."""
@@ -67,18 +66,13 @@ class Handlers:
         """ServiceWatcher callback: a departed holder frees the lease at once."""
         if not present:
             self.bridge.lease.token_gone(inst.instance)
-            self._refusal_logged.clear()
 
     def _claim(self, client: str, what: str) -> bool:
         """A streamed command's lease check; False (logged once per client) if refused."""
-        try:
-            self.bridge.lease.claim(client, time.monotonic())
-            return True
-        except ValueError as exc:  # NotCommander included: flagged on the next state
-            if client not in self._refusal_logged:
-                self._refusal_logged.add(client)
-                log.warning("%s %s", what, exc)
-            return False
+        admitted, why = self.bridge.lease.admit(client, time.monotonic())
+        if why:
+            log.warning("%s %s", what, why)
+        return admitted
 
     def command(self, msg: JointCommand, _key: str) -> None:
         if not self._claim(msg.client, f"command seq {msg.seq}"):
