@@ -48,3 +48,15 @@ def zenoh_router() -> Iterator[ZenohRouter]:
 def module_router() -> Iterator[ZenohRouter]:
     with loopback_router() as router:
         yield router
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread for the test: 2 OpenMP threads on a busy 2-core machine are many
+    times slower than 1 (modules opt in with `pytestmark = usefixtures(...)`)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

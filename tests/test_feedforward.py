@@ -14,13 +14,7 @@ from services.inference.feedforward import StreamingFilter, brnn_filter
 ATOL = 2e-5  # float32 model: batch-1 and batched GRU kernels round differently
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """2 OpenMP threads on a busy 2-core machine are many times slower than 1."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -22,13 +22,7 @@ from services.inference.ilc import (
     run_ilc,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def _jacobian(model, u: np.ndarray, stride: int) -> WindowJacobian:

@@ -21,14 +21,7 @@ from services.inference.ilc import (
 )
 from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """2 OpenMP threads on a busy 2-core machine are many times slower than 1."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def test_model_gradient_matches_finite_differences():
