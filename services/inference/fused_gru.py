@@ -49,48 +49,11 @@ class GruStackFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool):
-        H3, T, B = gi0.shape[1:]
-        S, H, H2 = w_hh.shape[0], H3 // 3, 2 * H3 // 3
-        W = T + S - 1 if feed else T
         save = ctx.needs_input_grad[0] or any(ctx.needs_input_grad[1:5])
-        states = gi0.new_zeros(W + 1, S, H, B)  # states[s + 1]: after wave s
-        acts = gi0.new_empty(W if save else 1, S, H3, B)  # r, z (sigmoid), n (tanh)
-        ghs = gi0.new_empty(W if save else 1, S, H3, B)  # W_hh h + [0, 0, b_hn]
-        inp = gi0.new_empty(W, S - 1, H, B) if feed and masks is not None else None
-        G = gi0.new_empty(S, H3, B)  # this wave's input projections (feed mode)
-        b_gh = torch.cat([torch.zeros(S, H2, dtype=b_hn.dtype), b_hn], 1)[:, :, None]
-        b_gh = b_gh.expand(S, H3, B).contiguous()  # addmm copies a contiguous bias fastest
-        b_in = b_up[:, :, None].expand(S - 1, H3, B).contiguous() if feed else None
-        for s in range(W):
-            lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
-            k = s if save else 0
-            h = states[s, lo:hi]
-            if feed:
-                if lo == 0:
-                    G[0].copy_(gi0[0, :, s])
-                a = max(lo, 1)
-                if a < hi:  # layers a..hi-1 take the states of layers a-1..hi-2
-                    x = states[s, a - 1 : hi - 1]
-                    if inp is not None:
-                        x = torch.mul(masks[s, a - 1 : hi - 1], x, out=inp[s, a - 1 : hi - 1])
-                    torch.baddbmm(b_in[a - 1 : hi - 1], w_up[a - 1 : hi - 1], x, out=G[a:hi])
-                g = G[lo:hi]
-            else:
-                g = gi0[:, :, s]
-            gh = ghs[k, lo:hi]
-            torch.baddbmm(b_gh[lo:hi], w_hh[lo:hi], h, out=gh)
-            act = acts[k, lo:hi]
-            rz = act[:, :H2]
-            torch.add(g[:, :H2], gh[:, :H2], out=rz)
-            rz.sigmoid_()
-            n = act[:, H2:]
-            torch.addcmul(g[:, H2:], act[:, :H], gh[:, H2:], out=n)
-            n.tanh_()
-            torch.lerp(n, h, act[:, H:H2], out=states[s + 1, lo:hi])  # n + z (h - n)
-        out = states[S : S + T, S - 1].clone() if feed else states[1:].clone()
+        out, saved = _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed, save)
         if save:
-            ctx.save_for_backward(w_hh, w_up, masks, states, acts, ghs, inp)
-            ctx.feed, ctx.T = feed, T
+            ctx.save_for_backward(*saved)
+            ctx.feed, ctx.T = feed, gi0.shape[2]
         return out
 
     @staticmethod
@@ -131,6 +94,51 @@ class GruStackFn(torch.autograd.Function):
                     nxt[a - 1 : hi - 1].addcmul_(masks[s, a - 1 : hi - 1], d_in)
             dh = nxt
         return (*_grads(ctx, D, states, inp, T), None, None)
+
+
+def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -> tuple:
+    """`GruStackFn`'s forward pass: (output, tensors for its backward or None). Without `save`
+    (no gradient wanted: evaluation, inference) only the states are kept, not every wave's
+    activations: at the evaluation batch those are tens of MB, which cost ~2x the time."""
+    H3, T, B = gi0.shape[1:]
+    S, H, H2 = w_hh.shape[0], H3 // 3, 2 * H3 // 3
+    W = T + S - 1 if feed else T
+    states = gi0.new_zeros(W + 1, S, H, B)  # states[s + 1]: after wave s
+    acts = gi0.new_empty(W if save else 1, S, H3, B)  # r, z (sigmoid), n (tanh)
+    ghs = gi0.new_empty(W if save else 1, S, H3, B)  # W_hh h + [0, 0, b_hn]
+    inp = gi0.new_empty(W, S - 1, H, B) if feed and masks is not None else None
+    G = gi0.new_empty(S, H3, B)  # this wave's input projections (feed mode)
+    b_gh = torch.cat([torch.zeros(S, H2, dtype=b_hn.dtype), b_hn], 1)[:, :, None]
+    b_gh = b_gh.expand(S, H3, B).contiguous()  # addmm copies a contiguous bias fastest
+    b_in = b_up[:, :, None].expand(S - 1, H3, B).contiguous() if feed else None
+    for s in range(W):
+        lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
+        k = s if save else 0
+        h = states[s, lo:hi]
+        if feed:
+            if lo == 0:
+                G[0].copy_(gi0[0, :, s])
+            a = max(lo, 1)
+            if a < hi:  # layers a..hi-1 take the states of layers a-1..hi-2
+                x = states[s, a - 1 : hi - 1]
+                if inp is not None:
+                    x = torch.mul(masks[s, a - 1 : hi - 1], x, out=inp[s, a - 1 : hi - 1])
+                torch.baddbmm(b_in[a - 1 : hi - 1], w_up[a - 1 : hi - 1], x, out=G[a:hi])
+            g = G[lo:hi]
+        else:
+            g = gi0[:, :, s]
+        gh = ghs[k, lo:hi]
+        torch.baddbmm(b_gh[lo:hi], w_hh[lo:hi], h, out=gh)
+        act = acts[k, lo:hi]
+        rz = act[:, :H2]
+        torch.add(g[:, :H2], gh[:, :H2], out=rz)
+        rz.sigmoid_()
+        n = act[:, H2:]
+        torch.addcmul(g[:, H2:], act[:, :H], gh[:, H2:], out=n)
+        n.tanh_()
+        torch.lerp(n, h, act[:, H:H2], out=states[s + 1, lo:hi])  # n + z (h - n)
+    out = states[S : S + T, S - 1].clone() if feed else states[1:].clone()
+    return out, (w_hh, w_up, masks, states, acts, ghs, inp) if save else None
 
 
 def _coefficients(acts: Tensor, ghs: Tensor, h_prev: Tensor) -> Tensor:
@@ -215,6 +223,16 @@ def _project(y: Tensor, w_ih: Tensor, bias: Tensor) -> Tensor:
     return torch.addmm(bias[:, None], w_ih, y.reshape(D, T * B)).view(-1, T, B)
 
 
+def _stack(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool) -> Tensor:
+    """`GruStackFn.apply`, or its forward pass alone when no gradient can be wanted (under
+    no_grad an autograd.Function still reports its inputs as needing gradients, so it would
+    keep every wave's activations)."""
+    args = (gi0, w_hh, b_hn, w_up, b_up)
+    if torch.is_grad_enabled() and any(a.requires_grad for a in args):
+        return GruStackFn.apply(*args, masks, feed)
+    return _stack_forward(*args, masks, feed, False)[0]
+
+
 def gru_sequence(gru: nn.GRU, x: Tensor) -> Tensor:
     """`gru(x)[0]` for a batch-first `nn.GRU` without initial state, with `GruStackFn`:
     x (B, T, D) -> outputs (B, T, H * directions), the module's own parameters and dropout."""
@@ -233,7 +251,7 @@ def gru_sequence(gru: nn.GRU, x: Tensor) -> Tensor:
         masks = None
         if p > 0 and L > 1:
             masks = _mask(x.new_empty(T + L - 1, L - 1, gru.hidden_size, B), p)
-        out = GruStackFn.apply(gi0, w_hh, b_hn, w_up, b_up, masks, True)  # (T, H, B)
+        out = _stack(gi0, w_hh, b_hn, w_up, b_up, masks, True)  # (T, H, B)
         return out.permute(2, 0, 1)
     for k in range(L):
         if k > 0 and p > 0:
@@ -241,6 +259,6 @@ def gru_sequence(gru: nn.GRU, x: Tensor) -> Tensor:
         f, b = _params(gru, f"l{k}"), _params(gru, f"l{k}_reverse")
         gi0 = torch.stack([_project(y, f[0], f[2]), _project(y, b[0], b[2]).flip(1)])
         w_hh, b_hn = torch.stack([f[1], b[1]]), torch.stack([f[3], b[3]])
-        out = GruStackFn.apply(gi0, w_hh, b_hn, w_hh[:0], b_hn[:0], None, False)  # (T, 2, H, B)
+        out = _stack(gi0, w_hh, b_hn, w_hh[:0], b_hn[:0], None, False)  # (T, 2, H, B)
         y = torch.cat([out[:, 0], out[:, 1].flip(0)], 1).permute(1, 0, 2)  # (2H, T, B)
     return y.permute(2, 1, 0)
