@@ -8,7 +8,14 @@ import pytest
 import torch
 from torch import nn
 
-from services.inference.fused_gru import GruStackFn, _params, _project, dropout, gru_sequence
+from services.inference.fused_gru import (
+    GruStackFn,
+    _mask,
+    _params,
+    _project,
+    dropout,
+    gru_sequence,
+)
 from services.inference.models import ModelConfig, build_model
 
 
@@ -127,3 +134,28 @@ def test_dropout_masks_act_on_the_inputs_of_the_upper_layers() -> None:
         ),
         (x[:2, :4].detach().requires_grad_(),),
     )
+
+
+def test_half_dropout_mask_from_random_bits_is_bernoulli_half_like_rand_like() -> None:
+    # p = 0.5 takes the bit path of `_mask`, any other p the `rand_like` reference: both must
+    # keep half of the elements scaled by 2, with no correlation between neighbouring elements
+    # (bits of one draw sit next to each other) or along the batch
+    torch.manual_seed(7)
+    like = torch.empty(53, 3, 16, 256)
+    fast = _mask(like, 0.5)
+    torch.manual_seed(7)
+    ref = torch.rand_like(like).ge_(0.5).to(like.dtype).mul_(2.0)
+    assert fast.shape == like.shape and fast.dtype == like.dtype
+    assert set(fast.unique().tolist()) == {0.0, 2.0}
+    for m in (fast, ref):
+        kept = (m > 0).double().flatten()
+        assert abs(float(kept.mean()) - 0.5) < 0.003  # 651k draws: 4 sigma
+        c = kept - kept.mean()
+        for lag in (1, 15, 16, 17, 256):
+            corr = float((c[:-lag] * c[lag:]).mean() / c.var())
+            assert abs(corr) < 0.006, (lag, corr)
+    torch.manual_seed(7)
+    assert torch.equal(fast, _mask(like, 0.5))  # seeded: reproducible
+    assert not torch.equal(fast, _mask(like, 0.5))
+    odd = torch.empty(5, 3)  # not a multiple of 16 elements: the rand_like path
+    assert set(_mask(odd, 0.5).unique().tolist()) <= {0.0, 2.0}

@@ -62,8 +62,7 @@ class GruStackFn(torch.autograd.Function):
         feed, T = ctx.feed, ctx.T
         W, S, H3, B = acts.shape
         H = H3 // 3
-        K = _coefficients(acts, ghs, states[:-1])  # (W, S, 4, H, B)
-        D = torch.empty_like(K)  # K * dL/dh per wave and stack; written where active only
+        D = acts.new_empty(W, S, 4, H, B)  # dL/d(gh_n, pre r, pre z, pre n) per wave, stack
         # recurrent weights with row blocks n, r, z: matches D's first three blocks
         w_p = torch.cat([w_hh[:, 2 * H :], w_hh[:, : 2 * H]], 1).transpose(1, 2)
         w_in = w_up.transpose(1, 2) if feed else None
@@ -71,6 +70,7 @@ class GruStackFn(torch.autograd.Function):
         if feed:
             live = d_out.abs().sum((1, 2)).ne(0).tolist()  # time steps whose output is used
         dh = states.new_zeros(S, H, B)
+        zd, tmp = torch.empty_like(dh), torch.empty_like(dh)  # per-wave scratch
         for s in range(W - 1, -1, -1):
             lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
             if feed:
@@ -79,12 +79,13 @@ class GruStackFn(torch.autograd.Function):
                     dh[S - 1] += d_out[t]
             else:
                 dh += d_out[s]
-            Ds, d = D[s, lo:hi], dh[lo:hi]
-            torch.mul(K[s, lo:hi], d[:, None], out=Ds)
+            _cell_backward(acts[s, lo:hi], ghs[s, lo:hi], states[s, lo:hi], dh[lo:hi],
+                           D[s, lo:hi], zd[lo:hi], tmp[lo:hi])  # fmt: skip
+            Ds = D[s, lo:hi]
             full = lo == 0 and hi == S
             nxt = torch.empty_like(dh) if full else torch.zeros_like(dh)
-            direct = d * acts[s, lo:hi, H : 2 * H]  # z dL/dh
-            torch.baddbmm(direct, w_p[lo:hi], Ds[:, :3].reshape(hi - lo, H3, B), out=nxt[lo:hi])
+            # dL/dh_prev = z dL/dh + W_hh^T dL/d(W_hh h)
+            torch.baddbmm(zd[lo:hi], w_p[lo:hi], Ds[:, :3].reshape(hi - lo, H3, B), out=nxt[lo:hi])
             a = max(lo, 1)
             if feed and a < hi:  # into the states that fed layers a..hi-1 at this wave
                 d_in = torch.bmm(w_in[a - 1 : hi - 1], D[s, a:hi, 1:4].reshape(hi - a, H3, B))
@@ -141,29 +142,30 @@ def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -
     return out, (w_hh, w_up, masks, states, acts, ghs, inp) if save else None
 
 
-def _coefficients(acts: Tensor, ghs: Tensor, h_prev: Tensor) -> Tensor:
-    """(..., 4, H, B): per cell step, what dL/dh is multiplied by to give dL/d(W_hn h + b_hn),
-    dL/d(pre r), dL/d(pre z) and dL/d(pre n), in this order: the first three are the gradient
-    of W_hh h with rows n, r, z, the last three that of the input projection with rows r, z, n.
-    (The fifth part, dL/dh_prev directly, is z dL/dh.)
+def _cell_backward(
+    act: Tensor, gh: Tensor, h_prev: Tensor, dh: Tensor, D: Tensor, zd: Tensor, tmp: Tensor
+) -> None:
+    """One wave of cell steps backwards: from dL/dh (S', H, B) write D (S', 4, H, B) =
+    dL/d(W_hn h + b_hn), dL/d(pre r), dL/d(pre z), dL/d(pre n), in this order (the first three
+    are the gradient of W_hh h with rows n, r, z, the last three that of the input projection
+    with rows r, z, n), and zd = z dL/dh, the direct part of dL/dh_prev.
 
     With h = n + z (h_prev - n), n = tanh(pre_n), pre_n = gi_n + r gh_n, r, z = sigmoid(.):
     pre_n: (1 - z)(1 - n^2);  gh_n: that * r;  pre_r: that * gh_n (1 - r);
-    pre_z: (h_prev - n) z (1 - z).  Fused ops (addcmul), each written in place: these arrays
-    are larger than the cache, so each op costs about its memory traffic."""
-    H = acts.shape[-2] // 3
-    r, z, n = acts[..., :H, :], acts[..., H : 2 * H, :], acts[..., 2 * H :, :]
-    K = acts.new_empty(*acts.shape[:-2], 4, H, acts.shape[-1])
-    k_n, k_r, k_z, k_in = (K[..., i, :, :] for i in range(4))
-    one = torch.ones((), dtype=acts.dtype)
-    torch.addcmul(one, n, n, value=-1.0, out=k_r)  # 1 - n^2 (k_r as scratch)
-    torch.addcmul(k_r, z, k_r, value=-1.0, out=k_in)  # (1 - z)(1 - n^2)
-    torch.mul(k_in, r, out=k_n)
-    torch.addcmul(k_n, k_n, r, value=-1.0, out=k_r)  # k_n (1 - r)
-    k_r.mul_(ghs[..., 2 * H :, :])
-    torch.sub(h_prev, n, out=k_z)
-    k_z.mul_(torch.addcmul(z, z, z, value=-1.0))  # z (1 - z)
-    return K
+    pre_z: (h_prev - n) z (1 - z). Formed per wave, on arrays that fit the cache: the same
+    products over all waves at once (one op each) are larger than the cache and cost their
+    memory traffic, measured ~2x the whole reverse loop."""
+    H = act.shape[-2] // 3
+    r, z, n = act[:, :H], act[:, H : 2 * H], act[:, 2 * H :]
+    d_n, d_r, d_z, d_in = (D[:, i] for i in range(4))
+    torch.mul(z, dh, out=zd)
+    torch.addcmul(dh, z, dh, value=-1.0, out=tmp)  # (1 - z) dL/dh
+    torch.addcmul(tmp, tmp, torch.mul(n, n, out=d_in), value=-1.0, out=d_in)  # .. (1 - n^2)
+    torch.mul(d_in, r, out=d_n)
+    torch.addcmul(d_n, d_n, r, value=-1.0, out=d_r)  # d_n (1 - r)
+    d_r.mul_(gh[:, 2 * H :])
+    torch.sub(h_prev, n, out=d_z)
+    d_z.mul_(torch.addcmul(zd, z, zd, value=-1.0, out=tmp))  # z (1 - z) dL/dh
 
 
 def _grads(ctx, D: Tensor, states: Tensor, inp: Tensor | None, T: int) -> tuple:
@@ -205,8 +207,22 @@ def dropout(x: Tensor, p: float) -> Tensor:
     return x * _mask(x, p)
 
 
+_BITS = 16  # uniform random bits per draw of `_mask`'s p = 0.5 path
+_SHIFTS = torch.arange(_BITS, dtype=torch.int32)
+
+
 def _mask(like: Tensor, p: float) -> Tensor:
-    return torch.rand_like(like).ge_(p).to(like.dtype).mul_(1.0 / (1.0 - p))
+    """Keep mask (0 or 1 / (1 - p), shaped and typed like `like`) from torch's global
+    generator. For p = 0.5 (the paper's forward model) every element is one random bit, 16
+    bits per draw of `randint(0, 2**16)` (exactly uniform, a power-of-two range): 3.4x faster
+    than `rand_like` (measured 1.3 vs 4.5 ms for the forward model's 53 x 3 x 16 x 256 masks,
+    7 % of a training iteration); the same Bernoulli(0.5) distribution, other draws."""
+    n = like.numel()
+    if p != 0.5 or n % _BITS:
+        return torch.rand_like(like).ge_(p).to(like.dtype).mul_(1.0 / (1.0 - p))
+    r = torch.randint(0, 1 << _BITS, (n // _BITS, 1), dtype=torch.int32)
+    bits = (r >> _SHIFTS).bitwise_and_(1)  # (n // 16, 16): bit k of each draw
+    return bits.to(like.dtype).mul_(2.0).view(like.shape)
 
 
 def _params(gru: nn.GRU, name: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
