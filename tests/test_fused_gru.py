@@ -159,3 +159,19 @@ def test_half_dropout_mask_from_random_bits_is_bernoulli_half_like_rand_like() -
     assert not torch.equal(fast, _mask(like, 0.5))
     odd = torch.empty(5, 3)  # not a multiple of 16 elements: the rand_like path
     assert set(_mask(odd, 0.5).unique().tolist()) <= {0.0, 2.0}
+
+
+@pytest.mark.parametrize("kind", ["forward", "inverse"])
+def test_no_grad_forward_skips_the_saved_activations_and_gives_the_same_output(kind: str) -> None:
+    cfg = dataclasses.replace(ModelConfig.default(kind), window=9)
+    torch.manual_seed(8)
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0.0, 0.3)
+    w = torch.randn(5, cfg.window, cfg.joints)
+    with_graph = model(w)
+    assert with_graph.grad_fn is not None
+    with torch.no_grad():
+        plain = model(w)
+    assert plain.grad_fn is None
+    assert torch.equal(plain, with_graph.detach())

@@ -13,10 +13,10 @@ overhead, not arithmetic. Here the cells of several recurrences advance together
 
 A wave is six fused ops (baddbmm, add, sigmoid, addcmul, tanh, lerp; plus one baddbmm for the
 upper layers' inputs). The backward pass uses that, with the activations fixed, one cell
-step's backward is linear in dL/dh and elementwise apart from W_hh^T: the elementwise
-coefficients of every step are formed in a few large ops first (`_coefficients`), and each
-wave of the reverse loop is one broadcast multiply and one or two baddbmm. Weight gradients
-are then single matmuls over all steps.
+step's backward is elementwise apart from W_hh^T: each wave of the reverse loop is ten
+elementwise ops on arrays that fit the cache (`_cell_backward`) and one or two baddbmm.
+Weight gradients are then single matmuls over all steps. Without gradients (evaluation) the
+forward pass keeps only the states (`_stack`).
 
 Layout: feature-major, (..., features, B), so the r, z, n gates of a cell are row blocks of
 W_hh @ h (no op works on a column slice, measured ~3x slower per op at these sizes) and a
@@ -34,7 +34,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-_N, _R, _Z = 0, 1, 2  # row blocks of the permuted recurrent weights (see _coefficients)
+_N, _R, _Z = 0, 1, 2  # row blocks of the permuted recurrent weights (see _cell_backward)
 
 
 class GruStackFn(torch.autograd.Function):
@@ -79,13 +79,19 @@ class GruStackFn(torch.autograd.Function):
                     dh[S - 1] += d_out[t]
             else:
                 dh += d_out[s]
-            _cell_backward(acts[s, lo:hi], ghs[s, lo:hi], states[s, lo:hi], dh[lo:hi],
-                           D[s, lo:hi], zd[lo:hi], tmp[lo:hi])  # fmt: skip
-            Ds = D[s, lo:hi]
             full = lo == 0 and hi == S
+            act, gh, h, d, Ds, z_d, tm = (
+                (acts[s], ghs[s], states[s], dh, D[s], zd, tmp)
+                if full  # slicing costs ~2 us an op: only where the wavefront is partial
+                else (acts[s, lo:hi], ghs[s, lo:hi], states[s, lo:hi], dh[lo:hi], D[s, lo:hi],
+                      zd[lo:hi], tmp[lo:hi])
+            )  # fmt: skip
+            _cell_backward(act, gh, h, d, Ds, z_d, tm)
             nxt = torch.empty_like(dh) if full else torch.zeros_like(dh)
             # dL/dh_prev = z dL/dh + W_hh^T dL/d(W_hh h)
-            torch.baddbmm(zd[lo:hi], w_p[lo:hi], Ds[:, :3].reshape(hi - lo, H3, B), out=nxt[lo:hi])
+            w = w_p if full else w_p[lo:hi]
+            out = nxt if full else nxt[lo:hi]
+            torch.baddbmm(z_d, w, Ds[:, :3].reshape(hi - lo, H3, B), out=out)
             a = max(lo, 1)
             if feed and a < hi:  # into the states that fed layers a..hi-1 at this wave
                 d_in = torch.bmm(w_in[a - 1 : hi - 1], D[s, a:hi, 1:4].reshape(hi - a, H3, B))
@@ -115,7 +121,8 @@ def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -
     for s in range(W):
         lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
         k = s if save else 0
-        h = states[s, lo:hi]
+        full = lo == 0 and hi == S  # slicing costs ~2 us an op: only where it is partial
+        h = states[s] if full else states[s, lo:hi]
         if feed:
             if lo == 0:
                 G[0].copy_(gi0[0, :, s])
@@ -125,19 +132,23 @@ def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -
                 if inp is not None:
                     x = torch.mul(masks[s, a - 1 : hi - 1], x, out=inp[s, a - 1 : hi - 1])
                 torch.baddbmm(b_in[a - 1 : hi - 1], w_up[a - 1 : hi - 1], x, out=G[a:hi])
-            g = G[lo:hi]
+            g = G if full else G[lo:hi]
         else:
             g = gi0[:, :, s]
-        gh = ghs[k, lo:hi]
-        torch.baddbmm(b_gh[lo:hi], w_hh[lo:hi], h, out=gh)
-        act = acts[k, lo:hi]
+        gh = ghs[k] if full else ghs[k, lo:hi]
+        if full:
+            torch.baddbmm(b_gh, w_hh, h, out=gh)
+        else:
+            torch.baddbmm(b_gh[lo:hi], w_hh[lo:hi], h, out=gh)
+        act = acts[k] if full else acts[k, lo:hi]
         rz = act[:, :H2]
         torch.add(g[:, :H2], gh[:, :H2], out=rz)
         rz.sigmoid_()
         n = act[:, H2:]
         torch.addcmul(g[:, H2:], act[:, :H], gh[:, H2:], out=n)
         n.tanh_()
-        torch.lerp(n, h, act[:, H:H2], out=states[s + 1, lo:hi])  # n + z (h - n)
+        h_new = states[s + 1] if full else states[s + 1, lo:hi]
+        torch.lerp(n, h, act[:, H:H2], out=h_new)  # n + z (h - n)
     out = states[S : S + T, S - 1].clone() if feed else states[1:].clone()
     return out, (w_hh, w_up, masks, states, acts, ghs, inp) if save else None
 

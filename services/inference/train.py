@@ -39,6 +39,7 @@ per 1000 forward iterations, hidden 16) and 5x faster when other processes load 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import math
 import sys
@@ -57,6 +58,27 @@ from services.inference.models import (
 )
 from shared.dataset import Dataset, DatasetError, TrajectoryData
 from shared.robot_description import load_arm
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters (malloc.h)
+
+
+def retain_freed_memory() -> bool:
+    """Make glibc keep freed memory for reuse instead of returning it to the kernel.
+
+    Each training iteration allocates and frees tens of MB of activations in blocks of 0.1-10
+    MB. By default glibc serves such blocks with mmap (or trims them off the heap when freed),
+    so every iteration touches fresh pages: measured 9300 page faults per forward-model
+    iteration, which made it ~1.4x slower (CPU ms per iteration, 1 thread, loaded host:
+    forward 65 -> 36-45, inverse 62 -> 46-60). Blocks up to 32 MB (glibc's largest mmap
+    threshold) now come from the heap, and the heap is not trimmed below 1 GB of free space:
+    the process keeps its peak footprint (~0.3 GB at paper scale). False where there is no
+    glibc (nothing changes)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        ok = libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+    except (OSError, AttributeError):
+        return False
+    return bool(ok)
 
 
 @dataclass(frozen=True)
@@ -124,6 +146,13 @@ class WindowSet:
         return float(((anchor - y) ** 2).mean())
 
 
+def adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
+    """The paper's optimiser. `fused=True`: torch's single-kernel CPU Adam, the same update
+    as the default per-parameter loop (tests/test_training_speed.py) in a fifth of the time
+    (measured 0.09 vs 0.47 ms a step for these models, 1 thread)."""
+    return torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+
+
 def split_by_trajectory(ids: list[str], test_fraction: float, seed: int) -> tuple[list, list]:
     """(train ids, test ids): a seeded shuffle, at least one trajectory on each side."""
     if len(ids) < 2:
@@ -166,6 +195,7 @@ def train(
     on stdout (a parent that trains several models at once draws one bar for all); False: none.
     """
     torch.set_num_threads(max(1, config.threads))
+    retain_freed_memory()
     torch.manual_seed(config.seed)
     trajs = dataset.load_arrays()
     ids = [t.id for t in trajs]
@@ -187,7 +217,7 @@ def train(
         sample(train_set, config.eval_windows),
         sample(test_set, config.eval_windows),
     )
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr)
+    opt = adam(model, config.lr)
     out_std = model.out_std
     history: list[tuple[int, float, float]] = []
     bar = _Progress(progress, config.iterations, kind)
@@ -256,6 +286,7 @@ def benchmark_training(
     (`model.fused = False`). CPU seconds are given too: on a loaded machine they are the
     steadier figure."""
     torch.set_num_threads(max(1, threads))
+    retain_freed_memory()  # as `train` does
     tc = train_config
     evals = tc.iterations // tc.eval_every * 2 * tc.eval_windows
     evals += PAPER_TEST_WINDOWS + tc.final_train_windows
@@ -290,7 +321,7 @@ def _time_training(
     cfg = model.config
     w = torch.randn(batch_size, cfg.window, cfg.joints)
     y = torch.randn(batch_size, cfg.joints)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    opt = adam(model, 1e-3)
     model.train()
     for i in range(iterations + 3):  # 3 warm-up iterations (allocator, thread pool)
         if i == 3:
