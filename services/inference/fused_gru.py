@@ -71,6 +71,15 @@ class GruStackFn(torch.autograd.Function):
             live = d_out.abs().sum((1, 2)).ne(0).tolist()  # time steps whose output is used
         dh = states.new_zeros(S, H, B)
         zd, tmp = torch.empty_like(dh), torch.empty_like(dh)  # per-wave scratch
+        # every wave's views, made in one call per array: a view costs ~2 us, as much as an op
+        cell = (
+            *_waves(acts, (0, H), (H, 2 * H), (2 * H, H3)),  # r, z, n
+            _waves(ghs, (2 * H, H3))[0],  # W_hn h + b_hn
+            states.unbind(0),  # h_prev of wave s: states[s]
+            *(D[:, :, i].unbind(0) for i in range(4)),
+        )
+        d_nrz = D[:, :, :3].reshape(W, S, H3, B).unbind(0)  # for W_hh^T
+        d_rzn = D[:, :, 1:].reshape(W, S, H3, B).unbind(0)  # for the input weights
         for s in range(W - 1, -1, -1):
             lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
             if feed:
@@ -80,27 +89,30 @@ class GruStackFn(torch.autograd.Function):
             else:
                 dh += d_out[s]
             full = lo == 0 and hi == S
-            act, gh, h, d, Ds, z_d, tm = (
-                (acts[s], ghs[s], states[s], dh, D[s], zd, tmp)
-                if full  # slicing costs ~2 us an op: only where the wavefront is partial
-                else (acts[s, lo:hi], ghs[s, lo:hi], states[s, lo:hi], dh[lo:hi], D[s, lo:hi],
-                      zd[lo:hi], tmp[lo:hi])
-            )  # fmt: skip
-            _cell_backward(act, gh, h, d, Ds, z_d, tm)
+            args = [c[s] for c in cell] + [dh, zd, tmp]
+            if not full:  # the wavefront's first and last waves: slice
+                args = [a[lo:hi] for a in args]
+            _cell_backward(*args)
             nxt = torch.empty_like(dh) if full else torch.zeros_like(dh)
             # dL/dh_prev = z dL/dh + W_hh^T dL/d(W_hh h)
-            w = w_p if full else w_p[lo:hi]
-            out = nxt if full else nxt[lo:hi]
-            torch.baddbmm(z_d, w, Ds[:, :3].reshape(hi - lo, H3, B), out=out)
+            if full:
+                torch.baddbmm(zd, w_p, d_nrz[s], out=nxt)
+            else:
+                torch.baddbmm(args[-2], w_p[lo:hi], d_nrz[s][lo:hi], out=nxt[lo:hi])
             a = max(lo, 1)
             if feed and a < hi:  # into the states that fed layers a..hi-1 at this wave
-                d_in = torch.bmm(w_in[a - 1 : hi - 1], D[s, a:hi, 1:4].reshape(hi - a, H3, B))
+                d_in = torch.bmm(w_in[a - 1 : hi - 1], d_rzn[s][a:hi])
                 if masks is None:
                     nxt[a - 1 : hi - 1] += d_in
                 else:
                     nxt[a - 1 : hi - 1].addcmul_(masks[s, a - 1 : hi - 1], d_in)
             dh = nxt
         return (*_grads(ctx, D, states, inp, T), None, None)
+
+
+def _waves(x: Tensor, *rows: tuple[int, int]) -> list[tuple[Tensor, ...]]:
+    """Per row block (lo, hi) of x (W, S, rows, B), the views of every wave."""
+    return [x[:, :, lo:hi].unbind(0) for lo, hi in rows]
 
 
 def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -> tuple:
@@ -118,63 +130,61 @@ def _stack_forward(gi0, w_hh, b_hn, w_up, b_up, masks, feed: bool, save: bool) -
     b_gh = torch.cat([torch.zeros(S, H2, dtype=b_hn.dtype), b_hn], 1)[:, :, None]
     b_gh = b_gh.expand(S, H3, B).contiguous()  # addmm copies a contiguous bias fastest
     b_in = b_up[:, :, None].expand(S - 1, H3, B).contiguous() if feed else None
+    # every wave's views, made in one call per array: a view costs ~2 us, as much as an op
+    h_all = states.unbind(0)
+    gh_all, gh_rz, gh_n = ghs.unbind(0), *_waves(ghs, (0, H2), (H2, H3))
+    act_all, a_rz, a_r, a_z, a_n = acts.unbind(0), *_waves(acts, (0, H2), (0, H), (H, H2), (H2, H3))
+    if feed:
+        g_rz, g_n = (G[:, :H2],) * W, (G[:, H2:],) * W
+    else:
+        g_rz, g_n = gi0[:, :H2].unbind(2), gi0[:, H2:].unbind(2)  # gi0: (S, 3H, T, B)
     for s in range(W):
         lo, hi = (max(0, s - T + 1), min(S, s + 1)) if feed else (0, S)
         k = s if save else 0
-        full = lo == 0 and hi == S  # slicing costs ~2 us an op: only where it is partial
-        h = states[s] if full else states[s, lo:hi]
         if feed:
             if lo == 0:
                 G[0].copy_(gi0[0, :, s])
             a = max(lo, 1)
             if a < hi:  # layers a..hi-1 take the states of layers a-1..hi-2
-                x = states[s, a - 1 : hi - 1]
+                x = h_all[s][a - 1 : hi - 1]
                 if inp is not None:
                     x = torch.mul(masks[s, a - 1 : hi - 1], x, out=inp[s, a - 1 : hi - 1])
                 torch.baddbmm(b_in[a - 1 : hi - 1], w_up[a - 1 : hi - 1], x, out=G[a:hi])
-            g = G if full else G[lo:hi]
-        else:
-            g = gi0[:, :, s]
-        gh = ghs[k] if full else ghs[k, lo:hi]
-        if full:
-            torch.baddbmm(b_gh, w_hh, h, out=gh)
-        else:
-            torch.baddbmm(b_gh[lo:hi], w_hh[lo:hi], h, out=gh)
-        act = acts[k] if full else acts[k, lo:hi]
-        rz = act[:, :H2]
-        torch.add(g[:, :H2], gh[:, :H2], out=rz)
+        v = [h_all[s], h_all[s + 1], gh_all[k], gh_rz[k], gh_n[k], act_all[k], a_rz[k], a_r[k],
+             a_z[k], a_n[k], g_rz[s], g_n[s], b_gh, w_hh]  # fmt: skip
+        if not (lo == 0 and hi == S):  # the wavefront's first and last waves: slice
+            v = [t[lo:hi] for t in v]
+        h, h_new, gh, gh_rz_s, gh_n_s, _, rz, r, z, n, gi_rz, gi_n, bias, w = v
+        torch.baddbmm(bias, w, h, out=gh)
+        torch.add(gi_rz, gh_rz_s, out=rz)
         rz.sigmoid_()
-        n = act[:, H2:]
-        torch.addcmul(g[:, H2:], act[:, :H], gh[:, H2:], out=n)
+        torch.addcmul(gi_n, r, gh_n_s, out=n)
         n.tanh_()
-        h_new = states[s + 1] if full else states[s + 1, lo:hi]
-        torch.lerp(n, h, act[:, H:H2], out=h_new)  # n + z (h - n)
+        torch.lerp(n, h, z, out=h_new)  # n + z (h - n)
     out = states[S : S + T, S - 1].clone() if feed else states[1:].clone()
     return out, (w_hh, w_up, masks, states, acts, ghs, inp) if save else None
 
 
 def _cell_backward(
-    act: Tensor, gh: Tensor, h_prev: Tensor, dh: Tensor, D: Tensor, zd: Tensor, tmp: Tensor
-) -> None:
-    """One wave of cell steps backwards: from dL/dh (S', H, B) write D (S', 4, H, B) =
-    dL/d(W_hn h + b_hn), dL/d(pre r), dL/d(pre z), dL/d(pre n), in this order (the first three
-    are the gradient of W_hh h with rows n, r, z, the last three that of the input projection
-    with rows r, z, n), and zd = z dL/dh, the direct part of dL/dh_prev.
+    r: Tensor, z: Tensor, n: Tensor, gh_n: Tensor, h_prev: Tensor, d_n: Tensor, d_r: Tensor,
+    d_z: Tensor, d_in: Tensor, dh: Tensor, zd: Tensor, tmp: Tensor,
+) -> None:  # fmt: skip
+    """One wave of cell steps backwards: from dL/dh (S', H, B) write d_n = dL/d(W_hn h + b_hn),
+    d_r, d_z, d_in = dL/d(pre r, pre z, pre n) (D's blocks: the first three are the gradient
+    of W_hh h with rows n, r, z, the last three that of the input projection with rows r, z,
+    n), and zd = z dL/dh, the direct part of dL/dh_prev.
 
     With h = n + z (h_prev - n), n = tanh(pre_n), pre_n = gi_n + r gh_n, r, z = sigmoid(.):
     pre_n: (1 - z)(1 - n^2);  gh_n: that * r;  pre_r: that * gh_n (1 - r);
     pre_z: (h_prev - n) z (1 - z). Formed per wave, on arrays that fit the cache: the same
     products over all waves at once (one op each) are larger than the cache and cost their
     memory traffic, measured ~2x the whole reverse loop."""
-    H = act.shape[-2] // 3
-    r, z, n = act[:, :H], act[:, H : 2 * H], act[:, 2 * H :]
-    d_n, d_r, d_z, d_in = (D[:, i] for i in range(4))
     torch.mul(z, dh, out=zd)
     torch.addcmul(dh, z, dh, value=-1.0, out=tmp)  # (1 - z) dL/dh
     torch.addcmul(tmp, tmp, torch.mul(n, n, out=d_in), value=-1.0, out=d_in)  # .. (1 - n^2)
     torch.mul(d_in, r, out=d_n)
     torch.addcmul(d_n, d_n, r, value=-1.0, out=d_r)  # d_n (1 - r)
-    d_r.mul_(gh[:, 2 * H :])
+    d_r.mul_(gh_n)
     torch.sub(h_prev, n, out=d_z)
     d_z.mul_(torch.addcmul(zd, z, zd, value=-1.0, out=tmp))  # z (1 - z) dL/dh
 
