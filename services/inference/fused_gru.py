@@ -294,7 +294,11 @@ def gru_sequence(gru: nn.GRU, x: Tensor) -> Tensor:
         if k > 0 and p > 0:
             y = dropout(y, p)
         f, b = _params(gru, f"l{k}"), _params(gru, f"l{k}_reverse")
-        gi0 = torch.stack([_project(y, f[0], f[2]), _project(y, b[0], b[2]).flip(1)])
+        # both directions' projections in one batched matmul, the backward direction's on
+        # the time-reversed input: flipping the D input rows is cheaper than the 3H output rows
+        ys = torch.stack([y, y.flip(1)]).view(2, y.shape[0], T * B)
+        w_ih, bias = torch.stack([f[0], b[0]]), torch.stack([f[2], b[2]])[:, :, None]
+        gi0 = torch.baddbmm(bias, w_ih, ys).view(2, -1, T, B)
         w_hh, b_hn = torch.stack([f[1], b[1]]), torch.stack([f[3], b[3]])
         out = _stack(gi0, w_hh, b_hn, w_hh[:0], b_hn[:0], None, False)  # (T, 2, H, B)
         y = torch.cat([out[:, 0], out[:, 1].flip(0)], 1).permute(1, 0, 2)  # (2H, T, B)
