@@ -8,16 +8,70 @@ applies the policy to the calling *thread*, and threads started later inherit it
 service asks for it at process start (so Zenoh's own threads inherit it too) and its batch
 threads opt out with `drop_realtime_priority` (Node.serve does for non-real-time queryables:
 a lockstep trajectory or an ILC must not run SCHED_FIFO for seconds).
+
+Python's garbage collector is the other source of long stalls: a full (generation 2)
+collection walks every tracked object and holds the GIL throughout. In the inference
+service, with torch and three models loaded, one took 192 ms during the first stream after
+start (measured 2026-12-15, quiet machine: a 1-stream round trip of p99 122 ms, max 200 ms,
+against p99 7 ms in the next runs). `settle_heap` ends a process's startup: collect once,
+then freeze what is alive (gc.freeze), so later collections only walk objects made since.
+`watch_gc_pauses` logs every collection longer than a threshold, so a stall can be told
+from a GC pause in the log.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
+import time
 from collections.abc import Iterator
 
 log = logging.getLogger("flextrack.realtime")
+
+
+def settle_heap(collect: bool = True) -> None:
+    """Startup is over (models loaded, endpoints declared): collect the garbage once
+    (`collect`; up to ~0.2 s with torch loaded, so never on a real-time path) and move every
+    object alive now to the collector's permanent generation. Calling it again without
+    `collect` (after a model reload, say) costs nothing measurable: it only moves lists."""
+    t0 = time.perf_counter()
+    if collect:
+        _settling[0] = True  # this collection is on purpose: not a pause to warn about
+        try:
+            gc.collect()
+        finally:
+            _settling[0] = False
+    gc.freeze()
+    log.info("heap settled in %.0f ms: %d objects frozen out of later collections",
+             (time.perf_counter() - t0) * 1e3, gc.get_freeze_count())  # fmt: skip
+
+
+_GC_PAUSE_S = 0.005  # half a 100 Hz tick: longer collections are logged
+
+
+def watch_gc_pauses(threshold_s: float = _GC_PAUSE_S) -> None:
+    """Log (warning) every garbage collection of this process longer than `threshold_s`.
+    Installed once per process; later calls change the threshold only."""
+    global _GC_PAUSE_S
+    _GC_PAUSE_S = threshold_s
+    if _gc_pause_callback not in gc.callbacks:
+        gc.callbacks.append(_gc_pause_callback)
+
+
+_gc_started = [0.0]
+_settling = [False]
+
+
+def _gc_pause_callback(phase: str, info: dict) -> None:
+    if phase == "start":
+        _gc_started[0] = time.perf_counter()
+        return
+    took = time.perf_counter() - _gc_started[0]
+    if took > _GC_PAUSE_S and not _settling[0]:
+        log.warning("garbage collection (generation %d) held the GIL for %.1f ms",
+                    info["generation"], took * 1e3)  # fmt: skip
 
 
 def running_realtime() -> bool:

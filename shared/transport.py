@@ -41,7 +41,7 @@ from shared.codec import DecodeError, decode, encode
 from shared.errors import FlextrackError
 from shared.inbox import Inbox, LatestByKey
 from shared.messages import ErrorReply, now
-from shared.realtime import drop_realtime_priority
+from shared.realtime import drop_realtime_priority, settle_heap, watch_gc_pauses
 
 log = logging.getLogger("flextrack.transport")
 M = TypeVar("M")
@@ -270,6 +270,7 @@ class Node:
         self.service = service
         self.instance = instance or uuid.uuid4().hex[:8]
         self.session = open_session(settings, retries=settings.wait)
+        watch_gc_pauses()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._entities: list[Any] = []
@@ -281,7 +282,10 @@ class Node:
 
     # lifecycle ---------------------------------------------------------------------------
     def announce(self) -> None:
-        """Declare the liveliness token: call once every endpoint is declared."""
+        """Declare the liveliness token: call once every endpoint is declared. Startup is
+        over then, so the heap is settled first (shared.realtime.settle_heap: no
+        startup-sized garbage collection later, on a 100 Hz path)."""
+        settle_heap()
         self.token = self.session.liveliness().declare_token(
             keys.alive(self.robot, self.service, self.instance)
         )

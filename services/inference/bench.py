@@ -48,7 +48,7 @@ from shared.messages import (
     StreamSample,
 )
 from shared.periodic import run_periodic
-from shared.realtime import try_realtime_priority
+from shared.realtime import settle_heap, try_realtime_priority
 from shared.robot_description import load_arm
 from shared.transport import (
     NoReply,
@@ -339,6 +339,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.rt_priority:  # before the session: its receive threads inherit it
             try_realtime_priority(args.rt_priority)
         session = open_session(settings_from_args(args))
+        settle_heap()  # torch is imported: a full collection mid-stream would be ~0.1 s
         try:
             load = IlcLoad(session, args.robot) if args.ilc_load else contextlib.nullcontext()
             with load:

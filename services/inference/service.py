@@ -46,6 +46,7 @@ from shared.messages import (
     StreamSample,
     now,
 )
+from shared.realtime import settle_heap
 from shared.transport import Node, RequestRejected
 
 log = logging.getLogger("flextrack.inference")
@@ -314,6 +315,7 @@ class InferenceService:
             self.registry.load(directory, strict=True)
         except ValueError as exc:
             raise RequestRejected(str(exc), code="unknown_model") from exc
+        settle_heap(collect=False)  # the new models out of the stream's garbage collections
         return self.handle_info(InfoRequest())
 
     def handle_info(self, _req: InfoRequest) -> ModelInfo:

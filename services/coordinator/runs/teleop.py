@@ -61,7 +61,7 @@ from shared.messages import (
     now,
 )
 from shared.periodic import run_periodic
-from shared.realtime import drop_realtime_priority, try_realtime_priority
+from shared.realtime import drop_realtime_priority, settle_heap, try_realtime_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, load_script
 from shared.transport import discover, request
@@ -476,6 +476,7 @@ def run_compensated(
     threads run at SCHED_FIFO `rt_priority` where the OS allows it (None: normal)."""
     if rt_priority:  # this thread too: it shares the GIL with the relay threads
         try_realtime_priority(rt_priority)
+    settle_heap()  # no startup-sized garbage collection inside the 100 Hz relay
     gate = LiveGate(live=script is None, log=log)
     run = _CompensatedRun(
         env, gain, lookahead, slack, use_feedforward, robot_mode(env), rt_priority, gate
@@ -602,6 +603,7 @@ def run_baseline_replay(
     else:
         work = _command_each_tick(env, states, tracker, desired_stream, feedforward)
     ended = "replayed"
+    settle_heap()
     try:
         if len(desired_stream):
             run_periodic(work, 1.0 / RATE_HZ, lambda: False)
