@@ -117,7 +117,7 @@ def test_reset_duplicates_and_bad_samples(model):
 
 
 @pytest.mark.parametrize("layers", [1, 2, 3])
-def test_fast_numpy_path_reproduces_the_torch_model(layers):
+def test_fast_compiled_path_reproduces_the_torch_model(layers):
     m = random_model("inverse", window=12, hidden=6, layers=layers, seed=layers)
     fast = FastBiGRUWindow.build(m)
     assert fast is not None
@@ -131,7 +131,7 @@ def test_fast_numpy_path_reproduces_the_torch_model(layers):
 
 def test_fast_path_refuses_a_model_it_does_not_reproduce():
     m = random_model("inverse", window=8, hidden=4, layers=1)
-    m.forward = lambda w: torch.zeros(w.shape[0], 7) + 1.0  # not what the numpy path computes
+    m.forward = lambda w: torch.zeros(w.shape[0], 7) + 1.0  # not what the compiled path computes
     assert FastBiGRUWindow.build(m) is None
     assert FastBiGRUWindow.build(random_model("forward", window=8)) is None  # not bidirectional
 

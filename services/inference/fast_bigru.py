@@ -1,9 +1,14 @@
-"""A numpy evaluator of the inverse model for ONE window: the streaming filter's hot path.
+"""A compiled evaluator of the inverse model for ONE window: the streaming filter's hot path.
 
 torch's GRU costs ~9 us per cell step at batch 1 (dispatch overhead, not arithmetic): a
-2-layer bidirectional GRU over T = 50 is 200 steps, ~2 ms per sample. Here both directions of
-a layer advance together (block-diagonal recurrent weights, one small matmul per step), which
-halves the steps and removes the dispatch cost, about 2x faster.
+2-layer bidirectional GRU over T = 50 is 200 steps, ~2 ms per sample. The model is tiny
+(H = 16 at paper scale: ~3000 multiply-adds per cell step), so what costs is the interpreter,
+not the arithmetic. A numpy version of the recurrence (about 20 array calls per step) took
+0.75 ms per window back to back and 1.6 ms paced at 100 Hz, when the interpreter's and
+numpy's code have left the CPU caches between samples (measured 2026-12-15, quiet machine).
+Here the recurrence runs in one numba-compiled call per window (the emulator's SEA
+integrator is compiled the same way, `cache=True`: once per machine); what is left in Python
+is the normalisation and the head, a dozen array calls.
 
 It reimplements `InverseBiGRU.forward` (normalisation, residual anchor, GRU, head), so it is
 only used after `build()` has checked it against the torch model on random windows; if the
@@ -16,62 +21,61 @@ import logging
 
 import numpy as np
 import torch
+from numba import njit
 
 log = logging.getLogger("flextrack.inference.fast")
 
 
-class _Layer:
-    """One bidirectional GRU layer, both directions fused. Gate layout of the fused vectors:
-    [r_f, r_b, z_f, z_b, n_f, n_b], each H wide (torch's per-direction order is r, z, n)."""
+@njit(cache=True)
+def _gru_direction(x, w_ih_t, w_hh_t, b_ih, b_hh, reverse, out, col):  # pragma: no cover (jit)
+    """One GRU direction over x (T, D), torch's equations and gate order (r, z, n), with
+    transposed weights w_ih_t (D, 3H), w_hh_t (H, 3H): every inner loop is an independent
+    multiply-add over the 3H gates, which the compiler vectorises. Writes h(t) (H,) into
+    out[t, col:col + H]."""
+    T, D = x.shape
+    H = w_hh_t.shape[0]
+    h = np.zeros(H)
+    gi = np.empty(3 * H)
+    gh = np.empty(3 * H)
+    for step in range(T):
+        t = T - 1 - step if reverse else step
+        gi[:] = b_ih
+        for j in range(D):
+            xj = x[t, j]
+            for i in range(3 * H):
+                gi[i] += w_ih_t[j, i] * xj
+        gh[:] = b_hh
+        for j in range(H):
+            hj = h[j]
+            for i in range(3 * H):
+                gh[i] += w_hh_t[j, i] * hj
+        for i in range(H):
+            r = 1.0 / (1.0 + np.exp(-(gi[i] + gh[i])))
+            z = 1.0 / (1.0 + np.exp(-(gi[H + i] + gh[H + i])))
+            n = np.tanh(gi[2 * H + i] + r * gh[2 * H + i])
+            h[i] = n + z * (h[i] - n)  # h[i] is read only here: in place is safe
+            out[t, col + i] = h[i]
 
-    def __init__(self, sd: dict[str, np.ndarray], layer: int, H: int) -> None:
-        f = [sd[f"{k}_l{layer}"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
-        b = [sd[f"{k}_l{layer}_reverse"] for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
-        self.H = H
-        self.Wf, self.bf = f[0].T.copy(), f[2]
-        self.Wb, self.bb = b[0].T.copy(), b[2]
-        Whh = np.zeros((6 * H, 2 * H))
-        for g in range(3):
-            Whh[2 * g * H : (2 * g + 1) * H, :H] = f[1][g * H : (g + 1) * H]
-            Whh[(2 * g + 1) * H : (2 * g + 2) * H, H:] = b[1][g * H : (g + 1) * H]
-        # sigmoid(x) = 0.5 + 0.5 tanh(x / 2): halve the r and z rows once, here, so each step
-        # needs one tanh for both gates; their recurrent biases fold into the input part.
-        bhh = self._interleave(f[3], b[3])
-        scale = np.ones(6 * H)
-        scale[: 4 * H] = 0.5
-        self.WhhT = (Whh * scale[:, None]).T.copy()
-        self.bias_rz = scale[: 4 * H] * bhh[: 4 * H]
-        self.bhn = bhh[4 * H :]
-        self.scale = scale
 
-    def _interleave(self, a: np.ndarray, c: np.ndarray) -> np.ndarray:
-        H = self.H
-        return np.concatenate(
-            [a[..., :H], c[..., :H], a[..., H : 2 * H], c[..., H : 2 * H], a[..., 2 * H :],
-             c[..., 2 * H :]], axis=-1,
-        )  # fmt: skip
-
-    def run(self, x: np.ndarray, sequence: bool) -> np.ndarray:
-        """x (T, D) -> (T, 2H) outputs, or (2H,) final states [h_f(T-1), h_b(0)]."""
-        T, H = x.shape[0], self.H
-        gi_all = self._interleave(x @ self.Wf + self.bf, (x @ self.Wb + self.bb)[::-1])
-        gi_all *= self.scale
-        gi_all[:, : 4 * H] += self.bias_rz
-        h = np.zeros(2 * H)
-        hs = np.empty((T, 2 * H)) if sequence else None
-        W, bhn, H2, H4 = self.WhhT, self.bhn, 2 * H, 4 * H
-        for k in range(T):  # forward direction at step k, backward direction at T-1-k
-            gh = h @ W
-            gi = gi_all[k]
-            t = np.tanh(gi[:H4] + gh[:H4])  # [r, z] = 0.5 + 0.5 t
-            m = gh[H4:] + bhn
-            n = np.tanh(gi[H4:] + 0.5 * (m + t[:H2] * m))
-            h = n + (0.5 + 0.5 * t[H2:]) * (h - n)
-            if hs is not None:
-                hs[k] = h
-        if hs is None:
-            return h
-        return np.concatenate([hs[:, :H], hs[::-1, H:]], axis=1)
+@njit(cache=True, nogil=True)  # the stream's drain thread runs meanwhile
+def _bigru(x, weights):  # pragma: no cover (jit)
+    """The stacked bidirectional GRU over one window x (T, D0): the final states
+    [h_fwd(T-1), h_bwd(0)] (2H,) of the last layer. `weights` holds, per layer and direction
+    (forward, then reverse), w_ih^T (D, 3H), w_hh^T (H, 3H), b_ih (1, 3H), b_hh (1, 3H)."""
+    T = x.shape[0]
+    H = weights[1].shape[0]
+    layers = len(weights) // 8
+    out = np.empty((T, 2 * H))
+    for layer in range(layers):
+        src = x if layer == 0 else out.copy()
+        for d in range(2):
+            k = 8 * layer + 4 * d
+            _gru_direction(src, weights[k], weights[k + 1], weights[k + 2].ravel(),
+                           weights[k + 3].ravel(), d == 1, out, d * H)  # fmt: skip
+    final = np.empty(2 * H)
+    final[:H] = out[T - 1, :H]
+    final[H:] = out[0, H:]
+    return final
 
 
 class FastBiGRUWindow:
@@ -82,7 +86,14 @@ class FastBiGRUWindow:
         if not (gru.bidirectional and gru.batch_first and gru.bias):
             raise ValueError("needs a batch-first bidirectional GRU with biases")
         sd = {k: v.detach().double().cpu().numpy() for k, v in gru.state_dict().items()}
-        self.layers = [_Layer(sd, i, gru.hidden_size) for i in range(gru.num_layers)]
+        # one tuple of 2-D arrays, weights transposed, biases as (1, 3H): numba then sees a
+        # uniform tuple
+        self.weights = tuple(
+            np.ascontiguousarray(sd[f"{name}_l{layer}{suffix}"].reshape(3 * gru.hidden_size, -1).T)
+            for layer in range(gru.num_layers)
+            for suffix in ("", "_reverse")
+            for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")
+        )
         buf = {k: v.detach().double().cpu().numpy() for k, v in model.named_buffers()}
         self.in_mean, self.in_std = buf["in_mean"], buf["in_std"]
         self.rel_std, self.out_mean, self.out_std = buf["rel_std"], buf["out_mean"], buf["out_std"]
@@ -98,9 +109,7 @@ class FastBiGRUWindow:
         a = window[self.anchor]
         relative = (window - a) / self.rel_std
         x = np.concatenate([(window - self.in_mean) / self.in_std, relative], axis=1)
-        for i, layer in enumerate(self.layers):
-            x = layer.run(x, sequence=i < len(self.layers) - 1)
-        y = x @ self.head_W + self.head_b
+        y = _bigru(x, self.weights) @ self.head_W + self.head_b
         if self.skip_W is not None:
             y = y + relative.reshape(-1) @ self.skip_W + self.skip_b
         offset = a if self.residual else 0.0

@@ -79,7 +79,7 @@ class StreamingFilter:
     - end: `push(..., end=True)` or `finish()` flushes the last L outputs with edge padding;
       the next sample starts a new stream;
     - reset(): forget everything (no flush); duplicates / older seq numbers are ignored.
-    One output is one batch-1 window through `FastBiGRUWindow` (numpy, checked against the
+    One output is one batch-1 window through `FastBiGRUWindow` (compiled, checked against the
     model at construction, or a prebuilt one passed as `fast`; `fast=False` or a mismatch
     uses torch); several at once (a gap, a flush) go through torch as one batch."""
 
