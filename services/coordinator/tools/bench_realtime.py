@@ -63,8 +63,12 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
     tw = np.asarray(twists)
 
     def twist_before(s: float) -> float | None:
+        """The newest twist published before s; None before the first and after the script
+        ended (the teleop then publishes q_d for its tail with no twist behind it)."""
         i = int(np.searchsorted(tw, s, side="right")) - 1
-        return float(tw[i]) if i >= 0 else None
+        if i < 0 or s > tw[-1] + 1.0 / RATE_HZ:
+            return None
+        return float(tw[i])
 
     hops: dict[str, list[float]] = {k: [] for k in (
         "twist_to_desired", "desired_to_coordinator", "inference_round_trip",
