@@ -105,6 +105,14 @@ def stream_desired_any(robot: str) -> str:
     return _k(robot, "inference", "stream", "*", "desired")
 
 
+def bench_echo(robot: str, session: str, leg: str) -> str:
+    """Pub/sub, bench -> bench (`leg` "ping" or "pong"): the transport floor of `bench
+    inference`, a round trip through the router with no service in it."""
+    if leg not in ("ping", "pong"):
+        raise ValueError(f"leg must be 'ping' or 'pong', got {leg!r}")
+    return _k(robot, "bench", check_id(session, "bench session"), leg)
+
+
 # teleop service -------------------------------------------------------------------------------
 def teleop_twist(robot: str) -> str:
     """Pub/sub, input device -> teleop, 100 Hz, Twist."""

@@ -17,7 +17,7 @@ from fakes.node import FakeNode
 from inference_fixtures import random_model, write_checkpoint
 from inference_fixtures import smooth_trajectory as traj
 
-from services.inference.bench import bench_stream_zenoh
+from services.inference.bench import bench_stream_zenoh, bench_transport_floor
 from services.inference.feedforward import brnn_filter
 from services.inference.ilc import model_gradient
 from services.inference.models import load_checkpoint
@@ -418,3 +418,17 @@ def test_request_size_caps_and_busy_refusals_without_zenoh(tmp_path):
     assert svc.handle_ilc(IlcRequest(1, 0.0, q, max_iterations=1)).stopped == ""
     with pytest.raises(ValueError, match="ilc_time_budget_s"):
         InferenceConfig(robot=ROBOT, models_dir=tmp_path, ilc_time_budget_s=5.0)
+
+
+@pytest.mark.integration
+def test_transport_floor_round_trips_through_the_router(module_router):
+    settings = ZenohSettings(connect=(module_router.endpoint,))
+    a, b = open_session(settings), open_session(settings)
+    try:
+        out = bench_transport_floor(a, b, ROBOT, samples=50, rate_hz=200.0)
+    finally:
+        a.close()
+        b.close()
+    assert out["sent"] == 50 and 0 < out["received"] <= 50
+    rt = out["round_trip"]
+    assert 0 < rt["p50_ms"] <= rt["p99_ms"] <= rt["max_ms"] and rt["samples"] == out["received"]

@@ -266,3 +266,13 @@ def test_a_liveliness_flood_with_a_stuck_callback_never_blocks_the_session(netwo
             real.undeclare()
         finally:
             release.set()
+
+
+def test_bench_echo_keys() -> None:
+    from shared import keys
+
+    assert keys.bench_echo("baxter", "f1", "ping") == "flextrack/baxter/bench/f1/ping"
+    with pytest.raises(ValueError):
+        keys.bench_echo("baxter", "f1", "pang")
+    with pytest.raises(ValueError):
+        keys.bench_echo("baxter", "a/b", "ping")

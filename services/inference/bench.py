@@ -3,6 +3,7 @@
     python -m services.inference.bench ilc --models runs/models --json
     python -m services.inference.bench inference --models runs/models --json
     python -m services.inference.bench zenoh --robot baxter --streams 4 --json   # live service
+    python -m services.inference.bench floor --json       # the same round trip, no service
 
 `ilc`: wall time for RNN + ILC (the default `IlcConfig`: Gauss-Newton) to converge on a
 2500-step trajectory, its final error, and the same for the reference, 50 exact-adjoint
@@ -10,7 +11,8 @@ iterations (`seconds`, `error`, `reference.seconds`, `reference.error`; --no-ref
 it; each after an untimed 300-step warm-up run, see `bench_ilc`).
 `inference`: whole-trajectory BRNN filter time and per-sample streaming latency
 in process. `zenoh`: per-sample round trip through a running service (publish q_d(t) ->
-receive q_f(t - L)), p50/p99, for several concurrent streams, and their throughput. Without
+receive q_f(t - L)), p50/p99, for several concurrent streams, and their throughput. `floor`:
+the same paced round trip through the router with no service in it (bench_transport_floor). Without
 --models (or with no checkpoint there) the in-process benchmarks use untrained models of the
 default architecture with a random output head (same cost per pass as trained ones; the ILC
 iteration count differs).
@@ -293,6 +295,59 @@ def _one_stream(
     return _StreamRun(rtt, service_lat, len(got), elapsed, missing)
 
 
+def bench_transport_floor(
+    session: zenoh.Session,
+    echo: zenoh.Session,
+    robot: str,
+    samples: int = 1000,
+    rate_hz: float = 100.0,
+    size: int = 142,  # bytes: an encoded StreamSample
+) -> dict:
+    """The transport alone, paced like a stream: a sample from `session` through the router
+    to `echo` (a second session, re-published from its drain thread as the service does) and
+    back. No decoding, no model: the floor under `bench_stream_zenoh`'s round trip. Threads
+    that sleep 10 ms between samples wake on a cold CPU; on this 2-core VM that costs
+    ~0.15 ms per wake-up, which a back-to-back ping-pong never sees."""
+    name = f"floor{uuid.uuid4().hex[:6]}"
+    ping, pong = keys.bench_echo(robot, name, "ping"), keys.bench_echo(robot, name, "pong")
+    rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+    back = echo.declare_publisher(pong, **rt)
+    echo_sub = echo.declare_subscriber(ping, zenoh.handlers.RingChannel(256))
+    sub = session.declare_subscriber(pong, zenoh.handlers.FifoChannel(4096))
+    sent: list[float] = []
+    got: dict[int, float] = {}
+
+    def relay() -> None:
+        for sample in echo_sub:
+            back.put(sample.payload.to_bytes())
+
+    def drain() -> None:
+        for sample in sub:
+            got[int.from_bytes(sample.payload.to_bytes()[:4], "little")] = time.perf_counter()
+
+    threads = [threading.Thread(target=f, daemon=True) for f in (relay, drain)]
+    for th in threads:
+        th.start()
+    pub = session.declare_publisher(ping, **rt)
+    time.sleep(0.3)  # let the declarations reach the router
+    pad = bytes(max(0, size - 4))
+
+    def send(k: int, _now: float) -> bool:
+        sent.append(time.perf_counter())
+        pub.put(k.to_bytes(4, "little") + pad)
+        return len(sent) >= samples
+
+    run_periodic(send, 1.0 / rate_hz, lambda: False)
+    time.sleep(0.2)
+    for entity in (sub, echo_sub, pub, back):
+        entity.undeclare()
+    for th in threads:
+        th.join(timeout=2.0)
+    rtt = [got[k] - sent[k] for k in got if k < len(sent)]
+    return {"rate_hz": rate_hz, "sent": len(sent), "received": len(got),
+            "round_trip": _percentiles_ms(rtt) if rtt else {}}  # fmt: skip
+
+
 def _models(models_dir: Path | None) -> tuple[torch.nn.Module, torch.nn.Module, str]:
     arm = load_arm()
     loaded = {}
@@ -315,7 +370,7 @@ def _models(models_dir: Path | None) -> tuple[torch.nn.Module, torch.nn.Module, 
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m services.inference.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
-    p.add_argument("what", choices=["ilc", "inference", "zenoh"])
+    p.add_argument("what", choices=["ilc", "inference", "zenoh", "floor"])
     p.add_argument("--models", type=Path, default=None, help="checkpoint directory")
     p.add_argument("--robot", default=keys.DEFAULT_ROBOT)
     p.add_argument("--samples", type=int, default=2500)
@@ -335,7 +390,17 @@ def main(argv: list[str] | None = None) -> None:
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.what == "zenoh":
+    if args.what == "floor":
+        if args.rt_priority:
+            try_realtime_priority(args.rt_priority)
+        settings = settings_from_args(args)
+        with (
+            contextlib.closing(open_session(settings)) as a,
+            contextlib.closing(open_session(settings)) as b,
+        ):
+            settle_heap()
+            out = bench_transport_floor(a, b, args.robot, min(args.samples, 1000), args.rate)
+    elif args.what == "zenoh":
         if args.rt_priority:  # before the session: its receive threads inherit it
             try_realtime_priority(args.rt_priority)
         session = open_session(settings_from_args(args))

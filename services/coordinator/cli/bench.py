@@ -187,7 +187,8 @@ def bench_inference(
     ),
 ) -> None:
     """Streaming latency over Zenoh (p50/p99, 1 and N streams, 1 stream while RNN + ILC
-    requests run on the same service), whole-trajectory filter time."""
+    requests run on the same service), the transport floor under it (the same paced round
+    trip with no service in it), whole-trajectory filter time."""
     directory = models_dir(ctx.obj, models)
     local = _run_json(
         ["services.inference.bench", "inference", "--models", str(directory), "--json"]
@@ -201,6 +202,7 @@ def bench_inference(
         one = _run_json([*base, "--streams", "1"], zenv)
         many = _run_json([*base, "--streams", str(streams)], zenv)
         during_ilc = _run_json([*base, "--streams", "1", "--ilc-load"], zenv)
+        floor = _run_json(["services.inference.bench", "floor", *base[2:]], zenv)
     emit(
         {
             **local,
@@ -208,6 +210,7 @@ def bench_inference(
             "zenoh_1_stream": one,
             f"zenoh_{streams}_streams": many,
             "zenoh_1_stream_during_ilc": during_ilc,
+            "zenoh_transport_floor": floor,
         },
         json_output,
         "bench inference",
