@@ -5,9 +5,15 @@ issue 11: inference stream round trip p99 31 ms -> 12 ms with SCHED_FIFO under l
 thread that sleeps between ticks and works ~1-3 ms per tick may run SCHED_FIFO safely; the
 kernel's RT throttling (sched_rt_runtime_us) still leaves 5 % to everything else. Linux
 applies the policy to the calling *thread*, and threads started later inherit it. A
-service asks for it at process start (so Zenoh's own threads inherit it too) and its batch
-threads opt out with `drop_realtime_priority` (Node.serve does for non-real-time queryables:
-a lockstep trajectory or an ILC must not run SCHED_FIFO for seconds).
+service asks for it at process start (`apply_realtime_priority`, so Zenoh's own threads
+and the Node's workers inherit it) and its batch threads opt out with
+`drop_realtime_priority` (Node.serve does for non-real-time queryables: a lockstep
+trajectory or an ILC must not run SCHED_FIFO for seconds). Processes would inherit it too:
+a process is started inside `normal_priority()` (it begins as a normal process and asks for
+itself), and `apply_realtime_priority(0)` takes an inherited FIFO away from one that did
+not ask. SCHED_RESET_ON_FORK is not the tool: Linux applies it to every new task, threads
+included, and with it only the main thread of a service ran FIFO (measured 2026-12-15 in the
+inference service: Zenoh's rx/tx threads and the stream worker were SCHED_OTHER).
 
 Python's garbage collector is the other source of long stalls: a full (generation 2)
 collection walks every tracked object and holds the GIL throughout. In the inference
@@ -89,18 +95,44 @@ def drop_realtime_priority() -> None:
 
 
 def try_realtime_priority(priority: int) -> bool:
-    """Ask the OS for SCHED_FIFO at `priority` (1-99) for the calling thread; False (and a
-    log line) where that is not allowed (not Linux, no CAP_SYS_NICE, a container without an
-    RT budget): the caller then runs as a normal thread. Processes it starts begin as
-    normal processes (SCHED_RESET_ON_FORK): a child asks for itself, or stays batch work."""
+    """Ask the OS for SCHED_FIFO at `priority` (1-99) for the calling thread and the threads
+    it starts afterwards; False (and a log line) where that is not allowed (not Linux, no
+    CAP_SYS_NICE, a container without an RT budget): the caller then runs as a normal
+    thread. Start processes inside `normal_priority()`."""
     try:
-        policy = os.SCHED_FIFO | os.SCHED_RESET_ON_FORK
-        os.sched_setscheduler(0, policy, os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except (AttributeError, OSError) as exc:
         log.warning("real-time priority %d not granted (%s): running as a normal thread",
                     priority, exc)  # fmt: skip
         return False
     return True
+
+
+def apply_realtime_priority(priority: int | None) -> bool:
+    """A process's start: SCHED_FIFO at `priority` if given (see try_realtime_priority),
+    else normal scheduling, even if the process inherited FIFO from its parent."""
+    if priority:
+        return try_realtime_priority(int(priority))
+    drop_realtime_priority()
+    return False
+
+
+@contextlib.contextmanager
+def normal_priority() -> Iterator[None]:
+    """The calling thread at normal priority while inside, its own policy again after: start
+    processes here, so a child (a service, a CPU hog, an ILC worker) never begins as FIFO."""
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except (AttributeError, OSError):
+        yield
+        return
+    drop_realtime_priority()
+    try:
+        yield
+    finally:
+        if policy != os.sched_getscheduler(0):
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, policy, param)
 
 
 @contextlib.contextmanager

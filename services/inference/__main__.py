@@ -24,7 +24,7 @@ from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from services.inference.worker import ComputeWorker
 from shared.keys import DEFAULT_ROBOT
-from shared.realtime import try_realtime_priority
+from shared.realtime import apply_realtime_priority
 from shared.robot_description import load_arm
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
@@ -95,8 +95,7 @@ def main(argv: list[str] | None = None) -> None:
     worker = ComputeWorker(args.models, arm.fingerprint(), arm.dof, threads=max(1, args.threads))
     # after the worker started (it must not import torch at FIFO), before the session (so
     # Zenoh's threads and the stream inherit it; the queryables opt out, see Node.serve)
-    if args.rt_priority:
-        try_realtime_priority(args.rt_priority)
+    apply_realtime_priority(args.rt_priority)
     try:
         with Node(settings, robot=args.robot, service="inference", instance=args.instance) as node:
             node.install_signal_handlers()

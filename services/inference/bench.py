@@ -50,7 +50,7 @@ from shared.messages import (
     StreamSample,
 )
 from shared.periodic import run_periodic
-from shared.realtime import settle_heap, try_realtime_priority
+from shared.realtime import apply_realtime_priority, settle_heap
 from shared.robot_description import load_arm
 from shared.transport import (
     NoReply,
@@ -229,7 +229,7 @@ def bench_stream_zenoh(
 @dataclass
 class _StreamRun:
     rtt: list[float]  # s, q_d(s + L) published -> q_f(s) received
-    service_latency: list[float]  # s, as the service reports it
+    service_latency: list[float]  # s, as the service reports it (streamed outputs only)
     received: int
     elapsed: float  # s, first publish -> last q_f
     missing: list[int]  # indices never answered
@@ -248,7 +248,7 @@ def _one_stream(
     samples = len(q_d)
     sent: dict[int, float] = {}
     got: dict[int, float] = {}
-    service_lat: list[float] = []
+    service_lat: dict[int, float] = {}
     done = threading.Event()
 
     # A Rust-side FIFO, drained by our thread: a Python callback would hold Zenoh's
@@ -261,7 +261,7 @@ def _one_stream(
         for sample in sub:
             msg = decode(sample.payload.to_bytes(), FeedforwardSample)
             got[msg.index] = time.perf_counter()
-            service_lat.append(msg.latency_s)
+            service_lat[msg.index] = msg.latency_s
             if len(got) >= samples:
                 done.set()
 
@@ -290,9 +290,11 @@ def _one_stream(
     sub.undeclare()
     reader.join(timeout=2.0)
     pub.undeclare()
-    rtt = [got[s] - sent[s + L] for s in got if s + L in sent]
+    streamed = [s for s in got if s + L in sent]  # not the last L, flushed at the end at once
+    rtt = [got[s] - sent[s + L] for s in streamed]
     missing = sorted(set(range(samples)) - set(got))
-    return _StreamRun(rtt, service_lat, len(got), elapsed, missing)
+    svc = [service_lat[s] for s in streamed]
+    return _StreamRun(rtt, svc, len(got), elapsed, missing)
 
 
 def bench_transport_floor(
@@ -390,9 +392,8 @@ def main(argv: list[str] | None = None) -> None:
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    apply_realtime_priority(args.rt_priority)  # before the sessions: their threads inherit it
     if args.what == "floor":
-        if args.rt_priority:
-            try_realtime_priority(args.rt_priority)
         settings = settings_from_args(args)
         with (
             contextlib.closing(open_session(settings)) as a,
@@ -401,8 +402,6 @@ def main(argv: list[str] | None = None) -> None:
             settle_heap()
             out = bench_transport_floor(a, b, args.robot, min(args.samples, 1000), args.rate)
     elif args.what == "zenoh":
-        if args.rt_priority:  # before the session: its receive threads inherit it
-            try_realtime_priority(args.rt_priority)
         session = open_session(settings_from_args(args))
         settle_heap()  # torch is imported: a full collection mid-stream would be ~0.1 s
         try:

@@ -26,13 +26,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import multiprocessing
-import os
 import threading
 import time
 from collections.abc import Callable, Iterator
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
+
+from shared.realtime import drop_realtime_priority, normal_priority
 
 log = logging.getLogger("flextrack.inference.worker")
 
@@ -76,8 +77,7 @@ def compute(
 def _child(conn: Connection, models_dir: str, fingerprint: str, joints: int, threads: int) -> None:
     """The child's loop: (kind, args) in; ("progress", k, err)* then ("ok", result) or
     ("error", code, message) out."""
-    with contextlib.suppress(AttributeError, OSError):  # batch work: never the parent's FIFO
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    drop_realtime_priority()  # batch work: never the parent's FIFO
     import torch
 
     from services.inference.registry import ModelRegistry
@@ -183,7 +183,8 @@ class ComputeWorker:
         self._proc = self._ctx.Process(
             target=_child, args=(child, *self._args), name="inference-worker", daemon=True
         )
-        self._proc.start()
+        with normal_priority():  # the interpreter's start-up and imports: not at FIFO either
+            self._proc.start()
         child.close()
         self._conn = parent
         # wait until the child has loaded its models: the service announces only after that

@@ -22,7 +22,7 @@ from services.robot_emulator.config import DEFAULT_PLANT, PLANTS, EmulatorConfig
 from services.robot_emulator.sea_arm import SeaArm
 from services.robot_emulator.service import EmulatorCore, EmulatorService
 from shared import keys
-from shared.realtime import try_realtime_priority
+from shared.realtime import apply_realtime_priority
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
 log = logging.getLogger("flextrack.robot_emulator")
@@ -81,8 +81,8 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(str(exc))
     sim = SeaArm(config)
     try:
-        if args.rt_priority:  # before the session: Zenoh's threads inherit it; lockstep opts out
-            try_realtime_priority(args.rt_priority)
+        # before the session: Zenoh's threads inherit it; lockstep opts out
+        apply_realtime_priority(args.rt_priority)
         core = EmulatorCore(sim)
         with Node(settings, config.robot_id, "robot_emulator", args.instance) as node:
             node.install_signal_handlers()

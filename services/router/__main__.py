@@ -27,7 +27,7 @@ import threading
 
 import zenoh
 
-from shared.realtime import try_realtime_priority
+from shared.realtime import apply_realtime_priority
 from shared.transport import DEFAULT_ENDPOINT, Router, endpoint_host_port
 
 log = logging.getLogger("flextrack.router")
@@ -110,8 +110,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(2)
     if not is_loopback(args.listen) and not authentication(args.zenoh_config):
         log.warning("--insecure: listening on %s without authentication", args.listen)
-    if args.rt_priority:  # before the session: its routing threads inherit it
-        try_realtime_priority(args.rt_priority)
+    apply_realtime_priority(args.rt_priority)  # before the session: its threads inherit it
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -28,6 +28,7 @@ from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.service import serve
 from shared import keys
 from shared.codec import encode
+from shared.realtime import apply_realtime_priority
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
 log = logging.getLogger("flextrack.rr_bridge")
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     settings = settings_from_args(args)
+    apply_realtime_priority(0)  # normal scheduling, even when started from a FIFO thread
     config = BridgeConfig(
         url=args.url, robot_id=args.robot, limb=args.limb,
         position_mode_speed=None if args.position_speed < 0 else min(args.position_speed, 1.0),

@@ -66,7 +66,7 @@ from services.teleop.session import (
     watch_robot,
 )
 from shared import keys
-from shared.realtime import try_realtime_priority
+from shared.realtime import apply_realtime_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import (
     RANDOM_USER_SEED,
@@ -139,8 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _bench(args: argparse.Namespace) -> int:
     from services.teleop.bench import benchmark_qp, measure_deadline_misses
 
-    if args.rt_priority:
-        try_realtime_priority(args.rt_priority)
+    apply_realtime_priority(args.rt_priority)
     config = TeleopConfig(hold_orientation=args.hold_orientation, rate_hz=args.rate)
     result = {"qp": benchmark_qp(args.bench_ticks, config)}
     if args.bench_seconds > 0:
@@ -169,8 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop: {exc}", file=sys.stderr)
         return 2
     arm = load_arm()
-    if args.rt_priority:
-        try_realtime_priority(args.rt_priority)
+    apply_realtime_priority(args.rt_priority)
     device = "gamepad" if args.gamepad else "keyboard" if args.keyboard else None
     try:
         return _run(args, settings, config, arm, source, device)

@@ -26,6 +26,7 @@ import zenoh
 from shared import transport
 from shared.errors import FlextrackError
 from shared.health import probe_router
+from shared.realtime import normal_priority
 from shared.transport import ZenohSettings
 
 _PR_SET_PDEATHSIG = 1
@@ -116,16 +117,17 @@ def start_process(
     with open(log, "wb") as out:
         out.write(f"$ {' '.join(argv)}\n".encode())
         out.flush()
-        proc = subprocess.Popen(
-            list(argv),
-            cwd=cwd,
-            env={**os.environ, **env, "PYTHONUNBUFFERED": "1"},
-            stdin=subprocess.DEVNULL,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-            preexec_fn=None if detach else _die_with_parent,
-        )
+        with normal_priority():  # a child begins normal and asks for FIFO itself (--rt-priority)
+            proc = subprocess.Popen(
+                list(argv),
+                cwd=cwd,
+                env={**os.environ, **env, "PYTHONUNBUFFERED": "1"},
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                preexec_fn=None if detach else _die_with_parent,
+            )
     return ProcessHandle(
         name=name,
         service=service,

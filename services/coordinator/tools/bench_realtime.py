@@ -29,6 +29,7 @@ from services.coordinator.runs.teleop import (
     settle,
     stream_lookahead,
 )
+from shared.realtime import normal_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import random_user_script
 
@@ -37,7 +38,8 @@ HOG_CODE = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < 
 
 def start_cpu_hog(seconds: float, core: int = 0) -> subprocess.Popen:
     """One busy-looping process pinned to `core`; it exits by itself after `seconds`."""
-    proc = subprocess.Popen([sys.executable, "-c", HOG_CODE.format(s=float(seconds))])
+    with normal_priority():  # a FIFO hog would take the core from the chain, not share it
+        proc = subprocess.Popen([sys.executable, "-c", HOG_CODE.format(s=float(seconds))])
     with contextlib.suppress(AttributeError, OSError):  # not Linux / no such core: unpinned
         os.sched_setaffinity(proc.pid, {core})
     return proc

@@ -15,6 +15,7 @@ import zenoh
 from shared import keys
 from shared.codec import decode
 from shared.messages import JointCommand, JointState
+from shared.realtime import normal_priority
 from shared.transport import ZenohSettings, open_session
 
 REPO = Path(__file__).resolve().parents[4]
@@ -47,9 +48,10 @@ class Processes:
 
     def start(self, name: str, *args: str) -> subprocess.Popen:
         out = open(self.logdir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-        proc = subprocess.Popen(
-            [sys.executable, "-m", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT
-        )
+        with normal_priority():
+            proc = subprocess.Popen(
+                [sys.executable, "-m", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT
+            )
         self.procs[name] = (proc, out)
         return proc
 

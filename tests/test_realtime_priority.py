@@ -1,0 +1,70 @@
+"""SCHED_FIFO reaches the threads that carry a 100 Hz path (Zenoh's own, a Node's workers)
+and never a child process (shared.realtime). Skipped where FIFO is not allowed."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from shared.realtime import (
+    apply_realtime_priority,
+    normal_priority,
+    realtime_section,
+    running_realtime,
+)
+from shared.transport import ZenohSettings, open_session
+
+
+def _fifo_threads(prefixes: tuple[str, ...]) -> dict[str, bool]:
+    out = {}
+    for task in Path("/proc/self/task").iterdir():
+        name = (task / "comm").read_text().strip()
+        if name.startswith(prefixes):
+            out[f"{name}:{task.name}"] = os.sched_getscheduler(int(task.name)) == os.SCHED_FIFO
+    return out
+
+
+@pytest.fixture
+def fifo():
+    with realtime_section(10) as granted:
+        if not granted:
+            pytest.skip("SCHED_FIFO is not allowed on this host")
+        yield
+
+
+def test_threads_started_later_inherit_fifo(fifo) -> None:
+    seen: list[bool] = []
+    t = threading.Thread(target=lambda: seen.append(running_realtime()))
+    t.start()
+    t.join()
+    assert seen == [True]  # SCHED_RESET_ON_FORK made this False: Linux resets new threads too
+
+
+def test_zenoh_threads_of_a_session_opened_at_fifo_run_fifo(fifo, zenoh_router) -> None:
+    before = set(_fifo_threads(("rx-", "tx-")))
+    session = open_session(ZenohSettings(connect=(zenoh_router.endpoint,)))
+    try:
+        new = {k: v for k, v in _fifo_threads(("rx-", "tx-")).items() if k not in before}
+        assert new and all(new.values()), new
+    finally:
+        session.close()
+
+
+def test_children_start_normal_and_the_parent_keeps_fifo(fifo) -> None:
+    probe = [sys.executable, "-c", "import os; print(os.sched_getscheduler(0))"]
+    with normal_priority():
+        assert not running_realtime()
+        child = subprocess.run(probe, capture_output=True, text=True, check=True)
+    assert int(child.stdout) == os.SCHED_OTHER
+    assert running_realtime()
+
+
+def test_a_process_that_did_not_ask_drops_an_inherited_fifo(fifo) -> None:
+    assert apply_realtime_priority(0) is False
+    assert not running_realtime()
+    assert apply_realtime_priority(10) is True and running_realtime()
