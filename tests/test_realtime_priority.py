@@ -17,16 +17,6 @@ from shared.realtime import (
     realtime_section,
     running_realtime,
 )
-from shared.transport import ZenohSettings, open_session
-
-
-def _fifo_threads(prefixes: tuple[str, ...]) -> dict[str, bool]:
-    out = {}
-    for task in Path("/proc/self/task").iterdir():
-        name = (task / "comm").read_text().strip()
-        if name.startswith(prefixes):
-            out[f"{name}:{task.name}"] = os.sched_getscheduler(int(task.name)) == os.SCHED_FIFO
-    return out
 
 
 @pytest.fixture
@@ -45,14 +35,29 @@ def test_threads_started_later_inherit_fifo(fifo) -> None:
     assert seen == [True]  # SCHED_RESET_ON_FORK made this False: Linux resets new threads too
 
 
+_ZENOH_PROBE = """
+import os, sys
+from pathlib import Path
+from shared.realtime import try_realtime_priority
+from shared.transport import ZenohSettings, open_session
+assert try_realtime_priority(10)
+session = open_session(ZenohSettings(connect=(sys.argv[1],)))
+for task in Path("/proc/self/task").iterdir():
+    name = (task / "comm").read_text().strip()
+    if name.startswith(("rx-", "tx-")):
+        print(name, os.sched_getscheduler(int(task.name)) == os.SCHED_FIFO)
+session.close()
+"""
+
+
 def test_zenoh_threads_of_a_session_opened_at_fifo_run_fifo(fifo, zenoh_router) -> None:
-    before = set(_fifo_threads(("rx-", "tx-")))
-    session = open_session(ZenohSettings(connect=(zenoh_router.endpoint,)))
-    try:
-        new = {k: v for k, v in _fifo_threads(("rx-", "tx-")).items() if k not in before}
-        assert new and all(new.values()), new
-    finally:
-        session.close()
+    # a fresh process: Zenoh's runtime threads are made once per process, at its first session
+    with normal_priority():
+        out = subprocess.run([sys.executable, "-c", _ZENOH_PROBE, zenoh_router.endpoint],
+                             capture_output=True, text=True, timeout=60, check=True,
+                             cwd=Path(__file__).resolve().parents[1])  # fmt: skip
+    threads = dict(line.split() for line in out.stdout.splitlines())
+    assert threads and set(threads.values()) == {"True"}, threads
 
 
 def test_children_start_normal_and_the_parent_keeps_fifo(fifo) -> None:
