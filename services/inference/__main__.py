@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from services.inference.ilc import ADJOINTS
 from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from services.inference.worker import ComputeWorker
@@ -53,10 +54,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="s: an ILC request stops here with its best result")  # fmt: skip
     p.add_argument("--request-budget", type=float, default=d.request_budget_s,
                    help="s: any request still computing then is ended (time_budget)")  # fmt: skip
-    p.add_argument("--ilc-adjoint", choices=["exact", "lti", "gauss-newton"], default="exact",
-                   help="ILC direction: exact VJP of the GRU (default), the paper's "
-                   "time-reversed LTI adjoint (forward passes only) or Gauss-Newton "
-                   "(services/inference/gauss_newton.py: a few forward passes)")  # fmt: skip
+    p.add_argument("--ilc-adjoint", choices=list(ADJOINTS), default=d.ilc_adjoint,
+                   help="ILC direction: Gauss-Newton (default; services/inference/"
+                   "gauss_newton.py: a few forward passes and one Jacobian), steepest "
+                   "descent on the exact VJP of the GRU, or the paper's time-reversed LTI "
+                   "adjoint")  # fmt: skip
     p.add_argument("--ilc-floor", type=float, default=1e-4,
                    help="rad RMS: ILC stops below this model-predicted error")  # fmt: skip
     p.add_argument("--rt-priority", type=int, metavar="N",

@@ -28,7 +28,7 @@ import numpy as np
 import zenoh
 
 from services.inference.feedforward import StreamingFilter
-from services.inference.ilc import TIME_BUDGET
+from services.inference.ilc import TIME_BUDGET, IlcConfig
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
 from shared import keys
@@ -78,7 +78,10 @@ class InferenceConfig:
     ilc_time_budget_s: float = 4.0  # an ILC stops before this with its best u so far
     # (FeedforwardResponse.stopped = "time_budget"), inside request_budget_s
     busy_wait_s: float = 0.1  # a request finding the compute worker busy this long: "busy"
-    ilc_adjoint: str = "exact"  # "exact" (autograd VJP) or "lti" (paper's variant, ~3x faster)
+    ilc_adjoint: str = IlcConfig.adjoint  # "gauss-newton"; "exact" (autograd VJP, steepest
+    # descent) or "lti" (the paper's time-reversed LTI adjoint) for comparison. bench ilc
+    # (2500 steps, paper-scale model): Gauss-Newton 0.66 s to error 0.044 rad, 50 exact
+    # iterations 23 s to 0.217
     ilc_floor: float = 1e-4  # rad RMS: ILC stops below this model-predicted error
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
