@@ -58,8 +58,9 @@ _GC_PAUSE_S = 0.005  # half a 100 Hz tick: longer collections are logged
 
 
 def watch_gc_pauses(threshold_s: float = _GC_PAUSE_S) -> None:
-    """Log (warning) every garbage collection of this process longer than `threshold_s`.
-    Installed once per process; later calls change the threshold only."""
+    """Log (info: a service's log has it, the CLI's console does not) every garbage
+    collection of this process longer than `threshold_s`. Installed once per process; later
+    calls change the threshold only."""
     global _GC_PAUSE_S
     _GC_PAUSE_S = threshold_s
     if _gc_pause_callback not in gc.callbacks:
@@ -76,7 +77,7 @@ def _gc_pause_callback(phase: str, info: dict) -> None:
         return
     took = time.perf_counter() - _gc_started[0]
     if took > _GC_PAUSE_S and not _settling[0]:
-        log.warning("garbage collection (generation %d) held the GIL for %.1f ms",
+        log.info("garbage collection (generation %d) held the GIL for %.1f ms",
                     info["generation"], took * 1e3)  # fmt: skip
 
 

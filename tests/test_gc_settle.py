@@ -49,12 +49,12 @@ def test_long_collection_is_logged(unfrozen, caplog, monkeypatch) -> None:
     monkeypatch.setattr(realtime, "_GC_PAUSE_S", 0.005)
     realtime.watch_gc_pauses(threshold_s=0.0)  # every collection is "long"
     try:
-        with caplog.at_level(logging.WARNING, logger="flextrack.realtime"):
+        with caplog.at_level(logging.INFO, logger="flextrack.realtime"):
             gc.collect()
         assert any("garbage collection (generation 2)" in r.message for r in caplog.records)
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="flextrack.realtime"):
-            realtime.settle_heap()  # its own collection is on purpose: no warning
-        assert not caplog.records
+        with caplog.at_level(logging.INFO, logger="flextrack.realtime"):
+            realtime.settle_heap()  # its own collection is on purpose: not a pause
+        assert not [r for r in caplog.records if "garbage collection" in r.message]
     finally:
         realtime.watch_gc_pauses(threshold_s=0.005)
