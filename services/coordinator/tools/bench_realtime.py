@@ -141,6 +141,7 @@ def bench_realtime(
             twists: list[float] = []
             log(f"bench realtime: {phase} phase, {seconds:.0f} s" + (
                 f" with a CPU hog pinned to core {hog_core}" if hog else ""))  # fmt: skip
+            before = env.robot.info(refresh=True).parameters
             t0 = time.monotonic()
             run = run_compensated(
                 env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
@@ -148,8 +149,16 @@ def bench_realtime(
             )  # fmt: skip
             out[phase] = analyse(run, twists, lookahead, slack)
             out[phase]["wall_s"] = time.monotonic() - t0
-            jitter = env.robot.info(refresh=True).parameters
-            out[phase]["robot_tick_jitter_p99_ms"] = jitter.get("tick_jitter_p99_ms")
+            after = env.robot.info(refresh=True).parameters
+            out[phase]["robot_tick_jitter_p99_ms"] = after.get("tick_jitter_p99_ms")
+            out[phase]["robot_tick_jitter_max_ms"] = after.get("tick_jitter_max_ms")
+            # the robot's own count of what it played this phase: a sample lost on the way
+            # back (a dropped JointState) shows here as played, a skipped tick does not
+            out[phase]["robot_playout"] = {
+                k.removeprefix("feedforward_"): after[k] - before.get(k, 0)
+                for k in after
+                if k.startswith("feedforward_")
+            }
             log(
                 f"  {phase}: fallback {out[phase]['fallback_share']:.2%}, lost "
                 f"{out[phase]['lost_samples']}, end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
