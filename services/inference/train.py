@@ -34,6 +34,15 @@ the inverse model starts to overfit: train MSE half the test MSE); 16 is the def
 a few hundred iterations enough: without it the MSE is 2.5x (inverse) to 19x (forward) worse.
 Threads: 1 torch thread trained as fast as 2 on this 2-core machine when idle (61.7 vs 111 s
 per 1000 forward iterations, hidden 16) and 5x faster when other processes load it.
+
+Paper scale (500 trajectories, 10000 iterations, 1 thread, the other core busy), measured
+2026-12-15: forward 449 s (test MSE 3.60e-4; 3.69e-4 before the speed-ups below), inverse
+476 s (2.177e-4, as before), iterations and progress evaluations. Profile of one forward
+iteration before (CPU ms, loaded host): model forward 25.9 + backward 37.8, batch assembly
+1.4, Adam 2.2 of 67.2; of the GRU time up to a third was page faults on freshly mapped
+activations (`retain_freed_memory`), the rest per-op and per-view overhead and cache misses
+of all-wave temporaries (fused_gru.py). Evaluations: 100 progress passes ~21 s (forward) /
+~44 s (inverse), the final pass ~19 / ~38 s.
 """
 
 from __future__ import annotations
@@ -71,8 +80,8 @@ def retain_freed_memory() -> bool:
     iteration, which made it ~1.4x slower (CPU ms per iteration, 1 thread, loaded host:
     forward 65 -> 36-45, inverse 62 -> 46-60). Blocks up to 32 MB (glibc's largest mmap
     threshold) now come from the heap, and the heap is not trimmed below 1 GB of free space:
-    the process keeps its peak footprint (~0.3 GB at paper scale). False where there is no
-    glibc (nothing changes)."""
+    the process keeps its peak footprint, which this does not raise (max RSS of a paper-scale
+    forward training 1.15 GB with and without). False where there is no glibc (no change)."""
     try:
         libc = ctypes.CDLL("libc.so.6")
         ok = libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
