@@ -74,11 +74,12 @@ def run_periodic(
     max_catch_up: int = 5,
     record_work: bool = True,
     stats: LoopStats | None = None,
+    name: str = "",
 ) -> LoopStats:
     """Call work(tick_index, now_s) every period_s (monotonic clock) until should_stop(),
     duration_s elapses, or work returns True (done). `record_work=False` keeps memory flat
     for services that run for hours (work_s then stays empty). Pass `stats` to read it
-    while the loop runs (e.g. stats.late_s inside work)."""
+    while the loop runs (e.g. stats.late_s inside work). `name` labels its log lines."""
     stats = LoopStats() if stats is None else stats
     t0 = time.monotonic()
     k = 0
@@ -93,6 +94,10 @@ def run_periodic(
         late = start - due
         if late > max_catch_up * period_s:
             lost = int(late // period_s)
+            # a stall this long is rare and matters: say when, so a log can be lined up
+            # with what else ran then (a GC pause is logged by shared.realtime too)
+            log.warning("periodic loop%s: tick %d started %.0f ms late, skipping %d ticks",
+                        f" {name}" if name else "", k, late * 1e3, lost)  # fmt: skip
             stats.skipped += lost
             stats.missed += lost
             k += lost

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
 import threading
@@ -82,7 +83,7 @@ def test_adapter_with_script_reports_end() -> None:
     assert abs(first * DT - script.duration_s) <= 1.5 * DT and all(done[first:])
 
 
-def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall() -> None:
+def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall(caplog) -> None:
     seen: list[tuple[int, float]] = []
 
     def work(k: int, now_s: float) -> None:
@@ -90,7 +91,9 @@ def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall() -> None:
         if k == 2:
             time.sleep(0.15)  # a stall of 7.5 periods: more than max_catch_up = 5
 
-    stats = run_periodic(work, 0.02, lambda: False, duration_s=0.4)
+    with caplog.at_level(logging.WARNING, logger="flextrack.periodic"):
+        stats = run_periodic(work, 0.02, lambda: False, duration_s=0.4, name="t")
+    assert any(r.message.startswith("periodic loop t: tick 3 started") for r in caplog.records)
     ks = [k for k, _ in seen]
     # 0.4 s of 20 ms periods: ticks 0..19, plus tick 20 when the deadline check lands on
     # the boundary on a loaded host.

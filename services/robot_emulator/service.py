@@ -420,6 +420,7 @@ class EmulatorService:
             max_catch_up=1,
             record_work=False,
             stats=stats,
+            name="emulator tick",
         )
 
     def _on_commander(self, inst: ServiceInstance, present: bool) -> None:

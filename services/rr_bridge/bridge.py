@@ -231,4 +231,5 @@ def run_loop(bridge: Bridge, publish, stopping, rate_hz: float) -> None:
             skipped = stats.skipped
         publish(bridge.tick(now))
 
-    run_periodic(work, 1.0 / rate_hz, stopping, max_catch_up=1, record_work=False, stats=stats)
+    run_periodic(work, 1.0 / rate_hz, stopping, max_catch_up=1, record_work=False, stats=stats,
+                 name="bridge")  # fmt: skip

@@ -126,7 +126,12 @@ class TeleopService:
         """Tick until SIGINT/SIGTERM (node.stop), duration_s, or the end of a script with
         exit_at_end. Returns the loop's deadline statistics."""
         stats = run_periodic(
-            self.tick, self.config.dt, lambda: self.node.stopping, duration_s, record_work=False
+            self.tick,
+            self.config.dt,
+            lambda: self.node.stopping,
+            duration_s,
+            record_work=False,
+            name="teleop",
         )
         log.info("teleop stopped: %s statuses %s", stats.summary(), self._statuses)
         return stats
