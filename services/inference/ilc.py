@@ -93,8 +93,13 @@ class IlcConfig:
     jacobian_stride: int = 25  # gauss-newton: exact window Jacobians every this many rows
     # (interpolated between). Measured (bench ilc): 10, 25 and 50 give the same error to 3
     # digits after two steps
-    damping: float = 1e-3  # gauss-newton: mu, the model gain below which a direction is left
-    # alone (J is dimensionless: rad out per rad in); 3e-4 .. 1e-2 measured alike
+    damping: float = 0.1  # gauss-newton: mu, the model gain below which a direction is left
+    # alone (J is dimensionless: rad out per rad in), so no error component is amplified more
+    # than 1/(2 mu) = 5x. Measured (bench ilc, paper-scale baxter model, 2026-12-15): 1e-3,
+    # 1e-2, 3e-2 and 0.1 reach the same 0.0444 rad in 3 iterations (max |u - q_d| 0.285 rad
+    # each). On a weakly trained model (the e2e test's: 12 trajectories, 300 iterations) 1e-3
+    # stalled at model error 4.15 rad with u up to 2.49 rad from q_d, 1e-2 reached 0.41 (1.47
+    # rad), 0.1 reached 0.067 (0.20 rad); with 1e-3 RNN + ILC tracked worse than q_f = q_d
     cg_iterations: int = 10  # gauss-newton: conjugate-gradient iterations per step (the
     # residual is ~3e-4 of the right-hand side after 10 with the LTI preconditioner)
     time_budget_s: float | None = None  # wall time: an iteration that would end past it (as
