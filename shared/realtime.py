@@ -33,8 +33,32 @@ import logging
 import os
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 log = logging.getLogger("flextrack.realtime")
+
+
+@dataclass(eq=False)
+class _GcPauseWatch:
+    """The gc.callbacks entry of `watch_gc_pauses`: times every collection and logs (info: a
+    service's log has it, the CLI's console does not) those longer than `threshold_s`,
+    except the one `settle_heap` makes on purpose."""
+
+    threshold_s: float = 0.005  # half a 100 Hz tick
+    settling: bool = False  # settle_heap is collecting
+    _started: float = 0.0
+
+    def __call__(self, phase: str, info: dict) -> None:
+        if phase == "start":
+            self._started = time.perf_counter()
+            return
+        took = time.perf_counter() - self._started
+        if took > self.threshold_s and not self.settling:
+            log.info("garbage collection (generation %d) held the GIL for %.1f ms",
+                     info["generation"], took * 1e3)  # fmt: skip
+
+
+_GC_WATCH = _GcPauseWatch()
 
 
 def settle_heap(collect: bool = True) -> None:
@@ -44,41 +68,22 @@ def settle_heap(collect: bool = True) -> None:
     `collect` (after a model reload, say) costs nothing measurable: it only moves lists."""
     t0 = time.perf_counter()
     if collect:
-        _settling[0] = True  # this collection is on purpose: not a pause to warn about
+        _GC_WATCH.settling = True  # this collection is on purpose: not a pause to report
         try:
             gc.collect()
         finally:
-            _settling[0] = False
+            _GC_WATCH.settling = False
     gc.freeze()
     log.info("heap settled in %.0f ms: %d objects frozen out of later collections",
              (time.perf_counter() - t0) * 1e3, gc.get_freeze_count())  # fmt: skip
 
 
-_GC_PAUSE_S = 0.005  # half a 100 Hz tick: longer collections are logged
-
-
-def watch_gc_pauses(threshold_s: float = _GC_PAUSE_S) -> None:
-    """Log (info: a service's log has it, the CLI's console does not) every garbage
-    collection of this process longer than `threshold_s`. Installed once per process; later
-    calls change the threshold only."""
-    global _GC_PAUSE_S
-    _GC_PAUSE_S = threshold_s
-    if _gc_pause_callback not in gc.callbacks:
-        gc.callbacks.append(_gc_pause_callback)
-
-
-_gc_started = [0.0]
-_settling = [False]
-
-
-def _gc_pause_callback(phase: str, info: dict) -> None:
-    if phase == "start":
-        _gc_started[0] = time.perf_counter()
-        return
-    took = time.perf_counter() - _gc_started[0]
-    if took > _GC_PAUSE_S and not _settling[0]:
-        log.info("garbage collection (generation %d) held the GIL for %.1f ms",
-                    info["generation"], took * 1e3)  # fmt: skip
+def watch_gc_pauses(threshold_s: float = _GcPauseWatch.threshold_s) -> None:
+    """Log every garbage collection of this process longer than `threshold_s` (see
+    _GcPauseWatch). Installed once per process; later calls change the threshold only."""
+    _GC_WATCH.threshold_s = threshold_s
+    if _GC_WATCH not in gc.callbacks:
+        gc.callbacks.append(_GC_WATCH)
 
 
 def running_realtime() -> bool:

@@ -46,7 +46,7 @@ def test_settle_heap_collects_startup_garbage_first(unfrozen, collect) -> None:
 
 
 def test_long_collection_is_logged(unfrozen, caplog, monkeypatch) -> None:
-    monkeypatch.setattr(realtime, "_GC_PAUSE_S", 0.005)
+    monkeypatch.setattr(realtime._GC_WATCH, "threshold_s", 0.005)
     realtime.watch_gc_pauses(threshold_s=0.0)  # every collection is "long"
     try:
         with caplog.at_level(logging.INFO, logger="flextrack.realtime"):
