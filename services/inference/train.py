@@ -35,14 +35,15 @@ a few hundred iterations enough: without it the MSE is 2.5x (inverse) to 19x (fo
 Threads: 1 torch thread trained as fast as 2 on this 2-core machine when idle (61.7 vs 111 s
 per 1000 forward iterations, hidden 16) and 5x faster when other processes load it.
 
-Paper scale (500 trajectories, 10000 iterations, 1 thread, the other core busy), measured
-2026-12-15: forward 449 s (test MSE 3.60e-4; 3.69e-4 before the speed-ups below), inverse
-476 s (2.177e-4, as before), iterations and progress evaluations. Profile of one forward
-iteration before (CPU ms, loaded host): model forward 25.9 + backward 37.8, batch assembly
-1.4, Adam 2.2 of 67.2; of the GRU time up to a third was page faults on freshly mapped
-activations (`retain_freed_memory`), the rest per-op and per-view overhead and cache misses
-of all-wave temporaries (fused_gru.py). Evaluations: 100 progress passes ~21 s (forward) /
-~44 s (inverse), the final pass ~19 / ~38 s.
+Paper scale (500 trajectories, 10000 iterations, 1 thread), measured 2026-12-15: one at a
+time with the other core busy, forward 449 s (test MSE 3.60e-4; 3.69e-4 before the speed-ups
+below), inverse 476 s (2.177e-4, as before); both side by side on the quiet machine, as
+`demo` trains them, 361 s and 403 s (same MSEs): iterations and progress evaluations.
+Profile of one forward iteration before (CPU ms, loaded host): model forward 25.9 +
+backward 37.8, batch assembly 1.4, Adam 2.2 of 67.2; of the GRU time up to a third was page
+faults on freshly mapped activations (`retain_freed_memory`), the rest per-op and per-view
+overhead and cache misses of all-wave temporaries (fused_gru.py). Evaluations: 100 progress
+passes ~21 s (forward) / ~44 s (inverse), the final pass ~19 / ~38 s.
 """
 
 from __future__ import annotations
