@@ -1,13 +1,17 @@
 """bench realtime's analysis (services/coordinator/tools/bench_realtime.analyse), on a
-synthetic run with known timing: no services."""
+synthetic run with known timing, and how it tells lost states from missed ticks: no services."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
-from services.coordinator.runs.teleop import RealtimeRun
+from services.coordinator.runs.teleop import RealtimeRun, state_losses
 from services.coordinator.science.realtime import RealtimeRecord
-from services.coordinator.tools.bench_realtime import analyse
+from services.coordinator.tools.bench_realtime import analyse, explain_missed
+from services.coordinator.tools.host_stalls import HostStallProbe
+from shared.messages import JointState
 
 TICK = 0.01
 
@@ -45,3 +49,39 @@ def test_hops_and_fallbacks_of_a_known_run():
     assert out["fallback_share_by_slack"]["0"] == 1.0
     np.testing.assert_allclose(out["fallback_share_by_slack"]["1"], 26 / 550)
     assert out["fallback_share_by_slack"]["10"] == out["fallback_share_by_slack"]["1"]
+
+
+def _state(seq: int, tick: int) -> JointState:
+    z = np.zeros(7)
+    return JointState(seq=seq, stamp=0.0, tick=tick, position=z, velocity=z, applied=z)
+
+
+def test_state_losses_tell_a_lost_message_from_a_missed_tick():
+    # seq 3 lost on the way (tick 12 with it); ticks 15-16 missed by the robot itself; then a
+    # robot restart (seq and tick start again): no gap
+    seq_tick = [(1, 10), (2, 11), (4, 13), (5, 14), (6, 17), (7, 18), (1, 0), (2, 1)]
+    log = [(100.0 + i * TICK, _state(s, t)) for i, (s, t) in enumerate(seq_tick)]
+    lost, missed, missed_at = state_losses(log)
+    assert (lost, missed) == (1, 2)
+    assert missed_at == [100.0 + 4 * TICK]
+    # a lost state and a missed tick at the same spot: one each
+    both = [(0.0, _state(1, 1)), (0.01, _state(3, 5))]
+    assert state_losses(both)[:2] == (1, 2)
+
+
+def test_missed_ticks_are_matched_to_host_stalls():
+    host = {"stalls": [[200.0, 30.0], [300.0, 12.0]]}
+    out = explain_missed([200.04, 250.0, 300.01], host)
+    assert out == {"stretches": 3, "during_host_stall": 2}
+    assert explain_missed([1.0], None) == {"stretches": 1, "during_host_stall": 0}
+
+
+def test_host_stall_probe_reports_its_wakes_and_stops_on_request():
+    probe = HostStallProbe.start(seconds=30.0, priority=0)
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    report = probe.stop()
+    assert time.monotonic() - t0 < 3.0  # asked to stop, not run out its 30 s
+    assert report is not None and report["wakes"] > 100
+    assert report["late_over_5ms"] >= report["late_over_10ms"] >= report["late_over_20ms"]
+    assert probe.stop() is report and probe.proc.returncode is not None

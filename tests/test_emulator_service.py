@@ -508,3 +508,26 @@ def test_lease_follows_the_commanders_liveliness(live):
     assert any(s.commander == "b" for s in after), "second client never got the lease"
     assert after[-1].commander == "b" and np.allclose(after[-1].applied, theirs, atol=1e-9)
     assert time.monotonic() - t_left < 5
+
+
+def test_core_arm_keeps_moving_through_missed_ticks_and_states_count_up():
+    """A stalled loop skips ticks, but the arm's servos do not stop: the missed ticks are
+    simulated with the setpoint held, the tick counter says so, and the published states'
+    seq still counts up by one (a gap there would be a lost message, not a missed tick)."""
+    goal = ARM.home + 0.05
+    tracks = {}
+    for missed in (0, 4):
+        with SeaArm(EmulatorConfig(seed=3)) as sim:
+            c = EmulatorCore(sim)
+            c.command(cmd(1, goal))
+            first = c.realtime_tick()
+            c.info(InfoRequest(seq=1, stamp=0.0))  # a reply between states takes no state seq
+            after = c.realtime_tick(missed_ticks=missed)
+            tracks[missed] = after
+            assert after.seq == first.seq + 1
+            assert after.tick == first.tick + 1 + missed
+            params = c.info(InfoRequest(seq=2, stamp=0.0)).parameters
+            assert params["realtime_missed_ticks"] == missed
+    # 4 more ticks toward the goal under the held setpoint: the arm got further
+    moved = {m: np.abs(s.position - ARM.home).sum() for m, s in tracks.items()}
+    assert moved[4] > moved[0] * 1.5, moved

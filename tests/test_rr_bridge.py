@@ -105,6 +105,14 @@ def test_stale_samples_are_flagged_in_states_and_motion_responses():
     assert stale_rows and len(stale_rows) == 2, m.flags  # the rows whose response repeated
 
 
+def test_a_stalled_loop_shows_as_a_tick_gap_not_a_seq_gap():
+    bridge = Bridge(LagArm(ARM.home), ARM, BridgeConfig(url="rr+tcp://unused"))
+    first = bridge.tick(0.01)
+    bridge.skip_ticks(3)  # run_loop after a 40 ms stall
+    after = bridge.tick(0.05)
+    assert (after.seq - first.seq, after.tick - first.tick) == (1, 4)
+
+
 def test_bridge_starts_from_the_arm_setpoint_not_its_drooping_pose():
     arm = LagArm(ARM.home - 0.01)  # measured below the setpoint, as under gravity
     arm.initial_setpoint = ARM.home.copy()

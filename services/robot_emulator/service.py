@@ -86,6 +86,12 @@ MAX_TRAJECTORY_TICKS = 10_000
 REQUEST_BUDGET_S = 5.0
 BUSY_WAIT_S = 0.1
 MODES = ["realtime", "step", "trajectory", "feedforward"]
+# A stall of the emulator's process (a host that did not run it for 20 ms, as this 2-core VM
+# does a few times a minute even for a SCHED_FIFO thread) must not stop the arm: Baxter's own
+# joint servos keep running on their last setpoint while its client is silent. So the ticks
+# the loop skipped are simulated with the setpoint held (no state is published for them:
+# nobody read the robot then). Past 1 s the arm has long settled on the held setpoint.
+MAX_HELD_TICKS = 100
 
 
 class EmulatorCore:
@@ -106,7 +112,9 @@ class EmulatorCore:
         self._busy, self._busy_since = "", 0.0  # what holds the lock in lockstep, since when
         self.mode = "realtime"
         self._last_step = -np.inf  # monotonic time of the last lockstep step request, s
-        self._seq = 0
+        self._seq = 0  # replies (info, reset, lockstep states)
+        self._state_seq = 0  # published states only: +1 each, so a subscriber counts losses
+        self.missed_ticks = 0  # real-time ticks the loop skipped (simulated with a held setpoint)
         self._stats_lock = threading.Lock()  # seq and jitter: never wait for a long trajectory
         self._parameters = sim.parameters()
         self._jitter_s: deque[float] = deque(maxlen=30_000)  # lateness of real-time ticks
@@ -166,12 +174,14 @@ class EmulatorCore:
         self._q = q  # the freshest measurement: what the feedforward law feeds back
         return q, qd
 
-    def _state(self, q: np.ndarray, qd: np.ndarray, applied, flags: int, cseq: int) -> JointState:
+    def _state(
+        self, q: np.ndarray, qd: np.ndarray, applied, flags: int, cseq: int, seq: int | None = None
+    ) -> JointState:
         if self.lease.take_refused():
             flags |= FLAG_NOT_COMMANDER
         return JointState(
-            seq=self._next_seq(), stamp=now(), tick=self.sim.tick_count, position=q,
-            velocity=qd, applied=np.asarray(applied, dtype=float), flags=int(flags),
+            seq=self._next_seq() if seq is None else seq, stamp=now(), tick=self.sim.tick_count,
+            position=q, velocity=qd, applied=np.asarray(applied, dtype=float), flags=int(flags),
             command_seq=int(cseq), commander=self.lease.current(time.monotonic()),
         )  # fmt: skip
 
@@ -201,6 +211,7 @@ class EmulatorCore:
         params = dict(self._parameters)
         params["mode"] = self.mode
         params.update(self.jitter_stats())
+        params["realtime_missed_ticks"] = self.missed_ticks
         params.update(self.playout.stats.as_dict())
         return RobotInfo(
             seq=self._next_seq(), stamp=now(), robot_id=self.config.robot_id,
@@ -343,11 +354,17 @@ class EmulatorCore:
         self.filter.submit(target, None, now=self._ff_time)
         return tick
 
-    def realtime_tick(self, lateness_s: float = 0.0) -> JointState | None:
-        """One wall-clock tick; None (nothing done) while in lockstep mode."""
+    def realtime_tick(self, lateness_s: float = 0.0, missed_ticks: int = 0) -> JointState | None:
+        """One wall-clock tick, after simulating the `missed_ticks` before it that the loop
+        skipped (setpoint held, see MAX_HELD_TICKS); None (nothing done) in lockstep mode.
+        Published states count up by one (`seq`) and carry the robot's tick, so a
+        subscriber tells a state lost on the way (seq gap) from a missed tick (tick gap)."""
         with self._held(1.0 / self.config.rate_hz) as got:
             if not got or self.mode != "realtime":  # not got: a lockstep request holds the arm
                 return None
+            self.missed_ticks += missed_ticks
+            for _ in range(min(missed_ticks, MAX_HELD_TICKS)):
+                self._q, _qd = self.sim.tick(self.filter.applied)
             now_s = time.monotonic()
             ff = self._feedforward_tick(now_s)
             applied = self.filter.step(now=now_s)
@@ -360,7 +377,8 @@ class EmulatorCore:
                 flags |= FLAG_FEEDFORWARD_LATE
             if ff is not None:
                 flags, cseq = flags | ff.flags, ff.index
-            return self._state(q, qd, applied.position, flags, cseq)
+            self._state_seq += 1
+            return self._state(q, qd, applied.position, flags, cseq, seq=self._state_seq)
 
     def jitter_stats(self) -> dict:
         """Lateness of real-time ticks against their drift-free schedule, ms."""
@@ -405,11 +423,15 @@ class EmulatorService:
     def _run_loop(self) -> None:
         """Drift-free schedule (shared.periodic): a loop more than one period late (or held
         by a lockstep request) skips the lost ticks instead of bursting to catch up (a
-        missed tick is gone, as on a real robot)."""
+        missed tick is gone, as on a real robot); the arm keeps moving through it under the
+        held setpoint (EmulatorCore.realtime_tick)."""
         stats = LoopStats()
+        skipped_seen = 0
 
         def work(_k: int, _now: float) -> None:
-            state = self.core.realtime_tick(stats.late_s)
+            nonlocal skipped_seen
+            missed, skipped_seen = stats.skipped - skipped_seen, stats.skipped
+            state = self.core.realtime_tick(stats.late_s, missed)
             if state is not None:
                 self._state_pub.put(encode(state))
 

@@ -148,6 +148,13 @@ class Bridge:
         rows = slow_path(start, goal, self.config.reset_speed, self.config.rate_hz)
         return self.run(Motion(rows=rows, settle=True))
 
+    def skip_ticks(self, missed: int) -> None:
+        """The loop missed `missed` periods (a stall): the arm held its setpoint meanwhile,
+        and JointState.tick still counts them, so a subscriber tells a missed tick (tick gap)
+        from a state lost on the way (seq gap)."""
+        with self._lock:
+            self.tick_count += missed
+
     def tick(self, t: float) -> JointState:
         """One period: read, choose the setpoint, command; the state to publish."""
         sample = self.arm.read()
@@ -228,6 +235,7 @@ def run_loop(bridge: Bridge, publish, stopping, rate_hz: float) -> None:
         if stats.skipped > skipped:
             log.warning("tick %d: %d ticks skipped after a stall", bridge.tick_count,
                         stats.skipped - skipped)  # fmt: skip
+            bridge.skip_ticks(stats.skipped - skipped)
             skipped = stats.skipped
         publish(bridge.tick(now))
 

@@ -97,6 +97,7 @@ class RealtimeRun:
     timing: dict = field(default_factory=dict)  # per-index timestamps (time.time(), s)
     lost: dict = field(default_factory=dict)  # samples lost per hop
     ended: str = ""  # why the run ended ("script", "duration", "Ctrl-C", "teleop gone", ...)
+    robot_missed_ticks: int = 0  # robot ticks that ran no law (its loop stalled), not losses
     source: str = ""  # the teleop instance whose q_d was recorded
     stream_index: np.ndarray | None = None  # the teleop's tick of each desired_stream row
 
@@ -242,6 +243,23 @@ def _play_twists(
         run_periodic(work, 1.0 / RATE_HZ, stop.is_set)
     finally:
         pub.undeclare()
+
+
+def state_losses(log: list[tuple[float, JointState]]) -> tuple[int, int, list[float]]:
+    """(states lost on the way, ticks the robot missed, arrival time of the state after each
+    missed stretch) among published states, in arrival order. The robot numbers them one by
+    one (seq) and stamps its own tick, so a seq gap is a lost message and a tick gap beyond
+    it is a tick on which the robot published nothing: its loop stalled (docs/protocol.md).
+    A repeat or a step back (a robot restart) is no gap."""
+    lost = missed = 0
+    missed_at: list[float] = []
+    for (_, a), (arrival, b) in itertools.pairwise(log):
+        seq_gap, tick_gap = max(0, b.seq - a.seq - 1), max(0, b.tick - a.tick - 1)
+        lost += seq_gap
+        if tick_gap > seq_gap:
+            missed += tick_gap - seq_gap
+            missed_at.append(arrival)
+    return lost, missed, missed_at
 
 
 def _record_from_states(
@@ -433,13 +451,13 @@ class _CompensatedRun:
             last = self.desired[self.order[-1]] if self.order else None
             self.tracker.finish(self.states.position if self.states.position is not None else last)
             record, applied = self.tracker.record, {}
-        played = [n for n in self.order if min(applied, default=0) <= n <= max(applied, default=-1)]
+        states_lost, missed, missed_at = state_losses(self.states.log)
         lost = {
             "desired": (max(self.order) + 1 - len(self.order)) if self.order else 0,
             "feedforward": sum(n not in self.feedforward for n in self.order)
             if self.use_feedforward
             else 0,
-            "robot_states": sum(n not in applied for n in played) if self.robot else 0,
+            "robot_states": states_lost if self.robot else 0,
         }
         timing = {
             "desired_at": self.desired_at,
@@ -447,12 +465,14 @@ class _CompensatedRun:
             "feedforward_at": self.feedforward_at,
             "sent_at": self.sent_at,
             "applied_stamp": {n: s.stamp for n, s in applied.items()},
+            "robot_missed_at": missed_at,
         }
         stream = np.array([self.desired[n] for n in self.order])
         return RealtimeRun(
             record, stream, np.array(self.latencies),
             mode="robot" if self.robot else "coordinator", delay_ticks=self.delay,
-            timing=timing, lost=lost, source=self.gate.source,
+            timing=timing, lost=lost, robot_missed_ticks=missed if self.robot else 0,
+            source=self.gate.source,
             stream_index=np.array(self.order, dtype=np.int64),
         )  # fmt: skip
 

@@ -29,6 +29,7 @@ from services.coordinator.runs.teleop import (
     settle,
     stream_lookahead,
 )
+from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.realtime import normal_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import random_user_script
@@ -104,6 +105,7 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
         "fallback_share": float(fallback.mean()) if len(fallback) else None,
         "lost_samples": int(sum(run.lost.values())),
         "lost": run.lost,
+        "robot_missed_ticks": run.robot_missed_ticks,
         "end_to_end_p99_ms": _ms(hops["end_to_end"]).get("p99_ms"),
         "end_to_end_p50_ms": _ms(hops["end_to_end"]).get("p50_ms"),
         "reference_delay_ticks": run.delay_ticks,
@@ -111,6 +113,15 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
         "hops": {k: _ms(v) for k, v in hops.items()},
         "fallback_share_by_slack": by_slack,
     }
+
+
+def explain_missed(missed_at: list[float], host: dict | None, window_s: float = 0.1) -> dict:
+    """How many of the robot's missed-tick stretches began while the host stall probe was
+    itself stalled (a probe stall starting within `window_s` before the state that ended the
+    stretch): those are the host's, not the chain's."""
+    stalls = [t for t, _ms in (host or {}).get("stalls", [])]
+    at_host = sum(any(0.0 <= t_state - t <= window_s for t in stalls) for t_state in missed_at)
+    return {"stretches": len(missed_at), "during_host_stall": at_host}
 
 
 def bench_realtime(
@@ -135,6 +146,7 @@ def bench_realtime(
     }
     for phase in ("idle", "hog"):
         hog = start_cpu_hog(seconds + 30.0, hog_core) if phase == "hog" else None
+        probe = HostStallProbe.start(seconds + 30.0, rt_priority + 1 if rt_priority else 0)
         try:
             settle(env, arm.home)
             script = random_user_script(seed=11, duration_s=seconds)
@@ -147,8 +159,13 @@ def bench_realtime(
                 env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
                 twists=twists, rt_priority=rt_priority or None,
             )  # fmt: skip
+            host = probe.stop()
             out[phase] = analyse(run, twists, lookahead, slack)
             out[phase]["wall_s"] = time.monotonic() - t0
+            out[phase]["host_stalls"] = host
+            out[phase]["robot_missed_explained"] = explain_missed(
+                run.timing.get("robot_missed_at", []), host
+            )
             after = env.robot.info(refresh=True).parameters
             out[phase]["robot_tick_jitter_p99_ms"] = after.get("tick_jitter_p99_ms")
             out[phase]["robot_tick_jitter_max_ms"] = after.get("tick_jitter_max_ms")
@@ -161,9 +178,11 @@ def bench_realtime(
             }
             log(
                 f"  {phase}: fallback {out[phase]['fallback_share']:.2%}, lost "
-                f"{out[phase]['lost_samples']}, end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
+                f"{out[phase]['lost_samples']}, robot missed {run.robot_missed_ticks} ticks, "
+                f"end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
             )
         finally:
+            probe.stop()  # already stopped after a finished run: a no-op
             if hog is not None:
                 hog.terminate()
                 hog.wait(timeout=5.0)
