@@ -297,3 +297,24 @@ def test_cli_bench_prints_json(capsys) -> None:
     out = json.loads(capsys.readouterr().out)
     assert out["qp"]["n_ticks"] == 10 and out["qp"]["p50_ms"] <= out["qp"]["p99_ms"]
     assert out["deadline"]["ticks"] + out["deadline"]["skipped"] >= 1
+
+
+def test_the_teleop_loop_makes_up_a_short_stall_instead_of_leaving_a_gap() -> None:
+    """A host stall of 8 ticks: the service's loop runs them all at once (q_d has no gap the
+    robot would have to hold through), each integrating one dt, as the stall is shorter than
+    catch_up_ticks; a stall longer than that skips ticks."""
+    for stall_ticks, gap in ((8, False), (40, True)):
+        seqs: list[int] = []
+
+        def stall_once(msg: DesiredSetpoint, n: int = stall_ticks, seqs: list = seqs) -> None:
+            seqs.append(msg.seq)
+            if msg.seq == 3:
+                time.sleep(n * DT)
+
+        node = FakeNode()
+        service = TeleopService(node, ARM, TeleopConfig(), on_publish=stall_once)  # type: ignore[arg-type]
+        service.declare()
+        stats = service.run(duration_s=0.6)
+        assert seqs == sorted(seqs) and seqs[0] == 0
+        assert (seqs != list(range(len(seqs)))) == gap, seqs
+        assert (stats.skipped > 0) == gap

@@ -26,6 +26,11 @@ class TeleopConfig:
     # loop -----------------------------------------------------------------------------------
     rate_hz: float = 100.0  # the paper's 100 Hz setpoint rate; dt = 1 / rate_hz
     input_timeout_s: float = 0.1  # no twist for this long means the stream is lost: v_d = 0
+    catch_up_ticks: int = 25  # after a stall (a host that did not run us), make up to this many
+    # missed ticks at once, each integrating one dt of the newest twist: q_d then covers the
+    # time that passed, and with no gap in it the robot need not hold. Its reference runs
+    # L + D = 29 ticks behind (teleop chain, docs/protocol.md), so samples made up within
+    # 250 ms still arrive before they are played; a longer stall skips its ticks.
     max_linear_speed: float = 0.25  # m/s, commanded linear speed is clipped to this norm
     max_angular_speed: float = 1.0  # rad/s, commanded angular speed is clipped to this norm
     # orientation hold, the paper's h_E(q) = 0 -------------------------------------------------
@@ -65,6 +70,10 @@ class TeleopConfig:
         for name in ("eps_r", "eps_p", "qdot_damping", "orientation_gain", "limit_margin"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"TeleopConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.catch_up_ticks < 1:
+            raise ConfigError(
+                f"TeleopConfig.catch_up_ticks must be >= 1, got {self.catch_up_ticks}"
+            )
         if self.max_iter < 1:
             raise ConfigError(f"TeleopConfig.max_iter must be >= 1, got {self.max_iter}")
         if not 0 < self.damper_gain * self.dt <= 1:

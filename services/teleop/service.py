@@ -130,6 +130,7 @@ class TeleopService:
             self.config.dt,
             lambda: self.node.stopping,
             duration_s,
+            max_catch_up=self.config.catch_up_ticks,
             record_work=False,
             name="teleop",
         )
