@@ -75,6 +75,9 @@ def demo_trajectory(N: int = 2500, seed: int = 0, rate_hz: float = 100.0) -> np.
     return arm.home + env[:, None] * amp * np.sin(2 * np.pi * freq * t[:, None])
 
 
+MIN_SAMPLES, MAX_SAMPLES = 100, 60_000  # 1 s .. 10 min of a 100 Hz stream
+
+
 def _percentiles_ms(seconds: list[float]) -> dict:
     a = np.asarray(seconds) * 1e3
     return {
@@ -391,6 +394,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
     args = p.parse_args(argv)
+    if not MIN_SAMPLES <= args.samples <= MAX_SAMPLES:
+        p.error(f"--samples must be {MIN_SAMPLES}..{MAX_SAMPLES}, got {args.samples}")
     torch.set_num_threads(args.threads)
     apply_realtime_priority(args.rt_priority)  # before the sessions: their threads inherit it
     if args.what == "floor":
@@ -400,14 +405,14 @@ def main(argv: list[str] | None = None) -> None:
             contextlib.closing(open_session(settings)) as b,
         ):
             settle_heap()
-            out = bench_transport_floor(a, b, args.robot, min(args.samples, 1000), args.rate)
+            out = bench_transport_floor(a, b, args.robot, args.samples, args.rate)
     elif args.what == "zenoh":
         session = open_session(settings_from_args(args))
         settle_heap()  # torch is imported: a full collection mid-stream would be ~0.1 s
         try:
             load = IlcLoad(session, args.robot) if args.ilc_load else contextlib.nullcontext()
             with load:
-                out = bench_stream_zenoh(session, args.robot, min(args.samples, 1000),
+                out = bench_stream_zenoh(session, args.robot, args.samples,
                                          args.streams, args.rate)  # fmt: skip
             if args.ilc_load:
                 out["ilc_requests_during"] = {"completed": load.done, "refused": load.refused}

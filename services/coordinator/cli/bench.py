@@ -29,6 +29,7 @@ from services.coordinator.tools.bench_emulator import (
     bench_step_mode,
     bench_trajectory_mode,
 )
+from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.realtime import realtime_section
 from shared.robot_description import load_arm
@@ -182,13 +183,19 @@ def bench_inference(
     json_output: bool = JSON,
     models: Path = MODELS,
     streams: int = typer.Option(4, help="concurrent streams for the throughput test"),
+    seconds: float = typer.Option(
+        30.0, min=1.0, max=600.0, help="length of each streaming phase (100 samples/s)"
+    ),
     rt_priority: int = typer.Option(
         RT_PRIORITY, min=0, max=99, help="SCHED_FIFO for the service and client (0: off)"
     ),
 ) -> None:
     """Streaming latency over Zenoh (p50/p99, 1 and N streams, 1 stream while RNN + ILC
     requests run on the same service), the transport floor under it (the same paced round
-    trip with no service in it), whole-trajectory filter time."""
+    trip with no service in it), whole-trajectory filter time. Each streaming phase has the
+    host stall probe beside it (`host_stalls`: wakes of an idle FIFO thread that came late),
+    so a tail can be told from the host's own. Phases are 30 s: in a 10 s phase the p99 is
+    the 10th-worst sample, and one host freeze (measured up to 160 ms here) decides it."""
     directory = models_dir(ctx.obj, models)
     local = _run_json(
         ["services.inference.bench", "inference", "--models", str(directory), "--json"]
@@ -198,11 +205,22 @@ def bench_inference(
         env.inference.reload(str(directory))
         zenv = ctx.obj.settings.as_env()
         base = ["services.inference.bench", "zenoh", "--robot", ctx.obj.robot, "--json",
-                "--rt-priority", str(ctx.obj.rt_priority)]  # fmt: skip
-        one = _run_json([*base, "--streams", "1"], zenv)
-        many = _run_json([*base, "--streams", str(streams)], zenv)
-        during_ilc = _run_json([*base, "--streams", "1", "--ilc-load"], zenv)
-        floor = _run_json(["services.inference.bench", "floor", *base[2:]], zenv)
+                "--rt-priority", str(ctx.obj.rt_priority),
+                "--samples", str(round(seconds * 100))]  # fmt: skip
+
+        def phase(argv: list[str]) -> dict:
+            rt = ctx.obj.rt_priority
+            probe = HostStallProbe.start(seconds + 60.0, rt + 1 if rt else 0)
+            try:
+                out = _run_json(argv, zenv)
+            finally:
+                out_host = probe.stop()
+            return {**out, "host_stalls": out_host}
+
+        one = phase([*base, "--streams", "1"])
+        many = phase([*base, "--streams", str(streams)])
+        during_ilc = phase([*base, "--streams", "1", "--ilc-load"])
+        floor = phase(["services.inference.bench", "floor", *base[2:]])
     emit(
         {
             **local,
