@@ -130,6 +130,19 @@ class ZenohSettings:
         return env
 
 
+# The real-time priority's transmit queue. Zenoh's default (2 batches, drop after waiting
+# 1 ms) lost setpoints on a busy 2-core host whenever the sender thread was descheduled; 4
+# batches and 5 ms (half a tick) kept them, until a host freeze: this VM stops for 50-160 ms
+# a few times a minute (the host stall probe, services/coordinator/tools/host_stalls.py), the
+# loops then make up their ticks in a burst (teleop: up to 25 q_d at once) and a 4-batch queue,
+# each express sample a batch of its own, dropped 3 q_d at the router (bench realtime,
+# 2026-12-15). 16 is Zenoh's maximum; batches are allocated only when used.
+REALTIME_TRANSPORT = {
+    "transport/link/tx/queue/size/real_time": 16,
+    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 5000,  # us
+}
+
+
 def build_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.config_file:
         try:
@@ -140,13 +153,10 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         config = zenoh.Config()
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
-        # 100 Hz streams on a busy 2-core host: a real-time queue of 2 batches that drops
-        # after 1 ms lost setpoints whenever the sender thread was descheduled. Four batches
-        # and 5 ms (half a tick) keep them; a setpoint older than that is useless anyway.
-        config.insert_json5("transport/link/tx/queue/size/real_time", "4")
-        config.insert_json5(
-            "transport/link/tx/queue/congestion_control/drop/wait_before_drop", "5000"
-        )
+    defaults = zenoh.Config()
+    for path, value in REALTIME_TRANSPORT.items():  # unless a config file chose otherwise
+        if config.get_json(path) == defaults.get_json(path):
+            config.insert_json5(path, json.dumps(value))
     config.insert_json5("mode", json.dumps(settings.mode))
     config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))

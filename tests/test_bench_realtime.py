@@ -9,7 +9,7 @@ import numpy as np
 
 from services.coordinator.runs.teleop import RealtimeRun, state_losses
 from services.coordinator.science.realtime import RealtimeRecord
-from services.coordinator.tools.bench_realtime import analyse, explain_missed
+from services.coordinator.tools.bench_realtime import after_host_stalls, analyse, attribute_to_host
 from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.messages import JointState
 
@@ -69,11 +69,18 @@ def test_state_losses_tell_a_lost_message_from_a_missed_tick():
     assert state_losses(both)[:2] == (1, 2)
 
 
-def test_missed_ticks_are_matched_to_host_stalls():
-    host = {"stalls": [[200.0, 30.0], [300.0, 12.0]]}
-    out = explain_missed([200.04, 250.0, 300.01], host)
-    assert out == {"stretches": 3, "during_host_stall": 2}
-    assert explain_missed([1.0], None) == {"stretches": 1, "during_host_stall": 0}
+def test_missed_ticks_and_fallbacks_are_matched_to_host_stalls():
+    # robot applies n at 100 + n * TICK; it missed ticks before n = 300 and fell back at
+    # 100, 101 (after a 30 ms host stall) and 400 (after a 6 ms one: too short to explain)
+    run, _ = _run(ticks=500, tail=0, feedforward_late={100, 101, 400})
+    applied = run.timing["applied_stamp"]
+    run.timing["robot_missed_at"] = [applied[300]]
+    host = {"stalls": [[applied[100] - 0.15, 30.0], [applied[300] - 0.05, 6.0],
+                       [applied[400] - 0.1, 6.0]]}  # fmt: skip
+    out = attribute_to_host(run, host)
+    assert out == {"robot_missed_stretches": 1, "robot_missed_after_host_stall": 1,
+                   "fallback_ticks": 3, "fallback_after_host_stall": 2}  # fmt: skip
+    assert after_host_stalls([1.0], None, 0.1, 5.0) == 0
 
 
 def test_host_stall_probe_reports_its_wakes_and_stops_on_request():

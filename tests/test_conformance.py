@@ -22,6 +22,7 @@ from services.coordinator.context import CliContext
 from services.coordinator.tools.conformance import (
     ConformanceConfig,
     _check_info,
+    _numbering_point,
     check_arm,
     run_conformance,
 )
@@ -30,6 +31,7 @@ from services.rr_bridge.bridge import Bridge, run_loop
 from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.service import robot_info, serve
 from shared.codec import encode
+from shared.messages import JointState
 from shared.robot_description import load_arm
 from shared.transport import Node, ZenohSettings, open_session, wait_for_service
 
@@ -66,6 +68,22 @@ def test_info_point_rejects_inconsistent_limits():
     assert "realtime" in _check_info(info).detail
 
 
+def test_state_numbering_point_tells_lost_states_from_missed_ticks():
+    z = np.zeros(7)
+
+    def states(pairs):
+        return [JointState(seq=q, stamp=0.0, tick=t, position=z, velocity=z, applied=z)
+                for q, t in pairs]  # fmt: skip
+
+    ok = states([(1, 1), (2, 2), (3, 5), (4, 6)] + [(k, k + 2) for k in range(5, 200)])
+    point = _numbering_point(ok)
+    assert point.passed and "tick gaps beyond them: 2" in point.detail
+    shared_counter = states([(2 * k, k) for k in range(1, 200)])  # replies took every other seq
+    assert not _numbering_point(shared_counter).passed
+    backwards = states([(1, 1), (2, 2), (3, 1), (4, 2)])
+    assert not _numbering_point(backwards).passed
+
+
 @pytest.fixture
 def router_endpoint(zenoh_router):
     return zenoh_router.endpoint
@@ -86,7 +104,8 @@ def test_emulator_passes_check_robot(router_endpoint, tmp_path):
         args = ["check-robot", "--robot", "conf", "--rate-tolerance", "0.5"]
         res = CliRunner().invoke(commands, args, obj=ctx)
         assert res.exit_code == 0, res.output + (tmp_path / "emulator.log").read_text()[-3000:]
-        for point in ("state_rate", "command_response", "clamp", "watchdog", "stale_dropped"):
+        for point in ("state_rate", "command_response", "state_numbering", "clamp", "watchdog",
+                      "stale_dropped"):  # fmt: skip
             assert point in res.output
         assert "FAIL" not in res.output
         assert "feedforward" in res.output and "not offered" not in res.output

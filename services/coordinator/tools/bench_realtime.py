@@ -115,13 +115,32 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
     }
 
 
-def explain_missed(missed_at: list[float], host: dict | None, window_s: float = 0.1) -> dict:
-    """How many of the robot's missed-tick stretches began while the host stall probe was
-    itself stalled (a probe stall starting within `window_s` before the state that ended the
-    stretch): those are the host's, not the chain's."""
-    stalls = [t for t, _ms in (host or {}).get("stalls", [])]
-    at_host = sum(any(0.0 <= t_state - t <= window_s for t in stalls) for t_state in missed_at)
-    return {"stretches": len(missed_at), "during_host_stall": at_host}
+def after_host_stalls(
+    times: list[float], host: dict | None, window_s: float, min_stall_ms: float
+) -> int:
+    """How many of `times` (time.time() s) came within `window_s` after the start of a host
+    stall of at least `min_stall_ms` that the probe saw: those are the host's, not the chain's."""
+    stalls = [t for t, ms in (host or {}).get("stalls", []) if ms >= min_stall_ms]
+    return sum(any(0.0 <= x - t <= window_s for t in stalls) for x in times)
+
+
+def attribute_to_host(run: RealtimeRun, host: dict | None) -> dict:
+    """The robot's missed-tick stretches and the fallback ticks that followed a host stall.
+    A missed tick needs its loop 10 ms late, so any probe stall (>= 5 ms) within 0.1 s
+    counts. A fallback needs q_f later than the slack (50 ms at D = 5) somewhere in a chain
+    that started up to ~0.1 s before: only a probe stall >= 20 ms within 0.2 s counts (such
+    stalls come 0-3 times a minute here, so chance coincidence is ~1 %)."""
+    applied = run.timing.get("applied_stamp", {}) if run.mode == "robot" else {}
+    # robot mode: the record has one row per applied index, in index order
+    rows = zip(sorted(applied), run.record.fallback, strict=True) if applied else ()
+    fallback_at = [applied[n] for n, late in rows if late]
+    missed_at = run.timing.get("robot_missed_at", [])
+    return {
+        "robot_missed_stretches": len(missed_at),
+        "robot_missed_after_host_stall": after_host_stalls(missed_at, host, 0.1, 5.0),
+        "fallback_ticks": len(fallback_at),
+        "fallback_after_host_stall": after_host_stalls(fallback_at, host, 0.2, 20.0),
+    }
 
 
 def bench_realtime(
@@ -163,9 +182,7 @@ def bench_realtime(
             out[phase] = analyse(run, twists, lookahead, slack)
             out[phase]["wall_s"] = time.monotonic() - t0
             out[phase]["host_stalls"] = host
-            out[phase]["robot_missed_explained"] = explain_missed(
-                run.timing.get("robot_missed_at", []), host
-            )
+            out[phase]["attributed_to_host"] = attribute_to_host(run, host)
             after = env.robot.info(refresh=True).parameters
             out[phase]["robot_tick_jitter_p99_ms"] = after.get("tick_jitter_p99_ms")
             out[phase]["robot_tick_jitter_max_ms"] = after.get("tick_jitter_max_ms")

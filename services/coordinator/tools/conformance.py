@@ -259,7 +259,24 @@ def _stream_points(
         f"of {cfg.move_rad * 1e3:.0f} commanded",
         moved,
     )
-    return [rate_point, response_point]
+    return [rate_point, response_point, _numbering_point([st for _, st in states])]
+
+
+def _numbering_point(states: list[JointState]) -> CheckResult:
+    """Published states count `seq` up by one and `tick` up with the robot's periods, so a
+    client can tell a lost state (seq gap) from a missed tick (tick gap): docs/protocol.md."""
+    seq = np.array([s.seq for s in states], dtype=np.int64)
+    tick = np.array([s.tick for s in states], dtype=np.int64)
+    d_seq, d_tick = np.diff(seq), np.diff(tick)
+    lost = int(np.sum(d_seq[d_seq > 1] - 1))
+    increasing = bool(len(states) > 2 and np.all(d_seq >= 1) and np.all(d_tick >= d_seq))
+    return _ok(
+        "state_numbering",
+        increasing and lost <= 0.01 * len(states),
+        f"seq {'counts up' if increasing else 'does NOT count up'} over {len(states)} states "
+        f"({lost} missing), tick gaps beyond them: {int(np.sum(d_tick - d_seq))}",
+        float(lost),
+    )
 
 
 def _clamp_points(
