@@ -71,12 +71,13 @@ def test_state_losses_tell_a_lost_message_from_a_missed_tick():
 
 def test_missed_ticks_and_fallbacks_are_matched_to_host_stalls():
     # robot applies n at 100 + n * TICK; it missed ticks before n = 300 and fell back at
-    # 100, 101 (after a 30 ms host stall) and 400 (after a 6 ms one: too short to explain)
+    # 100, 101 (after a cluster of 12 + 9 ms host stalls) and 400 (after 6 ms of them:
+    # too little to explain it)
     run, _ = _run(ticks=500, tail=0, feedforward_late={100, 101, 400})
     applied = run.timing["applied_stamp"]
     run.timing["robot_missed_at"] = [applied[300]]
-    host = {"stalls": [[applied[100] - 0.15, 30.0], [applied[300] - 0.05, 6.0],
-                       [applied[400] - 0.1, 6.0]]}  # fmt: skip
+    host = {"stalls": [[applied[100] - 0.15, 12.0], [applied[100] - 0.1, 9.0],
+                       [applied[300] - 0.05, 6.0], [applied[400] - 0.1, 6.0]]}  # fmt: skip
     out = attribute_to_host(run, host)
     assert out == {"robot_missed_stretches": 1, "robot_missed_after_host_stall": 1,
                    "fallback_ticks": 3, "fallback_after_host_stall": 2}  # fmt: skip

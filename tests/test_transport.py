@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -11,12 +12,14 @@ import pytest
 from shared import keys
 from shared.messages import JointCommand, JointState, now
 from shared.transport import (
+    REALTIME_TRANSPORT,
     Node,
     NoReply,
     RemoteError,
     RequestRejected,
     ServiceWatcher,
     ZenohSettings,
+    build_config,
     discover,
     wait_for_service,
 )
@@ -276,3 +279,16 @@ def test_bench_echo_keys() -> None:
         keys.bench_echo("baxter", "f1", "pang")
     with pytest.raises(ValueError):
         keys.bench_echo("baxter", "a/b", "ping")
+
+
+def test_realtime_transport_tuning_applies_unless_a_config_file_chose_otherwise(tmp_path) -> None:
+    queue = "transport/link/tx/queue/size/real_time"
+    plain = build_config(ZenohSettings(connect=("tcp/127.0.0.1:7447",)))
+    assert json.loads(plain.get_json(queue)) == REALTIME_TRANSPORT[queue] == 16
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "client" }')
+    chosen = tmp_path / "chosen.json5"
+    chosen.write_text("{ transport: { link: { tx: { queue: { size: { real_time: 8 } } } } } }")
+    for path, want in ((silent, 16), (chosen, 8)):
+        config = build_config(ZenohSettings(connect=(), config_file=str(path)))
+        assert json.loads(config.get_json(queue)) == want, path.name

@@ -116,20 +116,24 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
 
 
 def after_host_stalls(
-    times: list[float], host: dict | None, window_s: float, min_stall_ms: float
+    times: list[float], host: dict | None, window_s: float, min_stalled_ms: float
 ) -> int:
-    """How many of `times` (time.time() s) came within `window_s` after the start of a host
-    stall of at least `min_stall_ms` that the probe saw: those are the host's, not the chain's."""
-    stalls = [t for t, ms in (host or {}).get("stalls", []) if ms >= min_stall_ms]
-    return sum(any(0.0 <= x - t <= window_s for t in stalls) for x in times)
+    """How many of `times` (time.time() s) came after the host stall probe lost at least
+    `min_stalled_ms` in the `window_s` before: those are the host's, not the chain's. The sum
+    counts, not the longest stall: in a freeze the VM runs in slivers, which the tiny probe
+    gets first (a cluster of 6-18 ms probe stalls held a 100 Hz loop of ours 66 ms late)."""
+    stalls = (host or {}).get("stalls", [])
+    return sum(
+        sum(ms for t, ms in stalls if 0.0 <= x - t <= window_s) >= min_stalled_ms for x in times
+    )
 
 
 def attribute_to_host(run: RealtimeRun, host: dict | None) -> dict:
     """The robot's missed-tick stretches and the fallback ticks that followed a host stall.
-    A missed tick needs its loop 10 ms late, so any probe stall (>= 5 ms) within 0.1 s
-    counts. A fallback needs q_f later than the slack (50 ms at D = 5) somewhere in a chain
-    that started up to ~0.1 s before: only a probe stall >= 20 ms within 0.2 s counts (such
-    stalls come 0-3 times a minute here, so chance coincidence is ~1 %)."""
+    A missed tick needs its loop 10 ms late: 5 ms of probe stalls within 0.1 s count. A
+    fallback needs q_f later than the slack (50 ms at D = 5) somewhere in a chain that
+    started up to ~0.1 s before: only 20 ms of probe stalls within 0.2 s count (that much
+    came 0-3 times a minute here, so chance coincidence is ~1 %)."""
     applied = run.timing.get("applied_stamp", {}) if run.mode == "robot" else {}
     # robot mode: the record has one row per applied index, in index order
     rows = zip(sorted(applied), run.record.fallback, strict=True) if applied else ()
