@@ -9,7 +9,12 @@ import numpy as np
 
 from services.coordinator.runs.teleop import RealtimeRun, state_losses
 from services.coordinator.science.realtime import RealtimeRecord
-from services.coordinator.tools.bench_realtime import after_host_stalls, analyse, attribute_to_host
+from services.coordinator.tools.bench_realtime import (
+    after_host_stalls,
+    analyse,
+    attribute_to_host,
+    robot_counters,
+)
 from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.messages import JointState
 
@@ -93,3 +98,13 @@ def test_host_stall_probe_reports_its_wakes_and_stops_on_request():
     assert report is not None and report["wakes"] > 100
     assert report["late_over_5ms"] >= report["late_over_10ms"] >= report["late_over_20ms"]
     assert probe.stop() is report and probe.proc.returncode is not None
+
+
+def test_robot_counters_are_the_phase_difference():
+    before = {"realtime_missed_ticks": 4, "feedforward_played": 100, "feedforward_late": 1}
+    after = {"realtime_missed_ticks": 10, "feedforward_played": 6100, "feedforward_late": 3,
+             "tick_jitter_p99_ms": 0.3}  # fmt: skip
+    out = robot_counters(before, after)
+    assert out["robot_missed_ticks_own_count"] == 6
+    assert out["robot_playout"] == {"played": 6000, "late": 2}
+    assert robot_counters({}, {})["robot_missed_ticks_own_count"] is None  # an RR bridge

@@ -147,6 +147,26 @@ def attribute_to_host(run: RealtimeRun, host: dict | None) -> dict:
     }
 
 
+def robot_counters(before: dict, after: dict) -> dict:
+    """What the robot itself counted over a phase, from its RobotInfo parameters before and
+    after: its tick jitter, the ticks its loop missed (the emulator counts them), and what
+    it played. A state lost on the way back shows there as played; a missed tick does not."""
+    return {
+        "robot_tick_jitter_p99_ms": after.get("tick_jitter_p99_ms"),
+        "robot_tick_jitter_max_ms": after.get("tick_jitter_max_ms"),
+        "robot_missed_ticks_own_count": (
+            after["realtime_missed_ticks"] - before.get("realtime_missed_ticks", 0)
+            if "realtime_missed_ticks" in after
+            else None
+        ),
+        "robot_playout": {
+            k.removeprefix("feedforward_"): after[k] - before.get(k, 0)
+            for k in after
+            if k.startswith("feedforward_")
+        },
+    }
+
+
 def bench_realtime(
     env: Live,
     seconds: float,
@@ -187,16 +207,7 @@ def bench_realtime(
             out[phase]["wall_s"] = time.monotonic() - t0
             out[phase]["host_stalls"] = host
             out[phase]["attributed_to_host"] = attribute_to_host(run, host)
-            after = env.robot.info(refresh=True).parameters
-            out[phase]["robot_tick_jitter_p99_ms"] = after.get("tick_jitter_p99_ms")
-            out[phase]["robot_tick_jitter_max_ms"] = after.get("tick_jitter_max_ms")
-            # the robot's own count of what it played this phase: a sample lost on the way
-            # back (a dropped JointState) shows here as played, a skipped tick does not
-            out[phase]["robot_playout"] = {
-                k.removeprefix("feedforward_"): after[k] - before.get(k, 0)
-                for k in after
-                if k.startswith("feedforward_")
-            }
+            out[phase] |= robot_counters(before, env.robot.info(refresh=True).parameters)
             log(
                 f"  {phase}: fallback {out[phase]['fallback_share']:.2%}, lost "
                 f"{out[phase]['lost_samples']}, robot missed {run.robot_missed_ticks} ticks, "
