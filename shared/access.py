@@ -67,8 +67,9 @@ STREAM_FEEDFORWARD = pattern(keys.stream_feedforward, ANY, ANY)
 ILC_PROGRESS = pattern(keys.ilc_progress, ANY, ANY)
 TELEOP_TWIST, TELEOP_DESIRED = pattern(keys.teleop_twist, ANY), pattern(keys.teleop_desired, ANY)
 TELEOP_RESET = pattern(keys.teleop_reset, ANY)
+TELEOP_INFO = pattern(keys.teleop_info, ANY)
 ALIVE_ANY = pattern(keys.alive, ANY, ANY, ANY)  # flextrack/*/alive/*/*
-INFO_QUERIES = [_R["info"], pattern(keys.inference_info, ANY)]
+INFO_QUERIES = [_R["info"], pattern(keys.inference_info, ANY), TELEOP_INFO]
 # every pub/sub stream: what watching means
 STREAMS = [
     _R["state"], _R["command"], _R["feedforward"], STREAM_DESIRED, STREAM_FEEDFORWARD, ILC_PROGRESS,
@@ -149,10 +150,13 @@ IDENTITIES: dict[str, Identity] = {
         ),
         Identity(
             "teleop",
-            "serve teleop reset, turn twists into q_d",
+            "serve teleop reset and info, turn twists into q_d",
             {
                 **_service(
-                    [TELEOP_RESET], [TELEOP_TWIST, TELEOP_DESIRED], [TELEOP_DESIRED], "teleop"
+                    [TELEOP_RESET, TELEOP_INFO],
+                    [TELEOP_TWIST, TELEOP_DESIRED],
+                    [TELEOP_DESIRED],
+                    "teleop",
                 ),
                 # one q_d source per robot: a teleop sees the others, and as the input of a
                 # running one it sends that one twists

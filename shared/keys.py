@@ -129,6 +129,11 @@ def teleop_reset(robot: str) -> str:
     return _k(robot, "teleop", "reset")
 
 
+def teleop_info(robot: str) -> str:
+    """Queryable, InfoRequest -> TeleopInfo: the teleop loop's own counters."""
+    return _k(robot, "teleop", "info")
+
+
 # discovery ------------------------------------------------------------------------------------
 def alive(robot: str, service: str, instance: str) -> str:
     """Liveliness token of one running service instance."""

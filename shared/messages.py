@@ -153,6 +153,21 @@ class RobotInfo:
     parameters: dict = field(default_factory=dict)  # model parameters, str -> number/str/list
 
 
+@message("TeleopInfo", 1)
+@dataclass
+class TeleopInfo:
+    """What a teleop service's 100 Hz loop has done since it started: its ticks, the ticks it
+    missed its deadline on, those it made up after a stall and those it skipped (a stall
+    longer than it makes up: a gap in q_d), and how many setpoints had each status."""
+
+    seq: int
+    stamp: float
+    instance: str
+    source: str  # the input: "network" (keys.teleop_twist) or the local source's class name
+    rate_hz: float = 100.0  # the loop's rate
+    parameters: dict = field(default_factory=dict)  # str -> number: ticks, missed, skipped, ...
+
+
 @message("ErrorReply", 1)
 @dataclass
 class ErrorReply:

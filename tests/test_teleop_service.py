@@ -20,7 +20,7 @@ from services.teleop.inputs import ScriptSource
 from services.teleop.service import TeleopService
 from shared import keys
 from shared.codec import decode, encode
-from shared.messages import DesiredSetpoint, ResetRequest, Twist
+from shared.messages import DesiredSetpoint, InfoRequest, ResetRequest, TeleopInfo, Twist
 from shared.periodic import run_periodic
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, save_script
@@ -64,6 +64,8 @@ def test_adapter_declares_then_announces_and_publishes() -> None:
     pose = ARM.home + 0.1
     reply = node.query(keys.teleop_reset("fake"), ResetRequest(seq=1, stamp=0.0, position=pose))
     assert np.array_equal(reply.position, pose) and np.array_equal(service.controller.q_d, pose)
+    info = node.query(keys.teleop_info("fake"), InfoRequest())
+    assert info.source == "network" and info.parameters["catch_up_ticks"] == 25
     with pytest.raises(RequestRejected, match="joint limits"):
         node.query(
             keys.teleop_reset("fake"), ResetRequest(seq=2, stamp=0.0, position=ARM.upper + 1.0)
@@ -280,6 +282,13 @@ def test_network_twists_bad_samples_reset_and_shutdown(network, tmp_path: Path) 
             )  # fmt: skip
         assert proc.poll() is None, "still running after every bad input"
         assert all(np.all(np.isfinite(m.position)) for m in got.snapshot())
+        # the loop's own counters, over the network: every tick so far, statuses included
+        info = request(session, keys.teleop_info(ROBOT), InfoRequest(), TeleopInfo)
+        ticks = info.parameters["ticks"]
+        assert info.source == "network" and ticks >= len(got.snapshot()) > 0
+        assert info.parameters["status_ok"] > 20 and info.parameters["skipped"] >= 0
+        statuses = sum(v for k, v in info.parameters.items() if k.startswith("status_"))
+        assert abs(statuses - ticks) <= 1  # the tick running while it answered
     finally:
         sub.undeclare()
         pub.undeclare()

@@ -24,7 +24,14 @@ from services.teleop.controller import ScriptRun, TeleopController, run_script
 from services.teleop.inputs import InputSource, LatestTwist, ScriptSource
 from shared import keys
 from shared.codec import encode
-from shared.messages import DesiredSetpoint, ResetRequest, Twist, now
+from shared.messages import (
+    DesiredSetpoint,
+    InfoRequest,
+    ResetRequest,
+    TeleopInfo,
+    Twist,
+    now,
+)
 from shared.periodic import LoopStats, run_periodic
 from shared.robot_description import ArmDescription
 from shared.transport import Node, RequestRejected
@@ -61,6 +68,7 @@ class TeleopService:
         self._statuses: dict[str, int] = {}
         self._last_status = ""
         self._source_failing = False  # log a failing input device once, not 100 times a second
+        self.stats = LoopStats()  # the 100 Hz loop's, read by the info queryable while it runs
 
     def declare(self) -> None:
         """Declare every endpoint, then announce liveliness (service name 'teleop')."""
@@ -71,7 +79,25 @@ class TeleopService:
                 keys.teleop_twist(robot), Twist, self._on_twist, dims=None, latest_only=True
             )
         self.node.serve(keys.teleop_reset(robot), ResetRequest, self._on_reset, dims={"J": 7})
+        # read-only, as robot/info: a flood costs a cached reply each
+        self.node.serve(keys.teleop_info(robot), InfoRequest, self.info, cache_s=0.02, depth=1024)
         self.node.announce()
+
+    def info(self, _req: InfoRequest | None = None) -> TeleopInfo:
+        """The loop's counters since start: a client (bench realtime, status) tells a gap in
+        q_d that the teleop skipped from one lost on the way."""
+        st = self.stats
+        params: dict = {
+            "ticks": st.ticks, "missed": st.missed, "skipped": st.skipped,
+            "max_late_ms": 1e3 * st.max_late_s, "catch_up_ticks": self.config.catch_up_ticks,
+        }  # fmt: skip
+        statuses = dict(self._statuses)  # a copy: the loop thread adds to it meanwhile
+        params |= {f"status_{k}": v for k, v in statuses.items()}
+        source = "network" if self.source is self.latest else type(self.source).__name__
+        return TeleopInfo(
+            seq=self.node.next_seq(), stamp=now(), instance=getattr(self.node, "instance", ""),
+            rate_hz=self.config.rate_hz, source=source, parameters=params,
+        )  # fmt: skip
 
     def _on_twist(self, msg: Twist, _key: str) -> None:
         self.latest.put(msg.twist, msg.deadman)
@@ -132,6 +158,7 @@ class TeleopService:
             duration_s,
             max_catch_up=self.config.catch_up_ticks,
             record_work=False,
+            stats=self.stats,
             name="teleop",
         )
         log.info("teleop stopped: %s statuses %s", stats.summary(), self._statuses)

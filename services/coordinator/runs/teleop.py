@@ -54,9 +54,11 @@ from shared.messages import (
     DesiredSetpoint,
     FeedforwardCommand,
     FeedforwardSample,
+    InfoRequest,
     JointState,
     ResetRequest,
     StreamSample,
+    TeleopInfo,
     Twist,
     now,
 )
@@ -750,6 +752,12 @@ def settle(env: Live, q0: np.ndarray) -> None:
         10.0,
         {"J": len(q0)},
     )
+
+
+def teleop_info(env: Live) -> TeleopInfo:
+    """The teleop service's loop counters (keys.teleop_info; the first teleop that answers)."""
+    msg = InfoRequest(seq=1, stamp=now())
+    return request(env.node.session, keys.teleop_info(env.robot.robot), msg, TeleopInfo, 5.0)
 
 
 def reference_delay_ms(run: RealtimeRun) -> dict:

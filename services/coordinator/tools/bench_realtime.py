@@ -28,6 +28,7 @@ from services.coordinator.runs.teleop import (
     run_compensated,
     settle,
     stream_lookahead,
+    teleop_info,
 )
 from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.realtime import normal_priority
@@ -167,6 +168,15 @@ def robot_counters(before: dict, after: dict) -> dict:
     }
 
 
+def teleop_counters(before: dict, after: dict, lost: dict) -> dict:
+    """The teleop loop over a phase (its TeleopInfo before and after), and the samples lost
+    on the way: a gap in q_d the teleop skipped itself (a stall longer than it makes up)
+    is a missed tick of the teleop, not a lost sample."""
+    loop = {k: after.get(k, 0) - before.get(k, 0) for k in ("ticks", "missed", "skipped")}
+    skipped_gaps = min(lost.get("desired", 0), loop["skipped"])
+    return {"teleop_loop": loop, "lost_samples": int(sum(lost.values())) - skipped_gaps}
+
+
 def bench_realtime(
     env: Live,
     seconds: float,
@@ -197,6 +207,7 @@ def bench_realtime(
             log(f"bench realtime: {phase} phase, {seconds:.0f} s" + (
                 f" with a CPU hog pinned to core {hog_core}" if hog else ""))  # fmt: skip
             before = env.robot.info(refresh=True).parameters
+            teleop_before = teleop_info(env).parameters
             t0 = time.monotonic()
             run = run_compensated(
                 env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
@@ -208,6 +219,7 @@ def bench_realtime(
             out[phase]["host_stalls"] = host
             out[phase]["attributed_to_host"] = attribute_to_host(run, host)
             out[phase] |= robot_counters(before, env.robot.info(refresh=True).parameters)
+            out[phase] |= teleop_counters(teleop_before, teleop_info(env).parameters, run.lost)
             log(
                 f"  {phase}: fallback {out[phase]['fallback_share']:.2%}, lost "
                 f"{out[phase]['lost_samples']}, robot missed {run.robot_missed_ticks} ticks, "
