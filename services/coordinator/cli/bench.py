@@ -285,11 +285,16 @@ def bench_hostile(
 ) -> None:
     """The hostile-input and fault campaign on its own loopback router (services it starts
     itself): fuzz, wildcards, the ACL, floods, oversized requests, a killed emulator. Counts
-    messages, crashes, limit_violations, unauthorized_accepted, max_refusal_s, info_stall_s."""
+    messages, crashes, limit_violations, unauthorized_accepted, max_refusal_s, info_stall_s,
+    and the host stall probe's count over the campaign (host_stalls)."""
     from services.coordinator.tools.hostile import CampaignConfig, run_campaign
 
     cfg = CampaignConfig(flood_s=flood_s, flood_hz=flood_hz)
-    with tempfile.TemporaryDirectory(prefix="flextrack-hostile-") as tmp:
-        root = workdir or Path(tmp)
-        result = run_campaign(root, cfg, log=lambda line: console.print(line, highlight=False))
-    emit(result, json_output, "bench hostile")
+    probe = HostStallProbe.start(600.0, 0)  # beside the campaign: a slow `info` may be the host's
+    try:
+        with tempfile.TemporaryDirectory(prefix="flextrack-hostile-") as tmp:
+            root = workdir or Path(tmp)
+            result = run_campaign(root, cfg, log=lambda line: console.print(line, highlight=False))
+    finally:
+        host = probe.stop()
+    emit({**result, "host_stalls": host}, json_output, "bench hostile")
