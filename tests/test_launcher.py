@@ -299,6 +299,7 @@ def test_up_status_down_with_real_processes(ctx, fake_compose):
         res = runner.invoke(commands, ["status"], obj=ctx)
         assert res.exit_code == 0 and res.output.count("alive") == 2, res.output
         assert "robot_emulator │ 0" in res.output.replace("  ", " ")  # on the network too
+        assert "no info (NoReply)" in res.output  # a fake without an info endpoint: no hang
         # a recycled pid in the state file is never signalled: point an entry at the bystander
         state = ctx.workdir / "services.json"
         body = json.loads(state.read_text())
@@ -333,6 +334,8 @@ def test_up_down_the_real_emulator_from_compose(ctx):
         handles = load_state(ctx.workdir / "services.json")
         assert [h.name for h in handles] == ["router", "robot_emulator"]
         assert "-m services.robot_emulator --robot baxter" in " ".join(handles[1].argv)
+        res = runner.invoke(commands, ["status"], obj=ctx)
+        assert "ticks missed" in res.output, res.output  # what its info endpoint says
     finally:
         res = runner.invoke(commands, ["down"], obj=ctx)
     assert res.exit_code == 0 and res.output.count("stopped") == 2, res.output

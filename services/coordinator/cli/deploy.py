@@ -36,8 +36,10 @@ from services.coordinator.orchestration.procs import (
     save_state,
     stop_processes,
 )
-from shared import transport
+from shared import keys, transport
+from shared.codec import DecodeError
 from shared.health import probe_router
+from shared.messages import InfoRequest, ModelInfo, RobotInfo, TeleopInfo
 
 commands = typer.Typer()
 console = out  # this module's tables and listings go to stdout
@@ -84,17 +86,56 @@ def up(
     console.print(f"state: {_state_path(cli)}   stop with: flextrack down")
 
 
+INFO_TIMEOUT_S = 1.0  # per service: status must not hang on one that does not answer
+
+
+def service_health(session: Any, service: str, robot: str) -> str:
+    """One line on how a service is doing, from its own info endpoint: the robot's mode, tick
+    jitter and missed ticks, the teleop loop's late and skipped ticks, the models loaded."""
+    ask = InfoRequest()
+    try:
+        if service in ("robot_emulator", "rr_bridge"):
+            info = transport.request(
+                session, keys.robot_info(robot), ask, RobotInfo, INFO_TIMEOUT_S
+            )
+            p = info.parameters
+            parts = [str(p.get("mode", info.kind))]
+            if "tick_jitter_p99_ms" in p:
+                parts.append(f"tick jitter p99 {p['tick_jitter_p99_ms']:.1f} ms")
+            if "realtime_missed_ticks" in p:
+                parts.append(f"{p['realtime_missed_ticks']} ticks missed")
+            return ", ".join(parts)
+        if service == "teleop":
+            info = transport.request(
+                session, keys.teleop_info(robot), ask, TeleopInfo, INFO_TIMEOUT_S
+            )
+            p = info.parameters
+            return f"{p['ticks']} ticks, {p['missed']} late, {p['skipped']} skipped ({info.source})"
+        if service == "inference":
+            info = transport.request(
+                session, keys.inference_info(robot), ask, ModelInfo, INFO_TIMEOUT_S
+            )
+            return "models: " + (", ".join(sorted(info.models)) or "none")
+    except (transport.NoReply, transport.RemoteError, DecodeError, KeyError, TypeError) as exc:
+        return f"no info ({type(exc).__name__})"
+    return ""
+
+
 @commands.command()
 def status(ctx: typer.Context) -> None:
-    """Each process `up` started (alive? announced?) and every service on the network."""
+    """Each process `up` started (alive? announced?) and every service on the network, with
+    what its info endpoint says (robot tick jitter and missed ticks, teleop loop, models)."""
     cli: CliContext = ctx.obj
     handles = load_state(_state_path(cli))
     endpoint = cli.settings.router_endpoint
     router = probe_router(endpoint, cli.settings.config_file)
     announced: list[transport.ServiceInstance] = []
+    health: dict[tuple[str, str], str] = {}
     if router == "zenoh":
         with transport.open_session(replace(cli.settings, mode="client"), retries=2.0) as s:
             announced = transport.discover(s, timeout=1.0)
+            for robot, service in sorted({(a.robot, a.service) for a in announced}):
+                health[robot, service] = service_health(s, service, robot)
     seen = {(a.robot, a.service) for a in announced}
     table = Table(title=f"started by `flextrack up` ({_state_path(cli)})")
     for col in ("service", "robot", "pid", "process", "announced"):
@@ -113,10 +154,10 @@ def status(ctx: typer.Context) -> None:
         )
     console.print(table if handles else "no processes started by `flextrack up`")
     net = Table(title=f"announced on {endpoint} (router: {router})")
-    for col in ("robot", "service", "instance"):
+    for col in ("robot", "service", "instance", "health (its info endpoint)"):
         net.add_column(col)
     for a in announced:
-        net.add_row(a.robot, a.service, a.instance)
+        net.add_row(a.robot, a.service, a.instance, health.get((a.robot, a.service), ""))
     console.print(net)
 
 
