@@ -133,9 +133,9 @@ class ZenohSettings:
 # The real-time priority's transmit queue. Zenoh's default (2 batches, drop after waiting
 # 1 ms) lost setpoints on a busy 2-core host whenever the sender thread was descheduled; 4
 # batches and 5 ms (half a tick) kept them, until a host freeze: this VM stops for 45-130 ms
-# in about half the minutes (the host stall probe, services/coordinator/tools/host_stalls.py), the
+# in about half the minutes (the host stall probe, services/coordinator/runs/host_stalls.py), the
 # loops then make up their ticks in a burst (teleop: up to 25 q_d at once) and a 4-batch queue,
-# each express sample a batch of its own, dropped 3 q_d at the router (bench realtime,
+# each express sample a batch of its own, dropped 3 q_d (bench realtime,
 # 2026-12-15). 16 is Zenoh's maximum; batches are allocated only when used.
 REALTIME_TRANSPORT = {
     "transport/link/tx/queue/size/real_time": 16,

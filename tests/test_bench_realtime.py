@@ -7,16 +7,14 @@ import time
 
 import numpy as np
 
+from services.coordinator.runs.host_stalls import (
+    HostStallProbe,
+    after_host_stalls,
+    attribute_to_host,
+)
 from services.coordinator.runs.teleop import RealtimeRun, state_losses
 from services.coordinator.science.realtime import RealtimeRecord
-from services.coordinator.tools.bench_realtime import (
-    after_host_stalls,
-    analyse,
-    attribute_to_host,
-    robot_counters,
-    teleop_counters,
-)
-from services.coordinator.tools.host_stalls import HostStallProbe
+from services.coordinator.tools.bench_realtime import analyse, robot_counters, teleop_counters
 from shared.messages import JointState
 
 TICK = 0.01
@@ -84,7 +82,7 @@ def test_missed_ticks_and_fallbacks_are_matched_to_host_stalls():
     run.timing["robot_missed_at"] = [applied[300]]
     host = {"stalls": [[applied[100] - 0.15, 12.0], [applied[100] - 0.1, 9.0],
                        [applied[300] - 0.05, 6.0], [applied[400] - 0.1, 6.0]]}  # fmt: skip
-    out = attribute_to_host(run, host)
+    out = attribute_to_host(run.fallback_at(), run.timing["robot_missed_at"], host)
     assert out == {"robot_missed_stretches": 1, "robot_missed_after_host_stall": 1,
                    "fallback_ticks": 3, "fallback_after_host_stall": 2}  # fmt: skip
     assert after_host_stalls([1.0], None, 0.1, 5.0) == 0

@@ -235,3 +235,30 @@ def test_teleop_study_compares_runs_on_the_same_q_d_samples():
     assert study.runs["brnn_realtime"].error.linf.max() == 0.0  # compared with its own q_d
     step = 0.5 / 199
     assert np.isclose(study.runs["baseline"].error.linf[3], 2 * step)  # its lag, no more
+
+
+def test_teleop_study_notes_say_which_fallbacks_followed_a_host_stall():
+    """The scripted study runs the host stall probe beside its compensated run: its notes
+    carry the probe's counts and the fallback ticks that followed a freeze."""
+    from services.coordinator.runs.teleop import RealtimeRun, teleop_study
+    from services.coordinator.science.realtime import RealtimeRecord
+
+    q_d = ARM.home + np.zeros((50, 7))
+    rec = RealtimeRecord()
+    for n in range(50):
+        rec.desired.append(q_d[n]), rec.feedforward.append(q_d[n])
+        rec.command.append(q_d[n]), rec.actual.append(q_d[n])
+        rec.fallback.append(n in (10, 40)), rec.index.append(n)
+    applied = {n: 100.0 + 0.01 * n for n in range(50)}
+    host = {"late_over_5ms": 2, "stalls": [[100.0, 45.0], [100.2, 6.0]]}  # a freeze before 10
+    run = RealtimeRun(rec, q_d, np.array([]), mode="robot",
+                      timing={"applied_stamp": applied}, host_stalls=host)  # fmt: skip
+    baseline = RealtimeRun(rec, q_d, np.array([]))
+    notes = (
+        teleop_study({"baseline": baseline, "brnn_realtime": run}, 0.4, {}, "t")
+        .runs["brnn_realtime"]
+        .notes
+    )
+    assert notes["host_stalls"] == {"late_over_5ms": 2}
+    assert notes["attributed_to_host"]["fallback_ticks"] == 2
+    assert notes["attributed_to_host"]["fallback_after_host_stall"] == 1  # 40: 6 ms is too little

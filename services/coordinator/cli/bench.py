@@ -21,6 +21,7 @@ from services.coordinator.cli.experiments import MODELS, models_dir  # one --mod
 from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
 from services.coordinator.runs.collect import collect
+from services.coordinator.runs.host_stalls import HostStallProbe
 from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
@@ -29,7 +30,6 @@ from services.coordinator.tools.bench_emulator import (
     bench_step_mode,
     bench_trajectory_mode,
 )
-from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.realtime import realtime_section
 from shared.robot_description import load_arm

@@ -42,6 +42,7 @@ import zenoh
 
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import CommandRefused
+from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
 from services.coordinator.science.control import TrackResult
 from services.coordinator.science.experiments import MethodRun, StudyResult
 from services.coordinator.science.metrics import tracking_error
@@ -102,6 +103,14 @@ class RealtimeRun:
     robot_missed_ticks: int = 0  # robot ticks that ran no law (its loop stalled), not losses
     source: str = ""  # the teleop instance whose q_d was recorded
     stream_index: np.ndarray | None = None  # the teleop's tick of each desired_stream row
+    host_stalls: dict | None = None  # the host stall probe over the run, when one ran
+
+    def fallback_at(self) -> list[float]:
+        """When each fallback tick was applied at the robot (robot mode; time.time() s)."""
+        applied = self.timing.get("applied_stamp", {}) if self.mode == "robot" else {}
+        # robot mode: the record has one row per applied index, in index order
+        rows = zip(sorted(applied), self.record.fallback, strict=True) if applied else ()
+        return [applied[n] for n, late in rows if late]
 
 
 @dataclass
@@ -791,17 +800,7 @@ def run_teleop_study(
     )
     settle(env, arm.home)
     rt = getattr(ctx, "rt_priority", 0) or None
-    compensated = run_compensated(
-        env, script, gain, lookahead, log=log, slack=slack, rt_priority=rt
-    )
-    fallbacks = sum(compensated.record.fallback)
-    measured = reference_delay_ms(compensated)
-    log(
-        f"teleop: compensated run done, {fallbacks} fallback ticks, reference delay "
-        + (f"{measured['p50_ms']:.0f} ms measured (p99 {measured['p99_ms']:.0f} ms)"
-           if measured else f"{delay * 1e3 / RATE_HZ:.0f} ms")
-        + "; replaying baseline"
-    )  # fmt: skip
+    compensated = _probed_compensated_run(env, script, gain, lookahead, slack, rt, log)
     env.robot.reset(arm.home)
     stream, index = compensated.desired_stream, compensated.stream_index
     baseline = run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
@@ -827,6 +826,50 @@ def run_teleop_study(
         "control_law": compensated.mode,
     }
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
+
+
+def _probed_compensated_run(
+    env: Live,
+    script: TwistScript,
+    gain: float,
+    lookahead: int,
+    slack: int,
+    rt: int | None,
+    log: Callable[[str], None],
+) -> RealtimeRun:
+    """The study's compensated run with the host stall probe beside it, and its log line."""
+    probe = HostStallProbe.start(script.duration_s + 60.0, rt + 1 if rt else 0)
+    try:
+        run = run_compensated(env, script, gain, lookahead, log=log, slack=slack, rt_priority=rt)
+    finally:
+        host = probe.stop()
+    run.host_stalls = host
+    measured = reference_delay_ms(run)
+    log(
+        f"teleop: compensated run done, {sum(run.record.fallback)} fallback ticks"
+        f"{_host_share(run)}, reference delay "
+        + (f"{measured['p50_ms']:.0f} ms measured (p99 {measured['p99_ms']:.0f} ms)"
+           if measured else f"{(lookahead + slack) * 1e3 / RATE_HZ:.0f} ms")
+        + "; replaying baseline"
+    )  # fmt: skip
+    return run
+
+
+def host_attribution(run: RealtimeRun) -> dict | None:
+    """The run's fallback ticks and robot missed ticks that followed a host stall, if the
+    stall probe ran beside it (runs/host_stalls.py)."""
+    if run.host_stalls is None:
+        return None
+    return attribute_to_host(run.fallback_at(), run.timing.get("robot_missed_at", []),
+                             run.host_stalls)  # fmt: skip
+
+
+def _host_share(run: RealtimeRun) -> str:
+    """' (N after a host freeze)' for the log line, or '' when nothing fell back."""
+    attributed = host_attribution(run)
+    if not attributed or not attributed["fallback_ticks"]:
+        return ""
+    return f" ({attributed['fallback_after_host_stall']} after a host freeze)"
 
 
 def _aligned(arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np.ndarray]]:
@@ -869,6 +912,9 @@ def teleop_study(
         notes: dict = {"fallback_ticks": int(rec["fallback"][:n].sum())}
         if name == "brnn_realtime":
             notes |= {"lost_samples": run.lost, "reference_delay": reference_delay_ms(run)}
+            if run.host_stalls is not None:
+                counts = {k: v for k, v in run.host_stalls.items() if k != "stalls"}
+                notes |= {"host_stalls": counts, "attributed_to_host": host_attribution(run)}
         if run.latency_ms.size:
             notes |= {
                 "events": run.record.events,

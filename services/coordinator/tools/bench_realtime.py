@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 
 from services.coordinator.clients.live import Live
+from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
 from services.coordinator.runs.teleop import (
     RATE_HZ,
     RealtimeRun,
@@ -30,7 +31,6 @@ from services.coordinator.runs.teleop import (
     stream_lookahead,
     teleop_info,
 )
-from services.coordinator.tools.host_stalls import HostStallProbe
 from shared.realtime import normal_priority
 from shared.robot_description import load_arm
 from shared.teleop_script import random_user_script
@@ -116,38 +116,6 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
     }
 
 
-def after_host_stalls(
-    times: list[float], host: dict | None, window_s: float, min_stalled_ms: float
-) -> int:
-    """How many of `times` (time.time() s) came after the host stall probe lost at least
-    `min_stalled_ms` in the `window_s` before: those are the host's, not the chain's. The sum
-    counts, not the longest stall: in a freeze the VM runs in slivers, which the tiny probe
-    gets first (a cluster of 6-18 ms probe stalls held a 100 Hz loop of ours 66 ms late)."""
-    stalls = (host or {}).get("stalls", [])
-    return sum(
-        sum(ms for t, ms in stalls if 0.0 <= x - t <= window_s) >= min_stalled_ms for x in times
-    )
-
-
-def attribute_to_host(run: RealtimeRun, host: dict | None) -> dict:
-    """The robot's missed-tick stretches and the fallback ticks that followed a host stall.
-    A missed tick needs its loop 10 ms late: 5 ms of probe stalls within 0.1 s count. A
-    fallback needs q_f later than the slack (50 ms at D = 5) somewhere in a chain that
-    started up to ~0.1 s before: only 20 ms of probe stalls within 0.2 s count (that much
-    came 0-3 times a minute here, so chance coincidence is ~1 %)."""
-    applied = run.timing.get("applied_stamp", {}) if run.mode == "robot" else {}
-    # robot mode: the record has one row per applied index, in index order
-    rows = zip(sorted(applied), run.record.fallback, strict=True) if applied else ()
-    fallback_at = [applied[n] for n, late in rows if late]
-    missed_at = run.timing.get("robot_missed_at", [])
-    return {
-        "robot_missed_stretches": len(missed_at),
-        "robot_missed_after_host_stall": after_host_stalls(missed_at, host, 0.1, 5.0),
-        "fallback_ticks": len(fallback_at),
-        "fallback_after_host_stall": after_host_stalls(fallback_at, host, 0.2, 20.0),
-    }
-
-
 def robot_counters(before: dict, after: dict) -> dict:
     """What the robot itself counted over a phase, from its RobotInfo parameters before and
     after: its tick jitter, the ticks its loop missed (the emulator counts them), and what
@@ -217,7 +185,9 @@ def bench_realtime(
             out[phase] = analyse(run, twists, lookahead, slack)
             out[phase]["wall_s"] = time.monotonic() - t0
             out[phase]["host_stalls"] = host
-            out[phase]["attributed_to_host"] = attribute_to_host(run, host)
+            out[phase]["attributed_to_host"] = attribute_to_host(
+                run.fallback_at(), run.timing.get("robot_missed_at", []), host
+            )
             out[phase] |= robot_counters(before, env.robot.info(refresh=True).parameters)
             out[phase] |= teleop_counters(teleop_before, teleop_info(env).parameters, run.lost)
             log(
