@@ -283,9 +283,11 @@ def test_network_twists_bad_samples_reset_and_shutdown(network, tmp_path: Path) 
         assert proc.poll() is None, "still running after every bad input"
         assert all(np.all(np.isfinite(m.position)) for m in got.snapshot())
         # the loop's own counters, over the network: every tick so far, statuses included
+        seen = len(got.snapshot())
         info = request(session, keys.teleop_info(ROBOT), InfoRequest(), TeleopInfo)
         ticks = info.parameters["ticks"]
-        assert info.source == "network" and ticks >= len(got.snapshot()) > 0
+        # a tick counts once its work is done, and the reply may be 20 ms old (cache_s)
+        assert info.source == "network" and ticks >= seen - 3 > 0
         assert info.parameters["status_ok"] > 20 and info.parameters["skipped"] >= 0
         statuses = sum(v for k, v in info.parameters.items() if k.startswith("status_"))
         assert abs(statuses - ticks) <= 1  # the tick running while it answered
