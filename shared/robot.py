@@ -14,10 +14,13 @@ really did: a `JointState` carries `applied` (the setpoint after the safety filt
         robot.send_command(q_c)              # real time: one setpoint -> its seq
 
 The lockstep methods are optional for real robots (a bridge streams them in real time).
+`state_losses` reads the contract's state numbering (seq one by one, tick per period): the
+teleop run and check-robot both count lost states and missed ticks with it.
 """
 
 from __future__ import annotations
 
+import itertools
 from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
@@ -56,3 +59,20 @@ class Robot(Protocol):
     def __enter__(self) -> Self: ...
 
     def __exit__(self, *exc: object) -> None: ...
+
+
+def state_losses(log: list[tuple[float, JointState]]) -> tuple[int, int, list[float]]:
+    """(states lost on the way, ticks the robot missed, arrival time of the state after each
+    missed stretch) among published states, in arrival order. The robot numbers them one by
+    one (seq) and stamps its own tick, so a seq gap is a lost message and a tick gap beyond
+    it is a tick on which the robot published nothing: its loop stalled (docs/protocol.md).
+    A repeat or a step back (a robot restart) is no gap."""
+    lost = missed = 0
+    missed_at: list[float] = []
+    for (_, a), (arrival, b) in itertools.pairwise(log):
+        seq_gap, tick_gap = max(0, b.seq - a.seq - 1), max(0, b.tick - a.tick - 1)
+        lost += seq_gap
+        if tick_gap > seq_gap:
+            missed += tick_gap - seq_gap
+            missed_at.append(arrival)
+    return lost, missed, missed_at

@@ -12,10 +12,11 @@ from services.coordinator.runs.host_stalls import (
     after_host_stalls,
     attribute_to_host,
 )
-from services.coordinator.runs.teleop import RealtimeRun, state_losses
+from services.coordinator.runs.teleop import RealtimeRun
 from services.coordinator.science.realtime import RealtimeRecord
 from services.coordinator.tools.bench_realtime import analyse, robot_counters, teleop_counters
 from shared.messages import JointState
+from shared.robot import state_losses
 
 TICK = 0.01
 

@@ -65,6 +65,7 @@ from shared.messages import (
 )
 from shared.periodic import run_periodic
 from shared.realtime import drop_realtime_priority, settle_heap, try_realtime_priority
+from shared.robot import state_losses
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, load_script
 from shared.transport import discover, request
@@ -254,23 +255,6 @@ def _play_twists(
         run_periodic(work, 1.0 / RATE_HZ, stop.is_set)
     finally:
         pub.undeclare()
-
-
-def state_losses(log: list[tuple[float, JointState]]) -> tuple[int, int, list[float]]:
-    """(states lost on the way, ticks the robot missed, arrival time of the state after each
-    missed stretch) among published states, in arrival order. The robot numbers them one by
-    one (seq) and stamps its own tick, so a seq gap is a lost message and a tick gap beyond
-    it is a tick on which the robot published nothing: its loop stalled (docs/protocol.md).
-    A repeat or a step back (a robot restart) is no gap."""
-    lost = missed = 0
-    missed_at: list[float] = []
-    for (_, a), (arrival, b) in itertools.pairwise(log):
-        seq_gap, tick_gap = max(0, b.seq - a.seq - 1), max(0, b.tick - a.tick - 1)
-        lost += seq_gap
-        if tick_gap > seq_gap:
-            missed += tick_gap - seq_gap
-            missed_at.append(arrival)
-    return lost, missed, missed_at
 
 
 def _record_from_states(

@@ -42,6 +42,7 @@ from shared.messages import (
     TrajectoryResponse,
 )
 from shared.periodic import run_periodic
+from shared.robot import state_losses
 from shared.robot_description import ArmDescription
 from shared.transport import NoReply, RemoteError, discover, request
 
@@ -265,16 +266,15 @@ def _stream_points(
 def _numbering_point(states: list[JointState]) -> CheckResult:
     """Published states count `seq` up by one and `tick` up with the robot's periods, so a
     client can tell a lost state (seq gap) from a missed tick (tick gap): docs/protocol.md."""
-    seq = np.array([s.seq for s in states], dtype=np.int64)
-    tick = np.array([s.tick for s in states], dtype=np.int64)
-    d_seq, d_tick = np.diff(seq), np.diff(tick)
-    lost = int(np.sum(d_seq[d_seq > 1] - 1))
+    d_seq = np.diff([s.seq for s in states])
+    d_tick = np.diff([s.tick for s in states])
     increasing = bool(len(states) > 2 and np.all(d_seq >= 1) and np.all(d_tick >= d_seq))
+    lost, missed, _ = state_losses([(0.0, s) for s in states])
     return _ok(
         "state_numbering",
         increasing and lost <= 0.01 * len(states),
         f"seq {'counts up' if increasing else 'does NOT count up'} over {len(states)} states "
-        f"({lost} missing), tick gaps beyond them: {int(np.sum(d_tick - d_seq))}",
+        f"({lost} missing), tick gaps beyond them: {missed}",
         float(lost),
     )
 
