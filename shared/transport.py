@@ -133,10 +133,10 @@ class ZenohSettings:
 # The real-time priority's transmit queue. Zenoh's default (2 batches, drop after waiting
 # 1 ms) lost setpoints on a busy 2-core host whenever the sender thread was descheduled; 4
 # batches and 5 ms (half a tick) kept them, until a host freeze: this VM stops for 45-130 ms
-# in about half the minutes (the host stall probe, services/coordinator/runs/host_stalls.py), the
-# loops then make up their ticks in a burst (teleop: up to 25 q_d at once) and a 4-batch queue,
-# each express sample a batch of its own, dropped 3 q_d (bench realtime,
-# 2026-12-15). 16 is Zenoh's maximum; batches are allocated only when used.
+# in about half the minutes (services/coordinator/runs/host_stalls.py), the loops then make
+# up their ticks in a burst (teleop: up to 25 q_d at once), and a 4-batch queue, each express
+# sample a batch of its own, dropped 3 q_d (bench realtime, 2026-12-15). 16 is Zenoh's
+# maximum; batches are allocated only when used.
 REALTIME_TRANSPORT = {
     "transport/link/tx/queue/size/real_time": 16,
     "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 5000,  # us

@@ -195,7 +195,7 @@ def bench_inference(
     trip with no service in it), whole-trajectory filter time. Each streaming phase has the
     host stall probe beside it (`host_stalls`: wakes of an idle FIFO thread that came late),
     so a tail can be told from the host's own. Phases are 30 s: in a 10 s phase the p99 is
-    the 10th-worst sample, and one host freeze (measured up to 160 ms here) decides it."""
+    the 10th-worst sample, and one host freeze (measured up to 130 ms here) decides it."""
     directory = models_dir(ctx.obj, models)
     local = _run_json(
         ["services.inference.bench", "inference", "--models", str(directory), "--json"]

@@ -76,8 +76,9 @@ RATE_HZ = 100.0
 # Jitter buffer: ticks of reference delay beyond the BRNN's lookahead, so a stall of the
 # inference stream shorter than this costs no fallback. Chosen by measurement: see
 # `flextrack bench realtime` (fallback_share_by_slack) and docs/protocol.md: the smallest D
-# with no fallback in every 60 s phase measured on 2026-12-15 (idle and CPU hog, quiet and
-# with another session's work on the other core); 3 still let 1-3 ticks a minute fall back.
+# with no fallback in the first four 60 s phases measured on 2026-12-15 (3 still let 1-3
+# ticks a minute fall back). 18 later phases needed D = 1-4 outside the VM's 45-130 ms host
+# freezes; no D short of ~14 absorbs those, so D stayed 5.
 DEFAULT_SLACK = 5
 # SCHED_FIFO the bench asks for (shared/realtime.py; `flextrack --rt-priority` elsewhere): on a
 # loaded host the relay otherwise waits for a core (measured, issue 11: q_d up to 216 ms late)
