@@ -322,9 +322,12 @@ def test_lockstep_trajectory_repeats_and_is_filtered(live):
     b = request(session, keys.robot_trajectory(ROBOT), req, TrajectoryResponse, timeout=60)
     assert a.position.shape == (300, 7)
     # The default (baxter) plant: a repeat after a reset is a slightly different run
-    # (friction drift, loop phases), the same command gives the same run within mrad.
+    # (friction drift, loop phases, and a start transient that depends on where the last
+    # run left the arm: the reset moves there like the real arm), the same command gives
+    # (here the first run ends pushing S1 past its limit, so the integral the second starts
+    # with has wound up), the same command gives the same run within a few hundredths.
     assert not np.array_equal(a.position, b.position)
-    assert np.abs(a.position - b.position).max() < 0.02
+    assert np.abs(a.position - b.position).max() < 0.06
     assert np.all(a.flags[250:] & FLAG_CLAMPED) and not np.any(a.flags[:250] & FLAG_CLAMPED)
     assert np.all(a.applied <= ARM.upper) and np.all(a.position <= ARM.upper)
     assert a.sim_seconds > 0

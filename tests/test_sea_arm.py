@@ -19,6 +19,7 @@ from services.robot_emulator.calibration import (
     tracking_errors,
 )
 from services.robot_emulator.config import EmulatorConfig, plant_config
+from services.robot_emulator import physics as ph
 from services.robot_emulator.sea_arm import SeaArm
 
 E1 = 3  # left_e1
@@ -263,3 +264,54 @@ def test_baxter_repeats_differ_but_the_sequence_is_reproducible():
     assert c.std(axis=0).mean() != pytest.approx(spread, rel=1e-6)  # the spread depends on it
     ideal = _repeats(replace(QUIET, noise_std=2e-4))
     assert np.array_equal(ideal[0], ideal[1])  # the ideal plant repeats exactly
+
+
+# --- issue 23: the plant fixes --------------------------------------------------------------
+
+
+def test_gravity_feedforward_reads_the_link_angle_not_the_command():
+    """The SDK's gravity compensation runs from the joint state: a command far from the link
+    must not change the servo's gravity torque (on `command` it does)."""
+    for source, follows_link in (("link", True), ("command", False)):
+        cfg = plant_config("baxter", gravity_comp_input=source, reset_motion=False)
+        with SeaArm(cfg) as sim:
+            sim.reset(sim.arm.home)
+            q_c = sim.arm.home.copy()
+            q_c[E1] += 0.4  # the link lags far behind this for the first ticks
+            for _ in range(4):  # the command has reached the servo, the link still lags
+                sim.tick(q_c)
+            q_link, _ = sim.true_state
+            g_now = sim._s[ph.GCUR]  # the gravity feedforward the servo applies
+            at_link = sim._g_hat(q_link)
+            at_cmd = sim._g_hat(q_c)
+            gap = np.max(np.abs(at_link - at_cmd))
+            assert gap > 0.05  # the two differ measurably on this pose
+            near = at_link if follows_link else at_cmd
+            assert np.max(np.abs(g_now - near)) < 0.2 * gap, source
+
+
+def test_each_robot_id_draws_its_own_noise_by_default():
+    a, b = plant_config("baxter"), plant_config("baxter", robot_id="baxter-2")
+    assert a.generator_seed != b.generator_seed
+    assert plant_config("baxter", robot_id="baxter-2", seed=7).generator_seed == 7
+    assert a.parameters()["seed"] == a.generator_seed  # reported as drawn
+    with SeaArm(a) as s1, SeaArm(b) as s2:
+        q_c = np.tile(s1.arm.home, (50, 1))
+        assert not np.array_equal(s1.run(q_c)[0], s2.run(q_c)[0])
+
+
+def test_baxter_reset_moves_to_the_start_and_keeps_its_transient():
+    """Like move_to_joint_positions: the run starts once within 0.5 deg of q0, with the
+    integral where the move left it, so holding q0 afterwards still moves the arm (the start
+    transient); the ideal plant starts at rest."""
+    with SeaArm(plant_config("baxter", noise_std=0.0, velocity_noise_std=0.0)) as sim:
+        far = sim.arm.home.copy()
+        far[1] += 0.5
+        sim.run(np.tile(far, (300, 1)))
+        q0, _ = sim.reset(sim.arm.home)
+        assert sim.tick_count == 0
+        assert np.max(np.abs(q0 - sim.arm.home)) < 0.0095
+        integral_at_start = sim.internal_state["integral"].copy()
+        Q, _ = sim.run(np.tile(sim.arm.home, (600, 1)))
+        assert np.max(np.abs(sim.internal_state["integral"] - integral_at_start)) > 0.05
+        assert np.max(np.abs(Q - Q[0])) > 5e-4  # still settling: not at rest

@@ -31,6 +31,7 @@ reported in `RobotInfo.parameters["sources"]`. Sources cited:
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import asdict, dataclass, fields, replace
 
 Joint7 = tuple[float, float, float, float, float, float, float]
@@ -59,7 +60,8 @@ class EmulatorConfig:
     # Structural damping of the spring, Nm s/rad. Chosen: a steel torsion spring is lightly
     # damped, a few % of critical at the link inertia.
     spring_damping: Joint7 = (2.0, 2.0, 1.0, 1.0, 0.2, 0.2, 0.05)
-    # Link-side viscous friction, Nm s/rad. Published [RPI].
+    # Link-side viscous friction, Nm s/rad. From [RPI]'s model, whose own code calls these
+    # values a toy guess (not identified on the arm): a plausible order, not a measurement.
     link_viscous_friction: Joint7 = (7.0, 7.0, 5.0, 5.0, 3.0, 3.0, 3.0)
     # Spring hysteresis: an elasto-plastic (Jenkins) element in parallel with the spring,
     # torque limit Nm and the stiffness of its elastic part Nm/rad. Published that it exists
@@ -105,9 +107,11 @@ class EmulatorConfig:
     # Damping ratio of that tuning (< 1: the spring-link mode still rings a little). Chosen.
     servo_damping_ratio: float = 0.8
     # Integral action of position mode on the link-side error (published that it exists
-    # [SDK]: "the integral effort applied achieving the goal positions", low-passed at
-    # ~0.2 Hz against windup): I' = Ki (r - q), clamped; tau_I = low-pass(I) at
-    # `integral_corner_hz`. Ki = Kp 2 pi f_x, f_x = `integral_crossover_hz`, where the
+    # [SDK]: "the integral effort applied achieving the goal positions"): I' = Ki (r - q),
+    # clamped; tau_I = low-pass(I) at `integral_corner_hz`. The corner is chosen, not
+    # published: the SDK page says the effort is low-passed but gives no corner; 0.2 Hz keeps
+    # the windup filter slower than the 0.1-0.3 Hz paths' error, so it acts on the static
+    # part. Ki = Kp 2 pi f_x, f_x = `integral_crossover_hz`, where the
     # integral's gain equals Kp. Chosen: 0.05 Hz, a ~3 s time constant that removes the static
     # error of gravity feedforward and payload within seconds of holding a pose (Rethink's
     # published static accuracy: 0.5 deg) while acting little at the 0.1-0.3 Hz of the
@@ -120,14 +124,25 @@ class EmulatorConfig:
     # continuous rating; short peaks above it are normal for geared servos). Chosen.
     torque_limit_scale: float = 2.0
     # Fraction by which the servo's gravity feedforward underestimates gravity (KDL + S1
-    # spring model error [SDK]): g_hat = (1 - err) g_nominal(q_c). Chosen: 10 %.
+    # spring model error [SDK]): g_hat = (1 - err) g_nominal(q). Chosen: 10 %.
     gravity_comp_error: float = 0.1
+    # Where the gravity feedforward takes its angle from. "link": the measured link angle,
+    # as the SDK's gravity compensation runs "irrespective of the controller" from the joint
+    # state [SDK] (the real arm). "command": from the setpoint q_c (the ideal plant, as
+    # before issue 23); on a flexible joint this adds a configuration-dependent stiffness of
+    # +11-27 % of Kp on E0, E1, W1 that the real arm does not have.
+    gravity_comp_input: str = "link"
     # Joint speed cap of (non-raw) position mode: the internal setpoint moves toward the
     # command at most speed_ratio x (1.5, 1.5, 1.5, 1.5, 4, 4, 4) rad/s [SDK]. The SDK's
-    # default ratio is 0.3; chosen 1.0 because the paper's baseline errors (Table I) are not
-    # reachable with 0.3 (its test sinusoid peaks at 0.94 rad/s, 2x the 0.45 rad/s cap), so
-    # its client must have raised it (`setPositionModeSpeed` [BRIDGE]). 0 = no cap and
-    # linear interpolation of each command over one tick (ideal plant).
+    # default ratio is 0.3 (caps 0.45 rad/s S0-E1, 1.2 rad/s W0-W2). Chosen 1.0: the paper's
+    # client is the RR bridge [BRIDGE], which exposes `setPositionModeSpeed` for exactly this
+    # and whose 100 Hz setpoints are meant to be followed, not rate-limited. Measured peak
+    # speeds of the study paths against the 0.3 caps (issue 23): sinusoid S0 1.39x, E0 1.35x
+    # (W2 0.94 rad/s is 0.78x of its 1.2 rad/s cap); random S0 2.67x, S1 1.02x; Cartesian
+    # square S1 1.62x, E1 2.88x. At 0.3 those joints' baseline errors would be set by the
+    # rate limit (which no feedforward can undo) rather than by the joint's flexibility, the
+    # effect the paper studies. 0 = no cap and linear interpolation of each command over
+    # one tick (ideal plant).
     speed_ratio: float = 1.0
 
     # --- timing --------------------------------------------------------------------------
@@ -137,8 +152,9 @@ class EmulatorConfig:
     command_delay_ticks: int = 0
     measurement_delay_ticks: int = 0
     # Robot-internal command path, s: published [SDK] 1.6 ms ROS publish + 1 ms to the 1 kHz
-    # loop + 1 ms to the joint board + 1 ms back = 4.6 ms; with this jitter (std, s, chosen:
-    # a ROS hop on a loaded PC).
+    # loop + 1 ms to the joint board + 1 ms back = 4.6 ms; plus a one-sided jitter drawn
+    # U(0, 2 j) per command (mean j, std j / sqrt(3); chosen: a ROS hop on a loaded PC is
+    # never faster than nominal).
     command_latency_s: float = 4.6e-3
     command_latency_jitter_s: float = 3e-4
     # The bridge's two free-running loops [BRIDGE]: period 10 ms plus up to one sleep
@@ -164,8 +180,18 @@ class EmulatorConfig:
     # (payload sag). Chosen: 0.3 kg, gripper fingers and cabling missing from the KDL model.
     payload_kg: float = 0.3
     # Seed of the generator behind noise, drift and loop phases. The whole sequence of runs
-    # is reproducible from it.
-    seed: int = 0
+    # is reproducible from it. None: derived from the robot id (`seed_for_robot`), so two
+    # emulators of one collection never play the same noise and drift streams.
+    seed: int | None = None
+    # Reset like the real arm: move to the start pose under position mode (speed cap, servo,
+    # integral and all) and start the run once every joint is within `reset_tolerance_rad`
+    # of it or after `reset_timeout_s`, as baxter_interface's move_to_joint_positions does
+    # (threshold 0.008726646 rad, timeout 15 s): the run starts with the integral effort and
+    # the motor where that move left them, so it has the start transient of the real arm.
+    # False: start at rest in the converged equilibrium of q0 (ideal plant).
+    reset_motion: bool = True
+    reset_tolerance_rad: float = 0.008726646
+    reset_timeout_s: float = 15.0
     # Reseed that generator at every reset (ideal plant: every repeat is bit-identical). The
     # baxter plant keeps drawing from one stream, so a repeat after a reset differs.
     reseed_on_reset: bool = False
@@ -215,6 +241,12 @@ class EmulatorConfig:
             raise ValueError("friction_drift_correlation must be in [0, 1)")
         if not 0.0 <= self.gravity_comp_error < 1.0:
             raise ValueError(f"gravity_comp_error must be in [0, 1), got {self.gravity_comp_error}")
+        if self.gravity_comp_input not in ("link", "command"):
+            raise ValueError(
+                f"gravity_comp_input must be 'link' or 'command', got {self.gravity_comp_input!r}"
+            )
+        if not (self.reset_tolerance_rad > 0 and self.reset_timeout_s >= 0):
+            raise ValueError("reset_tolerance_rad must be > 0 and reset_timeout_s >= 0")
         if self.friction_model not in ("stribeck", "smooth"):
             raise ValueError(
                 f"friction_model must be 'stribeck' or 'smooth', got {self.friction_model!r}"
@@ -224,6 +256,11 @@ class EmulatorConfig:
         for name, value in asdict(self).items():
             if isinstance(value, tuple) and len(value) != 7:
                 raise ValueError(f"{name} needs 7 values (one per joint), got {len(value)}")
+
+    @property
+    def generator_seed(self) -> int:
+        """The seed the emulator draws from: `seed`, or the robot id's own."""
+        return seed_for_robot(self.robot_id) if self.seed is None else self.seed
 
     @property
     def substeps(self) -> int:
@@ -236,6 +273,7 @@ class EmulatorConfig:
         out: dict = {}
         for name, value in asdict(self).items():
             out[name] = list(value) if isinstance(value, tuple) else value
+        out["seed"] = self.generator_seed
         out["sources"] = dict(SOURCES)
         return out
 
@@ -249,6 +287,8 @@ IDEAL_OVERRIDES: dict = {
     "friction_model": "smooth",
     "friction_drift_std": 0.0,
     "integral_crossover_hz": 0.0,
+    "gravity_comp_input": "command",
+    "reset_motion": False,
     "speed_ratio": 0.0,
     "command_delay_ticks": 1,
     "measurement_delay_ticks": 1,
@@ -263,6 +303,12 @@ IDEAL_OVERRIDES: dict = {
 }
 
 
+def seed_for_robot(robot_id: str) -> int:
+    """The default generator seed of an emulator: stable per robot id, distinct between ids
+    ("baxter" and "baxter-2" of one collection draw different noise and drift)."""
+    return zlib.crc32(robot_id.encode()) & 0x7FFFFFFF
+
+
 def plant_config(plant: str = DEFAULT_PLANT, **overrides) -> EmulatorConfig:
     """The named plant profile with `overrides` applied (`ValueError` on an unknown name)."""
     if plant not in PLANTS:
@@ -274,14 +320,17 @@ def plant_config(plant: str = DEFAULT_PLANT, **overrides) -> EmulatorConfig:
 _PUBLISHED = {
     "rate_hz": "published: Rethink SDK, 100 Hz joint command/state",
     "spring_stiffness": "published: rpiRobotics/baxter-arm-dynamic-model",
-    "link_viscous_friction": "published: rpiRobotics/baxter-arm-dynamic-model",
     "command_latency_s": "published: Rethink SDK Arm Control Overview (1.6 + 1 + 1 + 1 ms)",
     "state_latency_s": "published: Rethink SDK Arm Control Overview (1 ms back)",
     "bridge_period_s": "published: rpiRobotics/baxter_rr_bridge jointcontroller_host.py",
     "encoder_bits": "published: EduardoRosLab/Baxter_Dynamic_Model recordings, 2 pi / 16384",
-    "integral_corner_hz": "published: Rethink SDK, integral effort low-passed at ~0.2 Hz",
+    "integral_corner_hz": "chosen: the SDK says the integral effort is low-passed, not where",
+    "link_viscous_friction": "chosen: rpiRobotics/baxter-arm-dynamic-model's own toy values",
+    "gravity_comp_input": "published: Rethink SDK Gravity Compensation, from the joint state",
+    "reset_tolerance_rad": "published: baxter_interface move_to_joint_positions threshold",
+    "reset_timeout_s": "published: baxter_interface move_to_joint_positions timeout",
+    "speed_ratio": "chosen: the RR bridge's setPositionModeSpeed; 0.3 rate-limits the paths",
     "watchdog_timeout_s": "published: Rethink SDK Arm Control Modes, 0.2 s",
-    "speed_ratio": "chosen: SDK default 0.3 is incompatible with the paper's Table I baseline",
     "noise_std": "chosen: reproduces the 0.34-0.54 mrad SG residual of the Baxter recordings",
     "integral_crossover_hz": "chosen: ~3 s time constant, meets the 0.5 deg static accuracy",
 }

@@ -22,7 +22,7 @@ some ticks repeat the previous sample and some samples are never seen, as on the
 
 Non-repeatability comes from the physics: friction drifts from run to run, gear play and
 hysteresis keep their state, the loop phases are new each run. Every draw comes from one
-generator seeded by `config.seed`, so the whole sequence of runs is reproducible.
+generator seeded by `config.generator_seed`, so the whole sequence of runs is reproducible.
 """
 
 from __future__ import annotations
@@ -107,7 +107,7 @@ class SeaArm:
     def _seed_streams(self) -> None:
         """Three independent streams from the one seed: run-level draws (drift, loop phases),
         loop timing, sensor noise. Timing and noise are drawn in blocks (speed)."""
-        runs, timing, noise = np.random.SeedSequence(self.config.seed).spawn(3)
+        runs, timing, noise = np.random.SeedSequence(self.config.generator_seed).spawn(3)
         self._rng = np.random.default_rng(runs)
         self._timing_rng = np.random.default_rng(timing)
         self._noise_rng = np.random.default_rng(noise)
@@ -217,8 +217,13 @@ class SeaArm:
         tau = pb.calculateInverseDynamics(body, q, v, zeros, physicsClientId=client)
         return np.array(tau)
 
-    def _g_hat(self, q_c: np.ndarray) -> np.ndarray:
-        return (1.0 - self.config.gravity_comp_error) * self.nominal_gravity(q_c)
+    def _g_hat(self, q: np.ndarray) -> np.ndarray:
+        """The servo's gravity feedforward at angle q (the link's or the command's), Nm."""
+        return (1.0 - self.config.gravity_comp_error) * self.nominal_gravity(q)
+
+    @property
+    def _gravity_from_link(self) -> bool:
+        return self.config.gravity_comp_input == "link"
 
     def parameters(self) -> dict:
         """Config plus derived servo gains: everything that defines the model."""
@@ -241,13 +246,15 @@ class SeaArm:
 
     # state -------------------------------------------------------------------------------
     def reset(self, q0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Rest where holding the command q0 (rad) leaves the arm, with no transient.
+        """Start a new run at the command q0 (rad); returns the noise-free state (q, q').
 
-        The link settles off q0 by the static error of position mode (gravity feedforward
-        error and payload, reduced by the integral effort); the motor is pre-deflected so
-        spring, servo and gravity are in equilibrium. Starts a new run: friction drifts, the
-        loop phases are drawn anew (the ideal plant instead reseeds: identical runs).
-        Returns the (noise-free) rest state (q, q').
+        With `reset_motion` (baxter) the arm moves there under position mode from wherever
+        the last run left it and the run starts once every joint is within the tolerance of
+        q0 (or at the timeout), integral effort and motor as that move left them: the real
+        arm's start transient. Otherwise (the first reset, the ideal plant) it rests where
+        holding q0 leaves it, with no transient. Either way a new run starts: friction
+        drifts, the loop phases are drawn anew (the ideal plant instead reseeds: identical
+        runs), the tick clock restarts at 0.
         """
         q0 = self.arm.check_joint_vector(q0)
         if np.any(q0 < self.arm.lower) or np.any(q0 > self.arm.upper):
@@ -255,7 +262,7 @@ class SeaArm:
                 f"reset pose {np.round(q0, 4).tolist()} outside the joint limits "
                 f"[{self.arm.lower.tolist()}, {self.arm.upper.tolist()}]"
             )
-        c, n = self.config, self.arm.dof
+        c = self.config
         if c.reseed_on_reset:
             self._seed_streams()
         rng = self._rng
@@ -265,7 +272,27 @@ class SeaArm:
         )
         self.friction_scale = max(0.2, 1.0 + self._drift)
         self.run_count += 1
+        if c.reset_motion and hasattr(self, "_s"):
+            self._move_to(q0)
+            self._start_run(self._s, keep_history=True)
+        else:
+            self._start_run(self._rest_state(q0), keep_history=False)
+        return self.true_state
 
+    def _move_to(self, q0: np.ndarray) -> int:
+        """Hold the command q0 until the measured arm is within tolerance (or the timeout),
+        like baxter_interface's move_to_joint_positions; returns the ticks it took."""
+        c = self.config
+        tol = c.reset_tolerance_rad
+        for k in range(max(1, round(c.reset_timeout_s * c.rate_hz))):
+            q, _ = self.tick(q0)
+            if np.max(np.abs(q - q0)) < tol:
+                return k + 1
+        return k + 1
+
+    def _rest_state(self, q0: np.ndarray) -> np.ndarray:
+        """The state matrix of the arm at rest holding q0 (static equilibrium)."""
+        c, n = self.config, self.arm.dof
         g_hat = self._g_hat(q0)
         half = 0.5 * np.array(c.gear_backlash)
         z_prev = self._s[ph.Z] if hasattr(self, "_s") else np.zeros(n)  # the spring remembers
@@ -287,19 +314,29 @@ class SeaArm:
                 q = np.clip(
                     q0 - (g - g_hat) * (1 / self.Kp + 1 / self.K) - np.sign(g - z) * half, lo, hi
                 )
+                if self._gravity_from_link:
+                    g_hat = self._g_hat(q)
         g = self.gravity(q)
         s[ph.Q] = q
         s[ph.TH] = q + (g - z) / self.K + np.sign(g - z) * half
         s[ph.Z] = z
         s[ph.REF] = s[ph.FROM] = s[ph.TO] = q0
-        s[ph.GCUR] = s[ph.GFROM] = s[ph.GTO] = g_hat
+        s[ph.GCUR] = s[ph.GFROM] = s[ph.GTO] = self._g_hat(q) if self._gravity_from_link else g_hat
+        return s
+
+    def _start_run(self, s: np.ndarray, keep_history: bool) -> None:
+        """Make `s` the state of a new run: clocks, command queue, loop phases, and (unless
+        the arm moved there itself) the measurement history."""
+        c, n = self.config, self.arm.dof
+        rng = self._rng
         self._s = s
         self._scalars[2] = 0.0  # time of the tick's start
         self._scalars[9] = -self.tick_s  # nothing being ramped
         self._events: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
-        hist = (_HISTORY_TICKS + c.measurement_delay_ticks) * self.substeps + 1
-        self._hist_q = np.tile(q, (hist, 1))
-        self._hist_qd = np.zeros((hist, n))
+        if not keep_history:
+            hist = (_HISTORY_TICKS + c.measurement_delay_ticks) * self.substeps + 1
+            self._hist_q = np.tile(s[ph.Q], (hist, 1))
+            self._hist_qd = np.zeros((hist, n))
         self._out_q = np.empty((self.substeps, n))
         self._out_qd = np.empty((self.substeps, n))
         self._meas = np.empty((2, n))
@@ -313,7 +350,6 @@ class SeaArm:
         self._last_arrival = -np.inf
         self._last_index = None
         self.tick_count = 0
-        return q.copy(), np.zeros_like(q)
 
     @property
     def true_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -375,7 +411,7 @@ class SeaArm:
             if self._cmd_loop_t >= t0:
                 # latency jitter: one-sided (a ROS hop is never faster than nominal)
                 lat = c.command_latency_s + c.command_latency_jitter_s * 2.0 * self._uniform()
-                if g_hat is None:
+                if g_hat is None and not self._gravity_from_link:
                     g_hat = self._g_hat(q_c)
                 self._queue(
                     self._cmd_loop_t + c.command_delay_ticks * self.tick_s + lat, q_c, g_hat
@@ -385,7 +421,8 @@ class SeaArm:
     def _queue(self, arrival: float, q_c: np.ndarray, g_hat: np.ndarray | None = None) -> None:
         arrival = max(arrival, self._last_arrival)  # one TCP stream: arrivals stay in order
         self._last_arrival = arrival
-        g_hat = self._g_hat(q_c) if g_hat is None else g_hat
+        if g_hat is None:  # link mode: the tick replaces it by g_hat(link angle)
+            g_hat = np.zeros(self.arm.dof) if self._gravity_from_link else self._g_hat(q_c)
         self._events.append((arrival, q_c.copy(), g_hat))
 
     def _advance(self, t0: float) -> None:
@@ -408,6 +445,11 @@ class SeaArm:
             ev_g = np.array([e[2] for e in arrived])
         else:
             ev_t, ev_q, ev_g = np.empty(0), np.empty((0, n)), np.empty((0, n))
+        if self._gravity_from_link:  # the servo's gravity model reads the link's angle
+            g_hat = self._g_hat(q)
+            s[ph.GCUR] = s[ph.GFROM] = s[ph.GTO] = g_hat
+            ev_g = np.empty_like(ev_q)
+            ev_g[:] = g_hat
         self._scalars[2] = t0
         ph.integrate_tick(
             s, self._params, self._scalars, self._A, h, self._I_eff, self.friction_scale,
