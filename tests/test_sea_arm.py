@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from services.robot_emulator import physics as ph
 from services.robot_emulator.calibration import (
     baseline_tracking,
     peak_deviation,
@@ -19,7 +20,6 @@ from services.robot_emulator.calibration import (
     tracking_errors,
 )
 from services.robot_emulator.config import EmulatorConfig, plant_config
-from services.robot_emulator import physics as ph
 from services.robot_emulator.sea_arm import SeaArm
 
 E1 = 3  # left_e1
