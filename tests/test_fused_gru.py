@@ -77,7 +77,7 @@ def test_models_fused_path_matches_reference_path(kind: str) -> None:
     model = build_model(cfg).eval()
     with torch.no_grad():  # a non-zero head, so the output depends on the GRU
         model.head.weight.normal_(0.0, 0.3)
-    w = torch.randn(6, cfg.window, cfg.joints, requires_grad=True)
+    w = torch.randn(6, cfg.window, cfg.input_width, requires_grad=True)
     params = [w, *model.parameters()]
     y = model(w)
     g = _grads(y, torch.ones_like(y), params)
@@ -168,7 +168,7 @@ def test_no_grad_forward_skips_the_saved_activations_and_gives_the_same_output(k
     model = build_model(cfg).eval()
     with torch.no_grad():
         model.head.weight.normal_(0.0, 0.3)
-    w = torch.randn(5, cfg.window, cfg.joints)
+    w = torch.randn(5, cfg.window, cfg.input_width)
     with_graph = model(w)
     assert with_graph.grad_fn is not None
     with torch.no_grad():

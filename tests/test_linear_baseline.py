@@ -11,6 +11,7 @@ import torch
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from services.inference.feedforward import brnn_filter
 from services.inference.linear import fit_linear
+from services.inference.memory import with_memory
 from services.inference.models import load_checkpoint, save_checkpoint
 from services.inference.registry import ModelRegistry
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
@@ -34,7 +35,7 @@ def _lagged(command: np.ndarray, sag: np.ndarray) -> np.ndarray:
     return q
 
 
-def _dataset(root, nonlinear: float = 0.0) -> Dataset:
+def _dataset(root, nonlinear: float = 0.0, slow: float = 0.0) -> Dataset:
     spec = TrainingSetSpec(n_random=3, n_sinusoid=7, seed=11, params=PARAMS)
     items = [TrajectoryRecord(i.id, i.kind, i.seed) for i in spec.items()]
     ds = Dataset.open_or_create(root, RobotRecord.from_arm(ARM), 100.0, asdict(PARAMS), items)
@@ -43,13 +44,16 @@ def _dataset(root, nonlinear: float = 0.0) -> Dataset:
         q_d = generate(item, ARM, PARAMS)
         q = _lagged(q_d, sag)
         q = q + nonlinear * np.sin(3 * q)  # a nonlinearity a linear filter cannot invert
+        # a slow loop (like Baxter's integral effort): 2 s of the command's past pull the arm
+        q = q + slow * (with_memory(q_d, (2.0,), 100.0)[:, 7:] - q_d)
         ds.write(item.id, q_d, q)
     return ds
 
 
 def test_linear_fit_inverts_a_linear_plant(tmp_path) -> None:
     _, meta = fit_linear(_dataset(tmp_path / "lin"), window=20)
-    assert meta.config.kind == "linear" and meta.parameters == 7 * (20 * 7 + 7) + 7
+    K = len(meta.config.memory_s)  # the slow-past channels the BRNN reads too
+    assert K == 3 and meta.parameters == 7 * (20 * 7 + 7 + K * 7) + 7
     # held-out trajectories: nearly exact, far better than "output = input"
     assert meta.test_mse < 1e-3 * meta.baseline_test_mse, (meta.test_mse, meta.baseline_test_mse)
     _, nonlin = fit_linear(_dataset(tmp_path / "nl", nonlinear=0.05), window=20)
@@ -74,3 +78,13 @@ def test_linear_checkpoint_is_served_like_the_brnn(tmp_path) -> None:
     # the filter output inverts the plant: played through it, it reproduces q_d
     q = _lagged(a, np.linspace(-0.01, 0.01, ARM.dof))
     assert np.abs(q - q_d)[40:-40].max() < 0.2 * np.abs(_lagged(q_d, 0 * q_d[0]) - q_d).max()
+
+
+def test_memory_lets_the_linear_filter_see_a_slow_loop(tmp_path) -> None:
+    """A plant whose response carries 2 s of its command's past: the 0.2 s window alone
+    cannot invert it; the same window with the slow-past channels can."""
+    ds = _dataset(tmp_path / "slow", slow=0.3)
+    _, plain = fit_linear(ds, window=20, memory_s=())
+    _, memory = fit_linear(ds, window=20)
+    assert plain.config.memory_s == () and memory.config.memory_s == (0.5, 1.5, 4.0)
+    assert memory.test_mse < 0.3 * plain.test_mse, (memory.test_mse, plain.test_mse)

@@ -35,12 +35,14 @@ def _meta(cfg: ModelConfig) -> CheckpointMeta:
 def test_shapes_and_raw_units(kind: str) -> None:
     cfg = dataclasses.replace(ModelConfig.default(kind), **SMALL)
     model = build_model(cfg).eval()
-    w = torch.randn(4, cfg.window, 7)
+    D = cfg.input_width  # 7 joints (+ 3 x 7 slow-past channels on the inverse)
+    assert (7 if kind == "forward" else 28) == D
+    w = torch.randn(4, cfg.window, D)
     assert model(w).shape == (4, 7)
     with pytest.raises(ValueError, match="expects a window"):
-        model(torch.randn(4, cfg.window + 1, 7))
+        model(torch.randn(4, cfg.window + 1, D))
     with pytest.raises(ValueError, match="expects a window"):
-        model(torch.randn(4, cfg.window, 6))
+        model(torch.randn(4, cfg.window, D - 1))
 
 
 @pytest.mark.parametrize("kind", ["forward", "inverse"])
@@ -49,9 +51,10 @@ def test_untrained_model_predicts_anchor_plus_mean_residual(kind: str) -> None:
     # window centre) plus the mean residual, i.e. never worse than "output = input"
     cfg = dataclasses.replace(ModelConfig.default(kind), **SMALL)
     z, o = (0.0,) * 7, (1.0,) * 7
-    model = build_model(cfg, Normalisation(z, o, o, (0.1,) * 7, o)).eval()
-    w = torch.randn(3, cfg.window, 7)
-    anchor = w[:, -1] if kind == "forward" else w[:, cfg.window // 2]
+    M = cfg.input_width - 7
+    model = build_model(cfg, Normalisation(z, o, o, (0.1,) * 7, o, (1.0,) * M)).eval()
+    w = torch.randn(3, cfg.window, cfg.input_width)
+    anchor = (w[:, -1] if kind == "forward" else w[:, cfg.window // 2])[:, :7]
     assert torch.allclose(model(w), anchor + 0.1, atol=1e-6)
 
 
@@ -59,8 +62,8 @@ def test_fit_normalisation_uses_data_statistics() -> None:
     cfg = dataclasses.replace(ModelConfig.default("inverse"), **SMALL)
     model = InverseBiGRU(cfg)
     torch.manual_seed(0)  # statistics of random data: fixed so the tolerances always hold
-    w = torch.randn(200, cfg.window, 7) * 3 + 2
-    y = w[:, cfg.window // 2] + 0.5
+    w = torch.randn(200, cfg.window, cfg.input_width) * 3 + 2
+    y = w[:, cfg.window // 2, :7] + 0.5
     model.fit_normalisation(w, y)
     n = model.normalisation()
     assert all(abs(m - 2) < 0.2 for m in n.in_mean)
@@ -110,7 +113,7 @@ def test_whole_trajectory_is_differentiable(kind: str) -> None:
 def test_checkpoint_round_trip(tmp_path, kind: str) -> None:
     cfg = dataclasses.replace(ModelConfig.default(kind), **SMALL)
     model = build_model(cfg)
-    w = torch.randn(50, cfg.window, 7)
+    w = torch.randn(50, cfg.window, cfg.input_width)
     model.fit_normalisation(w, torch.randn(50, 7))
     model.eval()
     path = save_checkpoint(tmp_path / "m.pt", model, _meta(cfg))

@@ -62,9 +62,9 @@ def test_exact_adjoint_gradient_also_converges() -> None:
         lagging_plant, q_d, gradient=finite_difference_adjoint, config=RobotIlcConfig(iterations=4)
     )
     assert result.errors[-1] < 0.5 * result.errors[0]
-    # the first input twice (trial-to-trial spread), then line search only, no probes
-    assert result.trials == 2 + 3 * (len(result.errors) - 1)
-    assert result.repeat_l2 == 0.0  # a repeatable plant
+    # the first input 3 times (trial-to-trial spread), then line search only, no probes
+    assert result.trials == 3 + 3 * (len(result.errors) - 1)
+    assert result.repeat_l2 == 0.0 and result.repeat_error_spread == 0.0  # repeatable plant
 
 
 def test_clamp_is_applied_to_every_candidate() -> None:
@@ -101,3 +101,21 @@ def test_on_a_non_repeatable_plant_it_does_not_chase_noise() -> None:
     assert np.array_equal(honest.input, q_d)  # never moved: no step beat the spread
     assert not np.array_equal(greedy.input, q_d)  # took a lucky trial for an improvement
     assert np.max(np.abs(greedy.input - q_d)) <= 6 * RobotIlcConfig.max_step + 1e-9  # bounded
+
+
+def test_the_noise_guard_does_not_stall_above_the_noise() -> None:
+    """Noise whose vector norm is a few times the error a few iterations leave: the guard on
+    the error norm's spread lets ILC go on down toward the noise floor, where a guard of the
+    whole noise norm (the rule before issue 23) stopped as soon as a step gained less."""
+    q_d = _desired()
+    rng = np.random.default_rng(3)
+
+    def noisy(u: np.ndarray) -> np.ndarray:
+        return lagging_plant(u) + 1e-3 * rng.standard_normal(u.shape)
+
+    result = robot_ilc(noisy, q_d, config=RobotIlcConfig(iterations=10))
+    assert result.repeat_error_spread < 0.2 * result.repeat_l2
+    gains = -np.diff(result.errors)
+    assert np.any((gains > 0) & (gains < result.repeat_l2))  # steps the old guard refused
+    # down to the floor: a measured error is at least the noise's own norm (repeat_l2)
+    assert result.errors[-1] < 1.2 * result.repeat_l2

@@ -42,7 +42,7 @@ def test_fused_adam_takes_the_same_steps_as_the_default_adam(kind: str) -> None:
         model = build_model(cfg).train()
         init = {k: v.clone() for k, v in model.state_dict().items()}
         opt = adam(model, 1e-3) if fused else torch.optim.Adam(model.parameters(), lr=1e-3)
-        w, y = torch.randn(32, cfg.window, cfg.joints), torch.randn(32, cfg.joints)
+        w, y = torch.randn(32, cfg.window, cfg.input_width), torch.randn(32, cfg.joints)
         for _ in range(20):
             torch.manual_seed(1)  # the same dropout masks in both runs
             loss = ((model(w) - y) ** 2).mean()

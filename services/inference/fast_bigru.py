@@ -79,7 +79,7 @@ def _bigru(x, weights):  # pragma: no cover (jit)
 
 
 class FastBiGRUWindow:
-    """q_f(t) from one centred window (T, J) rad, in float64 numpy."""
+    """q_f(t) from one centred window (T, input_width) rad, in float64 numpy."""
 
     def __init__(self, model: torch.nn.Module) -> None:
         gru = model.gru
@@ -97,6 +97,9 @@ class FastBiGRUWindow:
         buf = {k: v.detach().double().cpu().numpy() for k, v in model.named_buffers()}
         self.in_mean, self.in_std = buf["in_mean"], buf["in_std"]
         self.rel_std, self.out_mean, self.out_std = buf["rel_std"], buf["out_mean"], buf["out_std"]
+        self.mem_std = buf["mem_std"]  # the slow-past channels' scale (empty without memory)
+        self.joints = int(model.config.joints)
+        self.channels = len(model.config.memory_s)
         self.anchor = model.anchor_index()
         self.residual = bool(model.config.residual)
         self.head_W = model.head.weight.detach().double().numpy().T.copy()
@@ -106,12 +109,15 @@ class FastBiGRUWindow:
         self.skip_b = None if skip is None else skip.bias.detach().double().numpy()
 
     def __call__(self, window: np.ndarray) -> np.ndarray:
-        a = window[self.anchor]
-        relative = (window - a) / self.rel_std
-        x = np.concatenate([(window - self.in_mean) / self.in_std, relative], axis=1)
+        raw = window[:, : self.joints]
+        a = raw[self.anchor]
+        relative = (raw - a) / self.rel_std
+        mem = (window[:, self.joints :] - np.tile(a, self.channels)) / self.mem_std
+        x = np.concatenate([(raw - self.in_mean) / self.in_std, relative, mem], axis=1)
         y = _bigru(x, self.weights) @ self.head_W + self.head_b
         if self.skip_W is not None:
-            y = y + relative.reshape(-1) @ self.skip_W + self.skip_b
+            skip_in = np.concatenate([relative.reshape(-1), mem[0]])
+            y = y + skip_in @ self.skip_W + self.skip_b
         offset = a if self.residual else 0.0
         return offset + self.out_mean + self.out_std * y
 
@@ -121,10 +127,11 @@ class FastBiGRUWindow:
         the model's input range, else None (logged)."""
         try:
             fast = cls(model)
-            T, J = model.config.window, model.config.joints
+            T, D = model.config.window, model.config.input_width
             rng = np.random.default_rng(0)
-            mean = fast.in_mean
-            windows = mean + fast.in_std * rng.normal(size=(4, T, J))
+            reps = D // model.config.joints
+            mean, std = np.tile(fast.in_mean, reps), np.tile(fast.in_std, reps)
+            windows = mean + std * rng.normal(size=(4, T, D))
             with torch.inference_mode():
                 ref = model(torch.as_tensor(windows, dtype=next(model.parameters()).dtype))
             err = max(

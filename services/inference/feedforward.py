@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from services.inference.fast_bigru import FastBiGRUWindow
+from services.inference.memory import MemoryBank
 from services.inference.models import centered_windows
 
 
@@ -49,8 +50,9 @@ def brnn_filter(model: torch.nn.Module, q_d: np.ndarray, chunk: int = 4096) -> n
         raise ValueError(f"desired trajectory must be (N >= 1, J={J}) rad, got {q.shape}")
     if not np.all(np.isfinite(q)):
         raise ValueError("desired trajectory contains NaN or inf")
+    x = model.config.model_input(q)  # with its slow-past channels
     with torch.inference_mode():
-        w = centered_windows(torch.as_tensor(q, dtype=_dtype(model)), T)
+        w = centered_windows(torch.as_tensor(x, dtype=_dtype(model)), T)
         out = torch.cat([model(w[i : i + chunk]) for i in range(0, len(w), chunk)])
     return out.double().numpy()
 
@@ -91,6 +93,9 @@ class StreamingFilter:
     ) -> None:
         self.T, self.J = _check_inverse(model)
         self.model = model
+        cfg = model.config
+        # the slow past costs no delay in a stream: one multiply-add per sample and channel
+        self._memory = MemoryBank(cfg.memory_s, cfg.rate_hz, self.J)
         self.lookahead = self.T - 1 - self.T // 2  # L future samples per output
         self.max_gap = self.lookahead if max_gap is None else int(max_gap)
         self._dtype = _dtype(model)
@@ -103,7 +108,8 @@ class StreamingFilter:
 
     def reset(self) -> None:
         """Drop the current stream; the next push starts a new one (its start edge-padded)."""
-        self._window: np.ndarray | None = None  # (T, J): samples t-T+1 .. t, padded
+        self._window: np.ndarray | None = None  # (T, D): samples t-T+1 .. t, padded
+        self._memory.reset()
         self._start = 0  # index of the stream's first sample
         self._last = -1  # index of the newest received sample
         self._t = -1  # index of the newest window sample (> _last while flushing)
@@ -142,7 +148,7 @@ class StreamingFilter:
                 self.stats.restarts += 1
                 self._begin(index, x, pending)
             else:
-                prev = self._window[-1].copy()
+                prev = self._window[-1, : self.J].copy()
                 for k in range(1, missing + 1):
                     self._advance(prev + (x - prev) * (k / (missing + 1)), pending, real=True)
                 self.stats.filled += missing
@@ -159,7 +165,10 @@ class StreamingFilter:
 
     # internals ----------------------------------------------------------------------------
     def _begin(self, index: int, x: np.ndarray, pending: list) -> None:
-        self._window = np.tile(x, (self.T, 1))  # the past: at rest at the first sample
+        self._memory.reset()
+        first = self._memory.push(x)
+        self._memory.reset()
+        self._window = np.tile(first, (self.T, 1))  # the past: at rest at the first sample
         self._start = index
         self._t = self._last = index - 1
         self._advance(x, pending, real=True)
@@ -167,7 +176,8 @@ class StreamingFilter:
     def _advance(self, x: np.ndarray, pending: list, real: bool) -> None:
         w = self._window
         w[:-1] = w[1:]
-        w[-1] = x
+        # a real sample moves the slow past on; the flush's edge padding repeats the last row
+        w[-1] = self._memory.push(x) if real else w[-2]
         self._t += 1
         if real:
             self._last = self._t
@@ -178,9 +188,8 @@ class StreamingFilter:
     def _flush(self, pending: list) -> None:
         if self._window is None:
             return
-        last = self._window[-1].copy()
         for _ in range(self.lookahead):
-            self._advance(last, pending, real=False)
+            self._advance(self._window[-1], pending, real=False)
         self.reset()
 
     def _evaluate(self, pending: list) -> list[tuple[int, np.ndarray]]:

@@ -5,8 +5,10 @@
     q_f = brnn_filter(model, q_d)   # served like the BRNN: FilterRequest(model="linear")
 
 It answers the question every learned result must: how much of the gain does a *linear*
-filter already get? q_f(t) = sum_k A_k q(t + k - T/2) + b over the same T = 50 centred samples
-(7 joints x 50 taps per output joint, plus a bias), fitted by least squares on the inverse
+filter already get? q_f(t) = sum_k A_k q(t + k - T/2) + sum_m C_m m(t - T/2) + b over the same
+T = 50 centred samples (7 joints x 50 taps per output joint) and the same slow-past channels m
+the BRNN reads (memory.py: exponential averages of the past at 0.5, 1.5 and 4 s, taken at the
+window's first sample), plus a bias, fitted by least squares on the inverse
 model's training windows (response window -> command) with the same by-trajectory train/test
 split as `train.py`. Internally the window is expressed as (deviation from the centre sample,
 centre sample - mean): an invertible reparametrisation of the same model that keeps the normal
@@ -22,7 +24,7 @@ import torch
 from numpy.lib.stride_tricks import sliding_window_view
 from torch import Tensor, nn
 
-from services.inference.models import CheckpointMeta, ModelConfig, Normalisation
+from services.inference.models import DEFAULT_MEMORY_S, CheckpointMeta, ModelConfig, Normalisation
 from shared.dataset import Dataset, TrajectoryData
 
 RIDGE = 1e-9  # relative to the mean feature variance: numerical only
@@ -40,7 +42,8 @@ class LinearInverse(nn.Module):
         super().__init__()
         self.config = config
         T, J = config.window, config.joints
-        self.fir = nn.Linear(T * J + J, J, dtype=torch.float64)
+        M = config.input_width - J  # the slow-past channels at the window's first sample
+        self.fir = nn.Linear(T * J + J + M, J, dtype=torch.float64)
         nn.init.zeros_(self.fir.weight)
         nn.init.zeros_(self.fir.bias)
         self.register_buffer("in_mean", torch.zeros(J, dtype=torch.float64))
@@ -51,46 +54,63 @@ class LinearInverse(nn.Module):
         return self.config.window // 2
 
     def features(self, window: Tensor) -> Tensor:
-        a = self.anchor_index()
-        centre = window[:, a, :]
-        rel = window - centre[:, None, :]
-        return torch.cat([rel.flatten(1), centre - self.in_mean.to(window.dtype)], dim=1)
+        """`_features` (below) in torch, without the constant column (the layer's bias)."""
+        J = self.config.joints
+        K = self.config.input_width // J - 1
+        centre = window[:, self.anchor_index(), :J]
+        rel = window[:, :, :J] - centre[:, None, :]
+        mem = window[:, 0, J:] - centre.repeat(1, K)
+        return torch.cat([rel.flatten(1), centre - self.in_mean.to(window.dtype), mem], dim=1)
 
     def forward(self, window: Tensor) -> Tensor:
-        T, J = self.config.window, self.config.joints
-        if window.ndim != 3 or window.shape[1] != T or window.shape[2] != J:
-            raise ValueError(f"LinearInverse expects (B, T={T}, J={J}), got {tuple(window.shape)}")
+        T, D, J = self.config.window, self.config.input_width, self.config.joints
+        if window.ndim != 3 or window.shape[1] != T or window.shape[2] != D:
+            raise ValueError(f"LinearInverse expects (B, T={T}, {D}), got {tuple(window.shape)}")
         # float64 inside: the taps of a smooth window nearly cancel, float32 would lose them
         y = self.fir(self.features(window.double()))
-        return (window[:, self.anchor_index(), :].double() + y).to(window.dtype)
+        return (window[:, self.anchor_index(), :J].double() + y).to(window.dtype)
 
     def normalisation(self) -> Normalisation:
         J = self.config.joints
         one, zero = (1.0,) * J, (0.0,) * J
-        return Normalisation(tuple(self.in_mean.tolist()), one, one, zero, one)
+        mem = (1.0,) * (self.config.input_width - J)
+        return Normalisation(tuple(self.in_mean.tolist()), one, one, zero, one, mem)
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
 
-def _windows(tr: TrajectoryData, T: int) -> tuple[np.ndarray, np.ndarray]:
-    """Centred windows of the response (N, T, J) and the command row each one predicts."""
-    h = T // 2
-    x = np.concatenate([np.repeat(tr.q[:1], h, 0), tr.q, np.repeat(tr.q[-1:], T - h - 1, 0)])
-    w = sliding_window_view(x, T, axis=0).transpose(0, 2, 1)  # (N, T, J)
+def _windows(tr: TrajectoryData, config: ModelConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Centred windows of the response with its slow-past channels (N, T, input_width) and
+    the command row each one predicts."""
+    T, h = config.window, config.window // 2
+    q = config.model_input(tr.q)
+    x = np.concatenate([np.repeat(q[:1], h, 0), q, np.repeat(q[-1:], T - h - 1, 0)])
+    w = sliding_window_view(x, T, axis=0).transpose(0, 2, 1)  # (N, T, D)
     return w, tr.q_d
 
 
-def _features(w: np.ndarray, mean: np.ndarray, a: int) -> np.ndarray:
-    centre = w[:, a, :]
-    rel = (w - centre[:, None, :]).reshape(len(w), -1)
-    return np.concatenate([rel, centre - mean, np.ones((len(w), 1))], axis=1)
+def _features(w: np.ndarray, mean: np.ndarray, a: int, J: int, bias: bool = True) -> np.ndarray:
+    """Per window: the deviations from the centre sample, the centre (about the data's
+    mean), the slow-past channels at the window's first sample (about the centre), 1."""
+    centre = w[:, a, :J]
+    rel = (w[:, :, :J] - centre[:, None, :]).reshape(len(w), -1)
+    K = w.shape[2] // J - 1
+    mem = (w[:, 0, J:] - np.tile(centre, (1, K))).reshape(len(w), -1)
+    parts = [rel, centre - mean, mem] + ([np.ones((len(w), 1))] if bias else [])
+    return np.concatenate(parts, axis=1)
 
 
 def fit_linear(
-    dataset: Dataset, window: int = 50, test_fraction: float = 0.2, seed: int = 0
+    dataset: Dataset,
+    window: int = 50,
+    test_fraction: float = 0.2,
+    seed: int = 0,
+    memory_s: tuple[float, ...] | None = None,
 ) -> tuple[LinearInverse, CheckpointMeta]:
-    """Least-squares fit on the training trajectories; MSEs (rad^2) on both splits."""
+    """Least-squares fit on the training trajectories; MSEs (rad^2) on both splits.
+    `memory_s`: the slow-past channels' time constants (None: the inverse model's default,
+    so the baseline always has the memory the learned models have)."""
     from services.inference.train import split_by_trajectory  # one split rule for all models
 
     trajs = dataset.load_arrays()
@@ -98,25 +118,27 @@ def fit_linear(
     train_ids, test_ids = split_by_trajectory([t.id for t in trajs], test_fraction, seed)
     J = len(dataset.robot.joint_names)
     a = window // 2
+    config = ModelConfig(
+        kind="linear", joints=J, window=window, hidden=1, layers=1, dropout=0.0,
+        residual=True, linear_skip=True,
+        memory_s=DEFAULT_MEMORY_S if memory_s is None else tuple(memory_s),
+        rate_hz=float(dataset.meta["rate_hz"]),
+    )  # fmt: skip
     mean = np.mean(np.concatenate([by_id[i].q for i in train_ids]), axis=0)
-    n_feat = window * J + J + 1
+    n_feat = window * J + J + (config.input_width - J) + 1
     XtX = np.zeros((n_feat, n_feat))
     XtY = np.zeros((n_feat, J))
     n = 0
     for i in train_ids:
-        w, y = _windows(by_id[i], window)
-        X = _features(w, mean, a)
-        R = y - w[:, a, :]  # the residual around the centre sample (what the FIR adds)
+        w, y = _windows(by_id[i], config)
+        X = _features(w, mean, a, J)
+        R = y - w[:, a, :J]  # the residual around the centre sample (what the FIR adds)
         XtX += X.T @ X
         XtY += X.T @ R
         n += len(X)
     lam = RIDGE * np.trace(XtX) / n_feat
     coef = np.linalg.solve(XtX + lam * np.eye(n_feat), XtY)  # (n_feat, J)
 
-    config = ModelConfig(
-        kind="linear", joints=J, window=window, hidden=1, layers=1, dropout=0.0,
-        residual=True, linear_skip=True,
-    )  # fmt: skip
     model = LinearInverse(config)
     with torch.no_grad():
         model.in_mean.copy_(torch.as_tensor(mean))
@@ -128,10 +150,10 @@ def fit_linear(
         err = base = 0.0
         count = 0
         for i in ids:
-            w, y = _windows(by_id[i], window)
-            pred = w[:, a, :] + _features(w, mean, a) @ coef
+            w, y = _windows(by_id[i], config)
+            pred = w[:, a, :J] + _features(w, mean, a, J) @ coef
             err += float(((pred - y) ** 2).sum())
-            base += float(((w[:, a, :] - y) ** 2).sum())
+            base += float(((w[:, a, :J] - y) ** 2).sum())
             count += y.size
         return err / count, base / count
 

@@ -41,11 +41,15 @@ import torch
 from torch import Tensor, nn
 
 from services.inference.fused_gru import gru_sequence
+from services.inference.memory import check_taus, with_memory, with_memory_torch
 from shared.dataset import atomic_write
 
 CHECKPOINT_FORMAT = "flextrack-checkpoint"
 CHECKPOINT_VERSION = 1
 MODEL_KINDS = ("forward", "inverse", "linear")  # linear: the least-squares FIR baseline
+# The inverse kinds' slow-past channels, s (issue 23; the ablation in docs/results/memory):
+# 0.5 / 1.5 / 4 s span the integral loop's ~1.6 s double pole on both sides.
+DEFAULT_MEMORY_S = (0.5, 1.5, 4.0)
 
 
 class CheckpointError(RuntimeError):
@@ -65,8 +69,19 @@ class ModelConfig:
     dropout: float = 0.5  # between GRU layers, training only (paper: 0.5, forward model)
     residual: bool = True  # predict output - anchor sample (see module docstring)
     linear_skip: bool = True  # add a linear (FIR) map of the window to the GRU output
+    # Time constants (s) of the slow-past channels each input sample carries (memory.py):
+    # Baxter's integral position loop remembers seconds, the window 0.5 s. () = none (the
+    # paper's models, and every checkpoint written before issue 23). Inverse kinds only:
+    # the forward model's ILC differentiates through its input windows.
+    memory_s: tuple[float, ...] = ()
+    rate_hz: float = 100.0  # sample rate the memory's time constants are counted at
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "memory_s", check_taus(tuple(self.memory_s)))
+        if self.memory_s and self.kind == "forward":
+            raise ValueError("memory channels are for the inverse kinds, not 'forward'")
+        if not self.rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
         if self.kind not in MODEL_KINDS:
             raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
         for name in ("joints", "window", "hidden", "layers"):
@@ -84,10 +99,23 @@ class ModelConfig:
         if kind == "forward":
             return ModelConfig("forward", joints, 50, hidden=16, layers=4, dropout=0.5)
         if kind == "inverse":
-            return ModelConfig("inverse", joints, 50, hidden=16, layers=2, dropout=0.0)
+            return ModelConfig(
+                "inverse", joints, 50, hidden=16, layers=2, dropout=0.0, memory_s=DEFAULT_MEMORY_S
+            )
         if kind == "linear":
-            return ModelConfig("linear", joints, 50, hidden=1, layers=1, dropout=0.0)
+            return ModelConfig(
+                "linear", joints, 50, hidden=1, layers=1, dropout=0.0, memory_s=DEFAULT_MEMORY_S
+            )
         raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {kind!r}")
+
+    @property
+    def input_width(self) -> int:
+        """Columns of one input sample: the joints, then their slow-past channels."""
+        return self.joints * (1 + len(self.memory_s))
+
+    def model_input(self, x):
+        """A whole trajectory (N, J) rad as the model reads it: (N, input_width), numpy."""
+        return with_memory(x, self.memory_s, self.rate_hz)
 
 
 _NORM_KEYS = ("in_mean", "in_std", "rel_std", "out_mean", "out_std")
@@ -104,11 +132,13 @@ class Normalisation:
     rel_std: tuple[float, ...]  # how far a window strays from its anchor sample
     out_mean: tuple[float, ...]  # mean residual (e.g. a steady gravity sag)
     out_std: tuple[float, ...]  # residual spread: the loss weights joints by 1 / out_std^2
+    # how far each slow-past channel strays from the anchor sample (K J values; () without)
+    mem_std: tuple[float, ...] = ()
 
     @staticmethod
-    def identity(joints: int) -> Normalisation:
+    def identity(joints: int, channels: int = 0) -> Normalisation:
         z, o = (0.0,) * joints, (1.0,) * joints
-        return Normalisation(z, o, o, z, o)
+        return Normalisation(z, o, o, z, o, (1.0,) * channels)
 
 
 class _WindowModel(nn.Module):
@@ -127,9 +157,11 @@ class _WindowModel(nn.Module):
         super().__init__()
         self.config = config
         J = config.joints
-        # input per sample: normalised absolute angle and deviation from the anchor (2 J)
+        M = config.input_width - J  # slow-past channels (K J)
+        # input per sample: normalised absolute angle, deviation from the anchor (2 J), and
+        # the slow-past channels' deviation from the anchor (K J)
         self.gru = nn.GRU(
-            2 * J,
+            2 * J + M,
             config.hidden,
             num_layers=config.layers,
             batch_first=True,
@@ -138,9 +170,12 @@ class _WindowModel(nn.Module):
         )
         for name in _NORM_KEYS:
             self.register_buffer(name, torch.zeros(J))
-        self.set_normalisation(normalisation or Normalisation.identity(J))
-        # the linear part of the joint dynamics as an FIR term: learned in a few hundred steps
-        self.skip = _zero_linear(config.window * J, J) if config.linear_skip else None
+        self.register_buffer("mem_std", torch.ones(M))
+        self.set_normalisation(normalisation or Normalisation.identity(J, M))
+        # the linear part of the joint dynamics as an FIR term (plus the slow past at the
+        # window's first sample, as the `linear` baseline has it): learned in a few hundred
+        # steps
+        self.skip = _zero_linear(config.window * J + M, J) if config.linear_skip else None
         # fused_gru.gru_sequence instead of nn.GRU's own kernels: same parameters and maths,
         # faster forward + backward on CPU; False runs torch's own implementation (reference)
         self.fused = True
@@ -165,13 +200,21 @@ class _WindowModel(nn.Module):
             if name.endswith("std") and not bool((v > 0).all()):
                 raise ValueError(f"normalisation {name} must be > 0, got {v.tolist()}")
             getattr(self, name).copy_(v)
+        m = torch.as_tensor(n.mem_std, dtype=torch.float32)
+        if m.shape != self.mem_std.shape or not bool((m > 0).all()):
+            raise ValueError(
+                f"normalisation mem_std must be {self.mem_std.numel()} values > 0, got {m.tolist()}"
+            )
+        self.mem_std.copy_(m)
 
     def normalisation(self) -> Normalisation:
-        return Normalisation(*(tuple(float(x) for x in getattr(self, k)) for k in _NORM_KEYS))
+        base = (tuple(float(x) for x in getattr(self, k)) for k in _NORM_KEYS)
+        return Normalisation(*base, mem_std=tuple(float(x) for x in self.mem_std))
 
     @torch.no_grad()
     def fit_normalisation(self, windows: Tensor, targets: Tensor, min_std: float = 1e-4) -> None:
-        """Set the buffers from training data: windows (M, T, J), targets (M, J), rad.
+        """Set the buffers from training data: windows (M, T, input_width), targets (M, J),
+        rad.
 
         `min_std` (rad) keeps a joint that barely moves in the data from being amplified."""
         windows = torch.as_tensor(windows, dtype=torch.float32)
@@ -183,9 +226,11 @@ class _WindowModel(nn.Module):
                 f"got {tuple(targets.shape)}"
             )
         J = self.config.joints
-        flat = windows.reshape(-1, J)
-        rel = (windows - windows[:, self.anchor_index(), None, :]).reshape(-1, J)
-        y = targets - self._anchor(windows)
+        raw = windows[..., :J]
+        flat = raw.reshape(-1, J)
+        rel = (raw - raw[:, self.anchor_index(), None, :]).reshape(-1, J)
+        mem = self._memory(windows, raw[:, self.anchor_index()], normalise=False)
+        y = targets - self._anchor(raw)
         self.set_normalisation(
             Normalisation(
                 tuple(flat.mean(0).tolist()),
@@ -193,8 +238,16 @@ class _WindowModel(nn.Module):
                 tuple(rel.pow(2).mean(0).sqrt().clamp_min(min_std).tolist()),
                 tuple(y.mean(0).tolist()),
                 tuple(y.std(0).clamp_min(min_std).tolist()),
+                tuple(mem.flatten(0, 1).pow(2).mean(0).sqrt().clamp_min(min_std).tolist()),
             )
         )
+
+    def _memory(self, window: Tensor, anchor: Tensor, normalise: bool = True) -> Tensor:
+        """The slow-past channels (B, T, K J) as deviations from the anchor sample."""
+        J = self.config.joints
+        K = len(self.config.memory_s)
+        mem = window[..., J:] - anchor.repeat(1, K)[:, None, :]
+        return mem / self.mem_std if normalise else mem
 
     def _anchor(self, window: Tensor) -> Tensor:
         if not self.config.residual:
@@ -202,23 +255,26 @@ class _WindowModel(nn.Module):
         return window[:, self.anchor_index(), :]
 
     def _check(self, window: Tensor) -> None:
-        T, J = self.config.window, self.config.joints
-        if window.ndim != 3 or window.shape[1] != T or window.shape[2] != J:
+        T, D = self.config.window, self.config.input_width
+        if window.ndim != 3 or window.shape[1] != T or window.shape[2] != D:
             raise ValueError(
-                f"{type(self).__name__} expects a window (B, T={T}, J={J}) in rad, "
+                f"{type(self).__name__} expects a window (B, T={T}, {D}) in rad (J="
+                f"{self.config.joints} joints + their slow-past channels), "
                 f"got {tuple(window.shape)}"
             )
 
     def forward(self, window: Tensor) -> Tensor:
-        """window (B, T, J) rad -> (B, J) rad. Differentiable w.r.t. the window."""
+        """window (B, T, input_width) rad -> (B, J) rad. Differentiable w.r.t. the window."""
         self._check(window)
-        absolute = (window - self.in_mean) / self.in_std
-        relative = (window - window[:, self.anchor_index(), None, :]) / self.rel_std
-        x = torch.cat([absolute, relative], dim=-1)
-        y = self._core(x)
+        raw = window[..., : self.config.joints]
+        anchor = raw[:, self.anchor_index()]
+        absolute = (raw - self.in_mean) / self.in_std
+        relative = (raw - anchor[:, None, :]) / self.rel_std
+        mem = self._memory(window, anchor)
+        y = self._core(torch.cat([absolute, relative, mem], dim=-1))
         if self.skip is not None:
-            y = y + self.skip(relative.flatten(1))
-        return self._anchor(window) + self.out_mean + self.out_std * y
+            y = y + self.skip(torch.cat([relative.flatten(1), mem[:, 0]], dim=1))
+        return self._anchor(raw) + self.out_mean + self.out_std * y
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -334,6 +390,8 @@ def predict_trajectory(model: _WindowModel, x: Tensor, chunk: int = 4096) -> Ten
     Inverse model: x is the desired q_d, row t is the feedforward q_f(t) = BRNN(q_d window).
     Chunked to bound memory; keeps the autograd graph (wrap in torch.no_grad() if unneeded)."""
     T = model.config.window
+    cfg = model.config
+    x = with_memory_torch(x, cfg.memory_s, cfg.rate_hz)  # the slow-past channels
     windows = (forward_windows if model.config.kind == "forward" else centered_windows)(x, T)
     return torch.cat([model(windows[i : i + chunk]) for i in range(0, len(windows), chunk)])
 
@@ -429,7 +487,7 @@ def _meta_to_dict(meta: CheckpointMeta) -> dict:
 
 def _meta_from_dict(d: dict) -> CheckpointMeta:
     d = dict(d)
-    d["config"] = ModelConfig(**d["config"])
+    d["config"] = ModelConfig(**d["config"])  # lists -> tuples in its __post_init__
     n = d.get("normalisation")
     d["normalisation"] = None if n is None else Normalisation(**{k: tuple(v) for k, v in n.items()})
     d["joint_names"] = tuple(d["joint_names"])

@@ -121,7 +121,7 @@ class ModelRegistry:
             for p in model.parameters():
                 p.requires_grad_(False)  # autograd still flows to the inputs (ILC)
             with torch.inference_mode():  # torch's lazy init now, not in the first request
-                model(torch.zeros(2, meta.config.window, meta.config.joints))
+                model(torch.zeros(2, meta.config.window, meta.config.input_width))
             fast = FastBiGRUWindow.build(model) if name == "inverse" else None
             report.models[name] = LoadedModel(name, model, meta, path, file_fingerprint(path), fast)
         return report

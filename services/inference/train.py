@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.inference.memory import check_taus
 from services.inference.models import (
     CheckpointMeta,
     ModelConfig,
@@ -120,15 +121,18 @@ class WindowSet:
     """All windows of a list of trajectories without materialising them: one flat padded input
     buffer and, per window, where it starts and which target row it predicts."""
 
-    def __init__(self, trajs: list[TrajectoryData], kind: str, T: int) -> None:
+    def __init__(self, trajs: list[TrajectoryData], config: ModelConfig) -> None:
         if not trajs:
             raise ValueError("no trajectories to cut windows from")
+        kind, T = config.kind, config.window
         xs, ys, starts = [], [], []
         offset = 0
         for tr in trajs:
             # forward: command rows t-T+1..t -> response row t; inverse: response rows
-            # t-T/2..t+T/2-1 -> command row t (models.forward_windows / centered_windows)
+            # t-T/2..t+T/2-1 -> command row t (models.forward_windows / centered_windows),
+            # each input row with its slow-past channels (ModelConfig.model_input)
             x, y = (tr.q_d, tr.q) if kind == "forward" else (tr.q, tr.q_d)
+            x = config.model_input(x)
             lead = T - 1 if kind == "forward" else T // 2
             tail = 0 if kind == "forward" else T - T // 2 - 1
             padded = np.concatenate([np.repeat(x[:1], lead, 0), x, np.repeat(x[-1:], tail, 0)])
@@ -140,6 +144,7 @@ class WindowSet:
         self.y = torch.as_tensor(np.concatenate(ys), dtype=torch.float32)
         self.start = torch.as_tensor(np.concatenate(starts))
         self.T = T
+        self.joints = int(self.y.shape[1])
         self._steps = torch.arange(T)
 
     def __len__(self) -> int:
@@ -153,7 +158,7 @@ class WindowSet:
         """MSE (rad^2) of "output = input": the current sample of the window as prediction."""
         w, y = self.batch(idx)
         anchor = w[:, -1] if kind == "forward" else w[:, self.T // 2]
-        return float(((anchor - y) ** 2).mean())
+        return float(((anchor[:, : self.joints] - y) ** 2).mean())
 
 
 def adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
@@ -212,8 +217,8 @@ def train(
     train_ids, test_ids = split_by_trajectory(ids, config.test_fraction, config.seed)
     by_id = {t.id: t for t in trajs}
     T, kind = model_config.window, model_config.kind
-    train_set = WindowSet([by_id[i] for i in train_ids], kind, T)
-    test_set = WindowSet([by_id[i] for i in test_ids], kind, T)
+    train_set = WindowSet([by_id[i] for i in train_ids], model_config)
+    test_set = WindowSet([by_id[i] for i in test_ids], model_config)
     gen = torch.Generator().manual_seed(config.seed)
 
     def sample(ws: WindowSet, n: int) -> torch.Tensor:
@@ -329,7 +334,7 @@ def _time_training(
 ) -> tuple[float, float, float]:
     """(wall s, CPU s) per training iteration, wall s per evaluated window (eval mode)."""
     cfg = model.config
-    w = torch.randn(batch_size, cfg.window, cfg.joints)
+    w = torch.randn(batch_size, cfg.window, cfg.input_width)
     y = torch.randn(batch_size, cfg.joints)
     opt = adam(model, 1e-3)
     model.train()
@@ -343,7 +348,7 @@ def _time_training(
     wall = (time.perf_counter() - t0) / iterations
     cpu = (time.process_time() - c0) / iterations
     model.eval()
-    windows = torch.randn(4 * EVAL_CHUNK, cfg.window, cfg.joints)
+    windows = torch.randn(4 * EVAL_CHUNK, cfg.window, cfg.input_width)
     with torch.no_grad():
         model(windows[:256])
         t0 = time.perf_counter()
@@ -387,6 +392,16 @@ class _Progress:
             self.rich.stop()
 
 
+def _memory_arg(text: str) -> tuple[float, ...]:
+    """`--memory 0.5,1.5,4` or `--memory none`."""
+    if text.strip().lower() in ("none", "0", ""):
+        return ()
+    try:
+        return check_taus(tuple(float(t) for t in text.split(",")))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m services.inference.train",
@@ -403,6 +418,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--layers", type=int, help="GRU layers (default 4 forward, 2 inverse)")
     p.add_argument("--dropout", type=float, help="between GRU layers (default 0.5 forward)")
     p.add_argument("--window", type=int, default=50, help="T, samples per window")
+    p.add_argument(
+        "--memory", type=_memory_arg, default=None, metavar="S,S,..|none",
+        help="slow-past time constants, s (inverse kinds; default 0.5,1.5,4; none: the paper's)",
+    )  # fmt: skip
     p.add_argument(
         "--no-linear-skip", action="store_true", help="the paper's plain GRU (no FIR skip term)"
     )
@@ -458,7 +477,12 @@ def main(argv: list[str] | None = None) -> int:
     overrides = {
         k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None
     }
-    cfg = replace(cfg, window=args.window, linear_skip=not args.no_linear_skip, **overrides)
+    if args.memory is not None and args.kind != "forward":
+        overrides["memory_s"] = args.memory
+    rate = float(dataset.meta["rate_hz"])
+    cfg = replace(
+        cfg, window=args.window, linear_skip=not args.no_linear_skip, rate_hz=rate, **overrides
+    )
     tc = TrainConfig(
         iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         threads=args.threads, test_fraction=args.test_fraction, fused=not args.reference_gru,
@@ -495,7 +519,7 @@ def _fit_linear(args: argparse.Namespace, dataset: Dataset) -> int:
     from services.inference.linear import fit_linear
 
     t0 = time.monotonic()
-    model, m = fit_linear(dataset, args.window, args.test_fraction, args.seed)
+    model, m = fit_linear(dataset, args.window, args.test_fraction, args.seed, args.memory)
     seconds = time.monotonic() - t0
     out = args.out or Path("runs/models") / "linear.pt"
     save_checkpoint(out, model, m)

@@ -195,6 +195,7 @@ def _ilc_on_robot(
         "robot_error_history": result.errors,
         "robot_trials": result.trials,
         "robot_repeat_l2": result.repeat_l2,
+        "robot_repeat_error_spread": result.repeat_error_spread,
     }
 
 

@@ -18,10 +18,16 @@ error stops improving gives the best feedforward the robot allows (the "limit" c
 
 A real arm does not repeat itself: the same u played twice gives two slightly different q.
 Picking the best of several noisy trials would then "improve" by luck and chase noise. So
-the first input is played twice; the l2 norm of the difference, / sqrt(2), is the spread of
-one trial (`repeat_l2`, 0 on a repeatable plant), and a candidate is accepted only if it
-beats the best so far by more than that. The input never moves more than `max_step` per
-iteration and stays clamped: ILC stays bounded on any plant.
+the first input is played `repeats` times (3): the l2 norm of the first two runs'
+difference, / sqrt(2), is the spread of one trial's error vector (`repeat_l2`, 0 on a
+repeatable plant), and the standard deviation of the error norms the spread of the error
+norm itself (`repeat_error_spread`). The best so far starts at their mean; a candidate is
+accepted only if it beats it by `guard_sigmas` (3) of the latter: what a lucky trial can
+fake is a change of the scalar error, not the whole noise vector. (Until
+issue 23 the guard was `repeat_l2`, which on the baxter plant is about the size of the
+error left after 4-5 iterations: the limit then stalled there, 93.7 % on the sinusoid where
+the same iterations without a guard reach 96 %.) The input never moves more than
+`max_step` per iteration and stays clamped: ILC stays bounded on any plant.
 """
 
 from __future__ import annotations
@@ -42,7 +48,9 @@ class RobotIlcConfig:
     epsilon: float = 1.0  # scale of the reversed-error probe: large enough to beat sensor noise
     tolerance: float = 1e-3  # stop when the relative improvement of an iteration is below this
     max_step: float = 0.2  # rad: no sample of u moves more than this in one iteration
-    repeat_check: bool = True  # play the first input twice to measure the trial-to-trial spread
+    repeat_check: bool = True  # play the first input `repeats` times: the trial-to-trial spread
+    repeats: int = 3  # plays of the first input (>= 2) when repeat_check
+    guard_sigmas: float = 3.0  # a step must beat the best by this many error-norm spreads
 
 
 @dataclass
@@ -52,6 +60,7 @@ class RobotIlcResult:
     errors: list[float] = field(default_factory=list)  # l2 error of the best u per iteration, rad
     trials: int = 0  # robot runs used
     repeat_l2: float = 0.0  # l2 spread of one trial of the same input (rad), see module doc
+    repeat_error_spread: float = 0.0  # spread of one trial's error norm (rad): the guard
 
 
 def error_norm(q: np.ndarray, q_d: np.ndarray) -> float:
@@ -118,9 +127,17 @@ def robot_ilc(
     q_d = np.asarray(desired, float)
     u = clamp(q_d.copy() if initial is None else np.asarray(initial, float).copy())
     y = plant(u)
-    repeat = error_norm(plant(u), y) / np.sqrt(2.0) if cfg.repeat_check else 0.0
     best = error_norm(y, q_d)
-    result = RobotIlcResult(input=u, output=y, errors=[best], repeat_l2=repeat)
+    repeat = spread = 0.0
+    if cfg.repeat_check:
+        again = [plant(u) for _ in range(max(2, cfg.repeats) - 1)]
+        repeat = error_norm(again[0], y) / np.sqrt(2.0)
+        norms = [best] + [error_norm(r, q_d) for r in again]
+        best, spread = float(np.mean(norms)), float(np.std(norms, ddof=1))
+    margin = cfg.guard_sigmas * spread
+    result = RobotIlcResult(
+        input=u, output=y, errors=[best], repeat_l2=repeat, repeat_error_spread=spread
+    )
     if progress:
         progress(0, best)
     alphas = np.array(cfg.alphas, float)
@@ -136,7 +153,7 @@ def robot_ilc(
             break
         cap = cfg.max_step / scale  # alpha beyond this moves some sample by more than max_step
         err, a_best, u_best, y_best = _line_search(plant, q_d, u, g, np.minimum(alphas, cap), clamp)
-        accepted = err < best - repeat  # a real improvement, not a lucky trial
+        accepted = err < best - margin  # a real improvement, not a lucky trial
         if accepted:
             improvement = (best - err) / best
             u, y, best = u_best, y_best, err
