@@ -216,7 +216,7 @@ def train(
     ids = [t.id for t in trajs]
     train_ids, test_ids = split_by_trajectory(ids, config.test_fraction, config.seed)
     by_id = {t.id: t for t in trajs}
-    T, kind = model_config.window, model_config.kind
+    kind = model_config.kind
     train_set = WindowSet([by_id[i] for i in train_ids], model_config)
     test_set = WindowSet([by_id[i] for i in test_ids], model_config)
     gen = torch.Generator().manual_seed(config.seed)
