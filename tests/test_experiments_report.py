@@ -167,3 +167,40 @@ def test_report_names_paths_relative_to_the_work_directory(study, tmp_path) -> N
     assert doc["provenance"]["elsewhere"] == "/opt/other/file.npy"  # outside: as given
     text = (work.report / "tables.md").read_text() + (work.report / "tables.json").read_text()
     assert str(tmp_path) not in text
+
+
+class NoisyLagRobot(LagRobot):
+    """LagRobot measured through fresh sensor noise: no two runs are the same."""
+
+    def __init__(self, noise: float) -> None:
+        super().__init__()
+        self.noise, self.rng = noise, np.random.default_rng(4)
+
+    def step(self, command):
+        state = super().step(command)
+        return SimpleNamespace(position=state.position + self.noise * self.rng.standard_normal(7))
+
+
+def test_noise_floor_and_each_methods_share_of_the_learnable_error(tmp_path) -> None:
+    """The baseline played twice gives the floor; the exact inverse removes nearly all of the
+    learnable error, the half inverse about half of it, the baseline none."""
+    arm = load_arm()
+    t = np.arange(600) / 100.0
+    q_d = arm.home + 0.3 * (0.5 - 0.5 * np.cos(2 * np.pi * t / t[-1]))[:, None]
+    cfg = ExperimentConfig(gain=0.3, methods=("baseline", "linear", "brnn"))
+    s = run_study("sinusoid", "Noisy", q_d, NoisyLagRobot(2e-3), ExactInverse(), arm, cfg)
+    expected = 2e-3 * np.sqrt(600)  # l2 of one run's noise
+    np.testing.assert_allclose(s.floor.l2, expected, rtol=0.15)
+    table = json.loads(json.dumps(write_report([s], tmp_path, arm, {})))["studies"]["sinusoid"]
+    shares = {m: e["learnable_share_pct"] for m, e in table["methods"].items()}
+    assert shares["baseline"] == 0 and shares["brnn"] > 85 and 20 < shares["linear"] < 80
+    assert (
+        table["noise_floor"]["ceiling_improvement_pct"]
+        > table["methods"]["brnn"]["mean_improvement_pct"]
+    )
+    md = (tmp_path / "tables.md").read_text()
+    assert "noise floor l2" in md and "share of the learnable error" in md
+    quiet = run_study(
+        "x", "X", q_d, LagRobot(), ExactInverse(), arm, ExperimentConfig(noise_floor=False)
+    )
+    assert quiet.floor is None

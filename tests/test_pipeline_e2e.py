@@ -37,6 +37,8 @@ def demo_run(tmp_path_factory):
         "3",
         "--sinusoid",
         "9",
+        "--segments",
+        "2",
         "--length",
         "800",
         "--iterations",

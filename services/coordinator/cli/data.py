@@ -1,6 +1,6 @@
 """Data commands: collect the training set, train the two models, plot manipulability (Fig. 5).
 
-flextrack collect                               # 100 random + 400 sinusoids, every emulator
+flextrack collect                   # 100 random + 400 sinusoids + 100 segments, every emulator
 flextrack collect --emulators 2 --random 10 --sinusoid 40 --dataset runs/data/small
 flextrack train forward                         # WORKDIR/models/forward.pt, progress bar
 flextrack train inverse --iterations 2000 --hidden 16
@@ -50,6 +50,9 @@ def collect_cmd(
     dataset: Path = typer.Option(None, "--dataset", help="dataset directory (WORKDIR/data/train)"),
     n_random: int = typer.Option(100, "--random", help="band-limited random trajectories"),
     n_sinusoid: int = typer.Option(400, "--sinusoid", help="multi-joint sinusoid trajectories"),
+    n_segments: int = typer.Option(
+        100, "--segments", help="holds, ramps, reversals and corners (not in the paper's set)"
+    ),
     length: int = typer.Option(2500, "--length", help="setpoints per trajectory (100 Hz)"),
     seed: int = typer.Option(0, "--seed", help="set seed (trajectory i: seed*100000 + i)"),
     emulators: int = typer.Option(
@@ -62,12 +65,15 @@ def collect_cmd(
     arm = load_arm()
     try:
         params = tj.GeneratorParams(n_samples=length)
-        spec = tj.TrainingSetSpec(n_random, n_sinusoid, seed=seed, params=params)
+        spec = tj.TrainingSetSpec(
+            n_random, n_sinusoid, seed=seed, params=params, n_segments=n_segments
+        )
     except ValueError as e:
         raise typer.BadParameter(str(e)) from e
     items = spec.items()
     root = dataset or default_dataset(ctx.obj)
     generator = {"params": asdict(params), "n_random": n_random, "n_sinusoid": n_sinusoid}
+    generator["n_segments"] = n_segments
     generator["set_seed"] = seed
     records = [TrajectoryRecord(i.id, i.kind, i.seed) for i in items]
     try:

@@ -54,14 +54,17 @@ class Scale:
     length: int
     forward_iterations: int
     inverse_iterations: int
+    n_segments: int = 0  # holds, ramps, reversals, corners (issue 23; not in the paper's set)
 
 
 QUICK = Scale(
-    n_random=12, n_sinusoid=48, length=2500, forward_iterations=1500, inverse_iterations=1500
-)
+    n_random=12, n_sinusoid=48, length=2500, forward_iterations=1500, inverse_iterations=1500,
+    n_segments=12,
+)  # fmt: skip
 FULL = Scale(
-    n_random=100, n_sinusoid=400, length=2500, forward_iterations=10000, inverse_iterations=10000
-)
+    n_random=100, n_sinusoid=400, length=2500, forward_iterations=10000, inverse_iterations=10000,
+    n_segments=100,
+)  # fmt: skip
 
 
 def _step(title: str) -> float:
@@ -98,6 +101,9 @@ def demo(
     n_sinusoid: int = typer.Option(
         None, "--sinusoid", help="override: sinusoid training trajectories"
     ),
+    n_segments: int = typer.Option(
+        None, "--segments", help="override: holds/ramps/corners training trajectories"
+    ),
     length: int = typer.Option(None, "--length", help="override: samples per training trajectory"),
     iterations: int = typer.Option(
         None, "--iterations", help="override: training iterations per model"
@@ -117,7 +123,7 @@ def demo(
 ) -> None:
     """Start services, collect, train both models, run all four studies, write the report."""
     c = ctx.obj
-    scale = _scale(FULL if full else QUICK, n_random, n_sinusoid, length, iterations)
+    scale = _scale(FULL if full else QUICK, n_random, n_sinusoid, length, iterations, n_segments)
     paths = c.paths
     dataset_dir, models = _prepare(c, fresh)
     t_start = time.perf_counter()
@@ -148,9 +154,10 @@ def demo(
     console.print(f"demo finished in {minutes:.1f} min; report: {paths.report / 'tables.md'}")
 
 
-def _scale(base: Scale, n_random, n_sinusoid, length, iterations) -> Scale:
+def _scale(base: Scale, n_random, n_sinusoid, length, iterations, n_segments=None) -> Scale:
     """The base scale with the command line's overrides (None: keep the base's)."""
     return Scale(
+        n_segments=base.n_segments if n_segments is None else n_segments,
         n_random=base.n_random if n_random is None else n_random,
         n_sinusoid=base.n_sinusoid if n_sinusoid is None else n_sinusoid,
         length=base.length if length is None else length,
@@ -173,13 +180,17 @@ def _prepare(c, fresh: bool) -> tuple[Path, Path]:
 
 def _collect(ctx: typer.Context, dataset_dir: Path, scale: Scale, emulators: int) -> str:
     """Step 2: collect (or resume) the training set; its fingerprint."""
-    counts = f"{scale.n_random} random + {scale.n_sinusoid} sinusoid x {scale.length}"
+    counts = (
+        f"{scale.n_random} random + {scale.n_sinusoid} sinusoid + {scale.n_segments} segments"
+        f" x {scale.length}"
+    )
     t = _step(f"2/7 data collection: {counts}")
     collect_cmd(
         ctx,
         dataset=dataset_dir,
         n_random=scale.n_random,
         n_sinusoid=scale.n_sinusoid,
+        n_segments=scale.n_segments,
         length=scale.length,
         seed=0,
         emulators=emulators,

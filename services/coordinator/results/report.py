@@ -24,7 +24,11 @@ import numpy as np
 from services.coordinator.science.cartesian import tool_positions
 from services.coordinator.science.experiments import StudyResult
 from services.coordinator.science.methods import is_learned, method_color, method_title
-from services.coordinator.science.metrics import mean_improvement, percent_improvement
+from services.coordinator.science.metrics import (
+    learnable_share,
+    mean_improvement,
+    percent_improvement,
+)
 from services.coordinator.science.studies import figure_name
 from shared.dataset import atomic_write
 from shared.robot_description import ArmDescription
@@ -51,7 +55,7 @@ def study_table(study: StudyResult) -> dict:
         for name, entry in methods.items():
             if is_learned(name):
                 entry["gain_over_linear_pts"] = entry["mean_improvement_pct"] - linear
-    return {
+    table = {
         "title": study.title,
         "units": study.units,
         "axes": study.axes,
@@ -59,6 +63,38 @@ def study_table(study: StudyResult) -> dict:
         "methods": methods,
         "provenance": study.provenance,
     }
+    if study.floor is not None and base is not None:
+        table["noise_floor"] = {
+            **study.floor.to_dict(),
+            "mean_l2": study.floor.mean_l2,
+            "pct_of_baseline": 100.0 * study.floor.mean_l2 / base.error.mean_l2,
+            "ceiling_improvement_pct": mean_improvement(base.error, study.floor),
+        }
+        for name, run in study.runs.items():
+            methods[name]["learnable_share_pct"] = learnable_share(
+                base.error, run.error, study.floor
+            )
+    return table
+
+
+def floor_line(table: dict) -> str:
+    """'Noise floor ...; share of the learnable error: ...' (empty without a floor)."""
+    floor = table.get("noise_floor")
+    if floor is None:
+        return ""
+    shares = [
+        f"{e['title']} {e['learnable_share_pct']:.1f} %"
+        for name, e in table["methods"].items()
+        if name != "baseline" and "learnable_share_pct" in e
+    ]
+    return (
+        f"Run-to-run noise floor (the baseline played twice): mean l2 {floor['mean_l2']:.4f} "
+        f"{table['units']}, {floor['pct_of_baseline']:.1f} % of the baseline, so no "
+        f"feedforward can improve by more than {floor['ceiling_improvement_pct']:.1f} %. "
+        "Share of the learnable error (baseline - floor) each method removed: "
+        + ", ".join(shares)
+        + "."
+    )
 
 
 def gain_over_linear_line(table: dict) -> str:
@@ -88,19 +124,29 @@ def markdown_table(study: StudyResult) -> str:
         + " | ".join(f"{table['methods'][m]['title']} l2 ({u}) | l-inf ({u})" for m in names)
         + " |"
     )
-    sep = "|---|" + "---|---|" * len(names)
+    floor = table.get("noise_floor")
+    sep = "|---|" + "---|---|" * len(names) + ("---|" if floor else "")
+    if floor:
+        head += f" noise floor l2 ({u}) |"
     rows = []
     for i, axis in enumerate(study.axes):
         cells = [
             f"{table['methods'][m]['l2'][i]:.4f} | {table['methods'][m]['linf'][i]:.4f}"
             for m in names
         ]
+        if floor:
+            cells.append(f"{floor['l2'][i]:.4f}")
         rows.append(f"| {axis} | " + " | ".join(cells) + " |")
     if "baseline" in names:
         cells = [f"{table['methods'][m]['mean_improvement_pct']:+.1f} % | " for m in names]
+        if floor:
+            cells.append(f"{floor['ceiling_improvement_pct']:+.1f} % (ceiling)")
         rows.append("| mean l2 improvement | " + " | ".join(cells) + " |")
-    gain = gain_over_linear_line(table)
-    tail = f"\n{gain}\n" if gain else ""
+        if floor:
+            cells = [f"{table['methods'][m]['learnable_share_pct']:.1f} % | " for m in names]
+            rows.append("| share of the learnable error | " + " | ".join(cells) + " 100 % |")
+    lines = [x for x in (gain_over_linear_line(table), floor_line(table)) if x]
+    tail = "".join(f"\n{x}\n" for x in lines)
     return f"### {study.title}\n\n{head}\n{sep}\n" + "\n".join(rows) + "\n" + tail
 
 

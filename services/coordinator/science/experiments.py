@@ -23,7 +23,7 @@ from services.coordinator.science.methods import (
     method_title,
     quiet,
 )
-from services.coordinator.science.metrics import TrackingError, tracking_error
+from services.coordinator.science.metrics import TrackingError, noise_floor, tracking_error
 from shared.robot import Robot
 from shared.robot_description import ArmDescription
 
@@ -34,6 +34,9 @@ class ExperimentConfig:
     model_ilc_iterations: int = 40  # cap for ILC on the learned model
     robot_ilc_iterations: int = 4  # extra ILC iterations on the robot after a learned q_f
     limit_iterations: int = 12  # robot ILC from q_d for the "limit" column
+    # Play the baseline twice: the run-to-run noise floor and each method's share of the
+    # learnable error (baseline - floor) in the report. One extra run per study.
+    noise_floor: bool = True
     methods: tuple[str, ...] = field(default_factory=lockstep_methods)
 
 
@@ -56,6 +59,7 @@ class StudyResult:
     axes: list[str]  # joint names or "x", "y", "z"
     runs: dict[str, MethodRun] = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)  # dataset, checkpoints, seed, gain
+    floor: TrackingError | None = None  # run-to-run noise floor (metrics.noise_floor)
 
     def errors(self) -> dict[str, TrackingError]:
         return {m: r.error for m, r in self.runs.items()}
@@ -109,4 +113,18 @@ def run_study(
             error = tracking_error(result.actual, desired)
         study.runs[method] = MethodRun(method, q_f, result, error, seconds, notes)
         log(f"{name}: {title}: mean l2 {error.mean_l2:.4f} {study.units}")
+    if cfg.noise_floor and "baseline" in study.runs:
+        study.floor = _noise_floor(study, robot, arm, cfg, cartesian)
+        log(f"{name}: noise floor: mean l2 {study.floor.mean_l2:.4f} {study.units}")
     return study
+
+
+def _noise_floor(
+    study: StudyResult, robot: Robot, arm: ArmDescription, cfg: ExperimentConfig, cartesian: bool
+) -> TrackingError:
+    """The baseline played again: half of what differs between the two runs is noise."""
+    first = study.runs["baseline"].result.actual
+    again = run_with_feedback(robot, study.desired, study.desired, cfg.gain).actual
+    if cartesian:
+        first, again = tool_positions(arm, first), tool_positions(arm, again)
+    return noise_floor(first, again)

@@ -46,3 +46,21 @@ def percent_improvement(baseline: np.ndarray, method: np.ndarray) -> np.ndarray:
 def mean_improvement(baseline: TrackingError, method: TrackingError) -> float:
     """Mean over joints of the per-joint l2 percent improvement (the paper's 'in average')."""
     return float(np.mean(percent_improvement(baseline.l2, method.l2)))
+
+
+def noise_floor(first: np.ndarray, second: np.ndarray) -> TrackingError:
+    """What one run's irreproducible part adds to its error, per column: two runs of the same
+    command differ by n1 - n2, whose l2 / sqrt(2) is the l2 of one run's own noise n. A
+    feedforward that removed everything repeatable would leave about this much."""
+    d = (np.asarray(first, float) - np.asarray(second, float)) / np.sqrt(2.0)
+    return TrackingError(l2=np.sqrt(np.sum(d**2, axis=0)), linf=np.max(np.abs(d), axis=0))
+
+
+def learnable_share(baseline: TrackingError, method: TrackingError, floor: TrackingError) -> float:
+    """Mean over columns of the share (%) of the learnable error (baseline l2 - floor l2) that
+    the method removed: 100 at the noise floor, 0 at the baseline."""
+    learnable = np.asarray(baseline.l2) - np.asarray(floor.l2)
+    removed = np.asarray(baseline.l2) - np.asarray(method.l2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = np.where(learnable > 0, 100.0 * removed / learnable, 0.0)
+    return float(np.mean(share))

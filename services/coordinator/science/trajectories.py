@@ -7,10 +7,14 @@
     >>> q_test = test_sinusoid(arm)                   # not in any training set
     >>> q_user = load_trajectory("my_traj.csv", arm)  # validated, columns mapped by joint name
 
-Two families, as in the paper's data collection:
+Two families as in the paper's data collection, and a third of the motions the studies and
+teleoperation have but neither of those does:
 - "random": band-limited noise (random Fourier coefficients up to a random cutoff), so the
   motion is smooth and rich in frequencies but never white noise a flexible joint cannot follow;
-- "sinusoid": a few sines per joint with random amplitudes, frequencies and phases.
+- "sinusoid": a few sines per joint with random amplitudes, frequencies and phases;
+- "segments": holds, slow moves, constant-velocity moves, reversals and corners (issue 23): a
+  joint-space polyline through random waypoints, 0.5-4 s per segment, some segments holds,
+  some moving only a few joints (a single teleop key), corners rounded over 0.05-0.5 s.
 Each is `centre + envelope(t) * shape(t)`: the envelope is a quintic smoothstep ramp (zero
 value, velocity and acceleration at both ends), so every trajectory starts and ends at rest at
 its centre pose. The shape is then scaled down per joint (never clipped, which would create
@@ -30,7 +34,7 @@ import numpy as np
 from shared.errors import FlextrackError
 from shared.robot_description import ArmDescription
 
-KINDS = ("random", "sinusoid")
+KINDS = ("random", "sinusoid", "segments")
 # Test trajectories use seeds in their own range; training seeds are capped below it.
 TEST_SEED_BASE = 1 << 40
 MAX_SET_SEED = 1_000_000
@@ -57,6 +61,10 @@ class GeneratorParams:
     sin_components: int = 2  # up to this many sines per joint: varying magnitude/frequency
     random_amplitude: tuple[float, float] = (0.1, 0.7)  # rad, peak deviation per joint
     random_cutoff: tuple[float, float] = (0.1, 0.8)  # Hz, band limit of the random family
+    segment_s: tuple[float, float] = (0.5, 4.0)  # s per segment of the segments family
+    segment_amplitude: tuple[float, float] = (0.1, 0.7)  # rad, waypoint spread per joint
+    segment_hold: float = 0.25  # share of segments that hold still
+    segment_corner_s: tuple[float, float] = (0.05, 0.5)  # s over which corners are rounded
 
     def __post_init__(self) -> None:
         if self.n_samples < 2 * round((self.hold_s + self.ramp_s) * self.rate_hz) + 10:
@@ -85,13 +93,14 @@ class TrainingSetSpec:
     n_sinusoid: int = 400  # paper's multi-joint sinusoids
     seed: int = 0  # set seed; trajectory i gets seed * 100000 + i
     params: GeneratorParams = field(default_factory=GeneratorParams)
+    n_segments: int = 0  # holds, ramps, reversals, corners (the "segments" family)
 
     def __post_init__(self) -> None:
         if not 0 <= self.seed < MAX_SET_SEED:
             raise ValueError(f"set seed must be in [0, {MAX_SET_SEED}), got {self.seed}")
-        if self.n_random < 0 or self.n_sinusoid < 0:
+        if min(self.n_random, self.n_sinusoid, self.n_segments) < 0:
             raise ValueError("trajectory counts must be >= 0")
-        if self.n_random + self.n_sinusoid > _SEEDS_PER_SET:
+        if self.n_random + self.n_sinusoid + self.n_segments > _SEEDS_PER_SET:
             raise ValueError(f"at most {_SEEDS_PER_SET} trajectories per set")
 
     def items(self) -> list[TrajectoryItem]:
@@ -100,6 +109,11 @@ class TrainingSetSpec:
         out += [
             TrajectoryItem(f"sinusoid-{i:04d}", "sinusoid", base + self.n_random + i)
             for i in range(self.n_sinusoid)
+        ]
+        first = base + self.n_random + self.n_sinusoid  # after the paper's: their seeds unchanged
+        out += [
+            TrajectoryItem(f"segments-{i:04d}", "segments", first + i)
+            for i in range(self.n_segments)
         ]
         return out
 
@@ -154,6 +168,33 @@ def _random_shape(rng: np.random.Generator, p: GeneratorParams, dof: int) -> np.
     return shape
 
 
+def _segments_shape(rng: np.random.Generator, p: GeneratorParams, dof: int) -> np.ndarray:
+    """A polyline through random waypoints (holds, few-joint moves) with rounded corners."""
+    n = p.n_samples
+    knots_t, knots_q = [0.0], [np.zeros(dof)]
+    while knots_t[-1] < n / p.rate_hz:
+        q = knots_q[-1].copy()
+        if rng.random() >= p.segment_hold:
+            moving = rng.random(dof) < rng.uniform(0.2, 1.0)  # some segments move few joints
+            spread = rng.uniform(*p.segment_amplitude, dof)
+            q[moving] = rng.uniform(-spread, spread)[moving]
+        knots_t.append(knots_t[-1] + rng.uniform(*p.segment_s))
+        knots_q.append(q)
+    t = _time(p)
+    kq = np.array(knots_q)
+    shape = np.stack([np.interp(t, knots_t, kq[:, j]) for j in range(dof)], axis=1)
+    width = max(1, round(rng.uniform(*p.segment_corner_s) * p.rate_hz))
+    box = np.ones(width) / width
+    for _ in range(2):  # two box passes: corners with continuous velocity
+        padded = np.concatenate(
+            [np.repeat(shape[:1], width, 0), shape, np.repeat(shape[-1:], width, 0)]
+        )
+        shape = np.stack(
+            [np.convolve(padded[:, j], box, mode="same")[width:-width] for j in range(dof)], 1
+        )
+    return shape
+
+
 def _fit_to_limits(
     centre: np.ndarray, shape: np.ndarray, arm: ArmDescription, p: GeneratorParams
 ) -> np.ndarray:
@@ -175,7 +216,9 @@ def generate(item: TrajectoryItem, arm: ArmDescription, params: GeneratorParams)
         raise ValueError(f"trajectory kind must be one of {KINDS}, got {item.kind!r}")
     rng = np.random.default_rng(item.seed)
     centre = _centre(arm, rng, params)
-    make = _random_shape if item.kind == "random" else _sinusoid_shape
+    make = {"random": _random_shape, "sinusoid": _sinusoid_shape, "segments": _segments_shape}[
+        item.kind
+    ]
     return _fit_to_limits(centre, make(rng, params, arm.dof), arm, params)
 
 
