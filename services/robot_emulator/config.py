@@ -35,7 +35,7 @@ import zlib
 from dataclasses import asdict, dataclass, fields, replace
 
 Joint7 = tuple[float, float, float, float, float, float, float]
-PLANTS = ("baxter", "ideal")
+PLANTS = ("baxter", "ideal", "twin")
 DEFAULT_PLANT = "baxter"
 
 
@@ -303,6 +303,24 @@ IDEAL_OVERRIDES: dict = {
 }
 
 
+# The diagnostic twin of `baxter` (issue 23): the same physics with everything that makes two
+# runs of one command differ switched off (the bridge's free-running loops and the command
+# path's jitter, sensor noise and quantisation, friction drift, the start transient of the
+# reset move), so what robot ILC reaches on it is the plant's true ceiling for a fixed
+# feedforward: what is left there is not noise.
+TWIN_OVERRIDES: dict = {
+    "plant": "twin",
+    "bridge_period_s": 0.0,
+    "command_latency_jitter_s": 0.0,
+    "encoder_bits": 0,
+    "noise_std": 0.0,
+    "velocity_noise_std": 0.0,
+    "friction_drift_std": 0.0,
+    "reset_motion": False,
+    "reseed_on_reset": True,
+}
+
+
 def seed_for_robot(robot_id: str) -> int:
     """The default generator seed of an emulator: stable per robot id, distinct between ids
     ("baxter" and "baxter-2" of one collection draw different noise and drift)."""
@@ -313,8 +331,8 @@ def plant_config(plant: str = DEFAULT_PLANT, **overrides) -> EmulatorConfig:
     """The named plant profile with `overrides` applied (`ValueError` on an unknown name)."""
     if plant not in PLANTS:
         raise ValueError(f"unknown plant {plant!r}; choose from {', '.join(PLANTS)}")
-    base = EmulatorConfig() if plant == "baxter" else replace(EmulatorConfig(), **IDEAL_OVERRIDES)
-    return replace(base, **overrides)
+    profile = {"baxter": {}, "ideal": IDEAL_OVERRIDES, "twin": TWIN_OVERRIDES}[plant]
+    return replace(EmulatorConfig(), **{**profile, **overrides})
 
 
 _PUBLISHED = {

@@ -68,7 +68,10 @@ def _global(
         "relay (0: off)",
     ),
     plant: str = typer.Option(
-        None, "--plant", help="plant of the emulators this command starts: baxter (default), ideal"
+        None,
+        "--plant",
+        help="plant of the emulators this command starts: baxter (default), ideal, "
+        "twin (baxter without its run-to-run noise)",
     ),
 ) -> None:
     settings = ZenohSettings.from_env(

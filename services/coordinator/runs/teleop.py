@@ -45,7 +45,7 @@ from services.coordinator.clients.robot import CommandRefused
 from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
 from services.coordinator.science.control import TrackResult
 from services.coordinator.science.experiments import MethodRun, StudyResult
-from services.coordinator.science.metrics import tracking_error
+from services.coordinator.science.metrics import noise_floor, tracking_error
 from services.coordinator.science.realtime import CompensatedTracker, RealtimeRecord
 from services.coordinator.science.studies import STUDIES
 from shared import keys
@@ -790,6 +790,11 @@ def run_teleop_study(
     stream, index = compensated.desired_stream, compensated.stream_index
     baseline = run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
     runs = {"baseline": baseline}
+    log("teleop: replaying the baseline again (the run-to-run noise floor)")
+    env.robot.reset(arm.home)
+    runs[FLOOR_REPEAT] = run_baseline_replay(
+        env, stream, gain, lookahead, slack, stream_index=index
+    )
     if "linear" in env.inference.info().models:
         # The linear FIR sees the same centred window as the streaming BRNN, so filtering the
         # recorded stream whole and replaying it with the same delayed reference is what a
@@ -871,6 +876,9 @@ def _aligned(arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, np
     return out
 
 
+FLOOR_REPEAT = "baseline_repeat"  # the second baseline replay: a noise floor, not a method
+
+
 def teleop_study(
     runs: dict[str, RealtimeRun], gain: float, provenance: dict, title: str
 ) -> StudyResult:
@@ -885,6 +893,9 @@ def teleop_study(
         name="teleop", title=title, desired=desired, units="rad",
         axes=list(arm.joint_names), provenance=provenance,
     )  # fmt: skip
+    repeat = arrays.pop(FLOOR_REPEAT, None)
+    if repeat is not None:  # the baseline twice: half of what differs is noise
+        study.floor = noise_floor(arrays["baseline"]["actual"][:n], repeat["actual"][:n])
     for name, rec in arrays.items():
         run = runs[name]
         result = TrackResult(
