@@ -302,7 +302,7 @@ def test_collect_command_against_two_emulators(tmp_path, zenoh_router) -> None:
             embedded=False,
         )  # fmt: skip
         argv = ["collect", "--dataset", str(tmp_path / "ds"), "--random", "1"]
-        argv += ["--sinusoid", "3", "--length", "600"]
+        argv += ["--sinusoid", "2", "--segments", "1", "--length", "600"]
         res = CliRunner().invoke(commands, argv, obj=ctx)
         assert res.exit_code == 0, res.output
         ds = Dataset.open(tmp_path / "ds", expect_arm_fingerprint=ARM.fingerprint())

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.signal import lfilter
 
 MAX_TAU_S = 60.0  # longer than any trajectory's memory is worth; bounds checkpoint input
 
@@ -48,17 +47,13 @@ def with_memory(x: np.ndarray, taus_s: tuple[float, ...], rate_hz: float) -> np.
         raise ValueError(f"expected a trajectory (N >= 1, J), got {x.shape}")
     if not taus_s:
         return x
-    out = [x]
-    for a in decay(taus_s, rate_hz):
-        zi = (a * x[0])[None, :]  # m(-1) = x(0): at rest before the start
-        m, _ = lfilter([1.0 - a], [1.0, -a], x, axis=0, zi=zi)
-        out.append(m)
-    return np.concatenate(out, axis=1)
+    return with_memory_torch(torch.from_numpy(x), taus_s, rate_hz).numpy()
 
 
 def with_memory_torch(x: torch.Tensor, taus_s: tuple[float, ...], rate_hz: float) -> torch.Tensor:
     """`with_memory` in torch, differentiable w.r.t. x (N, J): each average is the causal
-    convolution with (1 - a) a^i (by FFT) plus the start term a^(t + 1) x(0)."""
+    convolution with (1 - a) a^i (by FFT) plus the start term a^(t + 1) x(0), m(-1) = x(0)
+    being the arm at rest before the start."""
     if not taus_s:
         return x
     n = x.shape[-2]

@@ -44,6 +44,26 @@ def _announced(watcher: ServiceWatcher) -> Callable[[str], bool]:
     )
 
 
+def _training_set(
+    root: Path, arm, counts: dict[str, int], length: int, seed: int
+) -> tuple[tj.TrainingSetSpec, Dataset]:
+    """The set's spec and its dataset on disk (created, or opened to resume)."""
+    try:
+        params = tj.GeneratorParams(n_samples=length)
+        spec = tj.TrainingSetSpec(**counts, seed=seed, params=params)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from e
+    generator = {"params": asdict(params), **counts, "set_seed": seed}
+    records = [TrajectoryRecord(i.id, i.kind, i.seed) for i in spec.items()]
+    try:
+        ds = Dataset.open_or_create(
+            root, RobotRecord.from_arm(arm), params.rate_hz, generator, records
+        )
+    except DatasetError as e:
+        raise typer.BadParameter(str(e)) from e
+    return spec, ds
+
+
 @commands.command("collect")
 def collect_cmd(
     ctx: typer.Context,
@@ -63,25 +83,10 @@ def collect_cmd(
     from services.coordinator.clients.live import connect_robots
 
     arm = load_arm()
-    try:
-        params = tj.GeneratorParams(n_samples=length)
-        spec = tj.TrainingSetSpec(
-            n_random, n_sinusoid, seed=seed, params=params, n_segments=n_segments
-        )
-    except ValueError as e:
-        raise typer.BadParameter(str(e)) from e
-    items = spec.items()
     root = dataset or default_dataset(ctx.obj)
-    generator = {"params": asdict(params), "n_random": n_random, "n_sinusoid": n_sinusoid}
-    generator["n_segments"] = n_segments
-    generator["set_seed"] = seed
-    records = [TrajectoryRecord(i.id, i.kind, i.seed) for i in items]
-    try:
-        ds = Dataset.open_or_create(
-            root, RobotRecord.from_arm(arm), params.rate_hz, generator, records
-        )
-    except DatasetError as e:
-        raise typer.BadParameter(str(e)) from e
+    counts = {"n_random": n_random, "n_sinusoid": n_sinusoid, "n_segments": n_segments}
+    spec, ds = _training_set(root, arm, counts, length, seed)
+    items, params = spec.items(), spec.params
     todo = ds.missing()
     console.print(f"dataset {root}: {len(items) - len(todo)}/{len(items)} already collected")
     if not todo:

@@ -122,14 +122,11 @@ def demo(
     ),
 ) -> None:
     """Start services, collect, train both models, run all four studies, write the report."""
-    c = ctx.obj
+    c, paths, scale_name = ctx.obj, ctx.obj.paths, "paper" if full else "reduced"
     scale = _scale(FULL if full else QUICK, n_random, n_sinusoid, length, iterations, n_segments)
-    paths = c.paths
     dataset_dir, models = _prepare(c, fresh)
     t_start = time.perf_counter()
-    console.print(
-        f"flextrack demo ({'paper' if full else 'reduced'} scale): {scale}; workdir {c.workdir}"
-    )
+    console.print(f"flextrack demo ({scale_name} scale): {scale}; workdir {c.workdir}")
     cfg = ExperimentConfig(gain=gain, robot_ilc_iterations=robot_ilc, limit_iterations=limit)
     services = ["robot_emulator", "inference", "teleop"]
     with live(c, services, emulators=emulators, models_dir=models) as env:
@@ -148,7 +145,6 @@ def demo(
         }
         results = _studies(c, env, cfg, provenance, study_samples, teleop_script)
         console.print(f"studies: {time.perf_counter() - t:.0f} s")
-    scale_name = "paper" if full else "reduced"
     _report(c, dataset_dir, results, provenance | {"scale": scale_name, "gain": gain})
     minutes = (time.perf_counter() - t_start) / 60
     console.print(f"demo finished in {minutes:.1f} min; report: {paths.report / 'tables.md'}")
