@@ -12,8 +12,8 @@ there is exactly one source of joint names, limits, masses and kinematics.
     'right_s0'
     >>> J = arm.jacobian(arm.home)                   # 6 x 7: angular rows, then linear
 
-Kinematics are product-of-transforms along the URDF chain (numpy only, no Zenoh, no
-PyBullet); `tests/test_robot_description.py` checks them against PyBullet and against the
+Kinematics are product-of-transforms along the URDF chain (numpy, and numba for the
+per-tick `kinematics`/`jacobian`/`forward_kinematics`; no Zenoh, no PyBullet); `tests/test_robot_description.py` checks them against PyBullet and against the
 RPI general-robotics-toolbox.
 """
 
@@ -108,6 +108,15 @@ class ArmDescription:
             raise ValueError(f"expected {self.dof} joint values {self.joint_names}, got {q.shape}")
         return q
 
+    @property
+    def _compiled(self) -> _CompiledChain:
+        """The chain folded into per-joint constants, built once per arm (kinematics hot path)."""
+        chain = self.__dict__.get("_chain_cache")
+        if chain is None:
+            chain = _CompiledChain.build(self.chain, self.tool_offset)
+            object.__setattr__(self, "_chain_cache", chain)  # frozen dataclass: a private cache
+        return chain
+
     def link_transforms(self, q: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
         """Joint frames (4x4, base frame) of the revolute joints, and the tool frame."""
         q = self.check_joint_vector(q)
@@ -124,26 +133,97 @@ class ArmDescription:
 
     def forward_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tool orientation R (3x3) and position p (m) in the base frame."""
-        _, T = self.link_transforms(q)
-        return T[:3, :3].copy(), T[:3, 3].copy()
+        R, p, _ = self._compiled.frames(self.check_joint_vector(q))
+        return R, p
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """Geometric Jacobian (6 x dof) at the tool point, base frame: rows 0-2 angular
         velocity (rad/s per rad/s), rows 3-5 linear velocity (m/s per rad/s)."""
-        frames, T_tool = self.link_transforms(q)
-        p_tool = T_tool[:3, 3]
-        J = np.zeros((6, self.dof))
-        revolute = [j for j in self.chain if j.kind == "revolute"]
-        for i, (frame, joint) in enumerate(zip(frames, revolute, strict=True)):
-            z = frame[:3, :3] @ joint.axis
-            J[:3, i] = z
-            J[3:, i] = np.cross(z, p_tool - frame[:3, 3])
-        return J
+        return self.kinematics(q)[2]
+
+    def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R, p, J) of the tool at q in one pass: what a 100 Hz controller needs per tick."""
+        return self._compiled.frames(self.check_joint_vector(q))
 
     def manipulability(self, q: np.ndarray) -> float:
         """Yoshikawa's measure sqrt(det(J J^T))."""
         J = self.jacobian(q)
         return float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0)))
+
+
+@dataclass(frozen=True)
+class _CompiledChain:
+    """The revolute chain as constants: joint i's frame is the previous joint's rotated frame
+    times (R_fix[i], t_fix[i]) (fixed joints folded in), then a rotation about axis[i]
+    (Rodrigues: I + sin q K + (1 - cos q) K^2). `frames` is the same product of transforms as
+    `link_transforms` in one numba-compiled call (~10 us instead of ~300 us of 4x4 products
+    per URDF joint in Python: the teleop QP needs R, p and J every 10 ms tick)."""
+
+    R_fix: np.ndarray  # (dof, 3, 3)
+    t_fix: np.ndarray  # (dof, 3) m
+    axis: np.ndarray  # (dof, 3) unit, in the joint frame
+    K: np.ndarray  # (dof, 3, 3) cross-product matrix of the axis
+    K2: np.ndarray  # (dof, 3, 3) K @ K
+    tool_R: np.ndarray  # (3, 3) last joint's rotated frame -> tool
+    tool_t: np.ndarray  # (3,) m
+
+    @classmethod
+    def build(cls, chain: tuple[ChainJoint, ...], tool_offset: np.ndarray) -> _CompiledChain:
+        R_fix, t_fix, axes = [], [], []
+        T = np.eye(4)
+        for joint in chain:
+            T = T @ joint.origin
+            if joint.kind == "revolute":
+                R_fix.append(T[:3, :3])
+                t_fix.append(T[:3, 3])
+                axes.append(joint.axis / np.linalg.norm(joint.axis))
+                T = np.eye(4)
+        tool = T @ tool_offset
+        k = np.array(axes)
+        K = np.zeros((len(k), 3, 3))
+        K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+        K -= K.transpose(0, 2, 1)
+        rot, trans = np.ascontiguousarray(tool[:3, :3]), np.ascontiguousarray(tool[:3, 3])
+        return cls(np.array(R_fix), np.array(t_fix), k, K, K @ K, rot, trans)
+
+    def frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R, p, J) of the tool at q, base frame: orientation, position (m) and the
+        geometric Jacobian (6 x dof, angular rows first) in one compiled pass."""
+        R, p, J = np.empty((3, 3)), np.empty(3), np.empty((6, len(q)))
+        _chain_kernel()(np.ascontiguousarray(q, dtype=np.float64), self.R_fix, self.t_fix,
+                        self.axis, self.K, self.K2, self.tool_R, self.tool_t, R, p, J)  # fmt: skip
+        return R, p, J
+
+
+def _chain_frames(q, R_fix, t_fix, axis, K, K2, tool_R, tool_t, R_out, p_out, J):  # noqa: ANN001, ANN202
+    """`_CompiledChain.frames` as plain loops, compiled by numba (a tick needs it in ~us)."""
+    n = q.shape[0]
+    R = np.eye(3)
+    p = np.zeros(3)
+    o = np.empty((n, 3))
+    for i in range(n):
+        s, c = np.sin(q[i]), 1.0 - np.cos(q[i])
+        p = p + R @ t_fix[i]
+        R = R @ R_fix[i]
+        o[i] = p
+        J[:3, i] = R @ axis[i]  # joint i's axis in the base frame: its rotation keeps it fixed
+        R = R @ (np.eye(3) + s * K[i] + c * K2[i])
+    R_out[:] = R @ tool_R
+    p_out[:] = p + R @ tool_t
+    for i in range(n):  # linear rows: z_i x (p_tool - o_i)
+        z0, z1, z2 = J[0, i], J[1, i], J[2, i]
+        d0, d1, d2 = p_out[0] - o[i, 0], p_out[1] - o[i, 1], p_out[2] - o[i, 2]
+        J[3, i] = z1 * d2 - z2 * d1
+        J[4, i] = z2 * d0 - z0 * d2
+        J[5, i] = z0 * d1 - z1 * d0
+
+
+@cache
+def _chain_kernel():  # noqa: ANN202
+    """numba, imported on first use: processes that only read limits never pay for it."""
+    from numba import njit
+
+    return njit(cache=True, nogil=True)(_chain_frames)
 
 
 def _rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
