@@ -13,8 +13,9 @@ there is exactly one source of joint names, limits, masses and kinematics.
     >>> J = arm.jacobian(arm.home)                   # 6 x 7: angular rows, then linear
 
 Kinematics are product-of-transforms along the URDF chain (numpy, and numba for the
-per-tick `kinematics`/`jacobian`/`forward_kinematics`; no Zenoh, no PyBullet); `tests/test_robot_description.py` checks them against PyBullet and against the
-RPI general-robotics-toolbox.
+per-tick `kinematics`/`jacobian`/`forward_kinematics`; no Zenoh, no PyBullet);
+`tests/test_robot_description.py` checks them against PyBullet and against the RPI
+general-robotics-toolbox.
 """
 
 from __future__ import annotations
@@ -164,8 +165,8 @@ class _CompiledChain:
     axis: np.ndarray  # (dof, 3) unit, in the joint frame
     K: np.ndarray  # (dof, 3, 3) cross-product matrix of the axis
     K2: np.ndarray  # (dof, 3, 3) K @ K
-    tool_R: np.ndarray  # (3, 3) last joint's rotated frame -> tool
-    tool_t: np.ndarray  # (3,) m
+    tool_rot: np.ndarray  # (3, 3) last joint's rotated frame -> tool
+    tool_trans: np.ndarray  # (3,) m
 
     @classmethod
     def build(cls, chain: tuple[ChainJoint, ...], tool_offset: np.ndarray) -> _CompiledChain:
@@ -190,12 +191,13 @@ class _CompiledChain:
         """(R, p, J) of the tool at q, base frame: orientation, position (m) and the
         geometric Jacobian (6 x dof, angular rows first) in one compiled pass."""
         R, p, J = np.empty((3, 3)), np.empty(3), np.empty((6, len(q)))
-        _chain_kernel()(np.ascontiguousarray(q, dtype=np.float64), self.R_fix, self.t_fix,
-                        self.axis, self.K, self.K2, self.tool_R, self.tool_t, R, p, J)  # fmt: skip
+        constants = (self.R_fix, self.t_fix, self.axis, self.K, self.K2)
+        tool = (self.tool_rot, self.tool_trans)
+        _chain_kernel()(np.ascontiguousarray(q, dtype=np.float64), *constants, *tool, R, p, J)
         return R, p, J
 
 
-def _chain_frames(q, R_fix, t_fix, axis, K, K2, tool_R, tool_t, R_out, p_out, J):  # noqa: ANN001, ANN202
+def _chain_frames(q, R_fix, t_fix, axis, K, K2, tool_rot, tool_trans, R_out, p_out, J):
     """`_CompiledChain.frames` as plain loops, compiled by numba (a tick needs it in ~us)."""
     n = q.shape[0]
     R = np.eye(3)
@@ -208,8 +210,8 @@ def _chain_frames(q, R_fix, t_fix, axis, K, K2, tool_R, tool_t, R_out, p_out, J)
         o[i] = p
         J[:3, i] = R @ axis[i]  # joint i's axis in the base frame: its rotation keeps it fixed
         R = R @ (np.eye(3) + s * K[i] + c * K2[i])
-    R_out[:] = R @ tool_R
-    p_out[:] = p + R @ tool_t
+    R_out[:] = R @ tool_rot
+    p_out[:] = p + R @ tool_trans
     for i in range(n):  # linear rows: z_i x (p_tool - o_i)
         z0, z1, z2 = J[0, i], J[1, i], J[2, i]
         d0, d1, d2 = p_out[0] - o[i, 0], p_out[1] - o[i, 1], p_out[2] - o[i, 2]
@@ -219,7 +221,7 @@ def _chain_frames(q, R_fix, t_fix, axis, K, K2, tool_R, tool_t, R_out, p_out, J)
 
 
 @cache
-def _chain_kernel():  # noqa: ANN202
+def _chain_kernel():
     """numba, imported on first use: processes that only read limits never pay for it."""
     from numba import njit
 

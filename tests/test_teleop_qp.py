@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from services.teleop import qp as qp_module
 from services.teleop.config import ConfigError, TeleopConfig
-from services.teleop.controller import TeleopController, TwistSample
+from services.teleop.controller import TeleopController, TwistSample, clip_twist
 from services.teleop.qp import (
     STATUS_BAD_INPUT,
     STATUS_INFEASIBLE,
@@ -19,6 +20,7 @@ from services.teleop.qp import (
     STATUS_SOLVER_ERROR,
     QpState,
     TeleopQp,
+    build_problem,
     integrate,
     joint_rate_bounds,
     orientation_error,
@@ -51,8 +53,8 @@ def well_conditioned_configs(n: int, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def test_problem_is_parametrised_and_inspectable(qp: TeleopQp) -> None:
-    p = qp.problem
+def test_reference_problem_is_parametrised_and_inspectable() -> None:
+    p = build_problem(ARM.dof, CFG)
     assert p.problem.is_dpp()
     names = {par.name() for par in p.problem.parameters()}
     assert names == {"J", "v_d", "qdot_lower", "qdot_upper"}
@@ -184,14 +186,66 @@ def test_solver_hitting_its_iteration_cap_gives_zero() -> None:
     assert np.array_equal(r.qdot, np.zeros(7))
 
 
-def test_solver_exception_gives_zero(qp: TeleopQp, monkeypatch: pytest.MonkeyPatch) -> None:
-    def boom(*_a: object, **_k: object) -> None:
-        raise cp.SolverError("forced failure")
+@pytest.mark.parametrize("solver", ["clarabel", "cvxpy"])
+def test_solver_exception_gives_zero(solver: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    qp = TeleopQp(ARM, CFG, solver=solver)
 
-    monkeypatch.setattr(qp.problem.problem, "solve", boom)
+    def boom(*_a: object, **_k: object) -> None:
+        raise (
+            cp.SolverError("forced failure") if solver == "cvxpy" else ValueError("forced failure")
+        )
+
+    if solver == "cvxpy":
+        monkeypatch.setattr(qp.backend.problem.problem, "solve", boom)
+    else:
+        monkeypatch.setattr(qp_module.clarabel, "DefaultSolver", boom)
     r = qp.solve(QpState(ARM.home), np.array([0, 0, 0, 0.05, 0, 0]))
     assert r.status == STATUS_SOLVER_ERROR and "forced failure" in r.detail
     assert np.array_equal(r.qdot, np.zeros(7))
+
+
+TIGHT = {"tol_gap_abs": 1e-12, "tol_gap_rel": 1e-12, "tol_feas": 1e-12, "tol_ktratio": 1e-10}
+
+
+def agreement_cases(n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Seeded (q, v_d): well-conditioned poses, every third with one joint at its limit
+    margin (its damper bound active), and twists up to the teleop's clip limits."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < n:
+        q = ARM.home + rng.uniform(-0.6, 0.6, ARM.dof)
+        if len(cases) % 3 == 0:
+            k = rng.integers(ARM.dof)
+            q[k] = rng.choice([ARM.lower[k] + 0.03, ARM.upper[k] - 0.03])
+        q = np.clip(q, ARM.lower, ARM.upper)
+        if ARM.manipulability(q) > 0.03:
+            cases.append((q, clip_twist(rng.normal(size=6) * 0.5, CFG)))
+    return cases
+
+
+@pytest.mark.parametrize("hold", [False, True])
+def test_direct_clarabel_matches_the_cvxpy_reference(hold: bool) -> None:
+    """The 100 Hz solver (Clarabel's own API) and the readable cvxpy formulation solve the
+    same QP: same status and, both solved tightly, the same qdot and alpha, limits active in
+    many cases. (At the default tolerances both stop ~1e-3 rad/s apart along the arm's
+    weakly damped null space: the cost there is only qdot_damping ||qdot||^2.)"""
+    config = replace(CFG, hold_orientation=hold, max_iter=200)
+    direct, reference = TeleopQp(ARM, config), TeleopQp(ARM, config, solver="cvxpy")
+    for name, value in TIGHT.items():
+        setattr(direct.backend.settings, name, value)
+    reference.backend.options.update(TIGHT)
+    active = 0
+    for q, v in agreement_cases(60, seed=7):
+        R = ARM.forward_kinematics(q)[0]
+        a, b = direct.solve(QpState(q, R), v), reference.solve(QpState(q, R), v)
+        assert a.status == b.status == STATUS_OK
+        assert np.allclose(a.qdot, b.qdot, atol=5e-5), (q, v)
+        assert abs(a.alpha_r - b.alpha_r) < 5e-5 and abs(a.alpha_p - b.alpha_p) < 5e-5
+        lo, hi = joint_rate_bounds(q, ARM, config)
+        active += bool(
+            np.any(np.isclose(a.qdot, lo, atol=1e-7) | np.isclose(a.qdot, hi, atol=1e-7))
+        )
+    assert active >= 10  # the comparison covers active limits, not only free solutions
 
 
 def test_controller_publishes_zero_on_solver_failure() -> None:

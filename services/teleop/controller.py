@@ -105,7 +105,7 @@ class TeleopController:
             return Tick(self.q_d.copy(), zero, v_d, status, 0.0, 0.0, 0.0)
         result = self.qp.solve(QpState(self.q_d, self.hold_rotation), v_d)
         qdot = result.qdot if result.status == STATUS_OK else zero
-        J = self.qp.problem.jacobian.value  # J(q) of this solve: no second computation
+        J = self.qp.jacobian  # J(q) of this solve: no second computation
         achieved = np.zeros(6) if J is None or result.status != STATUS_OK else J @ qdot
         self.q_d = integrate(self.q_d, qdot, self.config.dt, self.arm)
         return Tick(

@@ -28,11 +28,17 @@ Orientation hold linearises h_E(q) = log(R_hold R(q)^T) = 0: omega_ref = K_o log
 clipped in norm, so any drift decays like exp(-K_o t). The angular part of v_d is ignored
 while holding.
 
+Two solvers of the same problem: `build_problem` states it in cvxpy, readably (the reference
+formulation and the tests' oracle); each 100 Hz tick hands it to Clarabel's own API instead
+(`ClarabelDirect`: x = [qdot, alpha_r, alpha_p], P and A with a fixed sparsity pattern built
+once), which costs ~0.1 ms where cvxpy's Python layer costs ~3 ms.
+tests/test_teleop_qp.py checks both give the same answer on seeded cases, limits active.
+
     arm = load_arm()
-    qp = TeleopQp(arm, TeleopConfig())
-    qp.problem.problem.is_dpp()               # True: built once, each tick sets parameters
+    qp = TeleopQp(arm, TeleopConfig())                  # solver="cvxpy": the reference
     result = qp.solve(QpState(q=arm.home), v_d=np.array([0, 0, 0, 0.05, 0, 0]))  # m/s along x
     result.status, result.alpha_p, result.qdot  # "ok", ~1.0, rad/s
+    build_problem(7, TeleopConfig()).problem.is_dpp()  # True: the reference's parameters
 """
 
 from __future__ import annotations
@@ -41,8 +47,10 @@ import time
 import warnings
 from dataclasses import dataclass
 
+import clarabel
 import cvxpy as cp
 import numpy as np
+from scipy import sparse
 from scipy.spatial.transform import Rotation
 
 from services.teleop.config import TeleopConfig
@@ -150,17 +158,143 @@ def orientation_reference(R_hold: np.ndarray, R: np.ndarray, config: TeleopConfi
     return omega
 
 
-class TeleopQp:
-    """The QP of one arm: `solve(state, v_d)` each tick; `problem` is there to inspect."""
+@dataclass(frozen=True)
+class QpData:
+    """One tick's numbers, for either solver."""
 
-    def __init__(self, arm: ArmDescription, config: TeleopConfig):
+    jacobian: np.ndarray  # (6, dof)
+    v_d: np.ndarray  # (6,) the twist to resolve (angular part zero while holding)
+    lower: np.ndarray  # (dof,) rad/s
+    upper: np.ndarray  # (dof,) rad/s
+    omega_ref: np.ndarray | None  # (3,) rad/s when holding orientation
+
+
+# (status, x = [qdot, alpha_r, alpha_p] or None, detail): what a solver backend answers
+SolverAnswer = tuple[str, np.ndarray | None, str]
+_CLARABEL_OK = {clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved}
+_CLARABEL_INFEASIBLE = {
+    clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible,
+    clarabel.SolverStatus.DualInfeasible, clarabel.SolverStatus.AlmostDualInfeasible,
+}  # fmt: skip
+
+
+class CvxpyReference:
+    """The readable formulation (`build_problem`) solved through cvxpy: the tests' oracle."""
+
+    def __init__(self, dof: int, config: TeleopConfig):
+        self.problem = build_problem(dof, config)
+        self.options: dict[str, float] = {"max_iter": config.max_iter}
+        if config.time_limit_s is not None:
+            self.options["time_limit"] = config.time_limit_s
+
+    def solve(self, data: QpData) -> SolverAnswer:
+        p = self.problem
+        p.jacobian.value, p.v_d.value = data.jacobian, data.v_d
+        p.qdot_lower.value, p.qdot_upper.value = data.lower, data.upper
+        if p.omega_ref is not None:
+            p.omega_ref.value = data.omega_ref
+        try:
+            with warnings.catch_warnings():  # "may be inaccurate": the status below says so
+                warnings.simplefilter("ignore", UserWarning)
+                p.problem.solve(solver=cp.CLARABEL, warm_start=True, **self.options)
+        except (cp.SolverError, ValueError, ArithmeticError) as exc:
+            return STATUS_SOLVER_ERROR, None, f"{type(exc).__name__}: {exc}"
+        status = p.problem.status
+        if status in _INFEASIBLE:
+            return STATUS_INFEASIBLE, None, f"solver status {status}"
+        if status not in _SOLVED or p.qdot.value is None:
+            return STATUS_SOLVER_ERROR, None, f"solver status {status}"
+        x = np.concatenate([np.reshape(p.qdot.value, -1), [p.alpha_r.value, p.alpha_p.value]])
+        return STATUS_OK, x.astype(float), ""
+
+
+class ClarabelDirect:
+    """`build_problem`'s QP in Clarabel's standard form, min 1/2 x'Px + c'x s.t. Ax + s = b,
+    s in (zero cone for the orientation hold) x (nonnegative cone for the bounds), over
+    x = [qdot (dof), alpha_r, alpha_p]. With M = [J, -[v_w; 0], -[0; v_v]] the cost is
+    ||M x||^2 + eps_r (alpha_r - 1)^2 + eps_p (alpha_p - 1)^2 + damping ||qdot||^2, so
+    P = 2 (M'M + diag(damping, ..., eps_r, eps_p)) and c = -2 [0, ..., eps_r, eps_p].
+    The sparsity patterns (dense upper triangle of P; A = [J_w 0; I; -I]) are fixed: each
+    tick only fills their values and builds the solver, no modelling layer in between."""
+
+    def __init__(self, dof: int, config: TeleopConfig):
+        self.dof, self.n = dof, dof + 2
+        n = self.n
+        self.hold = config.hold_orientation
+        self._diag = np.r_[np.full(dof, config.qdot_damping), config.eps_r, config.eps_p]
+        self._c = np.r_[np.zeros(dof), -2 * config.eps_r, -2 * config.eps_p]
+        triu = sparse.csc_matrix(np.triu(np.ones((n, n))))
+        self._p_pattern = (triu.indptr, triu.indices)
+        self._p_cols = np.repeat(np.arange(n), np.diff(triu.indptr))
+        n_eq = 3 if self.hold else 0
+        self._A = np.vstack([np.zeros((n_eq, n)), np.eye(n), -np.eye(n)])
+        if self.hold:
+            self._A[:3, :dof] = 1.0  # pattern: J_w may have any entry nonzero
+        pattern = sparse.csc_matrix(self._A)
+        self._a_pattern = (pattern.indptr, pattern.indices)
+        self._a_cols = np.repeat(np.arange(n), np.diff(pattern.indptr))
+        self._cones = ([clarabel.ZeroConeT(3)] if self.hold else []) + [
+            clarabel.NonnegativeConeT(2 * n)
+        ]
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
+        self.settings.presolve_enable = False  # rows are never removed: fixed layout
+        self.settings.input_sparse_dropzeros = False  # explicit zeros keep the pattern
+        self.settings.max_iter = config.max_iter
+        if config.time_limit_s is not None:
+            self.settings.time_limit = config.time_limit_s
+
+    def matrices(
+        self, data: QpData
+    ) -> tuple[sparse.csc_matrix, np.ndarray, sparse.csc_matrix, np.ndarray]:
+        """(P, c, A, b) of one tick, in the fixed patterns."""
+        dof, n = self.dof, self.n
+        M = np.zeros((6, n))
+        M[:, :dof] = data.jacobian
+        M[:3, dof], M[3:, dof + 1] = -data.v_d[:3], -data.v_d[3:]
+        H = 2.0 * (M.T @ M + np.diag(self._diag))
+        P = sparse.csc_matrix((H[self._p_pattern[1], self._p_cols], self._p_pattern[1],
+                               self._p_pattern[0]), shape=(n, n))  # fmt: skip
+        upper = np.r_[data.upper, 1.0, 1.0]
+        lower = np.r_[data.lower, 0.0, 0.0]
+        b = np.r_[upper, -lower]
+        if self.hold:
+            self._A[:3, :dof] = data.jacobian[:3]
+            b = np.r_[data.omega_ref, b]
+        A = sparse.csc_matrix((self._A[self._a_pattern[1], self._a_cols], self._a_pattern[1],
+                               self._a_pattern[0]), shape=self._A.shape)  # fmt: skip
+        return P, self._c, A, b
+
+    def solve(self, data: QpData) -> SolverAnswer:
+        try:
+            P, c, A, b = self.matrices(data)
+            solution = clarabel.DefaultSolver(P, c, A, b, self._cones, self.settings).solve()
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            return STATUS_SOLVER_ERROR, None, f"{type(exc).__name__}: {exc}"
+        status = solution.status
+        if status in _CLARABEL_INFEASIBLE:
+            return STATUS_INFEASIBLE, None, f"solver status infeasible ({status})"
+        if status not in _CLARABEL_OK:
+            return STATUS_SOLVER_ERROR, None, f"solver status {status}"
+        return STATUS_OK, np.asarray(solution.x, dtype=float), ""
+
+
+SOLVERS = {"clarabel": ClarabelDirect, "cvxpy": CvxpyReference}
+
+
+class TeleopQp:
+    """The QP of one arm: `solve(state, v_d)` each tick. `solver` "clarabel" (Clarabel's own
+    API, the 100 Hz path) or "cvxpy" (the reference formulation, for tests and inspection)."""
+
+    def __init__(self, arm: ArmDescription, config: TeleopConfig, solver: str = "clarabel"):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {solver!r}")
         self.arm = arm
         self.config = config
-        self.problem = build_problem(arm.dof, config)
-        self._solver_opts: dict[str, float] = {"max_iter": config.max_iter}
-        if config.time_limit_s is not None:
-            self._solver_opts["time_limit"] = config.time_limit_s
-        # the first solve compiles the DPP problem (~0.1 s): do it now, not on the first tick
+        self.backend = SOLVERS[solver](arm.dof, config)
+        self.jacobian: np.ndarray | None = None  # J(q) of the last solve (the controller's)
+        # the first solve pays one-time costs (cvxpy compiles its problem, ~0.1 s): now, not
+        # on the first tick
         R, _ = arm.forward_kinematics(arm.home)
         self.solve(QpState(arm.home, R), np.zeros(6))
 
@@ -176,39 +310,26 @@ class TeleopQp:
             return self._fail(STATUS_BAD_INPUT, f"q must be {self.arm.dof} finite rad, got {q}", t0)
         if v.shape != (6,) or not np.all(np.isfinite(v)):
             return self._fail(STATUS_BAD_INPUT, f"v_d must be 6 finite values, got {v}", t0)
-        p = self.problem
-        if p.hold_orientation and state.hold_rotation is None:
+        if self.config.hold_orientation and state.hold_rotation is None:
             return self._fail(STATUS_BAD_INPUT, "hold_orientation needs state.hold_rotation", t0)
         lo, hi = joint_rate_bounds(q, self.arm, self.config)
-        p.jacobian.value = self.arm.jacobian(q)
-        p.qdot_lower.value = lo
-        p.qdot_upper.value = hi
-        if p.omega_ref is not None:
-            R, _ = self.arm.forward_kinematics(q)
-            p.omega_ref.value = orientation_reference(state.hold_rotation, R, self.config)
+        R, _, J = self.arm.kinematics(q)
+        self.jacobian = J
+        omega_ref = None
+        if self.config.hold_orientation:
+            omega_ref = orientation_reference(state.hold_rotation, R, self.config)
             v = np.concatenate([np.zeros(3), v[3:]])  # the held orientation owns omega
-        p.v_d.value = v
-        try:
-            with warnings.catch_warnings():  # "may be inaccurate": the status below says so
-                warnings.simplefilter("ignore", UserWarning)
-                p.problem.solve(solver=cp.CLARABEL, warm_start=True, **self._solver_opts)
-        except (cp.SolverError, ValueError, ArithmeticError) as exc:
-            return self._fail(STATUS_SOLVER_ERROR, f"{type(exc).__name__}: {exc}", t0)
-        status = p.problem.status
-        if status in _INFEASIBLE:
-            return self._fail(STATUS_INFEASIBLE, f"solver status {status}", t0)
-        qdot = p.qdot.value
-        if status not in _SOLVED or qdot is None:
-            return self._fail(STATUS_SOLVER_ERROR, f"solver status {status}", t0)
-        qdot = np.asarray(qdot, dtype=float).reshape(-1)
+        status, x, detail = self.backend.solve(QpData(J, v, lo, hi, omega_ref))
+        if status != STATUS_OK or x is None:
+            return self._fail(status, detail, t0)
+        qdot = x[: self.arm.dof]
         if (
-            not np.all(np.isfinite(qdot))
+            not np.all(np.isfinite(x))
             or np.any(qdot < lo - _BOUND_SLACK)
             or np.any(qdot > hi + _BOUND_SLACK)
         ):
             return self._fail(STATUS_SOLVER_ERROR, f"solver answer violates bounds: {qdot}", t0)
-        alpha_r = float(np.clip(p.alpha_r.value, 0.0, 1.0))
-        alpha_p = float(np.clip(p.alpha_p.value, 0.0, 1.0))
+        alpha_r, alpha_p = (float(a) for a in np.clip(x[self.arm.dof :], 0.0, 1.0))
         return QpResult(
             np.clip(qdot, lo, hi), alpha_r, alpha_p, STATUS_OK, time.perf_counter() - t0
         )
