@@ -15,8 +15,9 @@ from dataclasses import asdict
 import numpy as np
 
 from services.teleop.config import TeleopConfig
-from services.teleop.controller import TeleopController, TwistSample
+from services.teleop.controller import TeleopController, TwistSample, setpoint_message
 from services.teleop.qp import STATUS_OK
+from shared.codec import encode
 from shared.periodic import run_periodic
 from shared.realtime import running_realtime, try_realtime_priority
 from shared.robot_description import ArmDescription, load_arm
@@ -81,8 +82,9 @@ def measure_deadline_misses(
     script: TwistScript | None = None,
     rt_priority: int | None = None,
 ) -> dict:
-    """Run the teleop tick (input gate + QP + integrate) in real time at config.rate_hz for
-    duration_s and report the share of ticks that missed their deadline (see shared/periodic.py).
+    """Run the teleop tick (input gate + QP + integrate + its DesiredSetpoint encoded) in real
+    time at config.rate_hz for duration_s and report the share of ticks that missed their
+    deadline and the tick work p50/p99 (see shared/periodic.py).
     `rt_priority` asks for SCHED_FIFO first (for this whole process, and it stays)."""
     if rt_priority:
         try_realtime_priority(rt_priority)
@@ -92,9 +94,10 @@ def measure_deadline_misses(
     controller = TeleopController(arm, config)
     t0 = time.monotonic()
 
-    def work(_k: int, now_s: float) -> None:
+    def work(k: int, now_s: float) -> None:
         twist, deadman = _looped_sample(script, now_s - t0)
-        controller.step(TwistSample(twist, deadman, now_s), now_s)
+        tick = controller.step(TwistSample(twist, deadman, now_s), now_s)
+        encode(setpoint_message(k, tick, controller))  # what the service publishes, less the put
 
     stats = run_periodic(work, config.dt, lambda: False, duration_s)
     return {

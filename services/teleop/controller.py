@@ -18,6 +18,7 @@ import numpy as np
 
 from services.teleop.config import TeleopConfig
 from services.teleop.qp import STATUS_OK, QpState, TeleopQp, integrate
+from shared.messages import DesiredSetpoint, now
 from shared.robot_description import ArmDescription
 from shared.teleop_script import TwistScript
 
@@ -119,6 +120,17 @@ class TeleopController:
         q, arm = self.q_d, self.arm
         close = (q - arm.lower < near) | (arm.upper - q < near)
         return [name for name, c in zip(arm.joint_names, close, strict=True) if c]
+
+
+def setpoint_message(
+    index: int, tick: Tick, controller: TeleopController, source: str = ""
+) -> DesiredSetpoint:
+    """The DesiredSetpoint a tick publishes (the service's, and the bench's tick work)."""
+    return DesiredSetpoint(
+        seq=index, stamp=now(), position=tick.q_d, joint_velocity=tick.qdot,
+        status=tick.status, source=source, commanded=tick.v_d, achieved=tick.achieved,
+        at_limit=controller.at_limit(),
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import numpy as np
 
 from services.teleop.config import TeleopConfig
-from services.teleop.controller import ScriptRun, TeleopController, run_script
+from services.teleop.controller import ScriptRun, TeleopController, run_script, setpoint_message
 from services.teleop.inputs import InputSource, LatestTwist, ScriptSource
 from shared import keys
 from shared.codec import encode
@@ -126,11 +126,7 @@ class TeleopService:
             sample = None
         with self._lock:
             tick = self.controller.step(sample, now_s)
-        msg = DesiredSetpoint(
-            seq=index, stamp=now(), position=tick.q_d, joint_velocity=tick.qdot,
-            status=tick.status, source=getattr(self.node, "instance", ""),
-            commanded=tick.v_d, achieved=tick.achieved, at_limit=self.controller.at_limit(),
-        )  # fmt: skip
+        msg = setpoint_message(index, tick, self.controller, getattr(self.node, "instance", ""))
         if self._pub is not None:
             self._pub.put(encode(msg))
         if self.on_publish is not None:
