@@ -54,13 +54,14 @@ _R = {
     for name, fn in [("command", keys.robot_command), ("feedforward", keys.robot_feedforward),
                      ("state", keys.robot_state),
                      ("step", keys.robot_step), ("trajectory", keys.robot_trajectory),
-                     ("reset", keys.robot_reset), ("info", keys.robot_info)]
+                     ("reset", keys.robot_reset), ("info", keys.robot_info),
+                     ("feedforward_filter", keys.robot_feedforward_filter)]
 }  # fmt: skip
-ROBOT_QUERIES = [_R["step"], _R["trajectory"], _R["reset"], _R["info"]]
+ROBOT_QUERIES = [_R["step"], _R["trajectory"], _R["reset"], _R["info"], _R["feedforward_filter"]]
 INFERENCE_QUERIES = [
     pattern(fn, ANY)
     for fn in (keys.inference_filter, keys.inference_ilc, keys.inference_gradient,
-               keys.inference_reload, keys.inference_info)
+               keys.inference_reload, keys.inference_info, keys.inference_linear_filter)
 ]  # fmt: skip
 STREAM_DESIRED = pattern(keys.stream_desired, ANY, ANY)
 STREAM_FEEDFORWARD = pattern(keys.stream_feedforward, ANY, ANY)

@@ -17,7 +17,10 @@ playout delay without costing anything:
   t0 + (n - n0) + delay, t0 the first tick after that command arrived; ticks are counted
   on the endpoint's clock (`now`, rounded to its period), so a tick the endpoint missed skips
   its index instead of delaying every later one;
-- late: q_f(n) missing at its tick -> baseline law with q_f = q_d(n), FLAG_FEEDFORWARD_LATE;
+- late: q_f(n) missing at its tick -> the robot's own linear filter (`LinearFilter`, set by
+  the client with a FeedforwardFilter before its stream) on the q_d window it holds,
+  FLAG_FEEDFORWARD_LATE | FLAG_FEEDFORWARD_LINEAR; with no filter, the baseline law with
+  q_f = q_d(n), FLAG_FEEDFORWARD_LATE. Each tick counts at its level: learned, linear, none;
 - missing: q_d(n) missing too -> the previous setpoint is held, FLAG_FEEDFORWARD_LATE;
 - stale: an index already played, or one more than `capacity` ahead, is dropped and counted.
 
@@ -26,6 +29,7 @@ than the robot's drifts the buffer (1 tick per 20 000 at 50 ppm: minutes of marg
 D >= 2 ticks); on one host both run on the same monotonic clock.
 
     playout = FeedforwardPlayout(joints=7)
+    playout.set_filter(LinearFilter.from_message(spec, 7))  # optional: the linear fallback
     playout.submit(cmd)                              # subscriber thread, under the lock
     target = playout.next_command(q_measured, now)   # once per tick; None: hold the setpoint
 """
@@ -36,10 +40,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.messages import FLAG_FEEDFORWARD_LATE, FeedforwardCommand
+from shared.messages import (
+    FLAG_FEEDFORWARD_LATE,
+    FLAG_FEEDFORWARD_LINEAR,
+    FeedforwardCommand,
+    FeedforwardFilter,
+)
 
 MAX_GAIN = 1.0  # k above 1 over-corrects a position servo every tick (the loop oscillates)
 MAX_DELAY_TICKS = 500  # 5 s at 100 Hz: a longer playout delay is a client bug
+MAX_FILTER_WINDOW = 256  # taps per joint pair of a FeedforwardFilter (the FIR uses 50)
+MAX_TAP = 1e6  # |tap| and |bias| bound: a larger value is a corrupt filter, not a model
+FILTER_KINDS = ("fir",)  # FeedforwardFilter.kind values this endpoint runs
 
 
 def feedback_command(q_f_next: np.ndarray, q: np.ndarray, q_d: np.ndarray, k: float) -> np.ndarray:
@@ -51,17 +63,73 @@ class FeedforwardRejected(ValueError):
     """A feedforward command that must not reach the buffer (shape, gain, delay, index)."""
 
 
+@dataclass(frozen=True)
+class LinearFilter:
+    """q_f(n) = bias + sum_t taps[:, t, :] @ (q_d(n + t - anchor) - in_mean): a linear filter
+    over a window of the reference around n (FeedforwardFilter's form, "fir"). The robot
+    runs it on the q_d it holds when the learned q_f(n) is late: microseconds per tick."""
+
+    taps: np.ndarray  # (J, T, J): output joint, window row, input joint
+    bias: np.ndarray  # (J,) rad
+    in_mean: np.ndarray  # (J,) rad
+    anchor: int  # window row of sample n
+    client: str = ""  # whose streams it serves ("" : any)
+    model: str = ""
+
+    @property
+    def window(self) -> int:
+        return self.taps.shape[1]
+
+    @classmethod
+    def from_message(cls, msg: FeedforwardFilter, joints: int) -> LinearFilter | None:
+        """The validated filter (None: the message clears it); FeedforwardRejected else."""
+        if msg.kind not in FILTER_KINDS:
+            raise FeedforwardRejected(
+                f"filter kind must be one of {FILTER_KINDS}, got {msg.kind!r}"
+            )
+        if msg.taps is None:
+            return None
+        taps, bias, mean = (np.asarray(a, float) for a in (msg.taps, msg.bias, msg.in_mean))
+        T = taps.shape[1] if taps.ndim == 3 else 0
+        if taps.shape != (joints, T, joints) or not 1 <= T <= MAX_FILTER_WINDOW:
+            raise FeedforwardRejected(
+                f"taps must be ({joints}, T, {joints}) with 1 <= T <= {MAX_FILTER_WINDOW}, "
+                f"got {taps.shape}"
+            )
+        for what, v in (("bias", bias), ("in_mean", mean)):
+            if v.shape != (joints,) or not np.all(np.isfinite(v)):
+                raise FeedforwardRejected(f"{what} must be {joints} finite values (rad)")
+        if not (
+            np.all(np.isfinite(taps))
+            and np.abs(taps).max() <= MAX_TAP
+            and np.abs(bias).max() <= MAX_TAP
+        ):
+            raise FeedforwardRejected(f"taps and bias must be finite and within +-{MAX_TAP:g}")
+        if not 0 <= msg.anchor < T:
+            raise FeedforwardRejected(f"anchor must be in [0, {T}), got {msg.anchor}")
+        return cls(taps, bias, mean, int(msg.anchor), msg.client, msg.model)
+
+    def apply(self, window: np.ndarray) -> np.ndarray:
+        """q_f (J,) from the reference window (T, J), rad; row `anchor` is sample n."""
+        return self.bias + np.einsum("otj,tj->o", self.taps, window - self.in_mean)
+
+
 @dataclass
 class PlayoutStats:
     """Counters over every stream since the endpoint started, for RobotInfo parameters."""
 
-    played: int = 0  # ticks that applied the law with the BRNN's q_f
-    late: int = 0  # ticks that fell back to baseline (q_f missing)
+    played: int = 0  # ticks that applied the law with the BRNN's q_f (level "learned")
+    late: int = 0  # ticks without it (q_f missing): "linear" + "none"
+    linear: int = 0  # ... of those, played with the robot's linear filter's q_f
     held: int = 0  # ticks with no q_d either: setpoint held
     stale: int = 0  # commands dropped: index already played or too far ahead
 
     def as_dict(self) -> dict[str, int]:
         return {f"feedforward_{k}": v for k, v in self.__dict__.items()}
+
+    def levels(self) -> dict[str, int]:
+        """Ticks per feedforward level: the learned q_f, the linear filter's, none (q_d)."""
+        return {"learned": self.played, "linear": self.linear, "none": self.late - self.linear}
 
 
 @dataclass
@@ -70,7 +138,7 @@ class TickCommand:
 
     target: np.ndarray | None  # q_c to submit to the safety filter; None: hold the setpoint
     index: int  # reference index n played (-1: none yet)
-    flags: int  # FLAG_FEEDFORWARD_LATE or 0
+    flags: int  # 0, FLAG_FEEDFORWARD_LATE, or that | FLAG_FEEDFORWARD_LINEAR
 
 
 @dataclass
@@ -90,11 +158,20 @@ class FeedforwardPlayout:
     stats: PlayoutStats = field(default_factory=PlayoutStats)
 
     def __post_init__(self) -> None:
+        self.filter: LinearFilter | None = None  # kept across streams until replaced
         self.reset()  # stats count over every stream since construction
+
+    def set_filter(self, linear: LinearFilter | None) -> None:
+        """The linear fallback for late ticks (None: baseline q_f = q_d); see LinearFilter."""
+        if linear is not None and linear.taps.shape[0] != self.joints:
+            raise FeedforwardRejected(f"filter must be for {self.joints} joints")
+        self.filter = linear
 
     def reset(self) -> None:
         """End the stream: the next command starts a new one (re-anchored)."""
         self._entries: dict[int, _Entry] = {}
+        self._past: dict[int, np.ndarray] = {}  # q_d of played indices the filter still needs
+        self._client = ""
         self._tick = 0  # tick number of the next tick since the stream started
         self._first_tick_s: float | None = None  # `now` of the stream's first tick
         self._anchor: int | None = None  # index n is due at tick anchor + n + delay
@@ -147,6 +224,7 @@ class FeedforwardPlayout:
         if cmd.feedforward is not None:
             entry.feedforward = np.asarray(cmd.feedforward, float)
         self._gain = float(cmd.gain)
+        self._client = cmd.client
         return True
 
     def next_command(self, q: np.ndarray, now: float) -> TickCommand:
@@ -165,20 +243,48 @@ class FeedforwardPlayout:
             if first is None or n < first:
                 return TickCommand(None, -1, 0)  # the reference has not started yet
             self._next = first
-        for old in [i for i in self._entries if i < n]:
+        for old in sorted(i for i in self._entries if i < n):
             entry = self._entries.pop(old)
-            self._previous_desired = entry.desired
+            self._previous_desired = self._past[old] = entry.desired
         self._next = n + 1
         entry = self._entries.get(n)
         if entry is None:
             self.stats.held += 1
             return TickCommand(None, n, FLAG_FEEDFORWARD_LATE)
         previous = entry.desired if self._previous_desired is None else self._previous_desired
-        late = entry.feedforward is None
-        q_f = entry.desired if late else entry.feedforward
-        if late:
-            self.stats.late += 1
-        else:
-            self.stats.played += 1
+        q_f, flags = self._feedforward(n, entry)
+        self._past[n] = entry.desired
+        self._forget_before(n)
         target = feedback_command(q_f, np.asarray(q, float), previous, self._gain)
-        return TickCommand(target, n, FLAG_FEEDFORWARD_LATE if late else 0)
+        return TickCommand(target, n, flags)
+
+    def _feedforward(self, n: int, entry: _Entry) -> tuple[np.ndarray, int]:
+        """q_f(n) at the best level available, and the tick's flags; counted."""
+        if entry.feedforward is not None:
+            self.stats.played += 1
+            return entry.feedforward, 0
+        self.stats.late += 1
+        linear = self.filter
+        if linear is None or (linear.client and linear.client != self._client):
+            return entry.desired, FLAG_FEEDFORWARD_LATE
+        self.stats.linear += 1
+        return linear.apply(self.window(n, linear)), FLAG_FEEDFORWARD_LATE | FLAG_FEEDFORWARD_LINEAR
+
+    def window(self, n: int, linear: LinearFilter) -> np.ndarray:
+        """The q_d window (T, J) around n the filter reads: samples the robot holds (played
+        ones, and those buffered ahead); a missing sample repeats its neighbour towards n
+        (at a stream's start: the first sample, like the FIR's training windows)."""
+        rows = np.empty((linear.window, self.joints))
+        rows[linear.anchor] = self._entries[n].desired
+        for t in range(linear.anchor - 1, -1, -1):  # the past, from n backwards
+            past = self._past.get(n + t - linear.anchor)
+            rows[t] = rows[t + 1] if past is None else past
+        for t in range(linear.anchor + 1, linear.window):  # the future, from n forwards
+            ahead = self._entries.get(n + t - linear.anchor)
+            rows[t] = rows[t - 1] if ahead is None else ahead.desired
+        return rows
+
+    def _forget_before(self, n: int) -> None:
+        keep = self.filter.anchor if self.filter is not None else 0
+        for old in [i for i in self._past if i < n - keep]:
+            del self._past[old]

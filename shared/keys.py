@@ -35,6 +35,12 @@ def robot_feedforward(robot: str) -> str:
     return _k(robot, "robot", "feedforward")
 
 
+def robot_feedforward_filter(robot: str) -> str:
+    """Queryable, FeedforwardFilter -> RobotInfo: the linear q_f the robot plays when the
+    learned one is late (feedforward command mode)."""
+    return _k(robot, "robot", "feedforward_filter")
+
+
 def robot_state(robot: str) -> str:
     """Pub/sub, robot -> clients, 100 Hz, JointState."""
     return _k(robot, "robot", "state")
@@ -64,6 +70,11 @@ def robot_info(robot: str) -> str:
 def inference_filter(robot: str) -> str:
     """Queryable, FilterRequest -> FeedforwardResponse (BRNN over a whole trajectory)."""
     return _k(robot, "inference", "filter")
+
+
+def inference_linear_filter(robot: str) -> str:
+    """Queryable, InfoRequest -> FeedforwardFilter: the loaded linear FIR's taps, for a robot."""
+    return _k(robot, "inference", "linear_filter")
 
 
 def inference_ilc(robot: str) -> str:

@@ -25,6 +25,8 @@ FLAG_FEEDFORWARD_LATE = 16  # q_f missed this tick, the baseline q_f = q_d was u
 FLAG_STALE_STATE = 32  # the measurement is the previous tick's sample again (bridge: the
 # server had no new one), so it is one period older than the tick
 FLAG_NOT_COMMANDER = 64  # a command from a client that does not hold the lease was refused
+FLAG_FEEDFORWARD_LINEAR = 128  # with FLAG_FEEDFORWARD_LATE: the q_f played was the robot's own
+# linear filter's (FeedforwardFilter) on the reference it holds, not the baseline q_f = q_d
 
 
 def now() -> float:
@@ -81,6 +83,30 @@ class FeedforwardCommand:
     gain: float = 0.0  # k of the feedback term
     delay: int = 0  # playout delay: ticks from q_d(n)'s arrival to applying n (read at start)
     client: str = ""  # commander id for the command lease, as in JointCommand
+
+
+@message("FeedforwardFilter", 1)
+@dataclass
+class FeedforwardFilter:
+    """A linear filter the robot runs on the reference it already holds when the learned q_f(n)
+    misses its tick (shared/feedforward_mode.py, LinearFilter): with x(k) = q_d(k) - in_mean,
+
+        q_f(n) = bias + sum_t taps[:, t, :] @ x(n + t - anchor),   t = 0 .. T - 1
+
+    Self-describing: `kind` names the form ("fir": the above); a later kind may add fields
+    (e.g. filtered-past features) and an endpoint refuses a kind it does not know. Sent by the
+    stream's client before its stream (queryable keys.robot_feedforward_filter); `taps` None
+    clears it."""
+
+    seq: int
+    stamp: float
+    taps: np.ndarray | None = array_field(("J", "T", "J"), optional=True)  # out, window, in
+    bias: np.ndarray | None = array_field(("J",), optional=True)  # rad
+    in_mean: np.ndarray | None = array_field(("J",), optional=True)  # rad
+    anchor: int = 0  # window row of sample n: T - 1 - anchor future samples are used
+    kind: str = "fir"
+    model: str = ""  # provenance, e.g. "linear <checkpoint fingerprint>"
+    client: str = ""  # commander id: the filter serves this client's streams only
 
 
 @message("TrajectoryRequest", 2)

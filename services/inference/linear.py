@@ -175,3 +175,23 @@ def fit_linear(
         parameters=model.parameter_count(),
     )
     return model, meta
+
+
+def filter_taps(model: LinearInverse) -> dict:
+    """The fitted FIR in the robot's generic form (shared/feedforward_mode.py LinearFilter,
+    the FeedforwardFilter message): q_f(n) = bias + sum_t taps[:, t, :] @ (x(n + t - anchor)
+    - in_mean). The model's (deviation from the centre, centre - mean) features are folded
+    back into plain taps on the mean-removed window:
+
+        taps[:, t] = W_rel[:, t] (t != a),   taps[:, a] = W_rel[:, a] + I - sum_t W_rel[:, t] + W_c
+        bias = b + in_mean
+    """
+    T, J = model.config.window, model.config.joints
+    a = model.anchor_index()
+    W = model.fir.weight.detach().double().numpy()
+    W_rel, W_c = W[:, : T * J].reshape(J, T, J), W[:, T * J :]
+    taps = W_rel.copy()
+    taps[:, a, :] += np.eye(J) - W_rel.sum(axis=1) + W_c
+    mean = model.in_mean.detach().double().numpy()
+    bias = model.fir.bias.detach().double().numpy() + mean
+    return {"taps": taps, "bias": bias, "in_mean": mean.copy(), "anchor": a, "kind": "fir"}

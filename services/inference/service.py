@@ -29,11 +29,13 @@ import zenoh
 
 from services.inference.feedforward import StreamingFilter
 from services.inference.ilc import TIME_BUDGET, IlcConfig
+from services.inference.linear import filter_taps
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
 from shared import keys
 from shared.codec import encode
 from shared.messages import (
+    FeedforwardFilter,
     FeedforwardResponse,
     FeedforwardSample,
     FilterRequest,
@@ -131,6 +133,7 @@ class InferenceService:
         self.node.serve(
             keys.inference_info(r), InfoRequest, self.handle_info, cache_s=0.02, depth=1024
         )
+        self.node.serve(keys.inference_linear_filter(r), InfoRequest, self.handle_linear_filter)
         self.node.subscribe(
             keys.stream_desired_any(r), StreamSample, self.handle_stream, dims,
             rate_hz=STREAM_RATE_LIMIT_HZ,
@@ -323,6 +326,14 @@ class InferenceService:
 
     def handle_info(self, _req: InfoRequest) -> ModelInfo:
         return ModelInfo(seq=self.node.next_seq(), stamp=now(), models=self.registry.info())
+
+    def handle_linear_filter(self, _req: InfoRequest) -> FeedforwardFilter:
+        """The loaded linear FIR's taps, for a robot to run when the learned q_f is late."""
+        m = self._model("linear")
+        return FeedforwardFilter(
+            seq=self.node.next_seq(), stamp=now(), model=f"linear {m.fingerprint}",
+            **filter_taps(m.model),
+        )  # fmt: skip
 
     # stream ------------------------------------------------------------------------------
     def _session(self, name: str) -> _Session | None:

@@ -57,11 +57,17 @@ from services.robot_emulator.sea_arm import SeaArm
 from shared import keys
 from shared.codec import encode
 from shared.command_lease import COMMANDER_SERVICE, CommandLease, NotCommander
-from shared.feedforward_mode import FeedforwardPlayout, FeedforwardRejected, TickCommand
+from shared.feedforward_mode import (
+    FeedforwardPlayout,
+    FeedforwardRejected,
+    LinearFilter,
+    TickCommand,
+)
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_NOT_COMMANDER,
     FeedforwardCommand,
+    FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
@@ -340,6 +346,17 @@ class EmulatorCore:
                 log.info("feedforward command received: mode lockstep -> realtime")
                 self.mode = "realtime"
 
+    def feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo:
+        """Feedforward mode (queryable): the linear filter played when the learned q_f is late."""
+        try:
+            linear = LinearFilter.from_message(msg, self.arm.dof)
+        except FeedforwardRejected as exc:
+            raise RequestRejected(f"feedforward filter: {exc}") from exc
+        with self._lease(msg.client, "feedforward filter"), self._locked("a feedforward filter"):
+            self.playout.set_filter(linear)
+        log.info("feedforward filter %s", "cleared" if linear is None else linear.model or "set")
+        return self.info(InfoRequest())
+
     def _feedforward_tick(self, now_s: float) -> TickCommand | None:
         """Submit this tick's q_c of a feedforward stream to the filter (under the lock)."""
         if not self.playout.active:
@@ -409,6 +426,7 @@ class EmulatorService:
         node.serve(keys.robot_step(robot), JointCommand, core.step, dims=dims, realtime=True)
         node.serve(keys.robot_trajectory(robot), TrajectoryRequest, core.trajectory, dims=dims)
         node.serve(keys.robot_reset(robot), ResetRequest, core.reset, dims=dims)
+        node.serve(keys.robot_feedforward_filter(robot), FeedforwardFilter, core.feedforward_filter)
         # read-only: a flood of info queries costs a cached reply each (20 ms old at most), and
         # a deep ring keeps a legitimate query behind the flood instead of dropping it
         node.serve(

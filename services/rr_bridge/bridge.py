@@ -22,7 +22,7 @@ import numpy as np
 from services.rr_bridge.arm import RobotArm
 from services.rr_bridge.config import BridgeConfig
 from shared.command_lease import CommandLease
-from shared.feedforward_mode import FeedforwardPlayout
+from shared.feedforward_mode import FeedforwardPlayout, LinearFilter
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_NOT_COMMANDER,
@@ -120,6 +120,11 @@ class Bridge:
                 return False
             self._ff_time = t
             return True
+
+    def set_feedforward_filter(self, linear: LinearFilter | None) -> None:
+        """The linear q_f the playout falls back to when the learned one is late."""
+        with self._lock:
+            self.playout.set_filter(linear)
 
     def run(self, motion: Motion, timeout: float | None = None) -> Motion:
         """Queue `motion` for the tick loop and wait until it has played (MotionFailed on

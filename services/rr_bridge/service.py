@@ -12,9 +12,10 @@ from services.rr_bridge.bridge import Bridge, Motion, MotionFailed
 from services.rr_bridge.config import BridgeConfig
 from shared import keys
 from shared.command_lease import COMMANDER_SERVICE, NotCommander
-from shared.feedforward_mode import FeedforwardRejected
+from shared.feedforward_mode import FeedforwardRejected, LinearFilter
 from shared.messages import (
     FeedforwardCommand,
+    FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
@@ -52,6 +53,7 @@ class Handlers:
 
     def __init__(self, bridge: Bridge, desc: ArmDescription):
         self.bridge, self.desc = bridge, desc
+        self.info: RobotInfo | None = None  # the endpoint's RobotInfo: the filter's ack
 
     def _lease(self, client: str, what: str):
         """The command lease held for one request; RequestRejected("busy") if another has it."""
@@ -91,6 +93,18 @@ class Handlers:
                 log.debug("feedforward index %d dropped (stale, or a motion is playing)", msg.index)
         except FeedforwardRejected as exc:
             log.warning("refused feedforward index %d: %s", msg.index, exc)
+
+    def feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo:
+        """The linear filter the playout runs when the client's learned q_f is late."""
+        try:
+            linear = LinearFilter.from_message(msg, len(self.desc.joint_names))
+        except FeedforwardRejected as exc:
+            raise RequestRejected(f"feedforward filter: {exc}") from exc
+        with self._lease(msg.client, "feedforward filter"):
+            self.bridge.set_feedforward_filter(linear)
+        if self.info is None:
+            raise RequestRejected("feedforward filter: the endpoint is still starting")
+        return self.info
 
     def _state(self, m: Motion, i: int, seq: int) -> JointState:
         return JointState(
@@ -160,6 +174,8 @@ def serve(node: Node, bridge: Bridge, config: BridgeConfig):
     node.subscribe(keys.robot_command(robot), JointCommand, handlers.command, dims)
     node.subscribe(keys.robot_feedforward(robot), FeedforwardCommand, handlers.feedforward, dims)
     node.serve(keys.robot_info(robot), InfoRequest, lambda _r: info)
+    handlers.info = info
+    node.serve(keys.robot_feedforward_filter(robot), FeedforwardFilter, handlers.feedforward_filter)
     node.serve(keys.robot_reset(robot), ResetRequest, handlers.reset, dims)
     node.serve(keys.robot_step(robot), JointCommand, handlers.step, dims, realtime=True)
     node.serve(keys.robot_trajectory(robot), TrajectoryRequest, handlers.trajectory, dims)

@@ -20,6 +20,7 @@ import zenoh
 from shared import keys
 from shared.codec import DecodeError, decode
 from shared.messages import (
+    FeedforwardFilter,
     FeedforwardResponse,
     FilterRequest,
     GradientRequest,
@@ -52,6 +53,12 @@ class InferenceClient:
     def reload(self, models_dir: str = "") -> ModelInfo:
         msg = ReloadRequest(seq=self._next_seq(), stamp=now(), models_dir=models_dir)
         return request(self.session, keys.inference_reload(self.robot), msg, ModelInfo, 60.0)
+
+    def linear_filter(self) -> FeedforwardFilter:
+        """The loaded linear FIR as a robot-side filter (RemoteError: no linear model)."""
+        msg = InfoRequest(seq=self._next_seq(), stamp=now())
+        key = keys.inference_linear_filter(self.robot)
+        return request(self.session, key, msg, FeedforwardFilter, 10.0)
 
     def filter(self, desired: np.ndarray, model: str = "inverse") -> FeedforwardResponse:
         """q_f of a whole trajectory through an inverse model ("inverse" BRNN, "linear")."""

@@ -19,7 +19,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import zenoh
@@ -28,6 +28,7 @@ from shared import keys
 from shared.codec import encode
 from shared.errors import FlextrackError
 from shared.messages import (
+    FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
@@ -104,6 +105,13 @@ class RobotClient:
                 f"(fingerprint {arm.fingerprint()})"
             )
         return info
+
+    def set_feedforward_filter(self, spec: FeedforwardFilter) -> RobotInfo:
+        """Give the robot the linear filter it plays when our learned q_f is late (feedforward
+        mode); RemoteError if it refuses it. Raises NoReply from an endpoint without it."""
+        spec = replace(spec, seq=self._next_seq(), stamp=now(), client=self.commander_id())
+        key = keys.robot_feedforward_filter(self.robot)
+        return request(self.session, key, spec, RobotInfo, self.timeout, self.dims)
 
     def reset(self, position: np.ndarray | None = None) -> JointState:
         msg = ResetRequest(
