@@ -113,6 +113,6 @@ def test_robot_counters_are_the_phase_difference():
 def test_gaps_the_teleop_skipped_itself_are_not_lost_samples():
     before, after = {"ticks": 10, "skipped": 1}, {"ticks": 6010, "skipped": 4, "missed": 5}
     out = teleop_counters(before, after, {"desired": 5, "feedforward": 1, "robot_states": 0})
-    assert out["teleop_loop"] == {"ticks": 6000, "missed": 5, "skipped": 3}
+    assert out["teleop_loop"] == {"ticks": 6000, "missed": 5, "skipped": 3, "miss_share": 5 / 6000}
     assert out["lost_samples"] == 3  # 2 q_d gaps and 1 q_f that nobody skipped
     assert teleop_counters({}, {}, {"desired": 2})["lost_samples"] == 2

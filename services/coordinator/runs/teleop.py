@@ -52,8 +52,10 @@ from shared import keys
 from shared.codec import DecodeError, decode, encode
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
+    FLAG_FEEDFORWARD_LINEAR,
     DesiredSetpoint,
     FeedforwardCommand,
+    FeedforwardFilter,
     FeedforwardSample,
     InfoRequest,
     JointState,
@@ -68,7 +70,7 @@ from shared.realtime import drop_realtime_priority, settle_heap, try_realtime_pr
 from shared.robot import state_losses
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, load_script
-from shared.transport import discover, request
+from shared.transport import NoReply, RemoteError, discover, request
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_SCRIPT = REPO_ROOT / "services" / "teleop" / "sessions" / "random_user.json"
@@ -106,6 +108,9 @@ class RealtimeRun:
     source: str = ""  # the teleop instance whose q_d was recorded
     stream_index: np.ndarray | None = None  # the teleop's tick of each desired_stream row
     host_stalls: dict | None = None  # the host stall probe over the run, when one ran
+    # ticks per feedforward level the robot played (robot mode): the learned q_f, the robot's
+    # linear filter's (the learned one late), none (q_f = q_d, or held without q_d)
+    levels: dict = field(default_factory=dict)
 
     def fallback_at(self) -> list[float]:
         """When each fallback tick was applied at the robot (robot mode; time.time() s)."""
@@ -298,6 +303,36 @@ def _record_from_states(
     return record, applied
 
 
+def feedforward_levels(applied: dict[int, JointState]) -> dict[str, int]:
+    """Ticks per feedforward level from the robot's flags on the states that applied each
+    index: learned (no flag), linear (late, the robot's linear filter), none (late, q_d)."""
+    levels = {"learned": 0, "linear": 0, "none": 0}
+    for s in applied.values():
+        if not s.flags & FLAG_FEEDFORWARD_LATE:
+            levels["learned"] += 1
+        elif s.flags & FLAG_FEEDFORWARD_LINEAR:
+            levels["linear"] += 1
+        else:
+            levels["none"] += 1
+    return levels
+
+
+def give_robot_linear_filter(env: Live, log: Callable[[str], None]) -> bool:
+    """Hand the robot the inference service's linear FIR as its fallback for late learned
+    q_f (cleared when there is none, so an old one is never used). True if it has one."""
+    try:
+        spec = env.inference.linear_filter()
+    except (RemoteError, NoReply) as exc:
+        log(f"teleop: no linear FIR for the robot to fall back to ({exc}); late q_f -> q_d")
+        spec = FeedforwardFilter(seq=0, stamp=now())
+    try:
+        env.robot.set_feedforward_filter(spec)
+    except (RemoteError, NoReply) as exc:
+        log(f"teleop: the robot takes no linear fallback filter ({exc}); late q_f -> q_d")
+        return False
+    return spec.taps is not None
+
+
 class _CompensatedRun:
     """One live run: every handler runs in the drain thread of the sample that triggers it.
 
@@ -470,6 +505,7 @@ class _CompensatedRun:
             timing=timing, lost=lost, robot_missed_ticks=missed if self.robot else 0,
             source=self.gate.source,
             stream_index=np.array(self.order, dtype=np.int64),
+            levels=feedforward_levels(applied) if self.robot else {},
         )  # fmt: skip
 
 
@@ -496,9 +532,10 @@ def run_compensated(
         try_realtime_priority(rt_priority)
     settle_heap()  # no startup-sized garbage collection inside the 100 Hz relay
     gate = LiveGate(live=script is None, log=log)
-    run = _CompensatedRun(
-        env, gain, lookahead, slack, use_feedforward, robot_mode(env), rt_priority, gate
-    )
+    robot = robot_mode(env)
+    if robot and use_feedforward:
+        give_robot_linear_filter(env, log)
+    run = _CompensatedRun(env, gain, lookahead, slack, use_feedforward, robot, rt_priority, gate)
     stop = threading.Event()
     player = _start_player(env, script, stop, twists, rt_priority)
     try:
@@ -837,7 +874,7 @@ def _probed_compensated_run(
     measured = reference_delay_ms(run)
     log(
         f"teleop: compensated run done, {sum(run.record.fallback)} fallback ticks"
-        f"{_host_share(run)}, reference delay "
+        f"{_host_share(run)}{_levels_text(run)}, reference delay "
         + (f"{measured['p50_ms']:.0f} ms measured (p99 {measured['p99_ms']:.0f} ms)"
            if measured else f"{(lookahead + slack) * 1e3 / RATE_HZ:.0f} ms")
         + "; replaying baseline"
@@ -852,6 +889,13 @@ def host_attribution(run: RealtimeRun) -> dict | None:
         return None
     return attribute_to_host(run.fallback_at(), run.timing.get("robot_missed_at", []),
                              run.host_stalls)  # fmt: skip
+
+
+def _levels_text(run: RealtimeRun) -> str:
+    """' (robot played: learned N, linear N, none N)' when the robot counted them."""
+    if not run.levels:
+        return ""
+    return " (robot played: " + ", ".join(f"{k} {v}" for k, v in run.levels.items()) + ")"
 
 
 def _host_share(run: RealtimeRun) -> str:
@@ -908,6 +952,7 @@ def teleop_study(
         notes: dict = {"fallback_ticks": int(rec["fallback"][:n].sum())}
         if name == "brnn_realtime":
             notes |= {"lost_samples": run.lost, "reference_delay": reference_delay_ms(run)}
+            notes |= {"feedforward_levels": run.levels} if run.levels else {}
             if run.host_stalls is not None:
                 counts = {k: v for k, v in run.host_stalls.items() if k != "stalls"}
                 notes |= {"host_stalls": counts, "attributed_to_host": host_attribution(run)}

@@ -59,6 +59,13 @@ def _ms(values: list[float]) -> dict:
     }
 
 
+def _levels(run: RealtimeRun, fallback: np.ndarray) -> dict[str, int]:
+    """Ticks per feedforward level; coordinator mode: a late q_f is always the baseline."""
+    if run.levels:
+        return run.levels
+    return {"learned": int((~fallback).sum()), "linear": 0, "none": int(fallback.sum())}
+
+
 def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -> dict:
     """Fallback share, lost samples and per-hop latencies of one run (see module doc)."""
     t = run.timing
@@ -100,10 +107,15 @@ def analyse(run: RealtimeRun, twists: list[float], lookahead: int, slack: int) -
         str(d): float(np.mean(m + (d - slack) / RATE_HZ <= 0)) if len(m) else None
         for d in range(0, 11)
     }
+    levels = _levels(run, fallback)
     return {
         "ticks": len(fallback),
         "fallback_ticks": int(fallback.sum()),
         "fallback_share": float(fallback.mean()) if len(fallback) else None,
+        # ticks with no feedforward at all (q_f = q_d): the learned q_f late and no linear
+        # filter at the robot to stand in for it
+        "baseline_share": levels["none"] / max(sum(levels.values()), 1),
+        "feedforward_levels": levels,
         "lost_samples": int(sum(run.lost.values())),
         "lost": run.lost,
         "robot_missed_ticks": run.robot_missed_ticks,
@@ -141,6 +153,7 @@ def teleop_counters(before: dict, after: dict, lost: dict) -> dict:
     on the way: a gap in q_d the teleop skipped itself (a stall longer than it makes up)
     is a missed tick of the teleop, not a lost sample."""
     loop = {k: after.get(k, 0) - before.get(k, 0) for k in ("ticks", "missed", "skipped")}
+    loop["miss_share"] = loop["missed"] / loop["ticks"] if loop["ticks"] else None
     skipped_gaps = min(lost.get("desired", 0), loop["skipped"])
     return {"teleop_loop": loop, "lost_samples": int(sum(lost.values())) - skipped_gaps}
 
@@ -191,7 +204,8 @@ def bench_realtime(
             out[phase] |= robot_counters(before, env.robot.info(refresh=True).parameters)
             out[phase] |= teleop_counters(teleop_before, teleop_info(env).parameters, run.lost)
             log(
-                f"  {phase}: fallback {out[phase]['fallback_share']:.2%}, lost "
+                f"  {phase}: fallback {out[phase]['fallback_share']:.2%} (no feedforward "
+                f"{out[phase]['baseline_share'] or 0:.2%}), lost "
                 f"{out[phase]['lost_samples']}, robot missed {run.robot_missed_ticks} ticks, "
                 f"end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
             )
