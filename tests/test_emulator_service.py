@@ -23,12 +23,14 @@ from shared.feedforward_mode import feedback_command
 from shared.messages import (
     FLAG_CLAMPED,
     FLAG_FEEDFORWARD_LATE,
+    FLAG_FEEDFORWARD_LINEAR,
     FLAG_NOT_COMMANDER,
     FLAG_RATE_LIMITED,
     FLAG_STALE_DROPPED,
     FLAG_WATCHDOG_HOLD,
     ErrorReply,
     FeedforwardCommand,
+    FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
@@ -163,6 +165,37 @@ def test_core_feedforward_mode_runs_the_law_at_its_tick():
         assert core.realtime_tick().command_seq == 0
 
 
+def _filter(client: str = CLIENT, **change) -> FeedforwardFilter:
+    """A FIR over 3 samples that adds 0.01 rad: q_f = q_d(n) + 0.01 (taps at the centre)."""
+    taps = np.zeros((7, 3, 7))
+    taps[:, 1, :] = np.eye(7)
+    fields = {"taps": taps, "bias": ARM.home + 0.01, "in_mean": ARM.home, "anchor": 1} | change
+    return FeedforwardFilter(seq=1, stamp=0.0, client=client, **fields)
+
+
+def test_core_plays_its_linear_filter_when_the_learned_q_f_is_late():
+    """With a FeedforwardFilter set, index 3's missing q_f is the filter's (flagged late and
+    linear), counted per level; a malformed filter is refused and changes nothing."""
+    with SeaArm(EmulatorConfig(seed=1)) as sim:
+        core = EmulatorCore(sim)
+        core.reset(ResetRequest(seq=1, stamp=0.0, client=CLIENT))
+        core.feedforward_filter(_filter())
+        with pytest.raises(RequestRejected, match="anchor"):
+            core.feedforward_filter(_filter(anchor=3))
+        q_d = ARM.home + 0.001 * np.arange(8)[:, None]
+        for n in range(len(q_d)):
+            core.feedforward(FeedforwardCommand(
+                seq=n, stamp=0.0, index=n, desired=q_d[n],
+                feedforward=None if n == 3 else q_d[n] + 0.002, gain=0.0, client=CLIENT,
+            ))  # fmt: skip
+        states = [core.realtime_tick() for _ in range(len(q_d))]
+        late = [s.command_seq for s in states if s.flags & FLAG_FEEDFORWARD_LATE]
+        assert late == [3] and states[3].flags & FLAG_FEEDFORWARD_LINEAR
+        np.testing.assert_allclose(states[3].applied, q_d[3] + 0.01)  # k = 0: q_c = q_f
+        params = core.info(InfoRequest()).parameters
+        assert (params["feedforward_linear"], params["feedforward_late"]) == (1, 1)
+
+
 def test_core_rejects_bad_requests(core):
     with pytest.raises(RequestRejected, match="outside the joint limits"):
         core.reset(ResetRequest(seq=1, stamp=0.0, client=CLIENT, position=ARM.upper + 0.2))
@@ -276,6 +309,23 @@ def test_info(live):
     assert set(info.modes) == {"realtime", "step", "trajectory", "feedforward"}
     np.testing.assert_array_equal(info.lower, ARM.lower)
     assert info.rate_hz == 100.0 and info.parameters["watchdog_timeout_s"] == 0.2
+
+
+@pytest.mark.integration
+def test_feedforward_filter_over_zenoh(live):
+    """Set over its queryable (RobotInfo back); a malformed one is one clear ErrorReply and
+    the endpoint keeps serving."""
+    session, _ = live
+    key = keys.robot_feedforward_filter(ROBOT)
+    info = request(session, key, _filter(), RobotInfo)
+    assert info.robot_id == ROBOT
+    err = raw_query(session, key, encode(_filter(anchor=3)))
+    assert "feedforward filter: anchor" in err.message and "\n" not in err.message
+    for bad in (_filter(taps=np.full((7, 3, 7), np.nan)), _filter(taps=np.zeros((8, 3, 8)))):
+        assert raw_query(session, key, encode(bad)).code == "decode_error"  # NaN; 8 joints
+    cleared = request(session, key, FeedforwardFilter(seq=2, stamp=0.0, client=CLIENT), RobotInfo)
+    assert cleared.robot_id == ROBOT
+    assert_alive(session)
 
 
 @pytest.mark.integration

@@ -7,8 +7,19 @@ import numpy as np
 import pytest
 
 from services.coordinator.science.control import track
-from shared.feedforward_mode import FeedforwardPlayout, FeedforwardRejected, feedback_command
-from shared.messages import FLAG_FEEDFORWARD_LATE, FeedforwardCommand
+from shared.feedforward_mode import (
+    MAX_FILTER_WINDOW,
+    FeedforwardPlayout,
+    FeedforwardRejected,
+    LinearFilter,
+    feedback_command,
+)
+from shared.messages import (
+    FLAG_FEEDFORWARD_LATE,
+    FLAG_FEEDFORWARD_LINEAR,
+    FeedforwardCommand,
+    FeedforwardFilter,
+)
 
 J = 3
 K = 0.4
@@ -134,3 +145,111 @@ def test_malformed_commands_are_refused_and_change_nothing(bad: dict) -> None:
     with pytest.raises(FeedforwardRejected):
         playout.submit(cmd)
     assert not playout.active
+
+
+def _fir(window: int = 5, anchor: int = 2, seed: int = 0, client: str = "") -> LinearFilter:
+    """A seeded FeedforwardFilter (J joints), validated as an endpoint does."""
+    rng = np.random.default_rng(seed)
+    msg = FeedforwardFilter(
+        seq=1, stamp=0.0, taps=rng.normal(size=(J, window, J)) * 0.1, bias=rng.normal(size=J),
+        in_mean=rng.normal(size=J), anchor=anchor, client=client,
+    )  # fmt: skip
+    linear = LinearFilter.from_message(msg, J)
+    assert linear is not None
+    return linear
+
+
+def _expected_fir(linear: LinearFilter, q_d: np.ndarray, n: int) -> np.ndarray:
+    """The filter by its definition, the window edge-padded inside q_d[: known]."""
+    rows = [q_d[int(np.clip(n + t - linear.anchor, 0, len(q_d) - 1))] for t in range(linear.window)]
+    return linear.bias + np.einsum("otj,tj->o", linear.taps, np.array(rows) - linear.in_mean)
+
+
+def test_late_learned_q_f_switches_to_the_linear_filter_and_back_within_one_tick() -> None:
+    """The learned stream stops at index 20 and comes back at 30: ticks 20-29 play the
+    robot's linear filter on the q_d it holds (flagged late + linear), 19 and 30 the learned
+    q_f; the law around either q_f is the same."""
+    q_d, q_f = _trajectory()
+    linear = _fir()
+    playout = FeedforwardPlayout(J)
+    playout.set_filter(linear)
+    delay = 4  # tick k plays k - 4 and holds q_d up to k: the filter looks 2 ahead
+    q = q_d[0].copy()
+    levels = []
+    for k in range(len(q_d)):
+        playout.submit(_cmd(k, q_d[k], None if 20 <= k < 30 else q_f[k], delay))
+        tick = playout.next_command(q, k / 100.0)
+        n = tick.index
+        if n < 0:
+            continue
+        late = bool(tick.flags & FLAG_FEEDFORWARD_LATE)
+        by_fir = bool(tick.flags & FLAG_FEEDFORWARD_LINEAR)
+        levels.append((n, "linear" if by_fir else "none" if late else "learned"))
+        expected_f = _expected_fir(linear, q_d, n) if 20 <= n < 30 else q_f[n]
+        previous = q_d[max(n - 1, 0)]
+        np.testing.assert_allclose(tick.target, feedback_command(expected_f, q, previous, K))
+        q = _plant(q, tick.target)
+    by_index = dict(levels)
+    assert by_index[19] == "learned" and by_index[30] == "learned"
+    assert all(by_index[n] == "linear" for n in range(20, 30))
+    assert playout.stats.levels() == {"learned": len(levels) - 10, "linear": 10, "none": 0}
+    assert playout.stats.as_dict()["feedforward_linear"] == 10
+
+
+def test_without_a_filter_or_for_another_client_a_late_tick_plays_q_d() -> None:
+    q_d, q_f = _trajectory(10)
+    for linear in (None, _fir(client="someone-else")):
+        playout = FeedforwardPlayout(J)
+        playout.set_filter(linear)
+        for n in range(10):
+            cmd = _cmd(n, q_d[n], None if n == 5 else q_f[n])
+            cmd.client = "me"
+            playout.submit(cmd)
+        q = q_d[0].copy()
+        for n in range(10):
+            tick = playout.next_command(q, n / 100.0)
+            if n == 5:
+                assert tick.flags == FLAG_FEEDFORWARD_LATE
+                np.testing.assert_allclose(tick.target, feedback_command(q_d[5], q, q_d[4], K))
+        assert playout.stats.levels() == {"learned": 9, "linear": 0, "none": 1}
+
+
+def test_the_filter_window_repeats_the_edge_where_the_robot_holds_no_sample() -> None:
+    """At a stream's start (no past) and at its buffered end (no future), like the FIR's
+    edge-padded training windows."""
+    q_d, _ = _trajectory(6)
+    linear = _fir(window=7, anchor=3)
+    playout = FeedforwardPlayout(J)
+    playout.set_filter(linear)
+    for n in range(6):
+        playout.submit(_cmd(n, q_d[n]))
+    q = q_d[0].copy()
+    for n in range(6):
+        tick = playout.next_command(q, n / 100.0)
+        expected = feedback_command(_expected_fir(linear, q_d, n), q, q_d[max(n - 1, 0)], K)
+        np.testing.assert_allclose(tick.target, expected)
+
+
+@pytest.mark.parametrize(
+    ("change", "why"),
+    [
+        ({"kind": "fir+memory"}, "kind"),
+        ({"taps": np.zeros((J, 4, J + 1))}, "taps must be"),
+        ({"taps": np.zeros((J, MAX_FILTER_WINDOW + 1, J))}, "taps must be"),
+        ({"taps": np.full((J, 4, J), np.nan)}, "finite"),
+        ({"taps": np.full((J, 4, J), 1e9)}, "finite and within"),
+        ({"bias": np.zeros(J + 1)}, "bias"),
+        ({"in_mean": np.full(J, np.inf)}, "in_mean"),
+        ({"anchor": 4}, "anchor"),
+        ({"anchor": -1}, "anchor"),
+    ],
+)
+def test_a_malformed_filter_is_refused_in_one_line(change: dict, why: str) -> None:
+    good = {"taps": np.zeros((J, 4, J)), "bias": np.zeros(J), "in_mean": np.zeros(J), "anchor": 1}
+    msg = FeedforwardFilter(seq=1, stamp=0.0, **(good | change))
+    with pytest.raises(FeedforwardRejected, match=why):
+        LinearFilter.from_message(msg, J)
+
+
+def test_a_filter_message_without_taps_clears_it() -> None:
+    assert LinearFilter.from_message(FeedforwardFilter(seq=1, stamp=0.0), J) is None

@@ -10,11 +10,13 @@ import torch
 
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from services.inference.feedforward import brnn_filter
-from services.inference.linear import fit_linear
+from services.inference.linear import filter_taps, fit_linear
 from services.inference.memory import with_memory
 from services.inference.models import load_checkpoint, save_checkpoint
 from services.inference.registry import ModelRegistry
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
+from shared.feedforward_mode import LinearFilter
+from shared.messages import FeedforwardFilter
 from shared.robot_description import load_arm
 
 ARM = load_arm()
@@ -88,3 +90,18 @@ def test_memory_lets_the_linear_filter_see_a_slow_loop(tmp_path) -> None:
     _, memory = fit_linear(ds, window=20)
     assert plain.config.memory_s == () and memory.config.memory_s == (0.5, 1.5, 4.0)
     assert memory.test_mse < 0.3 * plain.test_mse, (memory.test_mse, plain.test_mse)
+
+
+def test_exported_taps_are_the_same_filter_at_the_robot(tmp_path) -> None:
+    """filter_taps folds the fitted FIR into the robot's generic LinearFilter: on the real
+    q_d windows (the edge-padded centred windows it was fitted on) both give the same q_f."""
+    model, _ = fit_linear(_dataset(tmp_path / "lin", nonlinear=0.05), window=20)
+    spec = filter_taps(model)
+    linear = LinearFilter.from_message(FeedforwardFilter(seq=1, stamp=0.0, **spec), ARM.dof)
+    assert linear is not None and linear.window == 20 and linear.anchor == 10
+    q_d = generate(next(iter(TrainingSetSpec(1, 0, seed=5, params=PARAMS).items())), ARM, PARAMS)
+    reference = brnn_filter(model, q_d)
+    padded = np.concatenate([np.repeat(q_d[:1], 10, 0), q_d, np.repeat(q_d[-1:], 9, 0)])
+    at_robot = np.array([linear.apply(padded[n : n + 20]) for n in range(len(q_d))])
+    np.testing.assert_allclose(at_robot, reference, atol=1e-9)
+    assert np.abs(reference - q_d).max() > 1e-3  # the filter does something to compare

@@ -426,7 +426,9 @@ class EmulatorService:
         node.serve(keys.robot_step(robot), JointCommand, core.step, dims=dims, realtime=True)
         node.serve(keys.robot_trajectory(robot), TrajectoryRequest, core.trajectory, dims=dims)
         node.serve(keys.robot_reset(robot), ResetRequest, core.reset, dims=dims)
-        node.serve(keys.robot_feedforward_filter(robot), FeedforwardFilter, core.feedforward_filter)
+        node.serve(
+            keys.robot_feedforward_filter(robot), FeedforwardFilter, core.feedforward_filter, dims
+        )
         # read-only: a flood of info queries costs a cached reply each (20 ms old at most), and
         # a deep ring keeps a legitimate query behind the flood instead of dropping it
         node.serve(

@@ -175,7 +175,9 @@ def serve(node: Node, bridge: Bridge, config: BridgeConfig):
     node.subscribe(keys.robot_feedforward(robot), FeedforwardCommand, handlers.feedforward, dims)
     node.serve(keys.robot_info(robot), InfoRequest, lambda _r: info)
     handlers.info = info
-    node.serve(keys.robot_feedforward_filter(robot), FeedforwardFilter, handlers.feedforward_filter)
+    node.serve(
+        keys.robot_feedforward_filter(robot), FeedforwardFilter, handlers.feedforward_filter, dims
+    )
     node.serve(keys.robot_reset(robot), ResetRequest, handlers.reset, dims)
     node.serve(keys.robot_step(robot), JointCommand, handlers.step, dims, realtime=True)
     node.serve(keys.robot_trajectory(robot), TrajectoryRequest, handlers.trajectory, dims)
