@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 from fakes.node import FakeNode
 from inference_fixtures import random_model, write_checkpoint
@@ -20,11 +21,13 @@ from inference_fixtures import smooth_trajectory as traj
 from services.inference.bench import bench_stream_zenoh, bench_transport_floor
 from services.inference.feedforward import brnn_filter
 from services.inference.ilc import model_gradient
-from services.inference.models import load_checkpoint
+from services.inference.linear import LinearInverse
+from services.inference.models import ModelConfig, load_checkpoint
 from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from shared import keys
 from shared.codec import decode, encode
+from shared.feedforward_mode import LinearFilter
 from shared.messages import (
     FeedforwardResponse,
     FeedforwardSample,
@@ -432,3 +435,28 @@ def test_transport_floor_round_trips_through_the_router(module_router):
     assert out["sent"] == 50 and 0 < out["received"] <= 50
     rt = out["round_trip"]
     assert 0 < rt["p50_ms"] <= rt["p99_ms"] <= rt["max_ms"] and rt["samples"] == out["received"]
+
+
+def test_linear_filter_handler_serves_the_loaded_fir_without_zenoh(tmp_path):
+    """handle_linear_filter: the loaded linear model as the robot's LinearFilter (same q_f on
+    a window); no linear model loaded is one clear refusal."""
+    svc, _, _ = core(tmp_path)
+    with pytest.raises(RequestRejected, match="linear") as exc:
+        svc.handle_linear_filter(InfoRequest())
+    assert exc.value.code == "unknown_model"
+    torch.manual_seed(3)
+    cfg = ModelConfig("linear", 7, T, hidden=1, layers=1, dropout=0.0, linear_skip=True)
+    model = LinearInverse(cfg)
+    with torch.no_grad():
+        model.fir.weight.normal_(0.0, 0.02)
+        model.fir.bias.normal_(0.0, 0.01)
+        model.in_mean.normal_(0.0, 0.5)
+    write_checkpoint(tmp_path / "linear.pt", model, FP)
+    svc, _, _ = core(tmp_path)
+    msg = svc.handle_linear_filter(InfoRequest())
+    linear = LinearFilter.from_message(msg, 7)
+    assert linear is not None and msg.model.startswith("linear ")
+    window = traj(np.random.default_rng(4), T)
+    with torch.no_grad():
+        expected = model(torch.as_tensor(window[None], dtype=torch.float64))[0].numpy()
+    np.testing.assert_allclose(linear.apply(window), expected, atol=1e-10)
