@@ -22,7 +22,7 @@ from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
 from services.coordinator.runs.collect import collect
 from services.coordinator.runs.host_stalls import HostStallProbe
-from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
+from services.coordinator.runs.teleop import RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
 from services.coordinator.tools.bench_emulator import (
@@ -152,7 +152,9 @@ def bench_realtime(
     json_output: bool = JSON,
     seconds: float = typer.Option(60.0, "--seconds", help="length of each phase (idle, hog)"),
     models: Path = MODELS,
-    slack: int = typer.Option(DEFAULT_SLACK, help="jitter-buffer slack D, ticks"),
+    slack: int | None = typer.Option(
+        None, help="jitter-buffer slack D, ticks (default: measured on this host at the start)"
+    ),
     gain: float = typer.Option(DEFAULT_GAIN, help="feedback gain k"),
     hog_core: int = typer.Option(0, help="core the CPU hog is pinned to"),
     rt_priority: int = typer.Option(

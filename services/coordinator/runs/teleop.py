@@ -43,6 +43,7 @@ import zenoh
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import CommandRefused
 from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
+from services.coordinator.runs.slack import resolve_slack
 from services.coordinator.science.control import TrackResult
 from services.coordinator.science.experiments import MethodRun, StudyResult
 from services.coordinator.science.metrics import noise_floor, tracking_error
@@ -807,12 +808,14 @@ def run_teleop_study(
     gain: float,
     log: Callable[[str], None] = print,
     script_path: Path | None = None,
-    slack: int = DEFAULT_SLACK,
+    slack: int | None = None,
 ) -> StudyResult:
-    """Table IV: baseline vs real-time BRNN + feedback on one teleoperated trajectory."""
+    """Table IV: baseline vs real-time BRNN + feedback on one teleoperated trajectory. The
+    jitter slack is measured on this host at the start (runs/slack.py) unless given."""
     arm = load_arm()
     script = load_script(script_path or DEFAULT_SCRIPT)
     lookahead = stream_lookahead(env)
+    slack, slack_choice = resolve_slack(env, lookahead, slack, lambda m: log(f"teleop: {m}"))
     delay = lookahead + slack
     where = "at the robot (feedforward mode)" if robot_mode(env) else "in the coordinator"
     log(
@@ -848,6 +851,7 @@ def run_teleop_study(
         "script": _shown(script_path or DEFAULT_SCRIPT),
         "lookahead": lookahead,
         "slack": slack,
+        "slack_choice": slack_choice,
         "reference_delay_ticks": delay,
         "reference_delay_ms": delay * 1e3 / RATE_HZ,
         "control_law": compensated.mode,

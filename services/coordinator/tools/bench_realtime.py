@@ -23,6 +23,7 @@ import numpy as np
 
 from services.coordinator.clients.live import Live
 from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
+from services.coordinator.runs.slack import resolve_slack
 from services.coordinator.runs.teleop import (
     RATE_HZ,
     RealtimeRun,
@@ -161,18 +162,20 @@ def teleop_counters(before: dict, after: dict, lost: dict) -> dict:
 def bench_realtime(
     env: Live,
     seconds: float,
-    slack: int,
+    slack: int | None,
     gain: float,
     hog_core: int = 0,
     rt_priority: int = 0,
     log: Callable[[str], None] = print,
 ) -> dict:
-    """Both phases; returns the bench's JSON object."""
+    """Both phases; returns the bench's JSON object. `slack` None: measured at the start."""
     arm = load_arm()
     lookahead = stream_lookahead(env)
+    slack, slack_choice = resolve_slack(env, lookahead, slack, lambda m: log(f"bench: {m}"))
     out: dict = {
         "seconds": seconds,
         "slack_ticks": slack,
+        "slack": slack_choice,
         "lookahead_ticks": lookahead,
         "reference_delay_ms": (lookahead + slack) * 1e3 / RATE_HZ,
         "cpus": os.cpu_count(),
