@@ -17,6 +17,7 @@ from services.coordinator.context import CliContext
 from services.coordinator.runs.teleop import RT_PRIORITY, run_compensated, settle, stream_lookahead
 from services.coordinator.science.methods import robot_plant
 from services.coordinator.science.robot_ilc import RobotIlcConfig, robot_ilc
+from services.inference.linear import LinearInverse
 from services.inference.models import ModelConfig, build_model
 from shared.realtime import realtime_section
 from shared.robot_description import load_arm
@@ -54,13 +55,16 @@ def test_ilc_on_the_emulator_reduces_the_measured_error(tmp_path) -> None:
 
 
 def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> None:
-    """Kill the inference service mid-run: every later tick uses baseline feedback, the event
-    is recorded, and the run completes with finite, in-limit data."""
+    """Kill the inference service mid-run: every later tick plays the robot's linear FIR
+    (handed over at the stream's start) with feedback, the event is recorded, and the run
+    completes with finite, in-limit data."""
     arm = load_arm()
     models = tmp_path / "models"
     models.mkdir()
     identity = build_model(ModelConfig("inverse", 7, 50, hidden=8, layers=1)).eval()  # q_f = q_d
     write_checkpoint(models / "inverse.pt", identity, arm.fingerprint())
+    fir = LinearInverse(ModelConfig("linear", 7, 50, hidden=1, layers=1, linear_skip=True))
+    write_checkpoint(models / "linear.pt", fir, arm.fingerprint())  # zero taps: q_f = q_d
     script = random_user_script(seed=2, duration_s=6.0)
     # the chain as `flextrack --rt-priority` runs it (a normal process where not permitted):
     # on a loaded shared host the compensation before the kill is otherwise a matter of luck
@@ -101,6 +105,10 @@ def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> N
     after = played > max(got_qf)  # the stream died: every later tick
     assert after.sum() > 100 and fallback[after].all() and fallback[-150:].all()
     assert (~fallback).sum() > 50  # before the kill the robot compensated (0.5 s at least)
-    assert any("no q_f, baseline feedback" in e for e in run.record.events)
+    assert any("no q_f, the robot's linear FIR" in e for e in run.record.events)
+    # the levels the robot played: the learned q_f before, its linear filter after; "none"
+    # only where q_d itself missed its tick (the robot held: a host stall of ~0.3 s)
+    assert run.levels["learned"] > 50 and run.levels["linear"] >= after.sum()
+    assert run.levels["none"] <= 0.01 * sum(run.levels.values()), run.levels
     assert np.all(np.isfinite(data["actual"]))
     assert np.all(data["actual"] >= arm.lower - 1e-9) and np.all(data["actual"] <= arm.upper + 1e-9)

@@ -292,7 +292,9 @@ def _record_from_states(
         s = applied[n]
         late = bool(s.flags & FLAG_FEEDFORWARD_LATE)
         if late != falling_back:
-            record.events.append(f"sample {n}: {missing if late else back}")
+            linear = use_feedforward and bool(s.flags & FLAG_FEEDFORWARD_LINEAR)
+            why = "no q_f, the robot's linear FIR + feedback" if linear else missing
+            record.events.append(f"sample {n}: {why if late else back}")
             falling_back = late
         q_f = feedforward.get(n) if use_feedforward and not late else None
         record.desired.append(desired[n])
