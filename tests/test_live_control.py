@@ -112,3 +112,49 @@ def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> N
     assert run.levels["none"] <= 0.01 * sum(run.levels.values()), run.levels
     assert np.all(np.isfinite(data["actual"]))
     assert np.all(data["actual"] >= arm.lower - 1e-9) and np.all(data["actual"] <= arm.upper + 1e-9)
+
+
+@pytest.mark.slow
+def test_robot_switches_learned_linear_learned_when_the_stream_pauses(tmp_path) -> None:
+    """Freeze the inference service (SIGSTOP) for 1 s mid-run, then let it go on: the robot
+    plays the learned q_f, then its linear FIR from the first tick without one, then the
+    learned q_f again once it is back in time; no tick without feedforward."""
+    arm = load_arm()
+    models = tmp_path / "models"
+    models.mkdir()
+    identity = build_model(ModelConfig("inverse", 7, 50, hidden=8, layers=1)).eval()
+    write_checkpoint(models / "inverse.pt", identity, arm.fingerprint())
+    fir = LinearInverse(ModelConfig("linear", 7, 50, hidden=1, layers=1, linear_skip=True))
+    write_checkpoint(models / "linear.pt", fir, arm.fingerprint())
+    script = random_user_script(seed=3, duration_s=8.0)
+    ctx = _ctx(tmp_path, rt_priority=RT_PRIORITY)
+    with (
+        realtime_section(RT_PRIORITY),
+        live(ctx, ["robot_emulator", "inference", "teleop"], models_dir=models) as env,
+    ):
+        env.inference.reload(str(models))
+        settle(env, arm.home)
+        inference = next(h for h in env.services.started if h.service == "inference")
+
+        def pause_inference() -> None:
+            time.sleep(3.0)
+            inference.proc.send_signal(signal.SIGSTOP)
+            time.sleep(1.0)
+            inference.proc.send_signal(signal.SIGCONT)
+
+        pauser = threading.Thread(target=pause_inference)
+        pauser.start()
+        run = run_compensated(
+            env, script, 0.4, stream_lookahead(env), log=lambda _: None, rt_priority=RT_PRIORITY
+        )
+        pauser.join()
+    levels = run.levels
+    assert levels["linear"] >= 50 and levels["learned"] > 300 and levels["none"] == 0, levels
+    late = np.asarray(run.record.fallback)
+    # one stretch of linear ticks in the middle (host hiccups may add a few short ones)
+    starts = np.flatnonzero(np.diff(late.astype(int)) == 1)
+    ends = np.flatnonzero(np.diff(late.astype(int)) == -1)
+    longest = max(e - s for s, e in zip(starts, ends, strict=False))
+    assert longest >= 50 and not late[:100].any() and not late[-100:].any()
+    assert any("no q_f, the robot's linear FIR" in e for e in run.record.events)
+    assert any("q_f back" in e for e in run.record.events)
