@@ -52,6 +52,8 @@ MAX_DELAY_TICKS = 500  # 5 s at 100 Hz: a longer playout delay is a client bug
 MAX_FILTER_WINDOW = 256  # taps per joint pair of a FeedforwardFilter (the FIR uses 50)
 MAX_TAP = 1e6  # |tap| and |bias| bound: a larger value is a corrupt filter, not a model
 FILTER_KINDS = ("fir",)  # FeedforwardFilter.kind values this endpoint runs
+MAX_MEMORY_CHANNELS = 16  # slow-past averages per joint (the models use 3)
+MAX_MEMORY_S = 60.0  # s, the longest time constant of an average
 
 
 def feedback_command(q_f_next: np.ndarray, q: np.ndarray, q_d: np.ndarray, k: float) -> np.ndarray:
@@ -65,14 +67,18 @@ class FeedforwardRejected(ValueError):
 
 @dataclass(frozen=True)
 class LinearFilter:
-    """q_f(n) = bias + sum_t taps[:, t, :] @ (q_d(n + t - anchor) - in_mean): a linear filter
-    over a window of the reference around n (FeedforwardFilter's form, "fir"). The robot
-    runs it on the q_d it holds when the learned q_f(n) is late: microseconds per tick."""
+    """q_f(n) = bias + sum_t taps[:, t, :] @ (q_d(n + t - anchor) - in_mean)
+                     + sum_k memory_taps[:, k, :] @ (m_k(n - anchor) - in_mean):
+    a linear filter over a window of the reference around n and (optionally) the reference's
+    slow past, exponential averages m_k (FeedforwardFilter's form, "fir"). The robot runs it
+    on the q_d it holds when the learned q_f(n) is late: microseconds per tick."""
 
     taps: np.ndarray  # (J, T, J): output joint, window row, input joint
     bias: np.ndarray  # (J,) rad
     in_mean: np.ndarray  # (J,) rad
     anchor: int  # window row of sample n
+    memory_taps: np.ndarray | None = None  # (J, K, J)
+    decay: np.ndarray | None = None  # (K,) a_k = exp(-1 / (tau_k rate)) of the averages
     client: str = ""  # whose streams it serves ("" : any)
     model: str = ""
 
@@ -99,19 +105,48 @@ class LinearFilter:
         for what, v in (("bias", bias), ("in_mean", mean)):
             if v.shape != (joints,) or not np.all(np.isfinite(v)):
                 raise FeedforwardRejected(f"{what} must be {joints} finite values (rad)")
-        if not (
-            np.all(np.isfinite(taps))
-            and np.abs(taps).max() <= MAX_TAP
-            and np.abs(bias).max() <= MAX_TAP
-        ):
-            raise FeedforwardRejected(f"taps and bias must be finite and within +-{MAX_TAP:g}")
+        _check_taps(taps, bias)
         if not 0 <= msg.anchor < T:
             raise FeedforwardRejected(f"anchor must be in [0, {T}), got {msg.anchor}")
-        return cls(taps, bias, mean, int(msg.anchor), msg.client, msg.model)
+        memory_taps, decay = _memory(msg, joints)
+        return cls(taps, bias, mean, int(msg.anchor), memory_taps, decay, msg.client, msg.model)
 
-    def apply(self, window: np.ndarray) -> np.ndarray:
-        """q_f (J,) from the reference window (T, J), rad; row `anchor` is sample n."""
-        return self.bias + np.einsum("otj,tj->o", self.taps, window - self.in_mean)
+    def apply(self, window: np.ndarray, memory: np.ndarray | None = None) -> np.ndarray:
+        """q_f (J,) from the reference window (T, J), rad, row `anchor` sample n, and the
+        averages m_k(n - anchor) (K, J) when the filter reads them."""
+        q_f = self.bias + np.einsum("otj,tj->o", self.taps, window - self.in_mean)
+        if self.memory_taps is not None:
+            q_f = q_f + np.einsum("okj,kj->o", self.memory_taps, memory - self.in_mean)
+        return q_f
+
+
+def _check_taps(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        if not (np.all(np.isfinite(a)) and np.abs(a).max(initial=0.0) <= MAX_TAP):
+            raise FeedforwardRejected(f"taps and bias must be finite and within +-{MAX_TAP:g}")
+
+
+def _memory(msg: FeedforwardFilter, joints: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(memory_taps, decay) of a message, validated; (None, None) without memory."""
+    if msg.memory_taps is None and msg.memory_s is None:
+        return None, None
+    if msg.memory_taps is None or msg.memory_s is None:
+        raise FeedforwardRejected("memory_taps and memory_s come together")
+    taps, taus = np.asarray(msg.memory_taps, float), np.asarray(msg.memory_s, float)
+    K = len(taus)
+    if taps.shape != (joints, K, joints) or not 1 <= K <= MAX_MEMORY_CHANNELS:
+        raise FeedforwardRejected(
+            f"memory_taps must be ({joints}, K, {joints}) with 1 <= K <= {MAX_MEMORY_CHANNELS} "
+            f"= len(memory_s), got {taps.shape}"
+        )
+    _check_taps(taps)
+    rate = float(msg.rate_hz)
+    if not (np.all((taus > 0) & (taus <= MAX_MEMORY_S)) and 1.0 <= rate <= 10_000.0):
+        raise FeedforwardRejected(
+            f"memory_s must be in (0, {MAX_MEMORY_S:g}] s and rate_hz in [1, 10000], "
+            f"got {taus.tolist()} at {rate}"
+        )
+    return taps, np.exp(-1.0 / (taus * rate))
 
 
 @dataclass
@@ -142,6 +177,39 @@ class TickCommand:
 
 
 @dataclass
+class _Memory:
+    """The causal exponential averages m_k of one stream's q_d, pushed in index order up to
+    the index the filter reads (services/inference/memory.py's MemoryBank, the same rule:
+    m_k(-1) = q_d(first)); an index the robot never got repeats the sample before it."""
+
+    m: np.ndarray | None = None  # (K, J) through index `last`
+    last: int | None = None
+    x: np.ndarray | None = None  # the last sample pushed
+    first: np.ndarray | None = None  # the stream's first sample: the averages before it
+
+    def advance(self, upto: int, samples: dict[int, np.ndarray], decay: np.ndarray) -> None:
+        if self.last is None and not samples:
+            return
+        start = min(samples) if self.last is None else self.last + 1
+        if self.first is None:
+            self.first = samples[start]
+        for i in range(start, upto + 1):
+            x = samples.get(i, self.x)
+            if x is None:
+                continue
+            if self.m is None:
+                self.m = np.tile(x, (len(decay), 1))
+            self.m = decay[:, None] * self.m + (1.0 - decay[:, None]) * x
+            self.x, self.last = x, i
+
+    def averages(self, k: int, fallback: np.ndarray) -> np.ndarray:
+        """m (K, J); before any sample is pushed, those of a stream at rest at its first."""
+        if self.m is not None:
+            return self.m
+        return np.tile(fallback if self.first is None else self.first, (k, 1))
+
+
+@dataclass
 class _Entry:
     desired: np.ndarray
     feedforward: np.ndarray | None = None
@@ -166,11 +234,13 @@ class FeedforwardPlayout:
         if linear is not None and linear.taps.shape[0] != self.joints:
             raise FeedforwardRejected(f"filter must be for {self.joints} joints")
         self.filter = linear
+        self._memory = _Memory()  # the averages start again with the new filter
 
     def reset(self) -> None:
         """End the stream: the next command starts a new one (re-anchored)."""
         self._entries: dict[int, _Entry] = {}
         self._past: dict[int, np.ndarray] = {}  # q_d of played indices the filter still needs
+        self._memory = _Memory()  # the filter's slow-past averages of this stream's q_d
         self._client = ""
         self._tick = 0  # tick number of the next tick since the stream started
         self._first_tick_s: float | None = None  # `now` of the stream's first tick
@@ -252,8 +322,10 @@ class FeedforwardPlayout:
             self.stats.held += 1
             return TickCommand(None, n, FLAG_FEEDFORWARD_LATE)
         previous = entry.desired if self._previous_desired is None else self._previous_desired
-        q_f, flags = self._feedforward(n, entry)
         self._past[n] = entry.desired
+        if self.filter is not None and self.filter.decay is not None:
+            self._memory.advance(n - self.filter.anchor, self._past, self.filter.decay)
+        q_f, flags = self._feedforward(n, entry)
         self._forget_before(n)
         target = feedback_command(q_f, np.asarray(q, float), previous, self._gain)
         return TickCommand(target, n, flags)
@@ -268,7 +340,13 @@ class FeedforwardPlayout:
         if linear is None or (linear.client and linear.client != self._client):
             return entry.desired, FLAG_FEEDFORWARD_LATE
         self.stats.linear += 1
-        return linear.apply(self.window(n, linear)), FLAG_FEEDFORWARD_LATE | FLAG_FEEDFORWARD_LINEAR
+        memory = (
+            self._memory.averages(len(linear.decay), entry.desired)
+            if linear.decay is not None
+            else None
+        )
+        q_f = linear.apply(self.window(n, linear), memory)
+        return q_f, FLAG_FEEDFORWARD_LATE | FLAG_FEEDFORWARD_LINEAR
 
     def window(self, n: int, linear: LinearFilter) -> np.ndarray:
         """The q_d window (T, J) around n the filter reads: samples the robot holds (played

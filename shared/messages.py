@@ -91,18 +91,23 @@ class FeedforwardFilter:
     """A linear filter the robot runs on the reference it already holds when the learned q_f(n)
     misses its tick (shared/feedforward_mode.py, LinearFilter): with x(k) = q_d(k) - in_mean,
 
-        q_f(n) = bias + sum_t taps[:, t, :] @ x(n + t - anchor),   t = 0 .. T - 1
+        q_f(n) = bias + sum_t taps[:, t, :] @ x(n + t - anchor)                 t = 0 .. T - 1
+                      + sum_k memory_taps[:, k, :] @ (m_k(n - anchor) - in_mean)  k = 0 .. K - 1
 
+    m_k the causal exponential averages of q_d over the stream (time constants memory_s at
+    rate_hz, m_k(-1) = q_d(first); services/inference/memory.py), K = 0 without them.
     Self-describing: `kind` names the form ("fir": the above); a later kind may add fields
-    (e.g. filtered-past features) and an endpoint refuses a kind it does not know. Sent by the
-    stream's client before its stream (queryable keys.robot_feedforward_filter); `taps` None
-    clears it."""
+    and an endpoint refuses a kind it does not know. Sent by the stream's client before its
+    stream (queryable keys.robot_feedforward_filter); `taps` None clears it."""
 
     seq: int
     stamp: float
     taps: np.ndarray | None = array_field(("J", "T", "J"), optional=True)  # out, window, in
     bias: np.ndarray | None = array_field(("J",), optional=True)  # rad
     in_mean: np.ndarray | None = array_field(("J",), optional=True)  # rad
+    memory_taps: np.ndarray | None = array_field(("J", "K", "J"), optional=True)  # out, k, in
+    memory_s: np.ndarray | None = array_field(("K",), optional=True)  # time constants, s
+    rate_hz: float = 100.0  # the reference's sample rate the averages run at
     anchor: int = 0  # window row of sample n: T - 1 - anchor future samples are used
     kind: str = "fir"
     model: str = ""  # provenance, e.g. "linear <checkpoint fingerprint>"

@@ -15,8 +15,8 @@ from services.inference.memory import with_memory
 from services.inference.models import load_checkpoint, save_checkpoint
 from services.inference.registry import ModelRegistry
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
-from shared.feedforward_mode import LinearFilter
-from shared.messages import FeedforwardFilter
+from shared.feedforward_mode import FeedforwardPlayout, LinearFilter
+from shared.messages import FeedforwardCommand, FeedforwardFilter
 from shared.robot_description import load_arm
 
 ARM = load_arm()
@@ -93,15 +93,28 @@ def test_memory_lets_the_linear_filter_see_a_slow_loop(tmp_path) -> None:
 
 
 def test_exported_taps_are_the_same_filter_at_the_robot(tmp_path) -> None:
-    """filter_taps folds the fitted FIR into the robot's generic LinearFilter: on the real
-    q_d windows (the edge-padded centred windows it was fitted on) both give the same q_f."""
-    model, _ = fit_linear(_dataset(tmp_path / "lin", nonlinear=0.05), window=20)
-    spec = filter_taps(model)
-    linear = LinearFilter.from_message(FeedforwardFilter(seq=1, stamp=0.0, **spec), ARM.dof)
-    assert linear is not None and linear.window == 20 and linear.anchor == 10
+    """filter_taps folds the fitted FIR (with and without its slow-past channels) into the
+    robot's generic LinearFilter: a robot that streams the q_d and lacks every learned q_f
+    plays, tick by tick from what it holds, the same q_f as the batch filter."""
+    ds = _dataset(tmp_path / "lin", nonlinear=0.05)
     q_d = generate(next(iter(TrainingSetSpec(1, 0, seed=5, params=PARAMS).items())), ARM, PARAMS)
-    reference = brnn_filter(model, q_d)
-    padded = np.concatenate([np.repeat(q_d[:1], 10, 0), q_d, np.repeat(q_d[-1:], 9, 0)])
-    at_robot = np.array([linear.apply(padded[n : n + 20]) for n in range(len(q_d))])
-    np.testing.assert_allclose(at_robot, reference, atol=1e-9)
-    assert np.abs(reference - q_d).max() > 1e-3  # the filter does something to compare
+    for memory in ((), None):  # None: the default slow-past channels
+        model, _ = fit_linear(ds, window=20, memory_s=memory)
+        spec = filter_taps(model)
+        linear = LinearFilter.from_message(FeedforwardFilter(seq=1, stamp=0.0, **spec), ARM.dof)
+        assert linear is not None and linear.window == 20 and linear.anchor == 10
+        assert (linear.decay is None) == (memory == ())
+        reference = brnn_filter(model, q_d)
+        playout = FeedforwardPlayout(ARM.dof)
+        playout.set_filter(linear)
+        delay = 12  # the robot holds q_d up to n + 12 >= n + 9, the filter's future
+        at_robot = []
+        for k in range(len(q_d) + delay):
+            if k < len(q_d):
+                playout.submit(FeedforwardCommand(k, 0.0, k, q_d[k], None, 0.0, delay))
+            tick = playout.next_command(q_d[0], k / 100.0)
+            if tick.index >= 0:
+                at_robot.append(tick.target)  # k = 0: q_c = q_f
+        assert playout.stats.levels() == {"learned": 0, "linear": len(q_d), "none": 0}
+        np.testing.assert_allclose(np.array(at_robot), reference, atol=1e-9)
+        assert np.abs(reference - q_d).max() > 1e-3  # the filter does something to compare

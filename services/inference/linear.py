@@ -179,19 +179,31 @@ def fit_linear(
 
 def filter_taps(model: LinearInverse) -> dict:
     """The fitted FIR in the robot's generic form (shared/feedforward_mode.py LinearFilter,
-    the FeedforwardFilter message): q_f(n) = bias + sum_t taps[:, t, :] @ (x(n + t - anchor)
-    - in_mean). The model's (deviation from the centre, centre - mean) features are folded
-    back into plain taps on the mean-removed window:
+    the FeedforwardFilter message), with x = q_d - in_mean:
 
-        taps[:, t] = W_rel[:, t] (t != a),   taps[:, a] = W_rel[:, a] + I - sum_t W_rel[:, t] + W_c
-        bias = b + in_mean
+        q_f(n) = bias + sum_t taps[:, t] @ x(n + t - a)
+                      + sum_k memory_taps[:, k] @ (m_k(n - a) - in_mean)
+
+    The model's features (deviations from the centre, centre - mean, slow-past averages at the
+    window's first sample minus the centre) are folded back into plain taps:
+
+        taps[:, t] = W_rel[:, t] (t != a)
+        taps[:, a] = W_rel[:, a] + I - sum_t W_rel[:, t] + W_c - sum_k W_m[:, k]
+        memory_taps = W_m,   bias = b + in_mean
     """
-    T, J = model.config.window, model.config.joints
+    cfg = model.config
+    T, J = cfg.window, cfg.joints
+    K = cfg.input_width // J - 1
     a = model.anchor_index()
     W = model.fir.weight.detach().double().numpy()
-    W_rel, W_c = W[:, : T * J].reshape(J, T, J), W[:, T * J :]
+    W_rel, W_c = W[:, : T * J].reshape(J, T, J), W[:, T * J : T * J + J]
+    W_m = W[:, T * J + J :].reshape(J, K, J)
     taps = W_rel.copy()
-    taps[:, a, :] += np.eye(J) - W_rel.sum(axis=1) + W_c
+    taps[:, a, :] += np.eye(J) - W_rel.sum(axis=1) + W_c - W_m.sum(axis=1)
     mean = model.in_mean.detach().double().numpy()
     bias = model.fir.bias.detach().double().numpy() + mean
-    return {"taps": taps, "bias": bias, "in_mean": mean.copy(), "anchor": a, "kind": "fir"}
+    spec = {"taps": taps, "bias": bias, "in_mean": mean.copy(), "anchor": a, "kind": "fir"}
+    if K:
+        spec |= {"memory_taps": W_m.copy(), "memory_s": np.asarray(cfg.memory_s, float),
+                 "rate_hz": float(cfg.rate_hz)}  # fmt: skip
+    return spec
