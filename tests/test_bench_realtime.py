@@ -12,7 +12,7 @@ from services.coordinator.runs.host_stalls import (
     after_host_stalls,
     attribute_to_host,
 )
-from services.coordinator.runs.slack import MAX_SLACK, MIN_SLACK, choose_slack
+from services.coordinator.runs.slack import MARGIN_TICKS, MAX_SLACK, MIN_SLACK, choose_slack
 from services.coordinator.runs.teleop import RealtimeRun
 from services.coordinator.science.realtime import RealtimeRecord
 from services.coordinator.tools.bench_realtime import analyse, robot_counters, teleop_counters
@@ -120,13 +120,13 @@ def test_gaps_the_teleop_skipped_itself_are_not_lost_samples():
 
 
 def test_slack_covers_the_measured_round_trips_within_its_bound():
-    """D = the ticks the 99.9th-percentile round trip needs, plus one, clipped to the bound;
+    """D = the ticks the 99.9th-percentile round trip needs plus a margin, within the bound;
     the bound's top when the probe got nothing back."""
     rng = np.random.default_rng(2)
-    fast = rng.uniform(0.002, 0.012, 5000)  # 12 ms at most: 2 ticks + 1
-    assert choose_slack(fast) == 3
+    fast = rng.uniform(0.002, 0.012, 5000)  # 12 ms at most: 2 ticks + the margin
+    assert choose_slack(fast) == 2 + MARGIN_TICKS
     slow = np.concatenate([fast, rng.uniform(0.035, 0.045, 50)])  # 1 % at 35-45 ms
-    assert choose_slack(slow) == 6
+    assert choose_slack(slow) == 5 + MARGIN_TICKS
     assert choose_slack(np.full(100, 0.0005)) == MIN_SLACK
     assert choose_slack(np.full(100, 0.5)) == MAX_SLACK
     assert choose_slack(np.full(100, np.nan)) == MAX_SLACK

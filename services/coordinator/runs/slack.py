@@ -32,10 +32,12 @@ from shared.periodic import run_periodic
 from shared.robot_description import load_arm
 
 RATE_HZ = 100.0
-MIN_SLACK = 2  # ticks: below this one ordinary scheduling hiccup is a fallback
+MIN_SLACK = 3  # ticks: below this one ordinary scheduling hiccup is a fallback
 MAX_SLACK = 10  # ticks (100 ms more reference delay): longer stalls are the linear filter's
 QUANTILE = 0.999  # of the round trips the slack must cover
-MARGIN_TICKS = 1  # on top: the relay to the robot and the robot's tick phase
+# on top: the relay to the robot, the robot's tick phase, and the tail a 3 s probe does not
+# see (measured 2026-12-19, load 8: the probe's p99.9 said 2 ticks, the run needed 4 for 0.4 %)
+MARGIN_TICKS = 2
 PROBE_S = 3.0  # seconds of probe stream at start
 
 
