@@ -221,18 +221,18 @@ class ClarabelDirect:
         self.dof, self.n = dof, dof + 2
         n = self.n
         self.hold = config.hold_orientation
-        self._diag = np.r_[np.full(dof, config.qdot_damping), config.eps_r, config.eps_p]
+        self._diag = np.diag(np.r_[np.full(dof, config.qdot_damping), config.eps_r, config.eps_p])
         self._c = np.r_[np.zeros(dof), -2 * config.eps_r, -2 * config.eps_p]
-        triu = sparse.csc_matrix(np.triu(np.ones((n, n))))
-        self._p_pattern = (triu.indptr, triu.indices)
-        self._p_cols = np.repeat(np.arange(n), np.diff(triu.indptr))
+        # the patterns, built once: each tick writes the values into their `data` in place
+        self._P = sparse.csc_matrix(np.triu(np.ones((n, n))))
+        self._p_index = (self._P.indices, np.repeat(np.arange(n), np.diff(self._P.indptr)))
         n_eq = 3 if self.hold else 0
-        self._A = np.vstack([np.zeros((n_eq, n)), np.eye(n), -np.eye(n)])
-        if self.hold:
-            self._A[:3, :dof] = 1.0  # pattern: J_w may have any entry nonzero
-        pattern = sparse.csc_matrix(self._A)
-        self._a_pattern = (pattern.indptr, pattern.indices)
-        self._a_cols = np.repeat(np.arange(n), np.diff(pattern.indptr))
+        self._A_dense = np.vstack([np.zeros((n_eq, n)), np.eye(n), -np.eye(n)])
+        pattern = self._A_dense != 0
+        pattern[:n_eq, :dof] = True  # J_w may have any entry nonzero: the pattern holds all
+        self._A = sparse.csc_matrix(pattern.astype(float))
+        self._a_index = (self._A.indices, np.repeat(np.arange(n), np.diff(self._A.indptr)))
+        self._A.data[:] = self._A_dense[self._a_index]
         self._cones = ([clarabel.ZeroConeT(3)] if self.hold else []) + [
             clarabel.NonnegativeConeT(2 * n)
         ]
@@ -252,18 +252,14 @@ class ClarabelDirect:
         M = np.zeros((6, n))
         M[:, :dof] = data.jacobian
         M[:3, dof], M[3:, dof + 1] = -data.v_d[:3], -data.v_d[3:]
-        H = 2.0 * (M.T @ M + np.diag(self._diag))
-        P = sparse.csc_matrix((H[self._p_pattern[1], self._p_cols], self._p_pattern[1],
-                               self._p_pattern[0]), shape=(n, n))  # fmt: skip
-        upper = np.r_[data.upper, 1.0, 1.0]
-        lower = np.r_[data.lower, 0.0, 0.0]
-        b = np.r_[upper, -lower]
+        H = 2.0 * (M.T @ M + self._diag)
+        self._P.data[:] = H[self._p_index]
+        b = np.r_[data.upper, 1.0, 1.0, -data.lower, 0.0, 0.0]
         if self.hold:
-            self._A[:3, :dof] = data.jacobian[:3]
+            self._A_dense[:3, :dof] = data.jacobian[:3]
             b = np.r_[data.omega_ref, b]
-        A = sparse.csc_matrix((self._A[self._a_pattern[1], self._a_cols], self._a_pattern[1],
-                               self._a_pattern[0]), shape=self._A.shape)  # fmt: skip
-        return P, self._c, A, b
+            self._A.data[:] = self._A_dense[self._a_index]
+        return self._P, self._c, self._A, b
 
     def solve(self, data: QpData) -> SolverAnswer:
         try:
