@@ -242,6 +242,10 @@ def test_the_filter_window_repeats_the_edge_where_the_robot_holds_no_sample() ->
         ({"in_mean": np.full(J, np.inf)}, "in_mean"),
         ({"anchor": 4}, "anchor"),
         ({"anchor": -1}, "anchor"),
+        ({"memory_taps": np.zeros((J, 2, J))}, "come together"),
+        ({"memory_taps": np.zeros((J, 2, J)), "memory_s": np.array([0.5])}, "memory_taps must"),
+        ({"memory_taps": np.zeros((J, 1, J)), "memory_s": np.array([-1.0])}, "memory_s must"),
+        ({"memory_taps": np.zeros((J, 1, J)), "memory_s": np.array([1.0]), "rate_hz": 0.0}, "rate"),
     ],
 )
 def test_a_malformed_filter_is_refused_in_one_line(change: dict, why: str) -> None:

@@ -308,7 +308,8 @@ def _record_from_states(
 
 def feedforward_levels(applied: dict[int, JointState]) -> dict[str, int]:
     """Ticks per feedforward level from the robot's flags on the states that applied each
-    index: learned (no flag), linear (late, the robot's linear filter), none (late, q_d)."""
+    index: learned (no flag), linear (late, the robot's linear filter), none (late: q_f = q_d,
+    or the robot held for lack of q_d)."""
     levels = {"learned": 0, "linear": 0, "none": 0}
     for s in applied.values():
         if not s.flags & FLAG_FEEDFORWARD_LATE:
