@@ -111,12 +111,20 @@ def bench_teleop(
     json_output: bool = JSON,
     ticks: int = typer.Option(2000, help="QP solves to time"),
     seconds: float = typer.Option(60.0, help="real-time run for the 100 Hz deadline-miss share"),
+    rt_priority: int = typer.Option(
+        RT_PRIORITY,
+        min=0,
+        max=99,
+        help="SCHED_FIFO for the timed loop, as the chain runs it (0: off)",
+    ),
 ) -> None:
-    """QP solve time p50/p99 and the share of 100 Hz ticks that missed their deadline."""
+    """QP solve time p50/p99 and the share of 100 Hz ticks that missed their deadline (the
+    loop at SCHED_FIFO `rt_priority` where the OS allows it, as `bench realtime` runs the
+    teleop service; the JSON says whether it got it)."""
     console.print(f"teleop QP: {ticks} solves, then {seconds:.0f} s at 100 Hz ...")
-    res = _run_json(
-        ["services.teleop", "--bench", "--bench-ticks", str(ticks), "--bench-seconds", str(seconds)]
-    )
+    argv = ["services.teleop", "--bench", "--bench-ticks", str(ticks), "--bench-seconds"]
+    argv += [str(seconds)] + (["--rt-priority", str(rt_priority)] if rt_priority else [])
+    res = _run_json(argv)
     emit(res, json_output, "bench teleop")
 
 
