@@ -18,9 +18,8 @@ def _sample(cls: type) -> object:
     for f in dataclasses.fields(cls):
         spec = f.metadata.get("array")
         if spec is not None:
-            shape = tuple(
-                {"J": 7, "N": 5, "T": 4, "K": 3}.get(s, s) if isinstance(s, str) else s for s in spec.shape
-            )
+            sizes = {"J": 7, "N": 5, "T": 4, "K": 3}
+            shape = tuple(sizes.get(s, s) if isinstance(s, str) else s for s in spec.shape)
             kwargs[f.name] = np.arange(np.prod(shape), dtype=spec.dtype).reshape(shape)
         elif f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
             continue
