@@ -18,6 +18,7 @@ import numpy as np
 
 from services.teleop.config import TeleopConfig
 from services.teleop.qp import STATUS_OK, QpState, TeleopQp, integrate
+from shared.messages import DesiredSetpoint, now
 from shared.robot_description import ArmDescription
 from shared.teleop_script import TwistScript
 
@@ -105,7 +106,7 @@ class TeleopController:
             return Tick(self.q_d.copy(), zero, v_d, status, 0.0, 0.0, 0.0)
         result = self.qp.solve(QpState(self.q_d, self.hold_rotation), v_d)
         qdot = result.qdot if result.status == STATUS_OK else zero
-        J = self.qp.problem.jacobian.value  # J(q) of this solve: no second computation
+        J = self.qp.jacobian  # J(q) of this solve: no second computation
         achieved = np.zeros(6) if J is None or result.status != STATUS_OK else J @ qdot
         self.q_d = integrate(self.q_d, qdot, self.config.dt, self.arm)
         return Tick(
@@ -119,6 +120,17 @@ class TeleopController:
         q, arm = self.q_d, self.arm
         close = (q - arm.lower < near) | (arm.upper - q < near)
         return [name for name, c in zip(arm.joint_names, close, strict=True) if c]
+
+
+def setpoint_message(
+    index: int, tick: Tick, controller: TeleopController, source: str = ""
+) -> DesiredSetpoint:
+    """The DesiredSetpoint a tick publishes (the service's, and the bench's tick work)."""
+    return DesiredSetpoint(
+        seq=index, stamp=now(), position=tick.q_d, joint_velocity=tick.qdot,
+        status=tick.status, source=source, commanded=tick.v_d, achieved=tick.achieved,
+        at_limit=controller.at_limit(),
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
 from services.coordinator.runs.collect import collect
 from services.coordinator.runs.host_stalls import HostStallProbe
-from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
+from services.coordinator.runs.teleop import RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
 from services.coordinator.tools.bench_emulator import (
@@ -111,12 +111,20 @@ def bench_teleop(
     json_output: bool = JSON,
     ticks: int = typer.Option(2000, help="QP solves to time"),
     seconds: float = typer.Option(60.0, help="real-time run for the 100 Hz deadline-miss share"),
+    rt_priority: int = typer.Option(
+        RT_PRIORITY,
+        min=0,
+        max=99,
+        help="SCHED_FIFO for the timed loop, as the chain runs it (0: off)",
+    ),
 ) -> None:
-    """QP solve time p50/p99 and the share of 100 Hz ticks that missed their deadline."""
+    """QP solve time p50/p99 and the share of 100 Hz ticks that missed their deadline (the
+    loop at SCHED_FIFO `rt_priority` where the OS allows it, as `bench realtime` runs the
+    teleop service; the JSON says whether it got it)."""
     console.print(f"teleop QP: {ticks} solves, then {seconds:.0f} s at 100 Hz ...")
-    res = _run_json(
-        ["services.teleop", "--bench", "--bench-ticks", str(ticks), "--bench-seconds", str(seconds)]
-    )
+    argv = ["services.teleop", "--bench", "--bench-ticks", str(ticks), "--bench-seconds"]
+    argv += [str(seconds)] + (["--rt-priority", str(rt_priority)] if rt_priority else [])
+    res = _run_json(argv)
     emit(res, json_output, "bench teleop")
 
 
@@ -152,7 +160,9 @@ def bench_realtime(
     json_output: bool = JSON,
     seconds: float = typer.Option(60.0, "--seconds", help="length of each phase (idle, hog)"),
     models: Path = MODELS,
-    slack: int = typer.Option(DEFAULT_SLACK, help="jitter-buffer slack D, ticks"),
+    slack: int | None = typer.Option(
+        None, help="jitter-buffer slack D, ticks (default: measured on this host at the start)"
+    ),
     gain: float = typer.Option(DEFAULT_GAIN, help="feedback gain k"),
     hog_core: int = typer.Option(0, help="core the CPU hog is pinned to"),
     rt_priority: int = typer.Option(
