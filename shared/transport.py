@@ -37,7 +37,7 @@ from typing import Any, TypeVar
 import zenoh
 
 from shared import keys
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, check_size, decode, encode, max_bytes
 from shared.errors import FlextrackError
 from shared.inbox import Inbox, LatestByKey
 from shared.messages import ErrorReply, now
@@ -141,6 +141,12 @@ REALTIME_TRANSPORT = {
     "transport/link/tx/queue/size/real_time": 16,
     "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 5000,  # us
 }
+# The largest message any flextrack process takes from the network (Zenoh's default: 1 GiB).
+# The largest legal one is an ILC request at its cap, 2 x 20,000 x 7 doubles (2.2 MB), or a
+# trajectory reply, 3 x 10,000 x 7 (1.7 MB); a larger one is dropped by Zenoh while it is being
+# reassembled, at the router as at every service, so a 100 MB put costs no process 100 MB.
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+TRANSPORT_DEFAULTS = {**REALTIME_TRANSPORT, "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES}
 
 
 def build_config(settings: ZenohSettings) -> zenoh.Config:
@@ -154,7 +160,7 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
     defaults = zenoh.Config()
-    for path, value in REALTIME_TRANSPORT.items():  # unless a config file chose otherwise
+    for path, value in TRANSPORT_DEFAULTS.items():  # unless a config file chose otherwise
         if config.get_json(path) == defaults.get_json(path):
             config.insert_json5(path, json.dumps(value))
     config.insert_json5("mode", json.dumps(settings.mode))
@@ -287,7 +293,7 @@ class Node:
         self._watchers: list[ServiceWatcher] = []
         self._seq = itertools.count(1)  # next() is atomic: safe from every worker thread
         self._inboxes: dict[str, Inbox] = {}
-        self._dropped_wrong_key = 0  # samples refused by key_accepted (all subscriptions)
+        self._dropped: dict[str, int] = {}  # samples dropped before decoding, by reason
         self.token = None
 
     # lifecycle ---------------------------------------------------------------------------
@@ -428,6 +434,8 @@ class Node:
         reply_opts: dict[str, Any],
     ) -> None:
         try:
+            if query.payload is not None:  # over the type's cap: refused before it is copied
+                check_size(len(query.payload), request_cls, dict(dims or {}))
             payload = query.payload.to_bytes() if query.payload is not None else b""
             request = decode(payload, request_cls, dict(dims or {}))
             reply = handler(request)
@@ -476,19 +484,17 @@ class Node:
         self._entities.append(sub)
         inbox = Inbox(depth=1 if latest_only else depth, rate_hz=rate_hz)
         self._inboxes[key] = inbox
+        cap = max_bytes(msg_cls, dict(dims or {}))
 
         def drain() -> None:
             for sample in sub:
                 sample_key = str(sample.key_expr)
                 if not key_accepted(key, sample_key):
-                    self._dropped_wrong_key += 1
-                    if self._dropped_wrong_key in (1, 10, 100, 1000, 10000):
-                        log.warning(
-                            "%s: dropped sample on %r (%d so far): not this subscription's key",
-                            key, sample_key, self._dropped_wrong_key,
-                        )  # fmt: skip
-                    continue
-                inbox.offer(sample_key, sample.payload.to_bytes())
+                    self._drop(key, "not this subscription's key", sample_key)
+                elif len(sample.payload) > cap:  # refused before it is copied or decoded
+                    self._drop(key, f"over the {cap}-byte cap of {msg_cls.__name__}", sample_key)
+                else:
+                    inbox.offer(sample_key, sample.payload.to_bytes())
             inbox.close()
 
         def worker() -> None:
@@ -507,6 +513,12 @@ class Node:
         self._spawn(drain, f"drain:{key}")
         self._spawn(worker, f"sub:{key}")
         return inbox
+
+    def _drop(self, key: str, reason: str, sample_key: str) -> None:
+        """Count a sample dropped before decoding; log the 1st, 10th, 100th... of each reason."""
+        n = self._dropped[reason] = self._dropped.get(reason, 0) + 1
+        if n in (1, 10, 100, 1000, 10000, 100000):
+            log.warning("%s: dropped sample on %r (%d so far): %s", key, sample_key, n, reason)
 
     def request(
         self,
@@ -535,6 +547,7 @@ def request(
     replies = session.get(key, payload=encode(msg), timeout=timeout, **opts)
     for reply in replies:
         if reply.ok is not None:
+            check_size(len(reply.ok.payload), reply_cls, dict(dims or {}))
             return decode(reply.ok.payload.to_bytes(), reply_cls, dict(dims or {}))
         raw = reply.err.payload.to_bytes()
         try:

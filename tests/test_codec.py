@@ -8,6 +8,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from shared import codec
 from shared import messages as m
 from shared.codec import _REGISTRY, DecodeError, decode, encode, peek_type
 
@@ -123,3 +124,76 @@ def test_optional_array_may_be_none() -> None:
 def test_unregistered_type_refused() -> None:
     with pytest.raises(TypeError):
         encode(object())
+
+
+# --- caps before decoding (issue 25): a hostile payload is refused before it is unpacked ----
+
+
+def _refusal(raw: bytes, cls: type, dims: dict | None = None) -> tuple[str, float, float]:
+    """The DecodeError's text, its seconds and the MB allocated while refusing `raw`."""
+    import time
+    import tracemalloc
+
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(DecodeError) as err:
+            decode(raw, cls, dims)
+        seconds = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+    return str(err.value), seconds, peak
+
+
+def test_a_25_mb_map_is_refused_by_its_size_before_decoding() -> None:
+    raw = msgpack.packb({str(i): i for i in range(2_000_000)})
+    assert len(raw) > 20e6
+    for cls in (m.JointCommand, m.IlcRequest, m.InfoRequest):
+        text, seconds, peak = _refusal(raw, cls, {"J": 7})
+        assert "over its cap" in text and cls.SCHEMA_NAME in text
+        assert seconds < 0.01 and peak < 1.0  # microseconds, and nothing copied
+
+
+def test_a_100_mb_payload_is_refused_without_a_copy() -> None:
+    raw = b"\xc6" + (100_000_000).to_bytes(4, "big") + bytes(100_000_000)  # one bin of 100 MB
+    text, seconds, peak = _refusal(raw, m.FilterRequest, {"J": 7})
+    assert "over its cap" in text and seconds < 0.01 and peak < 1.0
+
+
+def test_many_small_objects_under_the_cap_are_refused_by_count() -> None:
+    raw = msgpack.packb({"type": "IlcRequest", "v": 1, "x": [[0] * 10] * 100_000})
+    assert len(raw) < codec.max_bytes(m.IlcRequest, {"J": 7})
+    text, seconds, peak = _refusal(raw, m.IlcRequest, {"J": 7})
+    assert f"more than {codec.MAX_OBJECTS} msgpack objects" in text
+    assert seconds < 0.05 and peak < 1.0
+
+
+@pytest.mark.parametrize("depth", [codec.MAX_DEPTH + 1, 900, 100_000])
+def test_deep_nesting_is_refused_by_depth(depth: int) -> None:
+    head = msgpack.packb({"type": "IlcRequest", "v": 1, "x": None})[:-1]  # "x": to be filled
+    text, seconds, peak = _refusal(head + b"\x91" * depth + b"\xc0", m.IlcRequest, {"J": 7})
+    assert f"nests deeper than {codec.MAX_DEPTH} levels" in text
+    assert seconds < 0.01 and peak < 1.0
+
+
+def test_a_container_announcing_more_items_than_bytes_is_refused() -> None:
+    raw = b"\xdf\xff\xff\xff\xff" + b"\x00" * 10  # map32 of 4 billion entries
+    assert "items announced" in _refusal(raw, m.JointState)[0]
+
+
+def test_legal_messages_stay_well_under_their_cap() -> None:
+    for name, cls in _REGISTRY.items():
+        raw = encode(_sample(cls))
+        assert len(raw) < codec.max_bytes(cls, {"J": 7}) / 2, name
+        codec._check_structure(raw)
+    at_cap = m.IlcRequest(
+        seq=1, stamp=0.0, desired=np.zeros((20_000, 7)), initial=np.zeros((20_000, 7))
+    )
+    assert decode(encode(at_cap), m.IlcRequest, {"J": 7}).desired.shape == (20_000, 7)
+
+
+def test_encode_refuses_a_message_no_receiver_would_take() -> None:
+    with pytest.raises(ValueError, match="over its cap"):
+        encode(m.JointState(seq=1, stamp=0.0, tick=0, position=np.zeros(7), velocity=np.zeros(7),
+                            applied=np.zeros(7), commander="x" * 100_000))  # fmt: skip

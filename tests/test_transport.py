@@ -292,3 +292,49 @@ def test_realtime_transport_tuning_applies_unless_a_config_file_chose_otherwise(
     for path, want in ((silent, 16), (chosen, 8)):
         config = build_config(ZenohSettings(connect=(), config_file=str(path)))
         assert json.loads(config.get_json(queue)) == want, path.name
+
+
+def test_oversized_inputs_are_refused_by_size_and_the_node_keeps_serving(network) -> None:
+    """A payload over its type's cap: a query gets decode_error at once, a put is dropped
+    before it is copied, and the next good input is served (issue 25)."""
+    import zenoh
+
+    from shared.codec import max_bytes
+
+    got: list[int] = []
+    with Node(network, "bot", "robot_emulator", "z") as server, Node(network, "bot", "c") as client:
+        server.subscribe(keys.robot_command("bot"), JointCommand, lambda c, _k: got.append(c.seq),
+                         dims={"J": 7})  # fmt: skip
+        server.serve(keys.robot_info("bot"), JointCommand, lambda c: c, dims={"J": 7})
+        time.sleep(0.3)
+        huge = b"\x00" * (max_bytes(JointCommand, {"J": 7}) + 1)
+        t0 = time.monotonic()
+        replies = list(client.session.get(keys.robot_info("bot"), payload=huge, timeout=5))
+        assert time.monotonic() - t0 < 2.0
+        assert replies and replies[0].err is not None
+        assert b"over its cap" in replies[0].err.payload.to_bytes()
+        pub = client.session.declare_publisher(keys.robot_command("bot"))
+        pub.put(zenoh.ZBytes(huge))
+        pub.put(encode_cmd(7))
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert got == [7]
+        assert any("cap" in reason for reason in server._dropped)
+
+
+def encode_cmd(seq: int) -> bytes:
+    from shared.codec import encode
+
+    return encode(JointCommand(seq=seq, stamp=now(), position=np.zeros(7)))
+
+
+def test_zenoh_drops_messages_over_the_largest_legal_size_at_every_process() -> None:
+    from shared.transport import MAX_MESSAGE_BYTES
+
+    path = "transport/link/rx/max_message_size"
+    for settings in (
+        ZenohSettings(),
+        ZenohSettings(mode="router", connect=(), listen=("tcp/127.0.0.1:1",)),
+    ):
+        assert json.loads(build_config(settings).get_json(path)) == MAX_MESSAGE_BYTES < 2**25
