@@ -51,6 +51,7 @@ from services.coordinator.science.realtime import CompensatedTracker, RealtimeRe
 from services.coordinator.science.studies import STUDIES
 from shared import keys
 from shared.codec import DecodeError, decode, encode
+from shared.errors import FlextrackError
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
@@ -60,6 +61,7 @@ from shared.messages import (
     FeedforwardSample,
     InfoRequest,
     JointState,
+    ModelInfo,
     ResetRequest,
     StreamSample,
     TeleopInfo,
@@ -829,26 +831,6 @@ def run_teleop_study(
     settle(env, arm.home)
     rt = getattr(ctx, "rt_priority", 0) or None
     compensated = _probed_compensated_run(env, script, gain, lookahead, slack, rt, log)
-    env.robot.reset(arm.home)
-    stream, index = compensated.desired_stream, compensated.stream_index
-    baseline = run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
-    runs = {"baseline": baseline}
-    log("teleop: replaying the baseline again (the run-to-run noise floor)")
-    env.robot.reset(arm.home)
-    runs[FLOOR_REPEAT] = run_baseline_replay(
-        env, stream, gain, lookahead, slack, stream_index=index
-    )
-    if "linear" in env.inference.info().models:
-        # The linear FIR sees the same centred window as the streaming BRNN, so filtering the
-        # recorded stream whole and replaying it with the same delayed reference is what a
-        # streamed linear filter would have commanded.
-        log("teleop: replaying with the linear FIR baseline")
-        q_f = env.inference.filter(compensated.desired_stream, model="linear").feedforward
-        env.robot.reset(arm.home)
-        runs["linear"] = run_baseline_replay(
-            env, stream, gain, lookahead, slack, feedforward=q_f, stream_index=index
-        )
-    runs["brnn_realtime"] = compensated
     provenance = {
         "gain": gain,
         "script": _shown(script_path or DEFAULT_SCRIPT),
@@ -859,7 +841,89 @@ def run_teleop_study(
         "reference_delay_ms": delay * 1e3 / RATE_HZ,
         "control_law": compensated.mode,
     }
+    if (gone := inference_gone(env)) is not None:
+        why = f"the inference service stopped answering during the compensated run ({gone})"
+        return partial_teleop_study(compensated, gain, provenance, why, log)
+    runs: dict[str, RealtimeRun] = {}
+    try:
+        env.robot.reset(arm.home)
+        stream, index = compensated.desired_stream, compensated.stream_index
+        runs["baseline"] = run_baseline_replay(env, stream, gain, lookahead, slack,
+                                               stream_index=index)  # fmt: skip
+        log("teleop: replaying the baseline again (the run-to-run noise floor)")
+        env.robot.reset(arm.home)
+        runs[FLOOR_REPEAT] = run_baseline_replay(
+            env, stream, gain, lookahead, slack, stream_index=index
+        )
+        _linear_replay(env, compensated, runs, gain, lookahead, slack, log)
+    except FlextrackError as exc:
+        return partial_teleop_study(compensated, gain, provenance, f"a replay failed: {exc}", log)
+    runs["brnn_realtime"] = compensated
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
+
+
+def _linear_replay(
+    env: Live,
+    compensated: RealtimeRun,
+    runs: dict[str, RealtimeRun],
+    gain: float,
+    lookahead: int,
+    slack: int,
+    log: Callable[[str], None],
+) -> None:
+    """The linear FIR baseline, when inference has one: it sees the same centred window as
+    the streaming BRNN, so filtering the recorded stream whole and replaying it with the same
+    delayed reference is what a streamed linear filter would have commanded. Skipped with a
+    line when inference stopped answering after the compensated run."""
+    try:
+        if "linear" not in env.inference.info().models:
+            return
+        log("teleop: replaying with the linear FIR baseline")
+        q_f = env.inference.filter(compensated.desired_stream, model="linear").feedforward
+    except FlextrackError as exc:
+        log(f"teleop: linear FIR replay skipped: the inference service did not answer ({exc})")
+        return
+    env.robot.reset(load_arm().home)
+    runs["linear"] = run_baseline_replay(
+        env, compensated.desired_stream, gain, lookahead, slack, feedforward=q_f,
+        stream_index=compensated.stream_index,
+    )  # fmt: skip
+
+
+PARTIAL_STUDY = "teleop_partial"  # a study that stopped after its compensated run: saved under
+# this name, so `report` never takes it for the whole study (it runs `teleop` again)
+
+
+def inference_gone(env: Live, timeout_s: float = 2.0) -> str | None:
+    """None while the inference service answers its info endpoint, else why not."""
+    msg = InfoRequest(seq=1, stamp=now())
+    try:
+        request(env.node.session, keys.inference_info(env.robot.robot), msg, ModelInfo, timeout_s)
+    except FlextrackError as exc:
+        return str(exc)
+    return None
+
+
+def partial_teleop_study(
+    compensated: RealtimeRun,
+    gain: float,
+    provenance: dict,
+    why: str,
+    log: Callable[[str], None],
+) -> StudyResult:
+    """The compensated run alone, marked partial (`provenance["partial"]`, the run's notes),
+    under PARTIAL_STUDY: what was recorded is kept when the replays cannot run."""
+    compensated.ended = f"{compensated.ended}; partial: {why}".lstrip("; ")
+    study = teleop_study({"brnn_realtime": compensated}, gain, {**provenance, "partial": why},
+                         STUDIES["teleop"].title + " (partial: compensated run only)")  # fmt: skip
+    study.name = PARTIAL_STUDY
+    study.runs["brnn_realtime"].notes["partial"] = why
+    log(
+        f"teleop: {why}; kept the compensated run ({len(compensated.record.command)} ticks, "
+        f"{sum(compensated.record.fallback)} fallback ticks) as study {PARTIAL_STUDY}, marked "
+        "partial; baseline replay skipped: run the teleop study again once the services are back"
+    )
+    return study
 
 
 def _probed_compensated_run(
