@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -51,6 +52,38 @@ _ARRAYS = ("q_d", "q", "applied")
 
 class DatasetError(FlextrackError, RuntimeError):
     """A dataset directory is missing, damaged, or does not match what the caller expects."""
+
+
+class DiskFull(FlextrackError, OSError):
+    """Too little free space for the work or the file about to be written."""
+
+
+FREE_SPACE_MARGIN = 64 * 1024 * 1024  # left free beyond what a write needs: logs, the OS
+
+
+def ensure_free_space(path: Path, need_bytes: int, what: str) -> None:
+    """Refuse, in one line, to start `what` when the filesystem holding `path` (or its
+    nearest existing parent) has less than `need_bytes` + a margin free: a full disk is found
+    before the work, not by the save at its end."""
+    where = Path(path).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if free < need_bytes + FREE_SPACE_MARGIN:
+        raise DiskFull(
+            f"{what}: {free / 1e6:.0f} MB free on the filesystem of {where}, need "
+            f"{(need_bytes + FREE_SPACE_MARGIN) / 1e6:.0f} MB; free some space first"
+        )
+
+
+def clean_temporaries(directory: Path, pattern: str = "*.tmp") -> int:
+    """Remove the temporaries (`pattern`) that atomic_write leaves in `directory` when its
+    process is killed mid-write; returns how many. Call it where nobody else is writing the
+    same files (a dataset at collect start, a checkpoint before it is saved again)."""
+    stale = list(Path(directory).glob(pattern)) if Path(directory).is_dir() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return len(stale)
 
 
 @dataclass(frozen=True)
@@ -125,6 +158,12 @@ class Dataset:
         self.robot = RobotRecord(**{**meta["robot"], **_tuples(meta["robot"])})
         self.items = [TrajectoryRecord(**t) for t in meta["trajectories"]]
         self._kinds = {t.id: t.kind for t in self.items}
+        r, J = self.robot, len(self.robot.joint_names)
+        if J == 0 or not len(r.lower) == len(r.upper) == len(r.velocity_limit) == J:
+            raise TypeError(
+                f"robot has {J} joint names but {len(r.lower)} lower, {len(r.upper)} upper, "
+                f"{len(r.velocity_limit)} velocity limits"
+            )
 
     # ---------------------------------------------------------------- create / open
 
@@ -260,19 +299,82 @@ class Dataset:
         if fl.shape != (n,):
             raise DatasetError(f"{tid}: flags must be ({n},), got {fl.shape}")
         path = self._path(tid)
+        ensure_free_space(path.parent, sum(v.nbytes for v in arrays.values()) + fl.nbytes,
+                          f"writing trajectory {tid}")  # fmt: skip
         atomic_write(path, lambda f: np.savez(f, flags=fl, **arrays))
         return path
+
+    def _read(self, tid: str) -> dict[str, np.ndarray] | str:
+        """The file's arrays, checked against the meta (names, shapes, dtypes, finite), or
+        what is wrong with it, in a few words."""
+        J = len(self.robot.joint_names)
+        try:
+            with np.load(self._path(tid), allow_pickle=False) as z:
+                absent = [k for k in (*_ARRAYS, "flags") if k not in z.files]
+                if absent:
+                    return f"has no {', '.join(absent)}"
+                arrays = {k: z[k] for k in (*_ARRAYS, "flags")}
+        except FileNotFoundError:
+            raise
+        except Exception as e:  # zipfile, zlib, numpy: truncated, bad CRC, not an npz
+            return f"does not open ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+        n = len(arrays["q_d"])
+        for k in _ARRAYS:
+            v = arrays[k]
+            if v.dtype != np.float64:
+                return f"{k} is {v.dtype}, not float64"
+            if v.shape != (n, J) or n == 0:
+                return f"{k} has shape {v.shape}, meta.json names {J} joints ({n} rows in q_d)"
+            if not np.isfinite(v).all():
+                return f"{k} contains NaN/inf"
+        if arrays["flags"].shape != (n,) or arrays["flags"].dtype.kind not in "iu":
+            return (
+                f"flags has shape {arrays['flags'].shape} {arrays['flags'].dtype}, want ({n},) int"
+            )
+        return arrays
+
+    def problem(self, tid: str) -> str | None:
+        """What is wrong with trajectory `tid`'s file (None: it is sound, or not there)."""
+        try:
+            read = self._read(tid)
+        except FileNotFoundError:
+            return None
+        return read if isinstance(read, str) else None
+
+    def set_aside_damaged(self) -> list[tuple[str, str]]:
+        """Check every collected file (opens, arrays present, shapes against the meta's
+        joints, dtypes, finite) and rename each bad one to `<id>.npz.damaged`, so it counts
+        as missing and is collected again. Returns (path, problem) of each, for one line
+        apiece."""
+        bad = []
+        for tid in self.completed():
+            why = self.problem(tid)
+            if why is not None:
+                path = self._path(tid)
+                os.replace(path, path.with_name(path.name + ".damaged"))
+                bad.append((str(path), why))
+        return bad
+
+    def verify(self) -> None:
+        """Raise DatasetError, in one line naming the file and the problem, for the first
+        collected trajectory that is not sound (the trainer's check before it starts)."""
+        for tid in self.completed():
+            why = self.problem(tid)
+            if why is not None:
+                raise DatasetError(
+                    f"{self._path(tid)} {why}: rerun `flextrack collect` on this dataset to "
+                    "collect it again"
+                )
 
     def load(self, tid: str) -> TrajectoryData:
         path = self._path(tid)
         try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in (*_ARRAYS, "flags")}
-        except FileNotFoundError as e:
-            raise DatasetError(f"trajectory {tid} has not been collected ({path})") from e
-        except Exception as e:
-            raise DatasetError(f"{path} is damaged: {e}") from e
-        return TrajectoryData(tid, self._kinds.get(tid, "?"), **arrays)
+            read = self._read(tid)
+        except FileNotFoundError:
+            raise DatasetError(f"trajectory {tid} has not been collected ({path})") from None
+        if isinstance(read, str):
+            raise DatasetError(f"{path} {read}")
+        return TrajectoryData(tid, self._kinds.get(tid, "?"), **read)
 
     def load_arrays(self, ids: list[str] | None = None) -> list[TrajectoryData]:
         """Every collected trajectory (or those of `ids`), in plan order."""
@@ -291,10 +393,7 @@ class Dataset:
 
     def clean_temporaries(self) -> int:
         """Remove leftovers of writes interrupted by a crash; returns how many."""
-        stale = list((self.root / "trajectories").glob("*.tmp"))
-        for p in stale:
-            p.unlink(missing_ok=True)
-        return len(stale)
+        return clean_temporaries(self.root / "trajectories")
 
 
 def _tuples(robot: dict) -> dict:

@@ -42,7 +42,7 @@ from torch import Tensor, nn
 
 from services.inference.fused_gru import gru_sequence
 from services.inference.memory import check_taus, with_memory, with_memory_torch
-from shared.dataset import atomic_write
+from shared.dataset import atomic_write, clean_temporaries, ensure_free_space
 
 CHECKPOINT_FORMAT = "flextrack-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -423,7 +423,8 @@ class CheckpointMeta:
 
 def save_checkpoint(path: str | Path, model: _WindowModel, meta: CheckpointMeta) -> Path:
     """Write weights + meta atomically (tmp file in the same directory, then os.replace), so a
-    reader never sees half a checkpoint."""
+    reader never sees half a checkpoint. Raises DiskFull (one line) before writing when the
+    disk cannot hold it, and removes this checkpoint's temporaries left by a killed save."""
     path = Path(path)
     if meta.config != model.config:
         raise ValueError(f"meta.config {meta.config} does not match the model's {model.config}")
@@ -439,6 +440,10 @@ def save_checkpoint(path: str | Path, model: _WindowModel, meta: CheckpointMeta)
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
+    # a save killed mid-write (kill -9) leaves <name>.XXXX.tmp: this one replaces it
+    clean_temporaries(path.parent, f"{path.name}.*.tmp")
+    size = sum(t.numel() * t.element_size() for t in payload["state_dict"].values())
+    ensure_free_space(path.parent, 2 * size + 1024 * 1024, f"saving checkpoint {path}")
     atomic_write(path, lambda f: torch.save(payload, f))
     return path
 

@@ -67,7 +67,7 @@ from services.inference.models import (
     build_model,
     save_checkpoint,
 )
-from shared.dataset import Dataset, DatasetError, TrajectoryData
+from shared.dataset import Dataset, DatasetError, DiskFull, TrajectoryData, ensure_free_space
 from shared.robot_description import load_arm
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters (malloc.h)
@@ -463,12 +463,10 @@ def main(argv: list[str] | None = None) -> int:
     arm = load_arm()
     try:
         dataset = Dataset.open(args.dataset, expect_arm_fingerprint=arm.fingerprint())
-        if len(dataset.completed()) < 2:
-            raise DatasetError(
-                f"{args.dataset} has {len(dataset.completed())} collected trajectories; "
-                "training needs at least 2 (one is held out): run `flextrack collect`"
-            )
-    except DatasetError as e:
+        check_dataset(dataset, tuple(arm.joint_names))
+        out = args.out or Path("runs/models") / f"{args.kind}.pt"
+        ensure_free_space(out.parent, CHECKPOINT_ROOM, f"training {args.kind} into {out}")
+    except (DatasetError, DiskFull) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if args.kind == "linear":
@@ -492,8 +490,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     progress = "lines" if args.progress_lines else not args.quiet
     result = train(dataset, cfg, tc, progress=progress)
-    out = args.out or Path("runs/models") / f"{args.kind}.pt"
-    save_checkpoint(out, result.model, result.meta)
+    try:
+        save_checkpoint(out, result.model, result.meta)
+    except DiskFull as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     m = result.meta
     summary = {
         "kind": args.kind, "checkpoint": str(out), "parameters": m.parameters,
@@ -512,6 +513,27 @@ def main(argv: list[str] | None = None) -> int:
             f"{m.baseline_test_mse:.3e}), train MSE {m.train_mse:.3e} rad²"
         )
     return 0 if math.isfinite(m.test_mse) else 1
+
+
+CHECKPOINT_ROOM = 32 * 1024 * 1024  # a checkpoint (paper size: ~1 MB) and its temporary
+
+
+def check_dataset(dataset: Dataset, joint_names: tuple[str, ...]) -> None:
+    """Refuse, in one line naming the file and the problem, a dataset the trainer cannot
+    use: too few trajectories, joint names other than the arm's, a file that does not open
+    or whose arrays disagree with its meta.json (before any training time is spent)."""
+    done = dataset.completed()
+    if len(done) < 2:
+        raise DatasetError(
+            f"{dataset.root} has {len(done)} collected trajectories; "
+            "training needs at least 2 (one is held out): run `flextrack collect`"
+        )
+    if dataset.robot.joint_names != joint_names:
+        raise DatasetError(
+            f"{dataset.root / 'meta.json'} names joints {list(dataset.robot.joint_names)}, "
+            f"this arm's are {list(joint_names)}"
+        )
+    dataset.verify()
 
 
 def _fit_linear(args: argparse.Namespace, dataset: Dataset) -> int:

@@ -25,7 +25,13 @@ from services.coordinator.runs.collect import collect
 from services.coordinator.runs.training import TrainingJob, run_training_job
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.manipulability import plot_manipulability
-from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
+from shared.dataset import (
+    Dataset,
+    DatasetError,
+    RobotRecord,
+    TrajectoryRecord,
+    ensure_free_space,
+)
 from shared.robot_description import load_arm
 from shared.transport import ServiceWatcher
 
@@ -87,10 +93,17 @@ def collect_cmd(
     counts = {"n_random": n_random, "n_sinusoid": n_sinusoid, "n_segments": n_segments}
     spec, ds = _training_set(root, arm, counts, length, seed)
     items, params = spec.items(), spec.params
+    ds.clean_temporaries()
+    for path, why in ds.set_aside_damaged():
+        console.print(
+            f"[yellow]dataset: {path} {why}: set aside (.damaged), collecting it again[/]"
+        )
     todo = ds.missing()
     console.print(f"dataset {root}: {len(items) - len(todo)}/{len(items)} already collected")
     if not todo:
         return
+    per_trajectory = length * (3 * len(arm.joint_names) + 1) * 8  # q_d, q, applied, flags
+    ensure_free_space(root, len(todo) * per_trajectory, f"collecting {len(todo)} trajectories")
     by_id = {i.id: i for i in items}
     with connect_robots(ctx.obj, min_count=emulators) as robots:
         console.print(f"collecting on {len(robots)} robot(s): {[r.robot for r in robots]}")

@@ -121,6 +121,8 @@ class CollectReport:
     retired: list[str] = field(default_factory=list)  # endpoints that stopped being used
     per_endpoint: dict[str, int] = field(default_factory=dict)  # trajectories per endpoint
     interrupted: bool = False  # Ctrl-C (or KeyboardInterrupt from an endpoint)
+    damaged: list[tuple[str, str]] = field(default_factory=list)  # (file, problem) of each
+    # file on disk that failed its check and was set aside to be collected again
     seconds: float = 0.0  # wall time of this run
 
     @property
@@ -191,9 +193,10 @@ class _Collection:
         self.dataset, self.get, self.robots = dataset, get, robots
         self.max_attempts, self.max_endpoint_failures = max_attempts, max_endpoint_failures
         dataset.clean_temporaries()
+        damaged = dataset.set_aside_damaged()  # a damaged file is collected again
         self.todo = dataset.missing()
         self.report = CollectReport(
-            total=len(dataset.items), skipped=len(dataset.items) - len(self.todo)
+            total=len(dataset.items), skipped=len(dataset.items) - len(self.todo), damaged=damaged
         )
         self.J = len(dataset.robot.joint_names)
         self.rate_hz = float(dataset.meta["rate_hz"])
