@@ -36,6 +36,12 @@ import numpy as np
 
 from shared.messages import FLAG_CLAMPED, FLAG_RATE_LIMITED, FLAG_STALE_DROPPED, FLAG_WATCHDOG_HOLD
 
+# A command's seq may run at most this far past the last one: a client's counter moves by one
+# per command (a jump is commands lost on the way, a few at most). One far jump taken as the
+# new last seq would make every later command of the stream stale until a reset or a hold.
+MAX_SEQ_JUMP = 1_000_000
+SEQ_LIMIT = 2**63  # seq is an int64 on the wire and in every log
+
 
 class CommandRejected(ValueError):
     """A command that must never reach the robot (wrong length, NaN, inf)."""
@@ -105,6 +111,8 @@ class CommandFilter:
     ) -> bool:
         """Offer a command; False if it was dropped as stale. `now` (s) feeds the watchdog."""
         q = self.validate(position)
+        if seq is not None:
+            self._check_seq(seq)
         if seq is not None and self.last_seq is not None and seq <= self.last_seq:
             self._stale_pending = True
             return False
@@ -117,6 +125,17 @@ class CommandFilter:
         self.last_command_time = now
         self.holding = False
         return True
+
+    def _check_seq(self, seq: int) -> None:
+        """CommandRejected for a seq out of int64 or too far past the last one (it would
+        make the stream's later commands stale), leaving the last seq as it was."""
+        if not 0 <= seq < SEQ_LIMIT:
+            raise CommandRejected(f"seq {seq} is outside 0..2^63-1")
+        if self.last_seq is not None and seq - self.last_seq > MAX_SEQ_JUMP:
+            raise CommandRejected(
+                f"seq {seq} jumps {seq - self.last_seq} past the last one ({self.last_seq}); "
+                f"at most {MAX_SEQ_JUMP}"
+            )
 
     def step(self, now: float | None = None) -> Applied:
         """The setpoint for this tick. `now` (s) enables the watchdog (real-time mode)."""

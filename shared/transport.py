@@ -544,6 +544,7 @@ def request(
     opts: dict[str, Any] = {}
     if realtime:
         opts = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+    t0 = time.monotonic()
     replies = session.get(key, payload=encode(msg), timeout=timeout, **opts)
     for reply in replies:
         if reply.ok is not None:
@@ -555,6 +556,12 @@ def request(
         except DecodeError:
             raise RemoteError(key, "error", raw.decode(errors="replace")) from None
         raise RemoteError(key, err.code, err.message)
+    waited = time.monotonic() - t0
+    if waited < 0.9 * timeout:  # the query ended early: nobody (any more) serves the key
+        raise NoReply(
+            f"no reply from {key}: the query ended after {waited:.1f} s of the {timeout:g} s "
+            "allowed (the service is not running, or it went away mid-request)"
+        )
     raise NoReply(f"no reply from {key} within {timeout} s (is the service running?)")
 
 

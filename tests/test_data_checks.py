@@ -152,3 +152,27 @@ def test_a_killed_checkpoint_save_leaves_no_temporary_behind(tmp_path) -> None:
     save_checkpoint(tmp_path / "forward.pt", model, _meta(model))
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == ["forward.pt", "inverse.pt.x7.tmp"]  # only this checkpoint's are its own
+
+
+def test_an_emulator_that_dies_mid_request_is_reported_as_gone_at_once(tmp_path) -> None:
+    """Its query ends without a reply in about a second; collect says the endpoint is gone
+    (its token went with it), not "no reply within 600 s"."""
+    import time
+
+    ds, q_d = _create(tmp_path / "ds")
+    gone = {"dead": False}
+
+    class Dies(FakeRobot):
+        def run_trajectory(self, command, start=None, reset=True):
+            if len(self.calls) >= 1:
+                gone["dead"] = True
+                raise TimeoutError("no reply from x/robot/trajectory within 600.0 s")
+            return super().run_trajectory(command, start, reset)
+
+    t0 = time.monotonic()
+    report = collect(ds, q_d, [Dies("dying")], progress=False, max_endpoint_failures=1,
+                     alive=lambda _r: not gone["dead"])  # fmt: skip
+    assert time.monotonic() - t0 < 5
+    why = report.failures[0].error
+    assert why.startswith("EndpointLost: endpoint no longer announced") and "died" in why
+    assert report.retired == ["dying"]

@@ -151,3 +151,16 @@ def test_sequence_restarts_once_per_hold_and_old_stream_packets_stay_dropped(fil
     assert filt.submit(ARM.home, seq=1, now=0.38)
     _, flags, seq = filt.step(now=0.39)  # Applied also unpacks as a tuple
     assert seq == 1 and not flags & FLAG_STALE_DROPPED
+
+
+@pytest.mark.parametrize("huge", [2**63, 2**63 - 1, 10**12])
+def test_one_far_seq_never_makes_later_commands_stale(filt, huge):
+    """Issue 25: one step with seq 2^63 made every later step of that client stale."""
+    assert filt.submit(ARM.home, seq=1) and filt.submit(ARM.home, seq=2)
+    with pytest.raises(CommandRejected, match=f"seq {huge} "):
+        filt.submit(ARM.home, seq=huge)
+    assert filt.last_seq == 2
+    assert filt.submit(ARM.home + 0.01, seq=3)  # the stream goes on
+    assert filt.step().command_seq == 3
+    with pytest.raises(CommandRejected, match="outside"):
+        filt.submit(ARM.home, seq=-1)

@@ -100,8 +100,26 @@ def _run_watched(
         if time.monotonic() > limit:
             raise TimeoutError(f"no reply within its {deadline_s:.1f} s deadline")
     if "err" in box:
-        raise box["err"]  # type: ignore[misc]
+        err = box["err"]
+        # a query that ended without a reply: the robot died mid-request (its token goes a
+        # moment later), which is what to say, not the request's "no reply within 600 s"
+        if isinstance(err, TimeoutError) and _gone(alive, min(1.0, deadline_s), poll_s):
+            raise EndpointLost(
+                f"endpoint no longer announced (liveliness token gone): it died mid-trajectory "
+                f"({err})"
+            ) from err
+        raise err  # type: ignore[misc]
     return box["ok"]
+
+
+def _gone(alive: Callable[[], bool], grace_s: float, poll_s: float) -> bool:
+    """Does `alive()` turn False within `grace_s`?"""
+    end = time.monotonic() + grace_s
+    while alive():
+        if time.monotonic() >= end:
+            return False
+        time.sleep(poll_s / 2)
+    return True
 
 
 @dataclass
