@@ -25,6 +25,7 @@ from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.messages import JointState, RobotInfo, TrajectoryResponse
 
 
@@ -76,3 +77,35 @@ def state_losses(log: list[tuple[float, JointState]]) -> tuple[int, int, list[fl
             missed += tick_gap - seq_gap
             missed_at.append(arrival)
     return lost, missed, missed_at
+
+
+class ImplausibleEndpoint(FlextrackError, RuntimeError):
+    """A robot endpoint whose replies contradict what it claims to be (a fake announced
+    under a robot id, or a broken bridge): nothing it sends may be recorded."""
+
+
+# A flexible-joint arm lags its command: its measured q one tick after a moving setpoint is
+# never that setpoint (the emulator: 1-3 mrad behind at the slowest training motion; a real
+# Baxter more). A reply with q == q_c on most of its moving rows is not a robot but an echo.
+LAG_MOVING_RAD = 1e-4  # a row moves when its setpoint moved this much since the last row
+LAG_EQUAL_RAD = 1e-7  # q within this of the setpoint is "equal"
+LAG_MIN_ROWS = 10  # fewer moving rows say nothing
+
+
+def lag_contradiction(applied: np.ndarray, measured: np.ndarray) -> str | None:
+    """Why a lockstep reply (row i: q one tick after setpoint row i) cannot come from an arm
+    that must lag, or None: q equal to the setpoint on most rows where the setpoint moves."""
+    applied, measured = np.asarray(applied, float), np.asarray(measured, float)
+    if applied.shape != measured.shape or applied.ndim != 2 or len(applied) < 2:
+        return None
+    moving = np.abs(np.diff(applied, axis=0)).max(axis=1) > LAG_MOVING_RAD
+    if moving.sum() < LAG_MIN_ROWS:
+        return None
+    equal = np.abs(measured[1:] - applied[1:]).max(axis=1) < LAG_EQUAL_RAD
+    hits = int((equal & moving).sum())
+    if hits * 2 <= moving.sum():
+        return None
+    return (
+        f"measured q equals the setpoint on {hits} of {int(moving.sum())} moving rows: a "
+        "flexible-joint arm must lag its command"
+    )

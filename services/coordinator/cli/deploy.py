@@ -28,6 +28,7 @@ from rich.console import Console
 from rich.table import Table
 
 from services.coordinator.cli.output import JSON, fail, out, print_json
+from services.coordinator.clients.robot import endpoint_identity_problem
 from services.coordinator.context import CliContext
 from services.coordinator.orchestration.launcher import EMULATOR, EmbeddedServices, load_compose
 from services.coordinator.orchestration.procs import (
@@ -40,6 +41,7 @@ from shared import keys, transport
 from shared.codec import DecodeError
 from shared.health import probe_router
 from shared.messages import InfoRequest, ModelInfo, RobotInfo, TeleopInfo
+from shared.robot_description import LIMBS, load_arm
 
 commands = typer.Typer()
 console = out  # this module's tables and listings go to stdout
@@ -98,6 +100,10 @@ def service_health(session: Any, service: str, robot: str) -> str:
             info = transport.request(
                 session, keys.robot_info(robot), ask, RobotInfo, INFO_TIMEOUT_S
             )
+            # a fake or old endpoint under this id is not healthy, whatever else it says
+            problems = [endpoint_identity_problem(info, load_arm(limb=limb)) for limb in LIMBS]
+            if all(problems):
+                return f"[red]refused: {problems[0]}"
             p = info.parameters
             parts = [str(p.get("mode", info.kind))]
             if "tick_jitter_p99_ms" in p:
@@ -194,7 +200,6 @@ def check_robot(
         results_json,
         run_conformance,
     )
-    from shared.robot_description import LIMBS, load_arm
 
     cli: CliContext = ctx.obj
     robot_id = robot or cli.robot

@@ -16,6 +16,7 @@ robot commanded by someone else refuses with code "busy".
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -38,7 +39,8 @@ from shared.messages import (
     TrajectoryResponse,
     now,
 )
-from shared.robot_description import load_arm
+from shared.robot import ImplausibleEndpoint, lag_contradiction
+from shared.robot_description import ArmDescription, load_arm
 from shared.transport import Node, declare_commander, discover, new_client_id, request
 
 
@@ -48,6 +50,29 @@ class RobotMismatch(FlextrackError, RuntimeError):
 
 class CommandRefused(FlextrackError, RuntimeError):
     """The robot's command lease is held by another client: our commands do not count."""
+
+
+# What a robot endpoint's info must carry to say who it is. "instance" joins once RobotInfo
+# has it (the robot endpoint core, issue 24): a field the message has must not be empty.
+IDENTITY_FIELDS = ("fingerprint", "instance")
+
+
+def endpoint_identity_problem(info: RobotInfo, arm: ArmDescription) -> str | None:
+    """Why a robot endpoint may not be driven or recorded from (None: it may): its info
+    lacks an identity field, or it drives another arm than the local description."""
+    has = {f.name for f in dataclasses.fields(info)}
+    missing = [f for f in IDENTITY_FIELDS if f in has and not getattr(info, f)]
+    if missing:
+        return (
+            f"its info carries no {' or '.join(missing)}: refusing an endpoint that does not "
+            "say which arm it drives (an old or a fake endpoint?)"
+        )
+    if tuple(info.joint_names) != tuple(arm.joint_names) or info.fingerprint != arm.fingerprint():
+        return (
+            f"drives {info.model} {info.joint_names} (fingerprint {info.fingerprint}); this "
+            f"build expects {arm.joint_names} (fingerprint {arm.fingerprint()})"
+        )
+    return None
 
 
 @dataclass
@@ -93,17 +118,12 @@ class RobotClient:
         return self._info
 
     def check_arm(self) -> RobotInfo:
-        """Refuse to drive an endpoint whose arm differs from the local robot description."""
+        """Refuse to drive an endpoint whose arm differs from the local robot description,
+        or whose info does not say which arm it drives and which instance it is."""
         info = self.info()
-        arm = load_arm()
-        if tuple(info.joint_names) != arm.joint_names or (
-            info.fingerprint and info.fingerprint != arm.fingerprint()
-        ):
-            raise RobotMismatch(
-                f"robot {self.robot!r} drives {info.model} {info.joint_names} "
-                f"(fingerprint {info.fingerprint}); this build expects {arm.joint_names} "
-                f"(fingerprint {arm.fingerprint()})"
-            )
+        problem = endpoint_identity_problem(info, load_arm())
+        if problem:
+            raise RobotMismatch(f"robot {self.robot!r}: {problem}")
         return info
 
     def set_feedforward_filter(self, spec: FeedforwardFilter) -> RobotInfo:
@@ -152,7 +172,7 @@ class RobotClient:
             reset=reset,
             client=self.commander_id(),
         )
-        return request(
+        resp = request(
             self.session,
             keys.robot_trajectory(self.robot),
             msg,
@@ -160,6 +180,13 @@ class RobotClient:
             self.trajectory_timeout,
             self.dims,
         )
+        contradiction = lag_contradiction(resp.applied, resp.position)
+        if contradiction:
+            raise ImplausibleEndpoint(
+                f"robot {self.robot!r}: its trajectory reply contradicts its info "
+                f"({contradiction}): refusing its data (a fake endpoint under this id?)"
+            )
+        return resp
 
     def send_command(self, command: np.ndarray, fallback: bool = False) -> int:
         """Real-time mode: publish one setpoint; returns its sequence number. `fallback`:

@@ -35,7 +35,7 @@ import numpy as np
 
 from shared.dataset import Dataset
 from shared.errors import FlextrackError
-from shared.robot import Robot
+from shared.robot import ImplausibleEndpoint, Robot, lag_contradiction
 
 
 @dataclass
@@ -244,12 +244,16 @@ class _Collection:
         )
         self.deadline.measured(duration, time.monotonic() - t0)
         q, applied, flags = _response_arrays(resp, len(q_d), self.J)
+        contradiction = lag_contradiction(q_d if applied is None else applied, q)
+        if contradiction:
+            raise ImplausibleEndpoint(f"{robot_id or 'endpoint'}: {contradiction}; not recorded")
         self.dataset.write(tid, q_d=q_d, q=q, applied=applied, flags=flags)
 
     def failed(self, name: str, tid: str, e: Exception, strikes: int) -> int:
         """Record a failed attempt and requeue (or give up on) its trajectory; the endpoint's
         strikes after it (a lost endpoint is retired at once: its work is requeued)."""
-        strikes = self.max_endpoint_failures if isinstance(e, EndpointLost) else strikes + 1
+        retire = isinstance(e, EndpointLost | ImplausibleEndpoint)  # no second chance
+        strikes = self.max_endpoint_failures if retire else strikes + 1
         with self.lock:
             self.report.failures.append(Failure(name, tid, f"{type(e).__name__}: {e}"))
             self.attempts[tid] = self.attempts.get(tid, 0) + 1
