@@ -25,7 +25,12 @@ from services.coordinator.results.report import gain_over_linear_line, study_tab
 from services.coordinator.results.study_store import load_study, save_study
 from services.coordinator.science import trajectories
 from services.coordinator.science.coupling import coupling_trajectory, peak_deviation, plot_coupling
-from services.coordinator.science.experiments import ExperimentConfig, StudyResult, run_study
+from services.coordinator.science.experiments import (
+    ExperimentConfig,
+    StudyInterrupted,
+    StudyResult,
+    run_study,
+)
 from services.coordinator.science.methods import REGISTRY, lockstep_methods, method_title
 from services.coordinator.science.studies import STUDIES, services_for
 from shared.robot_description import load_arm
@@ -103,23 +108,22 @@ def run_named_study(
 ) -> StudyResult:
     """Run a study and save it under WORKDIR/studies for `report`."""
     spec = STUDIES[known_study(name)]
-    if spec.realtime:
-        from services.coordinator.runs.teleop import run_teleop_study
+    try:
+        if spec.realtime:
+            from services.coordinator.runs.teleop import run_teleop_study
 
-        study = run_teleop_study(ctx, env, cfg.gain, log=console.print, script_path=teleop_script)
-    else:
-        arm = load_arm()
-        study = run_study(
-            name,
-            spec.title,
-            spec.desired(arm, samples),
-            env.robot,
-            env.inference,
-            arm,
-            cfg,
-            cartesian=spec.cartesian,
-            log=console.print,
-        )
+            study = run_teleop_study(ctx, env, cfg.gain, log=console.print,
+                                     script_path=teleop_script)  # fmt: skip
+        else:
+            arm = load_arm()
+            study = run_study(
+                name, spec.title, spec.desired(arm, samples), env.robot, env.inference, arm,
+                cfg, cartesian=spec.cartesian, log=console.print,
+            )  # fmt: skip
+    except StudyInterrupted as exc:  # nothing done is lost: saved under <name>_partial
+        exc.study.provenance.update(provenance)
+        path = save_study(exc.study, ctx.paths.studies)
+        raise StudyInterrupted(f"{exc}; kept in {path}", exc.study) from None
     study.provenance.update(provenance)
     save_study(study, ctx.paths.studies)
     return study

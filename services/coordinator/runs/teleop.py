@@ -45,7 +45,12 @@ from services.coordinator.clients.robot import CommandRefused
 from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
 from services.coordinator.runs.slack import resolve_slack
 from services.coordinator.science.control import TrackResult
-from services.coordinator.science.experiments import MethodRun, StudyResult
+from services.coordinator.science.experiments import (
+    MethodRun,
+    StudyInterrupted,
+    StudyResult,
+    interrupted,
+)
 from services.coordinator.science.metrics import noise_floor, tracking_error
 from services.coordinator.science.realtime import CompensatedTracker, RealtimeRecord
 from services.coordinator.science.studies import STUDIES
@@ -843,7 +848,7 @@ def run_teleop_study(
     }
     if (gone := inference_gone(env)) is not None:
         why = f"the inference service stopped answering during the compensated run ({gone})"
-        return partial_teleop_study(compensated, gain, provenance, why, log)
+        raise partial_teleop_study(compensated, gain, provenance, why, log)
     runs: dict[str, RealtimeRun] = {}
     try:
         env.robot.reset(arm.home)
@@ -857,7 +862,8 @@ def run_teleop_study(
         )
         _linear_replay(env, compensated, runs, gain, lookahead, slack, log)
     except FlextrackError as exc:
-        return partial_teleop_study(compensated, gain, provenance, f"a replay failed: {exc}", log)
+        why = f"a replay failed: {exc}"
+        raise partial_teleop_study(compensated, gain, provenance, why, log) from exc
     runs["brnn_realtime"] = compensated
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
 
@@ -890,10 +896,6 @@ def _linear_replay(
     )  # fmt: skip
 
 
-PARTIAL_STUDY = "teleop_partial"  # a study that stopped after its compensated run: saved under
-# this name, so `report` never takes it for the whole study (it runs `teleop` again)
-
-
 def inference_gone(env: Live, timeout_s: float = 2.0) -> str | None:
     """None while the inference service answers its info endpoint, else why not."""
     msg = InfoRequest(seq=1, stamp=now())
@@ -910,20 +912,19 @@ def partial_teleop_study(
     provenance: dict,
     why: str,
     log: Callable[[str], None],
-) -> StudyResult:
-    """The compensated run alone, marked partial (`provenance["partial"]`, the run's notes),
-    under PARTIAL_STUDY: what was recorded is kept when the replays cannot run."""
+) -> StudyInterrupted:
+    """The compensated run alone, marked partial, in a StudyInterrupted for the caller to
+    save (as teleop_partial): what was recorded is kept when the replays cannot run."""
     compensated.ended = f"{compensated.ended}; partial: {why}".lstrip("; ")
-    study = teleop_study({"brnn_realtime": compensated}, gain, {**provenance, "partial": why},
+    study = teleop_study({"brnn_realtime": compensated}, gain, provenance,
                          STUDIES["teleop"].title + " (partial: compensated run only)")  # fmt: skip
-    study.name = PARTIAL_STUDY
     study.runs["brnn_realtime"].notes["partial"] = why
     log(
-        f"teleop: {why}; kept the compensated run ({len(compensated.record.command)} ticks, "
-        f"{sum(compensated.record.fallback)} fallback ticks) as study {PARTIAL_STUDY}, marked "
-        "partial; baseline replay skipped: run the teleop study again once the services are back"
+        f"teleop: {why}; keeping the compensated run ({len(compensated.record.command)} ticks, "
+        f"{sum(compensated.record.fallback)} fallback ticks), marked partial; baseline replay "
+        "skipped: run the teleop study again once the services are back"
     )
-    return study
+    return interrupted(study, why)
 
 
 def _probed_compensated_run(

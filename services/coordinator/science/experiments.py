@@ -24,6 +24,7 @@ from services.coordinator.science.methods import (
     quiet,
 )
 from services.coordinator.science.metrics import TrackingError, noise_floor, tracking_error
+from shared.errors import FlextrackError
 from shared.robot import Robot
 from shared.robot_description import ArmDescription
 
@@ -75,6 +76,27 @@ def run_with_feedback(
     )
 
 
+PARTIAL = "_partial"  # suffix of a study saved when it stopped part-way (never reused whole)
+
+
+class StudyInterrupted(FlextrackError, RuntimeError):
+    """A study stopped part-way (a service died, a replay failed); `study` holds what was
+    done, named <name>_partial and marked in its provenance, for the caller to save."""
+
+    def __init__(self, message: str, study: StudyResult) -> None:
+        super().__init__(message)
+        self.study = study
+
+
+def interrupted(study: StudyResult, why: str) -> StudyInterrupted:
+    """`study` as it stands, renamed <name>_partial and marked `partial`, in the exception."""
+    study.name = study.name if study.name.endswith(PARTIAL) else study.name + PARTIAL
+    study.provenance["partial"] = why
+    done = ", ".join(study.runs) or "nothing"
+    return StudyInterrupted(f"study {study.name[: -len(PARTIAL)]} stopped: {why} (done: {done})",
+                            study)  # fmt: skip
+
+
 def run_study(
     name: str,
     title: str,
@@ -103,9 +125,12 @@ def run_study(
         title = method_title(method)
         log(f"{name}: {title}")
         t0 = time.perf_counter()
-        q_f, notes = inputs.compute(method)
-        seconds = time.perf_counter() - t0
-        result = run_with_feedback(robot, desired, q_f, cfg.gain)
+        try:
+            q_f, notes = inputs.compute(method)
+            seconds = time.perf_counter() - t0
+            result = run_with_feedback(robot, desired, q_f, cfg.gain)
+        except FlextrackError as exc:  # the methods done so far are kept
+            raise interrupted(study, f"{title}: {exc}") from exc
         if cartesian:
             error = tracking_error(tool_positions(arm, result.actual), desired_xyz)
             notes["joint_error"] = tracking_error(result.actual, desired).to_dict()
