@@ -188,3 +188,30 @@ def test_record_command_finishes_the_file_on_ctrl_c(network, tmp_path):
     assert proc.returncode == 0, stderr
     assert "JointState" in stdout  # the summary table
     assert len(_read_mcap(out)["/flextrack/obs/robot/state"]) > 0
+
+
+@pytest.mark.integration
+def test_a_sample_mcap_cannot_hold_never_ends_the_recording(network, tmp_path):
+    """A stamp of 1e300 (finite, so valid on the wire) overflows MCAP's 64-bit time: that
+    sample is counted, and the ones after it are still recorded (issue 25)."""
+    from shared.codec import encode
+    from shared.messages import InfoRequest
+
+    _settings, session = network
+    recorder = McapRecorder(session, tmp_path / "run.mcap", key="flextrack/rec/**")
+    time.sleep(0.5)
+    pub = session.declare_publisher("flextrack/rec/info")
+    pub.put(encode(InfoRequest(seq=1, stamp=1e300)))
+    for k in range(2, 6):
+        pub.put(encode(InfoRequest(seq=k, stamp=time.time())))
+    deadline = time.monotonic() + 5
+    while sum(recorder.counts.values()) < 4 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    recorder.close()
+    assert recorder.unwritable == 1
+    assert [m["seq"] for m in _read_mcap(tmp_path / "run.mcap")["/flextrack/rec/info"]] == [
+        2,
+        3,
+        4,
+        5,
+    ]

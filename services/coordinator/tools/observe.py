@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import queue
 import threading
 import time
@@ -33,6 +34,7 @@ from mcap.writer import Writer
 from shared import messages
 from shared.codec import DecodeError, decode, peek_type
 
+log = logging.getLogger("flextrack.record")
 MESSAGE_TYPES: dict[str, type] = {
     cls.SCHEMA_NAME: cls
     for cls in vars(messages).values()
@@ -142,6 +144,7 @@ class McapRecorder:
         self._channels: dict[tuple[str, str], int] = {}
         self.counts: Counter[tuple[str, str]] = Counter()
         self.undecodable = 0
+        self.unwritable = 0  # decoded samples MCAP refused (e.g. a stamp beyond its 64 bits)
         self._stop = threading.Event()
         self._samples = SampleQueue(session, key)
         self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
@@ -177,8 +180,15 @@ class McapRecorder:
     def _drain(self) -> None:
         while not self._stop.is_set() or not self._samples.queue.empty():
             sample = self._samples.get(timeout=0.1)
-            if sample is not None:
+            if sample is None:
+                continue
+            try:
                 self._write(sample)
+            except Exception as exc:  # one sample MCAP cannot hold must not end the recording
+                self.unwritable += 1
+                if self.unwritable in (1, 10, 100, 1000):
+                    log.warning("record: sample on %s not written (%d so far): %s: %s",
+                                sample.key, self.unwritable, type(exc).__name__, exc)  # fmt: skip
 
     def close(self) -> None:
         """Stop subscribing, write what is queued, finish the file (index, summary)."""
