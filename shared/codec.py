@@ -47,9 +47,10 @@ _ALLOWED_DTYPES = {
 
 
 # The largest legal size of each shape symbol on the wire when the receiver has not pinned it:
-# J joints (Baxter 7; the standard driver's two arms 14), N samples (10 min at 100 Hz; the
-# robot takes 10,000 ticks per trajectory, inference 20,000 samples per request).
-SYMBOL_BOUNDS = {"J": 32, "N": 60_000}
+# J joints (Baxter 7; the standard driver's two arms 14), N samples (the robot takes 10,000
+# ticks per trajectory, inference 20,000 samples per request; 30,000 leaves room for a larger
+# --max-samples within shared.transport.MAX_MESSAGE_BYTES).
+SYMBOL_BOUNDS = {"J": 32, "N": 30_000}
 NUMBER_BYTES = 16  # an int, float or bool field on the wire, with its key
 TEXT_BYTES = 16 * 1024  # a str or bytes field (ids, names, an error message)
 CONTAINER_BYTES = 64 * 1024  # a list or dict field (joint names, parameters, models)

@@ -144,8 +144,11 @@ REALTIME_TRANSPORT = {
 # The largest message any flextrack process takes from the network (Zenoh's default: 1 GiB).
 # The largest legal one is an ILC request at its cap, 2 x 20,000 x 7 doubles (2.2 MB), or a
 # trajectory reply, 3 x 10,000 x 7 (1.7 MB); a larger one is dropped by Zenoh while it is being
-# reassembled, at the router as at every service, so a 100 MB put costs no process 100 MB.
-MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+# reassembled, at the router as at every service, so a 100 MB put costs no process 100 MB. Every
+# message that reaches a service is then held against its key's own cap before it is copied
+# (shared.codec.max_bytes). Measured (bench hostile, 2026-12-19): with 16 MiB, 6 MB payloads
+# through the router left it 53 MB larger and the services 24-39 MB; the growth follows this cap.
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
 TRANSPORT_DEFAULTS = {**REALTIME_TRANSPORT, "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES}
 
 

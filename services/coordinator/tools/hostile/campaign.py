@@ -19,10 +19,21 @@ from services.coordinator.tools.hostile.common import (
     session,
     write_models,
 )
-from services.coordinator.tools.hostile.faults import phase_at_caps, phase_kill, phase_oversized
+from services.coordinator.tools.hostile.faults import (
+    LEASE_S,
+    phase_at_caps,
+    phase_kill,
+    phase_oversized,
+)
 from services.coordinator.tools.hostile.floods import phase_floods
 from services.coordinator.tools.hostile.fuzz import phase_fuzz, phase_wildcards
+from services.coordinator.tools.hostile.payloads import phase_payloads
 from services.coordinator.tools.hostile.report import Counts, check_services
+from services.coordinator.tools.hostile.trust import (
+    phase_fake_services,
+    phase_spoof,
+    phase_teleop_kill,
+)
 from shared.robot_description import load_arm
 from shared.transport import free_port, wait_for_service
 
@@ -38,7 +49,7 @@ def _start_services(procs: Processes, endpoint: str, models: Path) -> None:
 
 
 def _phases(s: zenoh.Session, endpoint: str, procs: Processes, arm, cfg: CampaignConfig,
-            workdir: Path, counts: Counts, log) -> None:  # fmt: skip
+            workdir: Path, models: Path, counts: Counts, log) -> None:  # fmt: skip
     """Every phase on the open router, the joint limits watched throughout."""
     watch = LimitWatch(s, [ROBOT, ROBOT2], arm.lower, arm.upper)
     try:
@@ -47,7 +58,13 @@ def _phases(s: zenoh.Session, endpoint: str, procs: Processes, arm, cfg: Campaig
         phase_floods(s, endpoint, cfg, counts, log)
         phase_oversized(s, arm, counts, log)
         phase_at_caps(s, arm, counts, log)
+        phase_payloads(s, procs, counts, log)
+        time.sleep(LEASE_S)  # the earlier phases' attacker held the lease of ROBOT
+        phase_fake_services(s, endpoint, arm, workdir, counts, log)
+        phase_spoof(s, endpoint, arm, counts, log)
         phase_kill(s, procs, arm, cfg, workdir, counts, log)
+        time.sleep(LEASE_S)
+        phase_teleop_kill(s, endpoint, procs, models, workdir, counts, log)
         time.sleep(0.5)
     finally:
         watch.close()
@@ -78,7 +95,7 @@ def run_campaign(
                                    ("inference", ROBOT), ("teleop", ROBOT)):  # fmt: skip
                 wait_for_service(s, service, robot, timeout=120)
             log(f"services up on {endpoint} after {time.monotonic() - t_start:.1f} s")
-            _phases(s, endpoint, procs, arm, cfg, workdir, counts, log)
+            _phases(s, endpoint, procs, arm, cfg, workdir, models, counts, log)
             check_services(s, procs, counts)
         finally:
             s.close()

@@ -19,6 +19,13 @@ class Counts:
     unauthorized_accepted: int = 0  # attacks a service acted on, or answered without refusal
     max_refusal_s: float = 0.0  # the slowest refusal of an over-cap request
     info_stall_s: float = 0.0  # the slowest info answer during the floods
+    max_decode_s: float = 0.0  # the slowest refusal of an oversized or deeply nested payload
+    memory_growth_mb: float = 0.0  # the largest growth of a service's memory after them
+    fake_service_used: int = 0  # trajectories recorded from, or health shown for, a fake robot
+    corrupt_kept: int = 0  # damaged files a resumed collection kept, or training took
+    runs_lost: int = 0  # runs whose recording was lost (inference killed mid teleop study)
+    spoofed_accepted: int = 0  # commands, trajectories, resets under a commander id read off
+    # the state stream that the robot applied (the unforgeable lease makes this 0)
     details: dict = field(default_factory=dict)
 
 
