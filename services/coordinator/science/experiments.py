@@ -139,7 +139,10 @@ def run_study(
         study.runs[method] = MethodRun(method, q_f, result, error, seconds, notes)
         log(f"{name}: {title}: mean l2 {error.mean_l2:.4f} {study.units}")
     if cfg.noise_floor and "baseline" in study.runs:
-        study.floor = _noise_floor(study, robot, arm, cfg, cartesian)
+        try:
+            study.floor = _noise_floor(study, robot, arm, cfg, cartesian)
+        except FlextrackError as exc:  # every method is done: keep them
+            raise interrupted(study, f"noise floor: {exc}") from exc
         log(f"{name}: noise floor: mean l2 {study.floor.mean_l2:.4f} {study.units}")
     return study
 
