@@ -166,7 +166,7 @@ def test_many_small_objects_under_the_cap_are_refused_by_count() -> None:
     assert len(raw) < codec.max_bytes(m.IlcRequest, {"J": 7})
     text, seconds, peak = _refusal(raw, m.IlcRequest, {"J": 7})
     assert f"more than {codec.MAX_OBJECTS} msgpack objects" in text
-    assert seconds < 0.05 and peak < 1.0
+    assert seconds < 0.25 and peak < 1.0  # ~2 ms quiet; the 2-core host is often loaded
 
 
 @pytest.mark.parametrize("depth", [codec.MAX_DEPTH + 1, 900, 100_000])
@@ -197,3 +197,11 @@ def test_encode_refuses_a_message_no_receiver_would_take() -> None:
     with pytest.raises(ValueError, match="over its cap"):
         encode(m.JointState(seq=1, stamp=0.0, tick=0, position=np.zeros(7), velocity=np.zeros(7),
                             applied=np.zeros(7), commander="x" * 100_000))  # fmt: skip
+
+
+def test_a_refusal_names_a_few_unknown_fields_and_counts_the_rest() -> None:
+    raw = _tamper(_cmd(np.zeros(7)), **{f"k{i:04d}": 0 for i in range(2000)})
+    with pytest.raises(DecodeError) as err:
+        decode(raw, m.JointCommand, dims={"J": 7})
+    text = str(err.value)
+    assert "'k0000'" in text and "and 1995 more" in text and len(text) < 200
