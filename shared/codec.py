@@ -346,7 +346,9 @@ def decode(data: bytes, cls: type[T], dims: dict[str, int] | None = None) -> T:
     kwargs: dict[str, Any] = {}
     unknown = set(body) - set(fields)
     if unknown:
-        raise DecodeError(f"{name}: unknown fields {sorted(unknown)}")
+        shown = sorted(map(str, unknown))
+        more = f" and {len(shown) - 5} more" if len(shown) > 5 else ""
+        raise DecodeError(f"{name}: unknown fields {shown[:5]}{more}")
     for fname, f in fields.items():
         if fname not in body:
             if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:

@@ -55,6 +55,7 @@ STREAM_RATE_LIMIT_HZ = 1000.0
 STREAM_QUEUE_DEPTH = 256
 RING_DEPTH = 4096  # Zenoh-side ring per subscription, in front of the per-key queues
 QUERY_QUEUE_DEPTH = 64  # queries waiting per queryable; the oldest are dropped beyond
+MAX_ERROR_CHARS = 2000  # of an ErrorReply's message (the rest is cut and counted)
 
 
 def is_concrete(key: str) -> bool:
@@ -453,6 +454,8 @@ class Node:
             self._reply_error(query, key, "internal", f"{type(exc).__name__}: {exc}")
 
     def _reply_error(self, query: zenoh.Query, key: str, code: str, message: str) -> None:
+        if len(message) > MAX_ERROR_CHARS:  # one line, and always within ErrorReply's cap
+            message = message[:MAX_ERROR_CHARS] + f"... ({len(message)} characters)"
         log.warning("%s: refused request: %s: %s", key, code, message)
         try:
             query.reply_err(

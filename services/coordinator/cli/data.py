@@ -21,7 +21,7 @@ import typer
 from rich.table import Table
 
 from services.coordinator.cli.output import JSON, console
-from services.coordinator.runs.collect import collect
+from services.coordinator.runs.collect import CollectReport, collect
 from services.coordinator.runs.training import TrainingJob, run_training_job
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.manipulability import plot_manipulability
@@ -70,6 +70,20 @@ def _training_set(
     return spec, ds
 
 
+def _left_to_collect(ds: Dataset, length: int, joints: int) -> list[str]:
+    """The ids still to collect, once every file on disk is checked (a damaged one is set
+    aside, and said, to be collected again) and the disk has room for them (DiskFull)."""
+    ds.clean_temporaries()
+    for path, why in ds.set_aside_damaged():
+        console.print(f"[yellow]dataset: {path} {why}: set aside (.damaged), collecting it again")
+    todo = ds.missing()
+    done = len(ds.items) - len(todo)
+    console.print(f"dataset {ds.root}: {done}/{len(ds.items)} already collected")
+    per_trajectory = length * (3 * joints + 1) * 8  # q_d, q, applied, flags
+    ensure_free_space(ds.root, len(todo) * per_trajectory, f"collecting {len(todo)} trajectories")
+    return todo
+
+
 @commands.command("collect")
 def collect_cmd(
     ctx: typer.Context,
@@ -93,17 +107,9 @@ def collect_cmd(
     counts = {"n_random": n_random, "n_sinusoid": n_sinusoid, "n_segments": n_segments}
     spec, ds = _training_set(root, arm, counts, length, seed)
     items, params = spec.items(), spec.params
-    ds.clean_temporaries()
-    for path, why in ds.set_aside_damaged():
-        console.print(
-            f"[yellow]dataset: {path} {why}: set aside (.damaged), collecting it again[/]"
-        )
-    todo = ds.missing()
-    console.print(f"dataset {root}: {len(items) - len(todo)}/{len(items)} already collected")
+    todo = _left_to_collect(ds, length, len(arm.joint_names))
     if not todo:
         return
-    per_trajectory = length * (3 * len(arm.joint_names) + 1) * 8  # q_d, q, applied, flags
-    ensure_free_space(root, len(todo) * per_trajectory, f"collecting {len(todo)} trajectories")
     by_id = {i.id: i for i in items}
     with connect_robots(ctx.obj, min_count=emulators) as robots:
         console.print(f"collecting on {len(robots)} robot(s): {[r.robot for r in robots]}")
@@ -116,6 +122,11 @@ def collect_cmd(
             )  # fmt: skip
         finally:
             watcher.close()
+    _print_collected(report)
+
+
+def _print_collected(report: CollectReport) -> None:
+    """Every failed attempt, the counts, and the exit status (130 interrupted, 1 unfinished)."""
     for f in report.failures:
         console.print(f"[yellow]failed[/] {f.trajectory} on {f.endpoint}: {f.error}")
     console.print(
