@@ -18,6 +18,9 @@ from shared.teleop_script import random_user_script, save_script
 from shared.transport import free_port
 
 REPO = Path(__file__).resolve().parents[1]
+# The toy demo is the suite's one long run (collection, 3 trainings, 4 studies): its fixture
+# needs more than the suite's 300 s per test on a loaded 2-core host.
+pytestmark = pytest.mark.timeout(900)
 
 
 @pytest.fixture(scope="module")
