@@ -1,7 +1,7 @@
 """`flextrack demo`: the whole pipeline, end to end, against live services.
 
     flextrack demo            # reduced scale, < 20 min on 2 cores
-    flextrack demo --full     # paper scale: 500 trajectories, 10000 iterations per model
+    flextrack demo --full     # paper scale: 500 + 100 segments trajectories, 10000 iterations
     flextrack demo --fresh    # redo every step instead of reusing what is on disk
 
 Steps: start (or reuse) the services; Fig. 2 coupling test; collect the training set on every
@@ -92,7 +92,7 @@ def _mark_trained(state_file: Path, kind: str, dataset_fp: str, iterations: int)
 def demo(
     ctx: typer.Context,
     full: bool = typer.Option(
-        False, "--full", help="paper scale (500 trajectories, 10000 iterations)"
+        False, "--full", help="paper scale (the paper's 500 trajectories + 100 segments, 10000 iterations)"
     ),
     fresh: bool = typer.Option(False, "--fresh", help="redo every step, reuse nothing"),
     emulators: int = typer.Option(2, help="emulator instances to start for data collection"),
