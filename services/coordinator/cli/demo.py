@@ -92,7 +92,9 @@ def _mark_trained(state_file: Path, kind: str, dataset_fp: str, iterations: int)
 def demo(
     ctx: typer.Context,
     full: bool = typer.Option(
-        False, "--full", help="paper scale (the paper's 500 trajectories + 100 segments, 10000 iterations)"
+        False,
+        "--full",
+        help="paper scale (the paper's 500 trajectories + 100 segments, 10000 iterations)",
     ),
     fresh: bool = typer.Option(False, "--fresh", help="redo every step, reuse nothing"),
     emulators: int = typer.Option(2, help="emulator instances to start for data collection"),
