@@ -91,11 +91,7 @@ def _mark_trained(state_file: Path, kind: str, dataset_fp: str, iterations: int)
 @commands.command()
 def demo(
     ctx: typer.Context,
-    full: bool = typer.Option(
-        False,
-        "--full",
-        help="paper scale (the paper's 500 trajectories + 100 segments, 10000 iterations)",
-    ),
+    full: bool = typer.Option(False, "--full", help="paper scale (500 + 100, 10000 iterations)"),
     fresh: bool = typer.Option(False, "--fresh", help="redo every step, reuse nothing"),
     emulators: int = typer.Option(2, help="emulator instances to start for data collection"),
     gain: float = typer.Option(ExperimentConfig.gain, "--gain", "-k", help="feedback gain k"),
