@@ -61,6 +61,11 @@ def robot_reset(robot: str) -> str:
     return _k(robot, "robot", "reset")
 
 
+def robot_lease(robot: str) -> str:
+    """Queryable, LeaseRequest -> LeaseGrant (the command lease's secret token)."""
+    return _k(robot, "robot", "lease")
+
+
 def robot_info(robot: str) -> str:
     """Queryable, InfoRequest -> RobotInfo."""
     return _k(robot, "robot", "info")

@@ -27,6 +27,8 @@ FLAG_STALE_STATE = 32  # the measurement is the previous tick's sample again (br
 FLAG_NOT_COMMANDER = 64  # a command from a client that does not hold the lease was refused
 FLAG_FEEDFORWARD_LINEAR = 128  # with FLAG_FEEDFORWARD_LATE: the q_f played was the robot's own
 # linear filter's (FeedforwardFilter) on the reference it holds, not the baseline q_f = q_d
+FLAG_FAULT = 256  # the robot is faulted (link lost, e-stop, disabled, error, stale state):
+# it refuses every command and holds; robot/info parameters["fault"] says why
 
 
 def now() -> float:
@@ -50,6 +52,7 @@ class JointCommand:
     position: np.ndarray = array_field(("J",))
     client: str = ""  # commander id ([A-Za-z0-9_-], <= 64 chars); "" is refused
     fallback: bool = False  # computed without q_f (baseline): FLAG_FEEDFORWARD_LATE on state
+    auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
 
 
 @message("JointState", 2)
@@ -83,6 +86,7 @@ class FeedforwardCommand:
     gain: float = 0.0  # k of the feedback term
     delay: int = 0  # playout delay: ticks from q_d(n)'s arrival to applying n (read at start)
     client: str = ""  # commander id for the command lease, as in JointCommand
+    auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
 
 
 @message("FeedforwardFilter", 1)
@@ -129,6 +133,7 @@ class TrajectoryRequest:
     start: np.ndarray | None = array_field(("J",), optional=True)
     reset: bool = True
     client: str = ""  # commander id: refused while another client holds the lease
+    auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
 
 
 @message("TrajectoryResponse", 1)
@@ -155,6 +160,31 @@ class ResetRequest:
     stamp: float
     position: np.ndarray | None = array_field(("J",), optional=True)
     client: str = ""  # commander id (robot/reset is refused while another holds the lease)
+    auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
+
+
+@message("LeaseRequest", 1)
+@dataclass
+class LeaseRequest:
+    """Claim (or, with the current `token`, renew) a robot's command lease for `client`
+    (shared/command_lease.py). Replied with a LeaseGrant, or ErrorReply "busy"."""
+
+    seq: int
+    stamp: float
+    client: str = ""  # the public commander label the states will show
+    token: str = ""  # the current grant's token, to renew it; "" for a new claim
+
+
+@message("LeaseGrant", 1)
+@dataclass
+class LeaseGrant:
+    """The secret that binds the lease to its claimant: only the claimant sees this reply."""
+
+    seq: int
+    stamp: float
+    client: str
+    token: str  # sign every command and commanding request with it
+    timeout_s: float = 1.0  # the lease lapses after this long without a command
 
 
 @message("InfoRequest", 1)
@@ -182,6 +212,8 @@ class RobotInfo:
     fingerprint: str = ""  # ArmDescription.fingerprint() of the arm it drives
     modes: list[str] = field(default_factory=list)  # "realtime", "step", "trajectory"
     parameters: dict = field(default_factory=dict)  # model parameters, str -> number/str/list
+    instance: str = ""  # the endpoint process's liveliness instance (keys.alive(...)): who
+    # answers; "" from an endpoint that cannot prove it is announced
 
 
 @message("TeleopInfo", 1)

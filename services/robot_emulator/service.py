@@ -9,6 +9,7 @@ Endpoints (keys in shared/keys.py, messages in shared/messages.py; J = 7 joints)
     robot_trajectory  queryable  TrajectoryRequest -> TrajectoryResponse  N ticks, lockstep
     robot_reset       queryable  ResetRequest -> JointState          rest at a pose
     robot_info        queryable  InfoRequest -> RobotInfo            names, limits, parameters
+    robot_lease       queryable  LeaseRequest -> LeaseGrant          the lease's secret token
 
 Modes. The simulation is one object guarded by one lock. It starts in mode "realtime": a
 drift-free 100 Hz wall-clock loop steps it and publishes `robot_state`; the newest
@@ -25,11 +26,10 @@ is an older one). Every command, including every trajectory row and every q_c of
 passes the same safety filter; bad requests get an ErrorReply and change
 nothing, and the service keeps running.
 
-One commander at a time (shared/command_lease.py): every command and every step,
-trajectory or reset request names its client; while one client holds the lease the
-others are refused (an ErrorReply with code "busy", FLAG_NOT_COMMANDER on the next state)
-and `JointState.commander` says who holds it. The service watches the commanders'
-liveliness tokens and frees the lease the moment its holder's token goes.
+The endpoint's shared rules (the keys, the command lease with its secret token, the pose
+policy, faults, state numbering, RobotInfo) are shared/robot_endpoint.py's `EndpointCore`,
+the same as the Robot Raconteur bridge's; this module supplies the motions (`play_*`,
+`take_*`) and the 100 Hz tick.
 
 Sequence numbers: within a session commands must have increasing `seq` (older or repeated
 ones are dropped and flagged). A session ends with a reset, a trajectory request with
@@ -54,9 +54,7 @@ import numpy as np
 
 from services.robot_emulator.config import EmulatorConfig
 from services.robot_emulator.sea_arm import SeaArm
-from shared import keys
 from shared.codec import encode
-from shared.command_lease import COMMANDER_SERVICE, CommandLease, NotCommander
 from shared.feedforward_mode import (
     FeedforwardPlayout,
     FeedforwardRejected,
@@ -65,7 +63,6 @@ from shared.feedforward_mode import (
 )
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
-    FLAG_NOT_COMMANDER,
     FeedforwardCommand,
     FeedforwardFilter,
     InfoRequest,
@@ -78,20 +75,21 @@ from shared.messages import (
     now,
 )
 from shared.periodic import LoopStats, run_periodic
+from shared.robot_endpoint import MAX_TRAJECTORY_TICKS, EndpointCore, serve_endpoint
 from shared.safety import CommandFilter, CommandRejected
-from shared.transport import Node, RequestRejected, ServiceInstance
+from shared.transport import Node, RequestRejected
 
 log = logging.getLogger("flextrack.robot_emulator")
 
-# Bounds of one request, so that no client holds the arm for long: 10,000 rows (100 s of motion;
-# the studies send 2500) take ~2.3 s at the 4400 rows/s measured by the issue's campaign. A
-# trajectory still running after REQUEST_BUDGET_S stops there with a clear error (code
-# "time_budget"), whatever its length: no request holds the arm longer (issue 12). At 2500 rows
-# that needs >= 500 rows/s, 1/9 of the measured speed. Others are told "busy" after BUSY_WAIT_S.
-MAX_TRAJECTORY_TICKS = 10_000
+# Bounds of one request, so that no client holds the arm for long: MAX_TRAJECTORY_TICKS
+# (10,000 rows, 100 s of motion; the studies send 2500) take ~2.3 s at the 4400 rows/s
+# measured by the issue's campaign. A trajectory still running after REQUEST_BUDGET_S stops
+# there with a clear error (code "time_budget"), whatever its length: no request holds the arm
+# longer (issue 12). At 2500 rows that needs >= 500 rows/s, 1/9 of the measured speed. Others
+# are told "busy" after BUSY_WAIT_S.
+__all__ = ["MAX_TRAJECTORY_TICKS", "EmulatorCore", "EmulatorService"]
 REQUEST_BUDGET_S = 5.0
 BUSY_WAIT_S = 0.1
-MODES = ["realtime", "step", "trajectory", "feedforward"]
 # A stall of the emulator's process (a host that did not run it for 20 ms, as this 2-core VM
 # does a few times a minute even for a SCHED_FIFO thread) must not stop the arm: Baxter's own
 # joint servos keep running on their last setpoint while its client is silent. So the ticks
@@ -103,7 +101,7 @@ MAX_HELD_TICKS = 100
 class EmulatorCore:
     """Request handlers and the real-time tick, with no Zenoh in them. Thread-safe."""
 
-    def __init__(self, sim: SeaArm):
+    def __init__(self, sim: SeaArm, instance: str = ""):
         self.sim = sim
         self.config: EmulatorConfig = sim.config
         self.arm = sim.arm
@@ -112,14 +110,16 @@ class EmulatorCore:
             self.arm.lower, self.arm.upper, self.arm.velocity_limit, c.rate_hz,
             c.watchdog_timeout_s,
         )  # fmt: skip
-        self.lease = CommandLease(c.lease_timeout_s)
+        self.endpoint = EndpointCore(
+            c.robot_id, "emulator", self.arm, c.rate_hz, c.lease_timeout_s, instance
+        )
+        self.lease = self.endpoint.lease
         self._fallback = False  # JointCommand.fallback of the current real-time target
         self.lock = threading.Lock()
         self._busy, self._busy_since = "", 0.0  # what holds the lock in lockstep, since when
         self.mode = "realtime"
         self._last_step = -np.inf  # monotonic time of the last lockstep step request, s
         self._seq = 0  # replies (info, reset, lockstep states)
-        self._state_seq = 0  # published states only: +1 each, so a subscriber counts losses
         self.missed_ticks = 0  # real-time ticks the loop skipped (simulated with a held setpoint)
         self._stats_lock = threading.Lock()  # seq and jitter: never wait for a long trajectory
         self._parameters = sim.parameters()
@@ -133,18 +133,6 @@ class EmulatorCore:
         with self._stats_lock:
             self._seq += 1
             return self._seq
-
-    def _check_pose(self, q: np.ndarray, what: str) -> np.ndarray:
-        try:
-            q = self.filter.validate(q)
-        except CommandRejected as exc:
-            raise RequestRejected(f"{what}: {exc}") from exc
-        if np.any(q < self.arm.lower) or np.any(q > self.arm.upper):
-            raise RequestRejected(
-                f"{what} {np.round(q, 4).tolist()} is outside the joint limits "
-                f"lower={self.arm.lower.tolist()} upper={self.arm.upper.tolist()}"
-            )
-        return q
 
     @contextlib.contextmanager
     def _held(self, timeout: float) -> Iterator[bool]:
@@ -183,34 +171,15 @@ class EmulatorCore:
     def _state(
         self, q: np.ndarray, qd: np.ndarray, applied, flags: int, cseq: int, seq: int | None = None
     ) -> JointState:
-        if self.lease.take_refused():
-            flags |= FLAG_NOT_COMMANDER
         return JointState(
             seq=self._next_seq() if seq is None else seq, stamp=now(), tick=self.sim.tick_count,
             position=q, velocity=qd, applied=np.asarray(applied, dtype=float), flags=int(flags),
-            command_seq=int(cseq), commander=self.lease.current(time.monotonic()),
+            command_seq=int(cseq),
         )  # fmt: skip
-
-    def _lease(self, client: str, what: str):
-        """The lease held for one request; RequestRejected("busy") if another holds it."""
-        try:
-            return self.lease.request(client, time.monotonic)
-        except NotCommander as exc:
-            raise RequestRejected(f"{what} {exc}", code="busy") from exc
-        except ValueError as exc:
-            raise RequestRejected(f"{what} refused: {exc}") from exc
-
-    def _claim(self, client: str, what: str) -> bool:
-        """A streamed command's lease check; False (logged once per client) if refused."""
-        admitted, why = self.lease.admit(client, time.monotonic())
-        if why:
-            log.warning("%s %s", what, why)
-        return admitted
 
     def commander_token(self, client: str, present: bool) -> None:
         """A commander's liveliness token came or went (ServiceWatcher callback)."""
-        if not present:
-            self.lease.token_gone(client)
+        self.endpoint.commander_token(client, present)
 
     # handlers ----------------------------------------------------------------------------
     def info(self, _req: InfoRequest) -> RobotInfo:
@@ -219,22 +188,34 @@ class EmulatorCore:
         params.update(self.jitter_stats())
         params["realtime_missed_ticks"] = self.missed_ticks
         params.update(self.playout.stats.as_dict())
-        return RobotInfo(
-            seq=self._next_seq(), stamp=now(), robot_id=self.config.robot_id,
-            model=self.arm.robot_model, kind="emulator", joint_names=list(self.arm.joint_names),
-            lower=self.arm.lower, upper=self.arm.upper, velocity_limit=self.arm.velocity_limit,
-            rate_hz=self.config.rate_hz, fingerprint=self.arm.fingerprint(), modes=list(MODES),
-            parameters=params,
-        )  # fmt: skip
+        params["watchdog_timeout_s"] = self.config.watchdog_timeout_s
+        return self.endpoint.info(params, self._next_seq())
 
+    # the endpoint contract (shared/robot_endpoint.py): lease, pose policy, faults there
     def reset(self, req: ResetRequest) -> JointState:
-        q0 = self.arm.home if req.position is None else self._check_pose(req.position, "reset pose")
-        with self._lease(req.client, "reset"), self._locked("a reset"):
+        return self.endpoint.reset(req, self)
+
+    def step(self, cmd: JointCommand) -> JointState:
+        return self.endpoint.step(cmd, self)
+
+    def trajectory(self, req: TrajectoryRequest) -> TrajectoryResponse:
+        return self.endpoint.trajectory(req, self)
+
+    def command(self, cmd: JointCommand, _key: str = "") -> None:
+        self.endpoint.command(cmd, self)
+
+    def feedforward(self, cmd: FeedforwardCommand, _key: str = "") -> None:
+        self.endpoint.feedforward(cmd, self)
+
+    # motions (the Backend of shared.robot_endpoint) ---------------------------------------
+    def play_reset(self, q0: np.ndarray) -> JointState:
+        """Rest at q0 (a checked pose): the one place a reset motion is played."""
+        with self._locked("a reset"):
             self.mode = "lockstep"  # the arm waits at rest until the next command
             q, qd = self._reset_locked(q0)
             return self._state(q, qd, q0, 0, -1)
 
-    def step(self, cmd: JointCommand) -> JointState:
+    def play_step(self, cmd: JointCommand) -> JointState:
         """Lockstep: apply one command, advance one tick, return the measurement.
 
         Steps arriving less than the watchdog timeout apart form one session whose seq
@@ -242,7 +223,7 @@ class EmulatorCore:
         seq, as after a real-time watchdog hold.
         """
         wall = time.monotonic()
-        with self._lease(cmd.client, "step"), self._locked("a step"):
+        with self._locked("a step"):
             if self.mode != "lockstep" or wall - self._last_step > self.config.watchdog_timeout_s:
                 self.filter.restart_sequence()
             self._last_step = wall
@@ -257,20 +238,13 @@ class EmulatorCore:
             self._q = q
             return self._state(q, qd, applied.position, applied.flags, applied.command_seq)
 
-    def trajectory(self, req: TrajectoryRequest) -> TrajectoryResponse:
-        """Lockstep: play req.command row by row through the safety filter."""
+    def play_trajectory(
+        self, req: TrajectoryRequest, start: np.ndarray | None
+    ) -> TrajectoryResponse:
+        """Lockstep: play req.command row by row through the safety filter (from rest at
+        `start`, a checked pose, unless None)."""
         n = len(req.command)
-        if not 1 <= n <= MAX_TRAJECTORY_TICKS:
-            raise RequestRejected(
-                f"trajectory needs 1..{MAX_TRAJECTORY_TICKS} rows, got {n}: split a longer one "
-                "into requests with reset=False"
-            )
-        start = None
-        if req.reset:
-            start = self.arm.home if req.start is None else self._check_pose(req.start, "start")
-        elif req.start is not None:
-            raise RequestRejected("start given with reset=False: set reset=True to use it")
-        with self._lease(req.client, "trajectory"), self._locked(f"a {n}-row trajectory"):
+        with self._locked(f"a {n}-row trajectory"):
             self.mode = "lockstep"
             self.playout.reset()
             t0 = time.perf_counter()
@@ -298,12 +272,10 @@ class EmulatorCore:
             sim_seconds=seconds,
         )  # fmt: skip
 
-    def command(self, cmd: JointCommand, _key: str = "") -> None:
-        """Real-time command (subscriber): becomes the target of the next ticks. Dropped
-        while a lockstep request holds the arm (it would restart real-time motion after it),
-        and refused unless its client holds the command lease."""
-        if not self._claim(cmd.client, f"real-time command seq {cmd.seq}"):
-            return
+    def take_command(self, cmd: JointCommand) -> None:
+        """Real-time command (subscriber, lease checked): becomes the target of the next
+        ticks. Dropped while a lockstep request holds the arm (it would restart real-time
+        motion after it)."""
         with self._held(BUSY_WAIT_S) as got:
             if not got:
                 log.warning("dropped real-time command seq %s: busy with %s", cmd.seq, self._busy)
@@ -324,10 +296,9 @@ class EmulatorCore:
             if not accepted:
                 log.debug("dropped stale command seq %s (last %s)", cmd.seq, self.filter.last_seq)
 
-    def feedforward(self, cmd: FeedforwardCommand, _key: str = "") -> None:
-        """Feedforward mode (subscriber): buffer q_d(n) / q_f(n) for the tick that plays n."""
-        if not self._claim(cmd.client, f"feedforward command index {cmd.index}"):
-            return
+    def take_feedforward(self, cmd: FeedforwardCommand) -> None:
+        """Feedforward mode (subscriber, lease checked): buffer q_d(n) / q_f(n) for the tick
+        that plays n."""
         with self._held(BUSY_WAIT_S) as got:
             if not got:
                 log.warning("dropped feedforward index %s: busy with %s", cmd.index, self._busy)
@@ -394,8 +365,7 @@ class EmulatorCore:
                 flags |= FLAG_FEEDFORWARD_LATE
             if ff is not None:
                 flags, cseq = flags | ff.flags, ff.index
-            self._state_seq += 1
-            return self._state(q, qd, applied.position, flags, cseq, seq=self._state_seq)
+            return self.endpoint.published(self._state(q, qd, applied.position, flags, cseq, 0))
 
     def jitter_stats(self) -> dict:
         """Lateness of real-time ticks against their drift-free schedule, ms."""
@@ -416,25 +386,8 @@ class EmulatorService:
 
     def __init__(self, core: EmulatorCore, node: Node):
         self.core, self.node = core, node
-        robot = core.config.robot_id
-        dims = {"J": core.arm.dof}
-        self._state_pub = node.publisher(keys.robot_state(robot))
-        node.subscribe(keys.robot_command(robot), JointCommand, core.command, dims=dims)
-        node.subscribe(
-            keys.robot_feedforward(robot), FeedforwardCommand, core.feedforward, dims=dims
-        )
-        node.serve(keys.robot_step(robot), JointCommand, core.step, dims=dims, realtime=True)
-        node.serve(keys.robot_trajectory(robot), TrajectoryRequest, core.trajectory, dims=dims)
-        node.serve(keys.robot_reset(robot), ResetRequest, core.reset, dims=dims)
-        node.serve(
-            keys.robot_feedforward_filter(robot), FeedforwardFilter, core.feedforward_filter, dims
-        )
-        # read-only: a flood of info queries costs a cached reply each (20 ms old at most), and
-        # a deep ring keeps a legitimate query behind the flood instead of dropping it
-        node.serve(
-            keys.robot_info(robot), InfoRequest, core.info, dims=dims, cache_s=0.02, depth=1024
-        )
-        node.watch(COMMANDER_SERVICE, on_change=self._on_commander)
+        core.endpoint.instance = core.endpoint.instance or node.instance  # who answers info
+        self._state_pub = serve_endpoint(node, core.endpoint, core, core.info)
         self._stop = threading.Event()
         self._loop = threading.Thread(target=self._run_loop, name="realtime-100Hz", daemon=True)
         self._loop.start()
@@ -464,9 +417,6 @@ class EmulatorService:
             stats=stats,
             name="emulator tick",
         )
-
-    def _on_commander(self, inst: ServiceInstance, present: bool) -> None:
-        self.core.commander_token(inst.instance, present)
 
     def close(self) -> None:
         self._stop.set()
