@@ -30,6 +30,26 @@ BAXTER_TYPE = "BaxterJoint_Interface.Baxter"
 class ArmConnectionError(RuntimeError):
     """Cannot connect, or the robot is not one the bridge may drive."""
 
+    exit_code = 2  # a robot that is not the arm (or a bad URL): retrying will not help
+
+
+class RobotUnreachable(ArmConnectionError):
+    """No Robot Raconteur service answered at the URL (after the retries)."""
+
+    exit_code = 4
+
+
+class RobotBusy(ArmConnectionError):
+    """The robot is in use (left in position_command by a client): see --takeover."""
+
+    exit_code = 5
+
+
+class ArmFault(RuntimeError):
+    """A fault the robot itself reports (e-stop, disabled, error, communication_failure,
+    stale state, a mode change): the bridge refuses commands until it clears. Any other
+    error from a read is a lost link."""
+
 
 @dataclass
 class Sample:
@@ -40,6 +60,8 @@ class Sample:
     # False when the server had no new measurement since the previous read (its sampling
     # runs out of step with our tick): the same sample again, one period older
     fresh: bool = True
+    # what the robot reports wrong with itself ("" when nothing): e-stop, disabled, error
+    fault: str = ""
 
 
 @dataclass
@@ -63,6 +85,14 @@ class RobotArm(Protocol):
     def read(self) -> Sample: ...
 
     def command(self, position: np.ndarray) -> None: ...
+
+    def hold(self, position: np.ndarray) -> None:
+        """Faulted: keep the robot's stored setpoint at `position` where it can be set."""
+        ...
+
+    def recover(self) -> None:
+        """After a reported fault cleared: back in position mode (raises while it cannot)."""
+        ...
 
     def close(self) -> None: ...
 

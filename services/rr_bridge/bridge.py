@@ -8,6 +8,17 @@ Motions are what the queryables need on a real arm, played in real time by the s
 trajectory's start = a slow move at `reset_speed`, then waiting until the arm is at rest.
 While a motion plays, real-time commands are dropped; after it the arm holds its last
 setpoint (watchdog hold) until a new real-time stream starts.
+
+Faults (the robot contract's, shared/robot_endpoint.py): a read that raises (link lost, a call
+past its deadline, the robot leaving position_command), a sample the adapter marks faulted
+(e-stop, disabled, error, communication_failure, a robot-side timestamp that stopped) or an
+arm that does not follow its held setpoint (`HOLD_ERROR_RAD` for `HOLD_ERROR_S`: an e-stop or
+a disable baxter_rr_bridge cannot report) fault the endpoint: every command is refused with
+the reason, every state is flagged FLAG_FAULT, a playing motion ends with the reason, and the
+setpoint follows the measured pose, so a re-enabled arm holds where it is instead of driving
+back to an old setpoint. A fault the robot reports clears when the robot is ready again and
+the adapter re-entered position mode (`recover`); a lost link and a hold error latch until
+the bridge is restarted.
 """
 
 from __future__ import annotations
@@ -19,23 +30,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.rr_bridge.arm import RobotArm
+from services.rr_bridge.arm import ArmFault, RobotArm, Sample
 from services.rr_bridge.config import BridgeConfig
-from shared.command_lease import CommandLease
 from shared.feedforward_mode import FeedforwardPlayout, LinearFilter
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
-    FLAG_NOT_COMMANDER,
     FLAG_STALE_STATE,
+    FLAG_WATCHDOG_HOLD,
     FeedforwardCommand,
     JointState,
     now,
 )
 from shared.periodic import LoopStats, run_periodic
 from shared.robot_description import ArmDescription
+from shared.robot_endpoint import EndpointCore
 from shared.safety import CommandFilter
 
 log = logging.getLogger("flextrack.rr_bridge")
+
+HOLD_ERROR_RAD = 0.25  # an arm this far from a setpoint it has held for HOLD_ERROR_S ...
+HOLD_ERROR_S = 0.5  # ... is not following it: e-stopped or disabled (baxter_rr cannot say)
 
 
 class MotionFailed(RuntimeError):
@@ -56,6 +70,7 @@ class Motion:
     settled: bool = False
     last_state: JointState | None = None
     done: threading.Event = field(default_factory=threading.Event)
+    failed: str = ""  # why the motion ended early (a fault), "" when it played
     _next: int = 0
     _settle_ticks: int = 0
 
@@ -71,8 +86,17 @@ def slow_path(start: np.ndarray, goal: np.ndarray, speed: float, rate_hz: float)
 class Bridge:
     """Safety filter + motions around a `RobotArm`; thread-safe `submit` / `run`."""
 
-    def __init__(self, arm: RobotArm, desc: ArmDescription, config: BridgeConfig):
+    def __init__(
+        self,
+        arm: RobotArm,
+        desc: ArmDescription,
+        config: BridgeConfig,
+        endpoint: EndpointCore | None = None,
+    ):
         self.arm, self.desc, self.config = arm, desc, config
+        self.endpoint = endpoint or EndpointCore(
+            config.robot_id, "bridge", desc, config.rate_hz, config.lease_timeout_s
+        )
         self.filter = CommandFilter(
             desc.lower, desc.upper, desc.velocity_limit, config.rate_hz, config.watchdog_timeout_s
         )
@@ -81,11 +105,13 @@ class Bridge:
         self.filter.reset(arm.read().position if start is None else start)
         self.tick_count = 0
         self.stale_count = 0  # ticks whose measurement was the previous tick's sample
-        self.lease = CommandLease(config.lease_timeout_s)  # one commander at a time
+        self.lease = self.endpoint.lease  # one commander at a time
+        self._latched = False  # a fault only a restart clears (lost link, hold error)
+        self._hold_error_ticks = 0
+        self._last_q = self.filter.applied.copy()  # the last measured pose, for fault states
         self._fallback = False  # JointCommand.fallback of the current real-time target
         self._lock = threading.Lock()
         self._motions: collections.deque[Motion] = collections.deque()
-        self._seq = 0
         self._settle_limit = int(config.settle_timeout_s * config.rate_hz)
         # feedforward command mode: the law at this tick with the q read at its start
         self.playout = FeedforwardPlayout(len(desc.joint_names), config.rate_hz)
@@ -135,18 +161,20 @@ class Bridge:
         with self._lock:
             self._motions.append(motion)
             self.playout.reset()
-        if not motion.done.wait(timeout):
+        if not motion.done.wait(timeout) or motion.failed:
             with self._lock:
                 if motion in self._motions:
                     self._motions.remove(motion)
                     self.filter.reset(self.filter.applied)
             raise MotionFailed(
-                f"motion of {len(motion.rows)} rows did not finish in {timeout:.1f} s"
+                motion.failed
+                or f"motion of {len(motion.rows)} rows did not finish in {timeout:.1f} s"
             )
         return motion
 
     def move_to(self, goal: np.ndarray) -> Motion:
-        """Slow move to `goal` (clamped to the limits), then wait until at rest."""
+        """Slow move to `goal` (a pose the endpoint core checked; clamped again here), then
+        wait until at rest. The one place the bridge plays a reset motion."""
         goal = np.clip(np.asarray(goal, float), self.desc.lower, self.desc.upper)
         with self._lock:
             start = self.filter.applied.copy()
@@ -162,8 +190,15 @@ class Bridge:
 
     def tick(self, t: float) -> JointState:
         """One period: read, choose the setpoint, command; the state to publish."""
-        sample = self.arm.read()
+        try:
+            sample = self.arm.read()
+        except Exception as exc:  # link lost, a call past its deadline, the robot refusing
+            self._latched = self._latched or not isinstance(exc, ArmFault)
+            return self._fault_tick(t, _reason(exc), None)
+        if sample.fault or (self.endpoint.fault and not self._recovered(sample)):
+            return self._fault_tick(t, sample.fault or self.endpoint.fault, sample)
         q, qd = sample.position, sample.velocity
+        self._last_q = q
         with self._lock:
             self.tick_count += 1
             self.stale_count += not sample.fresh
@@ -186,17 +221,78 @@ class Bridge:
             tick = self.tick_count
         if not sample.fresh:
             flags |= FLAG_STALE_STATE
-        if self.lease.take_refused():
-            flags |= FLAG_NOT_COMMANDER
-        self.arm.command(setpoint)
-        self._seq += 1
-        state = JointState(
-            seq=self._seq, stamp=now(), tick=tick, position=q, velocity=qd,
-            applied=setpoint, flags=flags, command_seq=seq, commander=self.lease.current(t),
-        )  # fmt: skip
+        if self._not_following(q, motion is None and self.filter.holding):
+            return self._fault_tick(t, self._hold_error(q), sample)
+        try:
+            self.arm.command(setpoint)
+        except Exception as exc:
+            self._latched = self._latched or not isinstance(exc, ArmFault)
+            return self._fault_tick(t, _reason(exc), sample)
+        state = self.endpoint.published(JointState(
+            seq=0, stamp=now(), tick=tick, position=q, velocity=qd, applied=setpoint,
+            flags=flags, command_seq=seq,
+        ))  # fmt: skip
         if motion is not None:
             motion.last_state = state
         return state
+
+    # faults ------------------------------------------------------------------------------
+    def _not_following(self, q: np.ndarray, holding: bool) -> bool:
+        """The arm has been far from a held setpoint for HOLD_ERROR_S (e-stop or disable)."""
+        far = holding and float(np.max(np.abs(q - self.filter.applied))) > HOLD_ERROR_RAD
+        self._hold_error_ticks = self._hold_error_ticks + 1 if far else 0
+        if self._hold_error_ticks > HOLD_ERROR_S * self.config.rate_hz:
+            self._latched = True
+            return True
+        return False
+
+    def _hold_error(self, q: np.ndarray) -> str:
+        err = float(np.max(np.abs(q - self.filter.applied)))
+        return (
+            f"the arm is {err:.2f} rad from the setpoint it holds for more than {HOLD_ERROR_S} s:"
+            " e-stopped or disabled? (re-enable it, then restart the bridge)"
+        )
+
+    def _recovered(self, sample: Sample) -> bool:
+        """After a fault the robot no longer reports: back in position mode, holding the
+        measured pose (never an old setpoint), and the fault cleared. False if latched."""
+        if self._latched:
+            return False
+        try:
+            getattr(self.arm, "recover", lambda: None)()
+        except Exception as exc:
+            log.debug("not recovered yet: %s", exc)
+            return False
+        with self._lock:
+            self.filter.reset(sample.position)
+            self._hold_error_ticks = 0
+        self.endpoint.clear_fault()
+        return True
+
+    def _fault_tick(self, t: float, reason: str, sample: Sample | None) -> JointState:
+        """Faulted: refuse commands, end motions with the reason, hold where the arm is."""
+        self.endpoint.set_fault(reason)
+        q = self._last_q if sample is None else sample.position
+        qd = np.zeros_like(q) if sample is None else sample.velocity
+        with self._lock:
+            self.tick_count += 1
+            while self._motions:
+                m = self._motions.popleft()
+                m.failed = f"motion stopped: robot faulted: {reason}"
+                m.done.set()
+            self.playout.reset()
+            self.filter.reset(q)  # the setpoint follows the arm: no jump on re-enable
+            tick, setpoint = self.tick_count, self.filter.applied.copy()
+        if sample is not None:
+            try:
+                getattr(self.arm, "hold", self.arm.command)(setpoint)
+            except Exception as exc:  # faulted already: the reason is logged
+                log.debug("could not hold the faulted arm: %s", exc)
+        flags = FLAG_WATCHDOG_HOLD | (FLAG_STALE_STATE if sample is None else 0)
+        return self.endpoint.published(JointState(
+            seq=0, stamp=now(), tick=tick, position=q, velocity=qd, applied=setpoint,
+            flags=flags, command_seq=-1,
+        ))  # fmt: skip
 
     def _play(self, m: Motion) -> tuple[np.ndarray, int, int]:
         row = m.rows[min(m._next, len(m.rows) - 1)]
@@ -227,6 +323,13 @@ class Bridge:
             m.settled = bool(at_rest)
         m.done.set()
         return True
+
+
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, ArmFault):
+        return str(exc)
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return f"link to the robot lost ({type(exc).__name__}: {text})"
 
 
 def run_loop(bridge: Bridge, publish, stopping, rate_hz: float) -> None:

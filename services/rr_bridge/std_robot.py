@@ -25,16 +25,12 @@ import time
 
 import numpy as np
 
-from services.rr_bridge.arm import STD_ROBOT, ArmIdentity, RRConnection, Sample
+from services.rr_bridge.arm import STD_ROBOT, ArmFault, ArmIdentity, RRConnection, Sample
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 
 log = logging.getLogger("flextrack.rr_bridge")
 
 JOINTS = "com.robotraconteur.robotics.joints"
-
-
-class ArmFault(RuntimeError):
-    """The robot left position_command mode (e-stop, error, disabled, another client)."""
 
 
 class StdRobotRRArm:

@@ -29,5 +29,11 @@ class LagArm:
         new = self.q + self.alpha * (position - self.q)
         self.qd, self.q = (new - self.q) / 0.01, new
 
+    def hold(self, position: np.ndarray) -> None:
+        self.command(position)
+
+    def recover(self) -> None:
+        pass
+
     def close(self) -> None:
         pass
