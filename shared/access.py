@@ -55,9 +55,11 @@ _R = {
                      ("state", keys.robot_state),
                      ("step", keys.robot_step), ("trajectory", keys.robot_trajectory),
                      ("reset", keys.robot_reset), ("info", keys.robot_info),
-                     ("feedforward_filter", keys.robot_feedforward_filter)]
+                     ("feedforward_filter", keys.robot_feedforward_filter),
+                     ("lease", keys.robot_lease)]
 }  # fmt: skip
-ROBOT_QUERIES = [_R["step"], _R["trajectory"], _R["reset"], _R["info"], _R["feedforward_filter"]]
+ROBOT_QUERIES = [_R["step"], _R["trajectory"], _R["reset"], _R["info"], _R["feedforward_filter"],
+                 _R["lease"]]  # fmt: skip
 INFERENCE_QUERIES = [
     pattern(fn, ANY)
     for fn in (keys.inference_filter, keys.inference_ilc, keys.inference_gradient,

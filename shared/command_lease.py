@@ -9,8 +9,8 @@ Robot Raconteur bridge hold the same rules (pure logic: no Zenoh, the clock is p
   `auth = sign(msg, token)`, an HMAC of the whole message under the token; the label
   `client` stays public (it is in every `JointState.commander`), so knowing it is not
   enough: a command under the holder's label without a valid MAC is refused
-  (`NotCommander`, FLAG_NOT_COMMANDER on the next state). A replayed message (a seq the
-  grant has seen, or one more than `REPLAY_WINDOW` behind the newest) is refused too.
+  (`NotCommander`, FLAG_NOT_COMMANDER on the next state). A replayed message (one of the
+  last `REPLAY_WINDOW` the grant accepted, byte for byte) is refused too.
 - A token stays valid for its label until another client is granted the lease, so a holder
   back from a pause longer than the timeout takes the free lease again with its token.
 - Unsigned commands (raw clients: tests, tools that never claimed) take only a free lease,
@@ -31,6 +31,7 @@ Robot Raconteur bridge hold the same rules (pure logic: no Zenoh, the clock is p
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import hashlib
 import hmac
@@ -49,7 +50,8 @@ COMMANDER_SERVICE = "commander"  # liveliness: keys.alive(robot, COMMANDER_SERVI
 MAX_CLIENT_LEN = 64  # client ids travel in every command and state: keep them short
 DEFAULT_LEASE_TIMEOUT_S = 1.0  # five watchdog timeouts: the arm is already holding still,
 # and a client silent this long has stopped commanding
-REPLAY_WINDOW = 4096  # seqs a grant remembers: older or repeated signed messages are refused
+REPLAY_WINDOW = 16_384  # signed messages a grant remembers (160 s at 100 Hz): a replay of one
+# of them is refused
 AUTH_HEX = 32  # characters of the HMAC-SHA256 kept in `auth` (128 bits)
 
 
@@ -101,26 +103,26 @@ def sign(msg: Any, token: str) -> Any:
 
 @dataclass
 class _Grant:
-    """A signed lease: who (public label), the secret, and the seqs seen under it."""
+    """A signed lease: who (public label), the secret, and the MACs seen under it."""
 
     client: str
     token: str
-    newest: int = -(2**63)
-    seen: set[int] = field(default_factory=set)
+    seen: set[str] = field(default_factory=set)
+    order: collections.deque[str] = field(default_factory=collections.deque)
 
     def verify(self, msg: Any) -> str:
-        """ "" if `msg` is a fresh message signed with this grant's token, else why not."""
-        if msg.client != self.client or not hmac.compare_digest(
-            str(msg.auth), mac(msg, self.token)
-        ):
+        """ "" if `msg` is a fresh message signed with this grant's token, else why not. A
+        message seen before (the same bytes again: a replay) is refused; an old seq with
+        new content is the safety filter's to drop (FLAG_STALE_DROPPED)."""
+        auth = str(msg.auth)
+        if msg.client != self.client or not hmac.compare_digest(auth, mac(msg, self.token)):
             return "the message's lease signature is not the holder's (forged or revoked)"
-        seq = int(msg.seq)
-        if seq in self.seen or seq <= self.newest - REPLAY_WINDOW:
-            return f"seq {seq} was already used under this lease (a replay)"
-        self.seen.add(seq)
-        self.newest = max(self.newest, seq)
-        if len(self.seen) > 2 * REPLAY_WINDOW:
-            self.seen = {s for s in self.seen if s > self.newest - REPLAY_WINDOW}
+        if auth in self.seen:
+            return f"message seq {msg.seq} was already received (a replay)"
+        self.seen.add(auth)
+        self.order.append(auth)
+        if len(self.order) > REPLAY_WINDOW:
+            self.seen.discard(self.order.popleft())
         return ""
 
 

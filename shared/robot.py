@@ -12,6 +12,7 @@ really did: a `JointState` carries `applied` (the setpoint after the safety filt
         robot.step(q_c)                      # lockstep: state one tick later
         robot.run_trajectory(q_c_rows)       # lockstep: row i = state one tick after row i
         robot.send_command(q_c)              # real time: one setpoint -> its seq
+        robot.send_feedforward(n, q_d, q_f, k, D)   # feedforward mode: the law at the robot
 
 The lockstep methods are optional for real robots (a bridge streams them in real time).
 `state_losses` reads the contract's state numbering (seq one by one, tick per period): the
@@ -53,6 +54,18 @@ class Robot(Protocol):
 
     def send_command(self, command: np.ndarray) -> int:
         """Real time: publish one setpoint; returns its sequence number."""
+        ...
+
+    def send_feedforward(
+        self,
+        index: int,
+        desired: np.ndarray,
+        feedforward: np.ndarray | None = None,
+        gain: float = 0.0,
+        delay: int = 0,
+    ) -> int:
+        """Feedforward mode (shared/feedforward_mode.py): reference sample `index` (q_d, and
+        q_f once known), played by the robot at its own tick; returns the sequence number."""
         ...
 
     def close(self) -> None: ...

@@ -10,29 +10,39 @@ the Zenoh implementation of `shared.robot.Robot`.
 Every call validates replies against the arm's joint count and raises RemoteError when the
 robot refuses a request (the robot's ErrorReply message is in the exception). Commands
 carry this client's id (`client`) for the robot's command lease, and the first one
-declares the liveliness token that ends the lease when the client closes or dies; a
-robot commanded by someone else refuses with code "busy".
+declares the liveliness token that ends the lease when the client closes or dies and
+claims the lease on robot/lease: the robot's reply holds a secret token, and every command
+and commanding request is signed with it (shared/command_lease.py), so nobody who merely
+reads the id in the robot's states can command under it. A robot commanded by someone
+else refuses with code "busy" (`CommandRefused` at the claim).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import logging
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import zenoh
 
 from shared import keys
 from shared.codec import encode
+from shared.command_lease import sign
 from shared.errors import FlextrackError
 from shared.messages import (
+    FeedforwardCommand,
     FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
+    LeaseGrant,
+    LeaseRequest,
     ResetRequest,
     RobotInfo,
     TrajectoryRequest,
@@ -41,7 +51,18 @@ from shared.messages import (
 )
 from shared.robot import ImplausibleEndpoint, lag_contradiction
 from shared.robot_description import ArmDescription, load_arm
-from shared.transport import Node, declare_commander, discover, new_client_id, request
+from shared.transport import (
+    Node,
+    NoReply,
+    RemoteError,
+    declare_commander,
+    discover,
+    new_client_id,
+    request,
+)
+
+log = logging.getLogger("flextrack.robot")
+CLAIM_WAIT_S = 1.5  # a lease held by a client that just stopped lapses within 1 s
 
 
 class RobotMismatch(FlextrackError, RuntimeError):
@@ -75,6 +96,47 @@ def endpoint_identity_problem(info: RobotInfo, arm: ArmDescription) -> str | Non
     return None
 
 
+class Lease:
+    """This client's side of a robot's command lease: the liveliness token that frees it
+    when we go, and the secret token the robot granted, to sign every commanding message."""
+
+    def __init__(self, session: zenoh.Session, robot: str, client: str, timeout: float = 10.0):
+        self.session, self.robot, self.client, self.timeout = session, robot, client, timeout
+        self._alive: Any = None
+        self.token = ""  # "" until granted (or from an endpoint without robot/lease)
+
+    def claim(self, wait_s: float = CLAIM_WAIT_S) -> str:
+        """Declare the liveliness token and claim (or renew) the lease; CommandRefused if
+        another client keeps it for `wait_s`. Returns the client id."""
+        if self._alive is None:
+            self._alive = declare_commander(self.session, self.robot, self.client)
+        deadline = time.monotonic() + wait_s
+        while True:
+            req = LeaseRequest(seq=0, stamp=now(), client=self.client, token=self.token)
+            try:
+                grant = request(self.session, keys.robot_lease(self.robot), req, LeaseGrant,
+                                self.timeout)  # fmt: skip
+            except RemoteError as exc:
+                if exc.code != "busy" or time.monotonic() > deadline:
+                    raise CommandRefused(f"robot {self.robot!r}: {exc.message}") from exc
+                time.sleep(0.1)
+                continue
+            except NoReply:  # an endpoint that predates robot/lease: unsigned commands
+                log.warning("robot %r grants no lease (robot/lease): commands unsigned", self.robot)
+                return self.client
+            self.token = grant.token
+            return self.client
+
+    def sign(self, msg: Any) -> Any:
+        """`msg` signed with the lease token (unchanged if none was granted)."""
+        return sign(msg, self.token) if self.token else msg
+
+    def close(self) -> None:
+        if self._alive is not None:
+            self._alive.undeclare()
+            self._alive = None
+
+
 @dataclass
 class RobotClient:
     """Talks to one robot id (a `shared.robot.Robot`). Thread-safe for one caller at a time
@@ -90,14 +152,31 @@ class RobotClient:
         self._seq = itertools.count(1)  # next() is atomic: safe from several threads
         self._info: RobotInfo | None = None
         self._publisher: zenoh.Publisher | None = None
+        self._ff_publisher: zenoh.Publisher | None = None
         self.client = new_client_id(self.name)  # commander id (JointState.commander)
-        self._token = None
+        self.lease = Lease(self.session, self.robot, self.client, self.timeout)
+        self._claimed = False
 
-    def commander_id(self) -> str:
-        """Declare our commander token before the first command; returns the client id."""
-        if self._token is None:
-            self._token = declare_commander(self.session, self.robot, self.client)
+    def commander_id(self, wait_s: float = CLAIM_WAIT_S) -> str:
+        """Declare our commander token and claim the lease before the first command
+        (CommandRefused if another client keeps it for `wait_s`); returns the client id."""
+        if not self._claimed:
+            self.lease.claim(wait_s)
+            self._claimed = True
         return self.client
+
+    def _ask(self, key: str, msg: Any, cls: type, timeout: float, **kw: Any) -> Any:
+        """A commanding request, signed; after a "busy" refusal (our lease lapsed and was
+        taken, or our token revoked) the lease is claimed again once and the request resent."""
+        self.commander_id()
+        try:
+            return request(self.session, key, self.lease.sign(msg), cls, timeout, self.dims, **kw)
+        except RemoteError as exc:
+            if exc.code != "busy" or self.lease.token == "":
+                raise
+        self.lease.claim()  # CommandRefused if another client holds it now
+        msg.seq = self._next_seq()
+        return request(self.session, key, self.lease.sign(msg), cls, timeout, self.dims, **kw)
 
     def _next_seq(self) -> int:
         return next(self._seq)
@@ -140,9 +219,7 @@ class RobotClient:
             position=None if position is None else np.asarray(position, float),
             client=self.commander_id(),
         )
-        return request(
-            self.session, keys.robot_reset(self.robot), msg, JointState, self.timeout, self.dims
-        )
+        return self._ask(keys.robot_reset(self.robot), msg, JointState, self.timeout)
 
     def step(self, command: np.ndarray) -> JointState:
         """Lockstep: apply one setpoint, get the state one 100 Hz tick later."""
@@ -150,15 +227,7 @@ class RobotClient:
             seq=self._next_seq(), stamp=now(), position=np.asarray(command, float),
             client=self.commander_id(),
         )  # fmt: skip
-        return request(
-            self.session,
-            keys.robot_step(self.robot),
-            msg,
-            JointState,
-            self.timeout,
-            self.dims,
-            realtime=True,
-        )
+        return self._ask(keys.robot_step(self.robot), msg, JointState, self.timeout, realtime=True)
 
     def run_trajectory(
         self, command: np.ndarray, start: np.ndarray | None = None, reset: bool = True
@@ -172,13 +241,8 @@ class RobotClient:
             reset=reset,
             client=self.commander_id(),
         )
-        resp = request(
-            self.session,
-            keys.robot_trajectory(self.robot),
-            msg,
-            TrajectoryResponse,
-            self.trajectory_timeout,
-            self.dims,
+        resp = self._ask(
+            keys.robot_trajectory(self.robot), msg, TrajectoryResponse, self.trajectory_timeout
         )
         contradiction = lag_contradiction(resp.applied, resp.position)
         if contradiction:
@@ -204,17 +268,43 @@ class RobotClient:
             seq=seq, stamp=now(), position=np.asarray(command, float), client=client,
             fallback=fallback,
         )  # fmt: skip
-        self._publisher.put(encode(msg))
+        self._publisher.put(encode(self.lease.sign(msg)))
+        return seq
+
+    def send_feedforward(
+        self,
+        index: int,
+        desired: np.ndarray,
+        feedforward: np.ndarray | None = None,
+        gain: float = 0.0,
+        delay: int = 0,
+    ) -> int:
+        """Feedforward command mode (shared/feedforward_mode.py): reference sample `index`,
+        q_d(n) and, once known, q_f(n) (None: later); the robot plays it at its own tick.
+        Returns the message's sequence number."""
+        client = self.commander_id()
+        if self._ff_publisher is None:
+            self._ff_publisher = self.session.declare_publisher(
+                keys.robot_feedforward(self.robot), priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )  # fmt: skip
+        seq = self._next_seq()
+        msg = FeedforwardCommand(
+            seq=seq, stamp=now(), index=int(index), desired=np.asarray(desired, float),
+            feedforward=None if feedforward is None else np.asarray(feedforward, float),
+            gain=float(gain), delay=int(delay), client=client,
+        )  # fmt: skip
+        self._ff_publisher.put(encode(self.lease.sign(msg)))
         return seq
 
     def close(self) -> None:
-        """Undeclare the publisher and the commander token: the robot frees our lease."""
-        if self._publisher is not None:
-            self._publisher.undeclare()
-            self._publisher = None
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
+        """Undeclare the publishers and the commander token: the robot frees our lease."""
+        for pub in (self._publisher, self._ff_publisher):
+            if pub is not None:
+                pub.undeclare()
+        self._publisher = self._ff_publisher = None
+        self.lease.close()
+        self._claimed = False
 
     def __enter__(self) -> RobotClient:
         return self

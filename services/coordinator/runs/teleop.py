@@ -28,7 +28,6 @@ command lease; a robot commanded by another client ends the run in one line
 
 from __future__ import annotations
 
-import itertools
 import logging
 import threading
 import time
@@ -61,7 +60,6 @@ from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
     DesiredSetpoint,
-    FeedforwardCommand,
     FeedforwardFilter,
     FeedforwardSample,
     InfoRequest,
@@ -391,10 +389,8 @@ class _CompensatedRun:
         self.sent_at: dict[int, float] = {}  # full FeedforwardCommand sent to the robot
         self.latencies: list[float] = []
         self.tracker = CompensatedTracker(gain, self.delay, use_feedforward)
-        self._seq = itertools.count(1)
         rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
         self.stream_pub = session.declare_publisher(keys.stream_desired(rid, self.stream), **rt)
-        self.robot_pub = session.declare_publisher(keys.robot_feedforward(rid), **rt)
         self.states = _States(session, rid, self.joints, rt_priority)
         self._subs = [
             session.declare_subscriber(keys.teleop_desired(rid), zenoh.handlers.RingChannel(1024)),
@@ -408,11 +404,7 @@ class _CompensatedRun:
         ]
 
     def _send_robot(self, n: int, q_d: np.ndarray, q_f: np.ndarray | None) -> None:
-        msg = FeedforwardCommand(
-            seq=next(self._seq), stamp=now(), index=n, desired=q_d, feedforward=q_f,
-            gain=self.gain, delay=self.delay, client=self.client,
-        )  # fmt: skip
-        self.robot_pub.put(encode(msg))
+        self.env.robot.send_feedforward(n, q_d, q_f, self.gain, self.delay)
 
     def _on_desired(self, payload: bytes) -> None:
         msg = decode(payload, DesiredSetpoint, {"J": self.joints})
@@ -482,7 +474,6 @@ class _CompensatedRun:
             thread.join(timeout=1.0)
         self.states.close()
         self.stream_pub.undeclare()
-        self.robot_pub.undeclare()
 
     def result(self) -> RealtimeRun:
         if self.robot:
@@ -661,11 +652,8 @@ def run_baseline_replay(
     joints = len(env.robot.info().joint_names)
     states = _States(env.node.session, env.robot.robot, joints)
     tracker = CompensatedTracker(gain, delay, use_feedforward=feedforward is not None)
-    pub = env.node.session.declare_publisher(
-        keys.robot_feedforward(env.robot.robot), priority=zenoh.Priority.REAL_TIME, express=True
-    )
     if robot:
-        work = _send_ahead(env, pub, states, desired_stream, feedforward, gain, delay)
+        work = _send_ahead(env, states, desired_stream, feedforward, gain, delay)
     else:
         work = _command_each_tick(env, states, tracker, desired_stream, feedforward)
     ended = "replayed"
@@ -678,7 +666,6 @@ def run_baseline_replay(
     except KeyboardInterrupt:
         ended = "Ctrl-C"
     finally:
-        pub.undeclare()
         states.close()
     record = _replay_record(robot, states, tracker, desired_stream, feedforward, stream_index)
     return RealtimeRun(
@@ -689,7 +676,6 @@ def run_baseline_replay(
 
 def _send_ahead(
     env: Live,
-    pub: zenoh.Publisher,
     states: _States,
     desired: np.ndarray,
     feedforward: np.ndarray | None,
@@ -706,18 +692,14 @@ def _send_ahead(
     out at once: the robot buffers them by index and plays each at its own tick, so this
     burst is never applied as one, and every later sample is on time again."""
     sent = 0
-    client = env.robot.commander_id()
+    env.robot.commander_id()  # the lease, claimed before the clock starts
 
     def work(k: int, _now: float) -> bool:
         nonlocal sent
         while sent <= min(k, len(desired) - 1):
             i, sent = sent, sent + 1
             q_f = desired[i] if feedforward is None else feedforward[i]
-            msg = FeedforwardCommand(
-                seq=i + 1, stamp=now(), index=i, desired=desired[i], feedforward=q_f, gain=gain,
-                delay=delay, client=client,
-            )  # fmt: skip
-            pub.put(encode(msg))
+            env.robot.send_feedforward(i, desired[i], q_f, gain, delay)
         check_commander(states.commander, env.robot, sent)
         return sent >= len(desired)
 

@@ -32,7 +32,6 @@ from shared.messages import (
     FLAG_RATE_LIMITED,
     FLAG_STALE_DROPPED,
     FLAG_WATCHDOG_HOLD,
-    FeedforwardCommand,
     InfoRequest,
     JointCommand,
     JointState,
@@ -113,16 +112,14 @@ def run_conformance(
         points, hold = _realtime_points(session, robot, info, recorder, first, cfg, J)
         results += points
         if hold is not None:
-            results.append(
-                _feedforward_point(session, robot, info, recorder, cfg, hold, first.client)
-            )
-            results += _lockstep_points(session, robot, info, cfg, hold, first.client)
+            results.append(_feedforward_point(session, robot, info, recorder, cfg, hold, first))
+            results += _lockstep_points(session, robot, info, cfg, hold, first)
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
     finally:
         # leave the arm where the check found it (at its reset pose), then let go
         last = second if first.token is None else first
         with contextlib.suppress(NoReply, RemoteError, DecodeError):
-            reset = ResetRequest(0, time.time(), client=last.client)
+            reset = last.signed(ResetRequest(0, time.time(), client=last.client))
             request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
         first.close()
         second.close()
@@ -211,7 +208,7 @@ def _reset_point(
         start = request(
             session,
             keys.robot_reset(robot),
-            ResetRequest(0, time.time(), client=cmd.client),
+            cmd.signed(ResetRequest(0, time.time(), client=cmd.client)),
             JointState,
             cfg.query_timeout_s,
             {"J": J},
@@ -362,7 +359,7 @@ def _bad_command_points(
         cmd.seq += 1
         bad_seqs.append(cmd.seq)
         bad = JointCommand(seq=cmd.seq, stamp=time.time(), position=position, client=cmd.client)
-        cmd.pub.put(encode(bad))
+        cmd.pub.put(encode(cmd.signed(bad)))
         cmd.stream(np.repeat(hold[None], 3, axis=0))
     cmd.pub.put(b"\x93not a flextrack message")
     cmd.stream(np.repeat(hold[None], 5, axis=0))
@@ -427,33 +424,24 @@ class _FeedforwardPlan:
 
 
 def _stream_feedforward(
-    session: zenoh.Session, robot: str, plan: _FeedforwardPlan, rate_hz: float, client: str
+    plan: _FeedforwardPlan, rate_hz: float, cmd: Commander
 ) -> tuple[float, dict[int, float]]:
-    """Publish one FeedforwardCommand per index at `rate_hz`; returns the monotonic time the
-    stream began and the send time of each index."""
-    pub = session.declare_publisher(
-        keys.robot_feedforward(robot), priority=zenoh.Priority.REAL_TIME, express=True
-    )
+    """Send one FeedforwardCommand per index at `rate_hz` (RobotClient.send_feedforward);
+    returns the monotonic time the stream began and the send time of each index."""
     sent: dict[int, float] = {}
+    cmd.signed(None)  # the lease claimed before the stream's clock starts
 
     def work(n: int, _now: float) -> bool:
         if n >= plan.n_ticks:  # a stall longer than run_periodic's catch-up skipped past the end
             return True
         ff = None if n in plan.late else plan.q_f[n]
-        msg = FeedforwardCommand(
-            seq=n + 1, stamp=time.time(), index=n, desired=plan.q_d[n], feedforward=ff,
-            gain=plan.gain, delay=plan.delay, client=client,
-        )  # fmt: skip
         sent[n] = time.monotonic()
-        pub.put(encode(msg))
+        cmd.robot.send_feedforward(n, plan.q_d[n], ff, plan.gain, plan.delay)
         return n + 1 >= plan.n_ticks
 
     t0 = time.monotonic()
-    try:
-        run_periodic(work, 1.0 / rate_hz, lambda: False)
-        time.sleep((plan.delay + 5) / rate_hz)  # the last indices are played `delay` later
-    finally:
-        pub.undeclare()
+    run_periodic(work, 1.0 / rate_hz, lambda: False)
+    time.sleep((plan.delay + 5) / rate_hz)  # the last indices are played `delay` later
     return t0, sent
 
 
@@ -483,7 +471,7 @@ def _feedforward_point(
     rec: StateRecorder,
     cfg: ConformanceConfig,
     hold: np.ndarray,
-    client: str,
+    cmd: Commander,
 ) -> CheckResult:
     """Feedforward mode (optional): stream q_d(n) and q_f(n) by index, two indices without
     q_f; the robot must play every index `delay` ticks after it arrived, apply
@@ -494,7 +482,7 @@ def _feedforward_point(
         return _ok("feedforward", True, "not offered (optional)")
     J, plan = len(hold), _FeedforwardPlan.around(hold, cfg.move_rad)
     n_ticks, delay, late = plan.n_ticks, plan.delay, plan.late
-    t0, sent = _stream_feedforward(session, robot, plan, cfg.rate_hz, client)
+    t0, sent = _stream_feedforward(plan, cfg.rate_hz, cmd)
     states = [s for _, s in rec.since(t0, J)]
     arrivals = {s.command_seq: t for t, s in rec.since(t0, J) if 0 <= s.command_seq < n_ticks}
     played = [(i, s) for i, s in enumerate(states) if 0 <= s.command_seq < n_ticks]
@@ -528,14 +516,16 @@ def _lockstep_points(
     info: RobotInfo,
     cfg: ConformanceConfig,
     hold: np.ndarray,
-    client: str,
+    commander: Commander,
 ) -> list[CheckResult]:
     """robot/step and robot/trajectory, if offered, commanding the pose the arm holds."""
+    client = commander.client
     out = []
     J = len(hold)
     if "step" in info.modes:
         try:
             bad = JointCommand(seq=1, stamp=time.time(), position=np.zeros(J + 1), client=client)
+            bad = commander.signed(bad)
             request(session, keys.robot_step(robot), bad, JointState, cfg.query_timeout_s)
             refused = "ACCEPTED a wrong-length step"
         except RemoteError as exc:
@@ -543,7 +533,9 @@ def _lockstep_points(
         except NoReply:
             refused = "no reply to a wrong-length step"
         try:
-            cmd = JointCommand(seq=2, stamp=time.time(), position=hold, client=client)
+            cmd = commander.signed(
+                JointCommand(seq=2, stamp=time.time(), position=hold, client=client)
+            )
             s = request(
                 session, keys.robot_step(robot), cmd, JointState, cfg.query_timeout_s, {"J": J}
             )
@@ -556,6 +548,7 @@ def _lockstep_points(
         n = 20
         rows = np.repeat(hold[None], n, axis=0)
         req = TrajectoryRequest(seq=3, stamp=time.time(), command=rows, start=hold, client=client)
+        req = commander.signed(req)
         try:
             r = request(
                 session,
@@ -590,9 +583,13 @@ def _lease_point(
     other = hold.copy()
     other[0] = hold[0] - cfg.move_rad if hold[0] - cfg.move_rad > -np.pi else hold[0] + cfg.move_rad
     t0 = time.monotonic()
-    for _ in range(20):  # interleaved at 100 Hz: the holder keeps its lease alive
+    for k in range(20):  # interleaved at 100 Hz: the holder keeps its lease alive
         first.send(hold)
         second.send(other)
+        # a spoofer: the holder's public id (it is in every state) without its lease token
+        spoof = JointCommand(seq=first.seq + 1000 + k, stamp=time.time(), position=other,
+                             client=first.client)  # fmt: skip
+        second.pub.put(encode(spoof))
         time.sleep(first.period)
     try:
         reset = ResetRequest(0, time.time(), position=other, client=second.client)
@@ -615,8 +612,9 @@ def _lease_point(
     passed = named and flagged and not obeyed and "refused" in reset_refused and bool(taken)
     detail = (
         f"while {first.client} held it: states name {'it' if named else 'SOMEONE ELSE'}, "
-        f"FLAG_NOT_COMMANDER {'set' if flagged else 'MISSING'}, second client's commands "
-        f"{'APPLIED' if obeyed else 'refused'}, {reset_refused or 'reset: no busy refusal'}; "
+        f"FLAG_NOT_COMMANDER {'set' if flagged else 'MISSING'}, second client's commands and "
+        f"unsigned ones under its id {'APPLIED' if obeyed else 'refused'}, "
+        f"{reset_refused or 'reset: no busy refusal'}; "
         + (
             f"after it left: second client commanding {taken[0] * 1e3:.0f} ms later"
             + ("" if moved else " (no command applied)")

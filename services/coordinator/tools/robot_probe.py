@@ -6,17 +6,19 @@ the caller's thread.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
+from typing import Any
 
 import numpy as np
 import zenoh
 
+from services.coordinator.clients.robot import CommandRefused, RobotClient
 from shared import keys
 from shared.codec import DecodeError, decode, encode
 from shared.messages import JointCommand, JointState
 from shared.periodic import run_periodic
-from shared.transport import declare_commander, new_client_id
 
 
 class StateRecorder:
@@ -68,11 +70,16 @@ class StateRecorder:
 
 class Commander:
     """Real-time JointCommand stream at the contract rate, with its own increasing seq,
-    as one commander (`client`, with its liveliness token until `close`)."""
+    as one commander (`client`, with its liveliness token until `close`). It claims the
+    lease when it first commands (again every 0.1 s while another client holds it: its
+    commands go out unsigned meanwhile, and the robot refuses them); `robot` is the
+    RobotClient with the same id and lease, for the lockstep and feedforward calls."""
 
     def __init__(self, session: zenoh.Session, robot: str, rate_hz: float, name: str = "probe"):
-        self.client = new_client_id(name)
-        self.token = declare_commander(session, robot, self.client)
+        self.robot = RobotClient(session, robot, name=name)
+        self.client = self.robot.client
+        self.token = self.robot.lease  # None once closed
+        self._next_claim = 0.0
         self.pub = session.declare_publisher(
             keys.robot_command(robot),
             priority=zenoh.Priority.REAL_TIME,
@@ -87,8 +94,18 @@ class Commander:
             self.seq += 1
             seq = self.seq
         msg = JointCommand(seq=seq, stamp=time.time(), position=position, client=self.client)
-        self.pub.put(encode(msg))
+        self.pub.put(encode(self.signed(msg)))
         return seq
+
+    def signed(self, msg: Any) -> Any:
+        """`msg` signed with our lease token once the robot granted one (claimed here)."""
+        lease = self.robot.lease
+        if not lease.token and time.monotonic() >= self._next_claim:
+            self._next_claim = time.monotonic() + 0.1
+            # another client holds it: unsigned (refused) until it goes
+            with contextlib.suppress(CommandRefused):
+                self.robot.commander_id(wait_s=0.0)
+        return msg if msg is None else lease.sign(msg)
 
     def stream(self, rows: np.ndarray) -> list[int]:
         seqs: list[int] = []
@@ -108,5 +125,5 @@ class Commander:
             self.pub.undeclare()
             self.pub = None
         if self.token is not None:
-            self.token.undeclare()
+            self.robot.close()
             self.token = None
