@@ -584,3 +584,59 @@ def test_core_arm_keeps_moving_through_missed_ticks_and_states_count_up():
     # 4 more ticks toward the goal under the held setpoint: the arm got further
     moved = {m: np.abs(s.position - ARM.home).sum() for m, s in tracks.items()}
     assert moved[4] > moved[0] * 1.5, moved
+
+
+@pytest.mark.integration
+def test_the_lease_cannot_be_taken_by_reading_the_holders_id(live):
+    """Issue 25 item 1: a RobotClient claims the lease (robot/lease) and streams; another
+    process reads the holder's id from robot/state and commands under it (stream, step,
+    reset): nothing it sends is applied, its requests are refused "busy"."""
+    session, _ = live
+    from services.coordinator.clients.robot import RobotClient
+
+    states: list[bytes] = []
+    sub = session.declare_subscriber(
+        keys.robot_state(ROBOT), lambda s: states.append(s.payload.to_bytes())
+    )
+    pub = session.declare_publisher(keys.robot_command(ROBOT))
+    mine, theirs = ARM.home.copy(), ARM.home.copy()
+    theirs[1] += 0.03  # not the pose an earlier test's client left the arm at
+    with RobotClient(session, ROBOT, name="holder") as holder:
+        holder.reset(ARM.home)
+        try:
+            for k in range(40):
+                holder.send_command(mine)
+                pub.put(encode(cmd(10_000 + k, theirs, client=holder.client)))  # spoofed
+                time.sleep(0.01)
+            refused = []
+            step = cmd(20_000, theirs, client=holder.client)
+            reset = ResetRequest(seq=1, stamp=0.0, position=theirs, client=holder.client)
+            for key, spoof in ((keys.robot_step(ROBOT), step), (keys.robot_reset(ROBOT), reset)):
+                with pytest.raises(RemoteError) as err:
+                    request(session, key, spoof, JointState, 5.0, {"J": 7})
+                refused.append(err.value.code)
+        finally:
+            sub.undeclare()
+            pub.undeclare()
+    decoded = [decode(raw, JointState, {"J": 7}) for raw in states]
+    during = [s for s in decoded if s.commander == holder.client]
+    assert len(during) > 10
+    bad = [
+        (s.commander, s.command_seq, s.flags)
+        for s in decoded
+        if np.allclose(s.applied, theirs, atol=1e-6)
+    ]
+    assert not bad, (bad, refused)
+    assert any(s.flags & FLAG_NOT_COMMANDER for s in during)
+    assert refused == ["busy", "busy"]
+
+
+@pytest.mark.integration
+def test_info_names_the_arm_and_the_announced_instance(live):
+    """Issue 25 item 2 (endpoint side): RobotInfo carries the arm fingerprint and the
+    instance id of the liveliness token that announced the endpoint."""
+    session, _ = live
+    info = request(session, keys.robot_info(ROBOT), InfoRequest(), RobotInfo, 5.0)
+    assert info.fingerprint == ARM.fingerprint()
+    announced = wait_for_service(session, "robot_emulator", robot=ROBOT, timeout=5)
+    assert info.instance == "t" and info.instance in {s.instance for s in announced}
