@@ -25,15 +25,19 @@ from services.rr_bridge.bench import delay_by_xcorr, excitation
 from services.rr_bridge.bridge import Bridge, Motion, slow_path
 from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
+from services.rr_bridge.service import BridgeBackend, robot_info
 from shared import keys
 from shared.messages import (
+    FLAG_FAULT,
     FLAG_STALE_STATE,
     JointCommand,
     JointState,
+    ResetRequest,
     now,
 )
 from shared.robot_description import load_arm
 from shared.transport import (
+    RequestRejected,
     ZenohSettings,
     free_port,
     open_session,
@@ -370,3 +374,77 @@ def test_bridge_reports_a_missing_rr_service_clearly(fake):
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert res.returncode == 2 and "cannot connect to Robot Raconteur service" in res.stderr
+
+
+# --- faults (issue 24): the endpoint refuses, says why, and holds where the arm is ----------
+def _faulted_bridge() -> tuple[LagArm, Bridge]:
+    arm = LagArm(ARM.home)
+    bridge = Bridge(arm, ARM, BridgeConfig(url="rr+tcp://unused", robot_id="faulty"))
+    for k in range(1, 5):
+        assert bridge.submit(ARM.home + 0.01 * k, k, k * 0.01)
+        bridge.tick(k * 0.01)
+    return arm, bridge
+
+
+def _refusals(bridge: Bridge) -> tuple[bool, str]:
+    core = bridge.endpoint
+    backend = BridgeBackend(bridge, BridgeConfig(url="rr+tcp://unused"))
+    admitted = core.admit(JointCommand(seq=99, stamp=0.0, position=ARM.home, client="c"), "cmd")
+    with pytest.raises(RequestRejected) as err:
+        core.reset(ResetRequest(seq=1, stamp=0.0, client="c"), backend)
+    return admitted, err.value.code
+
+
+def test_a_lost_link_faults_the_endpoint_until_restart():
+    arm, bridge = _faulted_bridge()
+    arm.fail = ConnectionError("RobotRaconteur.ConnectionException: Connection closed")
+    state = bridge.tick(0.1)
+    assert state.flags & FLAG_FAULT and state.flags & FLAG_STALE_STATE
+    assert "link to the robot lost" in bridge.endpoint.fault
+    assert _refusals(bridge) == (False, "fault")
+    info = robot_info(bridge.config, arm.identity, bridge.endpoint)
+    assert "Connection closed" in info.parameters["fault"]
+    arm.fail = None  # the link is back, but what the arm did meanwhile is unknown: latched
+    assert bridge.tick(0.11).flags & FLAG_FAULT and arm.recoveries == 0
+
+
+def test_a_reported_fault_ends_a_motion_and_clears_without_a_jump():
+    """E-stop (reported by the robot): the playing motion ends with the reason, the arm is
+    held where it sagged to, and once the robot is ready again the bridge holds that pose,
+    not the setpoint from before the e-stop."""
+    arm, bridge = _faulted_bridge()
+    before = bridge.filter.applied.copy()
+    m = Motion(rows=np.repeat((ARM.home + 0.1)[None], 50, axis=0))
+    bridge._motions.append(m)
+    bridge.tick(0.05)
+    arm.fault = "robot reports estop"
+    arm.q = arm.q - 0.2  # sagged while e-stopped
+    assert bridge.tick(0.06).flags & FLAG_FAULT
+    assert m.done.is_set() and "robot faulted: robot reports estop" in m.failed
+    assert _refusals(bridge) == (False, "fault")
+    arm.fault = ""
+    state = bridge.tick(0.07)
+    assert not state.flags & FLAG_FAULT and bridge.endpoint.fault == "" and arm.recoveries == 1
+    np.testing.assert_allclose(state.applied, arm.commands[-1])
+    assert np.max(np.abs(state.applied - before)) > 0.15  # held where it is, not before
+    assert np.max(np.abs(state.applied - state.position)) < 0.01
+
+
+def test_an_arm_that_stops_following_its_setpoint_is_a_latched_fault():
+    """baxter_rr cannot report an e-stop: an arm far from the setpoint it holds for
+    HOLD_ERROR_S is one; the setpoint then follows the arm, so re-enabling moves nothing."""
+    arm, bridge = _faulted_bridge()
+    arm.following = False
+    t, flags = 0.1, 0
+    for _ in range(400):
+        t += 0.01
+        flags = bridge.tick(t).flags
+        if flags & FLAG_FAULT:
+            break
+    assert flags & FLAG_FAULT and "e-stopped or disabled" in bridge.endpoint.fault
+    arm.following = True
+    for _ in range(5):
+        t += 0.01
+        state = bridge.tick(t)
+    assert state.flags & FLAG_FAULT  # latched: restart the bridge after re-enabling
+    assert np.max(np.abs(state.applied - state.position)) < 0.01

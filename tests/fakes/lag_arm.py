@@ -16,8 +16,19 @@ class LagArm:
         self.initial_setpoint: np.ndarray | None = None
         self.commands: list[np.ndarray] = []
         self.stale_every = 0  # >0: every n-th read repeats the previous sample
+        # faults, as a real robot shows them: `fail` is raised by read (a lost link), `fault`
+        # is what the robot reports (e-stop, disabled), `following` False: an e-stopped arm
+        # that baxter_rr cannot report (the servos ignore setpoints; the arm sags)
+        self.fail: Exception | None = None
+        self.fault = ""
+        self.following = True
+        self.recoveries = 0
 
     def read(self) -> Sample:
+        if self.fail is not None:
+            raise self.fail
+        if self.fault:
+            return Sample(self.q.copy(), self.qd.copy(), fault=self.fault)
         self._reads = getattr(self, "_reads", 0) + 1
         if self.stale_every and self._reads % self.stale_every == 0 and hasattr(self, "_last"):
             return Sample(*self._last, fresh=False)
@@ -26,6 +37,8 @@ class LagArm:
 
     def command(self, position: np.ndarray) -> None:
         self.commands.append(position.copy())
+        if not self.following:
+            position = self.q - 0.02  # sagging, whatever it is told
         new = self.q + self.alpha * (position - self.q)
         self.qd, self.q = (new - self.q) / 0.01, new
 
@@ -33,7 +46,7 @@ class LagArm:
         self.command(position)
 
     def recover(self) -> None:
-        pass
+        self.recoveries += 1
 
     def close(self) -> None:
         pass
