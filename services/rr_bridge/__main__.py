@@ -11,6 +11,11 @@ The robot must be the arm flextrack is for: its own joint names and limits (stan
 or its object type and pose (baxter_rr_bridge) are checked against the limb's URDF
 description, and anything else is refused (exit 2) with both named.
 
+Exit codes: 0 stopped cleanly; 1 the loop failed; 2 not the arm (or a bad URL/service);
+3 stopped while faulted (link lost, e-stop, ...: robot/info said why); 4 unreachable after
+retrying with backoff for --connect-timeout s; 5 the robot is in use (a standard robot left
+in position_command, e.g. by a bridge that was killed): --takeover halts it and starts.
+
 Keys (docs/protocol.md): robot/state at 100 Hz, robot/command (real time, safety-filtered:
 clamp, rate limit, stale-seq drop, watchdog hold), robot/info, robot/reset (a slow move),
 robot/step (command, reply one tick later), robot/trajectory (played at 100 Hz in real time).
@@ -21,8 +26,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 
-from services.rr_bridge.arm import ArmConnectionError, connect_arm
+from services.rr_bridge.arm import ArmConnectionError, RobotArm, RobotUnreachable, connect_arm
 from services.rr_bridge.bridge import Bridge, run_loop
 from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.service import serve
@@ -32,6 +38,28 @@ from shared.realtime import apply_realtime_priority
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
 log = logging.getLogger("flextrack.rr_bridge")
+
+EXIT_LOOP_FAILED, EXIT_WRONG_ROBOT, EXIT_FAULT = 1, 2, 3  # unreachable 4, busy 5: arm.py
+
+
+def connect_with_retries(
+    config: BridgeConfig, interface: str, takeover: bool, deadline_s: float
+) -> RobotArm:
+    """connect_arm, retried with backoff (0.5 s doubling to 4 s) while the robot is
+    unreachable, for up to `deadline_s`; anything else raises at once."""
+    t_end, wait = time.monotonic() + deadline_s, 0.5
+    while True:
+        try:
+            return connect_arm(
+                config.url, interface, config.limb, config.position_mode_speed,
+                config.restore_position_speed, config.set_position_mode, takeover=takeover,
+            )  # fmt: skip
+        except RobotUnreachable as exc:
+            if time.monotonic() + wait > t_end:
+                raise
+            log.warning("%s; retrying in %.1f s", exc, wait)
+            time.sleep(wait)
+            wait = min(2 * wait, 4.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,6 +94,14 @@ def main(argv: list[str] | None = None) -> int:
         help="baxter_rr_bridge: call setControlMode(0) first (resets BOTH arms' setpoints)",
     )  # fmt: skip
     parser.add_argument("--reset-speed", type=float, default=0.3, help="slow-move peak, rad/s")
+    parser.add_argument(
+        "--takeover", action="store_true",
+        help="halt a robot left in a command mode (by a client that died) and take it",
+    )  # fmt: skip
+    parser.add_argument(
+        "--connect-timeout", type=float, default=15.0,
+        help="retry an unreachable robot with backoff for this long, s",
+    )  # fmt: skip
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     settings = settings_from_args(args)
@@ -77,13 +113,13 @@ def main(argv: list[str] | None = None) -> int:
         set_position_mode=args.set_position_mode, reset_speed=args.reset_speed,
     )  # fmt: skip
     try:
-        arm = connect_arm(
-            config.url, args.interface, config.limb, config.position_mode_speed,
-            config.restore_position_speed, config.set_position_mode,
-        )  # fmt: skip
-    except (ArmConnectionError, ValueError) as exc:
+        arm = connect_with_retries(config, args.interface, args.takeover, args.connect_timeout)
+    except ArmConnectionError as exc:
         log.error("%s", exc)
-        return 2
+        return exc.exit_code
+    except ValueError as exc:
+        log.error("%s", exc)
+        return EXIT_WRONG_ROBOT
     with (
         arm,
         Node(settings, robot=config.robot_id, service="rr_bridge", instance=args.instance) as node,
@@ -102,11 +138,14 @@ def main(argv: list[str] | None = None) -> int:
             )
         except Exception:
             log.exception("bridge loop failed (arm connection lost?); stopping")
-            return 1
+            return EXIT_LOOP_FAILED
         finally:
             log.info(
                 "%d ticks, %d with a repeated (stale) sample", bridge.tick_count, bridge.stale_count
             )
+        if bridge.endpoint.fault:
+            log.error("stopped while faulted: %s", bridge.endpoint.fault)
+            return EXIT_FAULT
     return 0
 
 

@@ -25,6 +25,16 @@ from shared.robot_description import ArmDescription
 
 STD_ROBOT = "com.robotraconteur.robotics.robot"
 BAXTER_TYPE = "BaxterJoint_Interface.Baxter"
+# Per-call deadline once connected, s: no read or command of a tick waits longer (RR's own
+# default is 10-15 s, which stalled the 100 Hz loop that long behind one slow call); a call
+# past it raises, and the bridge faults ("link to the robot lost").
+CALL_TIMEOUT_S = 0.5
+# A standard robot's state wire value older than this raises (InValueLifespan): a link that
+# dropped silently is seen in LINK_TIMEOUT_S, not after the TCP receive timeout (~15 s).
+LINK_TIMEOUT_S = 0.5
+# A robot-side state whose own timestamp has not advanced for this long is stale (ROS down
+# behind the driver while its seqno keeps counting): a fault that clears when it moves again.
+STALE_STATE_S = 0.25
 
 
 class ArmConnectionError(RuntimeError):
@@ -111,22 +121,30 @@ class RRConnection:
         self.obj = None
         try:
             # s, for every call; the setter multiplies by 1000 into a uint32: pass an int
-            self.node.RequestTimeout = max(1, round(timeout))
+            self.set_call_timeout(timeout)
             self.obj = self.node.ConnectService(url)
         except Exception as exc:  # RR raises its own exception hierarchy
             self._setup.ReleaseNode()
-            raise ArmConnectionError(
+            # reachable, but no such service (or object): a wrong URL, retrying will not help
+            known = type(exc).__name__ in ("ServiceNotFoundException", "ObjectNotFoundException")
+            cls = ArmConnectionError if known else RobotUnreachable
+            raise cls(
                 f"cannot connect to Robot Raconteur service {url!r}: {exc}. "
                 "Expected a URL like rr+tcp://host:port?service=Baxter"
             ) from exc
 
+    def set_call_timeout(self, seconds: float) -> None:
+        """RR's RequestTimeout, for every later call (its property setter passes a float
+        into a uint32 and fails below 1 s; the millisecond setter takes an int)."""
+        self.node._SetRequestTimeout(max(1, int(seconds * 1000)))
+
     def object_type(self) -> str:
         return str(self.node.GetObjectType(self.obj))
 
-    def fail(self, message: str) -> None:
-        """Release the connection and raise `ArmConnectionError(url: message)`."""
+    def fail(self, message: str, cls: type[ArmConnectionError] = ArmConnectionError) -> None:
+        """Release the connection and raise `cls(url: message)`."""
         self.close()
-        raise ArmConnectionError(f"{self.url}: {message}")
+        raise cls(f"{self.url}: {message}")
 
     def close(self) -> None:
         try:
@@ -145,10 +163,13 @@ def connect_arm(
     restore_position_speed: float = 0.3,
     set_position_mode: bool = False,
     timeout: float = 10.0,
+    takeover: bool = False,
 ) -> RobotArm:
     """Connect and wrap: "baxter" (baxter_rr_bridge shape), "robot" (standard robot), or
-    "auto" (decided by the object's type). The last three options are baxter_rr_bridge's
-    (see `BaxterRRArm`); the standard robot's speed ratio is never changed."""
+    "auto" (decided by the object's type). The speed options are baxter_rr_bridge's (see
+    `BaxterRRArm`); the standard robot's speed ratio is never changed. `takeover`: a
+    standard robot left in a command mode by a client that died is halted and taken
+    (without it, RobotBusy says to use --takeover)."""
     from services.rr_bridge.baxter_rr import BaxterRRArm
     from services.rr_bridge.std_robot import StdRobotRRArm
 
@@ -158,5 +179,5 @@ def connect_arm(
     if interface == "auto":
         interface = "robot" if conn.object_type().startswith(STD_ROBOT + ".") else "baxter"
     if interface == "robot":
-        return StdRobotRRArm(conn, limb, timeout)
+        return StdRobotRRArm(conn, limb, timeout, takeover)
     return BaxterRRArm(conn, limb, position_mode_speed, restore_position_speed, set_position_mode)

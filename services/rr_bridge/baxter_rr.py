@@ -21,7 +21,12 @@ What that server does, and what this adapter does about it:
   after the velocities and takes velocities again if they changed; an unchanged sample is
   reported as not fresh.
 - Its command thread forwards the last setpoint every ~10 ms, so after we stop the arm holds
-  our last setpoint (halted).
+  our last setpoint (halted). It cannot report an e-stop or a disable; after a re-enable it
+  drives the arm to the last setpoint at the speed ratio. So while the bridge is faulted
+  (shared/robot_endpoint.py; here: an arm that does not follow its setpoint, a lost link)
+  `hold` keeps that setpoint at the measured pose: a re-enabled arm stays where it is.
+- Each property read is a round trip: after setup every call has CALL_TIMEOUT_S, so one
+  slow call faults the bridge instead of stalling the 100 Hz loop for RR's 10 s default.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ import logging
 
 import numpy as np
 
-from services.rr_bridge.arm import BAXTER_TYPE, ArmIdentity, RRConnection, Sample
+from services.rr_bridge.arm import BAXTER_TYPE, CALL_TIMEOUT_S, ArmIdentity, RRConnection, Sample
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 from shared.robot_description import limb_joints
 
@@ -99,6 +104,7 @@ class BaxterRRArm:
             self._restore = float(restore_position_speed)
         self._last: np.ndarray | None = None
         self.initial_setpoint = None  # the server does not expose its stored setpoint
+        conn.set_call_timeout(CALL_TIMEOUT_S)
         log.info("connected to %s (Baxter %s limb, position mode)", conn.url, limb)
 
     def read(self) -> Sample:
@@ -116,6 +122,13 @@ class BaxterRRArm:
     def command(self, position: np.ndarray) -> None:
         """Position setpoint for this limb only (already safety-filtered by the caller)."""
         self.obj.setJointCommand(self.limb, np.asarray(position, dtype=float))
+
+    def hold(self, position: np.ndarray) -> None:
+        """Faulted: the server's stored setpoint follows the arm (no drive on re-enable)."""
+        self.command(position)
+
+    def recover(self) -> None:
+        """Nothing to re-enter: the server has no modes the bridge uses."""
 
     def close(self) -> None:
         try:

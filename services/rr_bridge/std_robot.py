@@ -7,14 +7,26 @@ robotraconteur_abstract_robot expect (e.g. BaxterRobotRaconteurDriver):
   picks its 7 joints; the other arm's joints are sent, every tick, the command they had at
   connect (`joint_position_command` if the driver reports it, else their measured pose).
 - Modes change only from `halt` (the drivers refuse anything else); a robot found in
-  another mode is refused, since another client may be driving it. A robot that is not
-  enabled is enabled when it has the `software_enable` capability, and the bridge waits
-  for `ready` before selecting `position_command`.
+  another mode is refused (`RobotBusy`), since another client may be driving it, unless
+  `takeover` (a client that died left it in position_command: neither abstract robot does
+  anything when its client goes): then it is halted first. A robot that is not enabled
+  (the C# driver then reports `invalid_state`) is enabled when it has the
+  `software_enable` capability, and the bridge waits for `ready` before selecting
+  `position_command`.
+- The other arm of a 14-joint driver is sent its `joint_position_command` when that is
+  within `OTHER_ARM_JUMP_RAD` of its measured pose, else (the C# driver reports it empty; a
+  Python driver's may be a stale last command) its measured pose, checked inside its limits.
 - Each command carries the `state_seqno` of the state it answers: drivers drop commands
-  more than 10 state periods old. A state with the seqno of the previous read is reported
-  as not fresh.
-- On close the robot is put back in `halt`. The speed ratio is never changed (it does not
-  scale `position_command`).
+  more than 10 state periods old. A state is fresh when its seqno moved and its own
+  timestamp `ts` moved (the C# driver bumps the seqno every 10 ms whatever ROS sample it
+  has).
+- Faults, read from every state (`Sample.fault`): any e-stop flag, `error`/`fatal_error`,
+  `communication_failure`, not `enabled`/`ready`, a mode other than position_command, and a
+  `ts` that has not moved for STALE_STATE_S. A state wire value older than LINK_TIMEOUT_S
+  raises (a silent link drop). `recover()` re-enters position_command once they clear.
+- On close the robot is put back in `halt`. The speed ratio is read at connect and reported
+  (RobotInfo parameters "speed_ratio"), never changed: it does not scale
+  `position_command` on these drivers.
 """
 
 from __future__ import annotations
@@ -25,16 +37,38 @@ import time
 
 import numpy as np
 
-from services.rr_bridge.arm import STD_ROBOT, ArmFault, ArmIdentity, RRConnection, Sample
+from services.rr_bridge.arm import (
+    CALL_TIMEOUT_S,
+    LINK_TIMEOUT_S,
+    STALE_STATE_S,
+    STD_ROBOT,
+    ArmFault,
+    ArmIdentity,
+    RobotBusy,
+    RRConnection,
+    Sample,
+)
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 
 log = logging.getLogger("flextrack.rr_bridge")
 
 JOINTS = "com.robotraconteur.robotics.joints"
+OTHER_ARM_JUMP_RAD = 0.1  # a reported command further than this from the measured pose is
+# not where the other arm is held now (a stale command): hold it where it is instead
+ESTOP_BITS = 0x7FFC  # estop .. estop_other (estop_released 0x8000 is not one)
+ERROR_BITS = 0x3  # error, fatal_error
+COMMUNICATION_FAILURE = 0x200000
+
+
+class _Busy(ArmMismatch):
+    """The robot is in a command mode: another client may be driving it."""
 
 
 class StdRobotRRArm:
-    def __init__(self, conn: RRConnection, limb: str = "left", timeout: float = 10.0):
+    def __init__(
+        self, conn: RRConnection, limb: str = "left", timeout: float = 10.0,
+        takeover: bool = False,
+    ):  # fmt: skip
         self.conn = conn
         node, obj = conn.node, conn.obj
         try:
@@ -54,13 +88,7 @@ class StdRobotRRArm:
                 raise ArmMismatch(
                     f"robot_state has {len(state.joint_position)} joints, robot_info {n}"
                 )
-            mode = int(state.command_mode)
-            if mode not in (self._modes["halt"], self._modes["invalid_state"]):
-                name = {v: k for k, v in self._modes.items()}.get(mode, mode)
-                raise ArmMismatch(
-                    f"robot is in command mode {name!r}: another client may be driving it; "
-                    "set it to halt first (flextrack leaves it halted when it exits)"
-                )
+            self._take(obj, int(state.command_mode), takeover)
             need = flags["enabled"] | flags["ready"]
             if int(state.robot_state_flags) & need != need:
                 if not int(info.robot_capabilities) & caps["software_enable"]:
@@ -71,12 +99,14 @@ class StdRobotRRArm:
             obj.command_mode = self._modes["halt"]  # halt first: the only allowed switch
             obj.command_mode = self._modes["position_command"]
             state = self._wait_mode(self._modes["position_command"], timeout)
-            held = np.asarray(state.joint_position_command, dtype=float)
-            self._hold = (
-                held.copy() if held.shape == (n,) else np.asarray(state.joint_position, float)
-            )
+            self._hold = _other_arm_hold(state, reported, self._index)
             self._command = obj.position_command.Connect()
             self._speed_ratio = float(obj.speed_ratio)
+            self._state.InValueLifespan = LINK_TIMEOUT_S  # older: InValue raises
+            conn.set_call_timeout(CALL_TIMEOUT_S)
+        except _Busy as exc:
+            self._release()
+            conn.fail(str(exc), RobotBusy)
         except ArmMismatch as exc:
             self._release()
             conn.fail(str(exc))
@@ -85,6 +115,8 @@ class StdRobotRRArm:
             conn.fail(f"standard robot setup failed: {exc}")
         self.initial_setpoint = self._hold[self._index].copy()
         self._seqno, self._state_seqno, self._last_seqno = 0, 0, None
+        self._flags = flags
+        self._last_ts, self._ts_moved = -1, time.monotonic()
         others = np.setdiff1d(np.arange(n), self._index)
         self.identity = ArmIdentity(
             desc, f"{STD_ROBOT}.Robot {reported.source} ({n} joints)",
@@ -96,6 +128,20 @@ class StdRobotRRArm:
             "connected to %s (%s, %s limb = joints %s of %d, other joints held: %s)",
             conn.url, reported.source, limb, self._index.tolist(), n, others.tolist(),
         )  # fmt: skip
+
+    def _take(self, obj, mode: int, takeover: bool) -> None:
+        """A robot found in a command mode: refused (`_Busy`), or halted with `takeover`."""
+        if mode in (self._modes["halt"], self._modes["invalid_state"]):
+            return
+        name = {v: k for k, v in self._modes.items()}.get(mode, mode)
+        if not takeover:
+            raise _Busy(
+                f"robot is in command mode {name!r}: another client may be driving it, or one "
+                "that died left it there; if none is, start the bridge with --takeover (it "
+                "halts the robot first)"
+            )
+        log.warning("--takeover: the robot was in %r; halting it", name)
+        obj.command_mode = self._modes["halt"]
 
     def _wait_mode(self, mode: int, timeout: float):
         """The first state that shows `mode` (the driver publishes it at its next period)."""
@@ -113,17 +159,69 @@ class StdRobotRRArm:
                 raise TimeoutError(f"robot not enabled and ready {timeout} s after enable()")
             time.sleep(0.05)
 
+    def _fault(self, state) -> str:
+        """What the state says is wrong with the robot ("" when nothing)."""
+        bits, f = int(state.robot_state_flags), self._flags
+        if bits & ESTOP_BITS:
+            return f"robot reports an e-stop (state flags {bits:#x})"
+        if bits & ERROR_BITS:
+            return f"robot reports an error (state flags {bits:#x})"
+        if bits & COMMUNICATION_FAILURE:
+            return "robot reports communication_failure (its driver lost the robot)"
+        if bits & (f["enabled"] | f["ready"]) != f["enabled"] | f["ready"]:
+            return f"robot is not enabled and ready (state flags {bits:#x})"
+        mode = int(state.command_mode)
+        if mode != self._modes["position_command"]:
+            name = {v: k for k, v in self._modes.items()}.get(mode, mode)
+            return f"robot left position_command (now {name!r})"
+        return ""
+
+    def _ts_fresh(self, state) -> tuple[bool, str]:
+        """(the joint sample moved, a stale fault): by the robot's own timestamp `ts`."""
+        ts = int(getattr(getattr(state, "ts", None), "microseconds", 0) or 0)
+        now = time.monotonic()
+        if ts == 0:  # a driver that does not stamp its states: the seqno alone
+            return True, ""
+        if ts != self._last_ts:
+            self._last_ts, self._ts_moved = ts, now
+            return True, ""
+        age = now - self._ts_moved
+        if age > STALE_STATE_S:
+            return False, (
+                f"robot state stale: its timestamp has not moved for {age:.2f} s while its "
+                "seqno counts on (ROS down behind the driver?)"
+            )
+        return False, ""
+
     def read(self) -> Sample:
-        state = self._state.InValue
-        if int(state.command_mode) != self._modes["position_command"]:
-            name = {v: k for k, v in self._modes.items()}.get(int(state.command_mode))
-            raise ArmFault(f"robot left position_command (now {name!r}): e-stop, error or disable?")
+        state = self._state.InValue  # raises when older than LINK_TIMEOUT_S: link lost
         seqno = int(state.seqno)
-        fresh = seqno != self._last_seqno
+        moved, stale = self._ts_fresh(state)
+        fresh = seqno != self._last_seqno and moved
         self._last_seqno = self._state_seqno = seqno
+        self._mode_now = int(state.command_mode)
         q = np.asarray(state.joint_position, dtype=float)[self._index]
         qd = np.asarray(state.joint_velocity, dtype=float)[self._index]
-        return Sample(q.copy(), qd.copy(), fresh)
+        return Sample(q.copy(), qd.copy(), fresh, self._fault(state) or stale)
+
+    def hold(self, position: np.ndarray) -> None:
+        """Faulted: command `position` while the robot still takes commands."""
+        if getattr(self, "_mode_now", None) == self._modes["position_command"]:
+            self.command(position)
+
+    def recover(self) -> None:
+        """Back in position_command after a fault the robot reported has cleared (halt
+        first, as the drivers require); raises ArmFault while it cannot."""
+        state = self._state.InValue
+        if int(state.command_mode) == self._modes["position_command"]:
+            return
+        try:
+            self.conn.obj.command_mode = self._modes["halt"]
+            self.conn.obj.command_mode = self._modes["position_command"]
+            self._wait_mode(self._modes["position_command"], CALL_TIMEOUT_S)
+        except Exception as exc:
+            raise ArmFault(f"cannot re-enter position_command yet: {exc}") from exc
+        log.warning("robot back in position_command after a fault")
 
     def command(self, position: np.ndarray) -> None:
         full = self._hold.copy()  # the other arm keeps the command it had
@@ -157,6 +255,29 @@ class StdRobotRRArm:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _other_arm_hold(state, reported: ReportedJoints, index: np.ndarray) -> np.ndarray:
+    """The command every joint gets at connect: this limb's and the other arm's reported
+    command when it is where the joint is, else the measured pose (checked in limits)."""
+    q = np.asarray(state.joint_position, dtype=float)
+    held = np.asarray(state.joint_position_command, dtype=float)
+    if held.shape != q.shape:
+        log.warning("robot reports no joint_position_command: holding its measured pose")
+        held = q.copy()
+    far = np.abs(held - q) > OTHER_ARM_JUMP_RAD
+    if np.any(far):
+        names = [reported.names[i] for i in np.flatnonzero(far)]
+        log.warning("joint_position_command of %s is far from the measured pose (stale?): "
+                    "holding the measured pose there", names)  # fmt: skip
+        held = np.where(far, q, held)
+    others = np.setdiff1d(np.arange(len(q)), index)
+    if reported.lower is not None and reported.upper is not None:
+        lo, hi = np.asarray(reported.lower), np.asarray(reported.upper)
+        bad = [reported.names[i] for i in others if not lo[i] - 0.05 <= held[i] <= hi[i] + 0.05]
+        if bad:
+            raise ArmMismatch(f"the other arm's joints {bad} are outside their limits")
+    return held.copy()
 
 
 def _reported(info, url: str, units: dict) -> ReportedJoints:

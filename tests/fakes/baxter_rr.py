@@ -22,6 +22,12 @@ limit (position mode moves at the speed ratio), settling `--sag` rad below it on
 w1 (an illustrative droop of a compliant arm under gravity: it makes "setpoint reset to the
 measured pose" visible). Integrated at ~1 kHz; a joint state is published every 10 ms.
 
+Failing like the real one: SIGUSR1 e-stops the arm (the joints ignore the setpoints and sag;
+the server cannot tell), SIGUSR2 releases and re-enables it (the server's command thread then
+drives it to the last stored setpoint at the speed ratio, as the real one does); SIGHUP makes
+every property read take `--slow-s` (toggles: a slow server); SIGSTOP / SIGKILL from the test
+are a silent link drop / a dead server.
+
 `--ideal-timing` replaces the server's timing by none at all (reads return the robot's state
 at that instant, setpoints reach the robot when set): the same robot without the server's
 threads, to measure what they cost (`flextrack bench bridge`).
@@ -83,6 +89,7 @@ class Robot:
         self.q, self.qd = home - self.sag, np.zeros(14)
         self.ratio = np.full(14, 0.3)
         self.joint_state = (self.q.copy(), self.qd.copy())  # the last published message
+        self.estopped = False
         self.lock = threading.Lock()
         self.running = True
         threading.Thread(target=self._run, daemon=True).start()
@@ -94,7 +101,8 @@ class Robot:
             now = time.monotonic()
             dt, last = now - last, now
             with self.lock:
-                v = (self.cmd - self.sag - self.q) / self.tau
+                goal = self.q - 10 * self.sag if self.estopped else self.cmd - self.sag
+                v = (goal - self.q) / self.tau
                 limit = self.ratio * self.vmax
                 self.qd = np.clip(v, -limit, limit)
                 self.q = self.q + self.qd * dt
@@ -136,6 +144,7 @@ class FakeBaxter:
         self.initial = {s: list(c) for s, c in self._command.items()}
         self.moved = {"left": 0.0, "right": 0.0}  # max |setpoint - initial setpoint|, rad
         self.running = True
+        self.slow_s = 0.0  # every property read takes this long (SIGHUP: a slow server)
         for worker in (self._jointspace_worker, self._command_worker):
             if not self.ideal:
                 threading.Thread(target=worker, daemon=True).start()
@@ -173,6 +182,7 @@ class FakeBaxter:
 
     @property
     def joint_positions(self) -> list[float] | np.ndarray:
+        time.sleep(self.slow_s)
         return self.robot.current()[0] if self.ideal else self._jointpos
 
     @property
@@ -228,6 +238,7 @@ class FakeBaxter:
             "mode": self._mode,
             "speed_ratio": {"left": float(ratio[0]), "right": float(ratio[7])},
             "setpoint_moved": self.moved,
+            "q": self.robot.q.tolist(),
             **self.stats,
         }
 
@@ -238,12 +249,18 @@ def main() -> None:
     parser.add_argument("--tau", type=float, default=0.05, help="joint lag time constant, s")
     parser.add_argument("--sag", type=float, default=0.005, help="gravity droop, rad")
     parser.add_argument("--ideal-timing", action="store_true", help="no server threads")
+    parser.add_argument("--slow-s", type=float, default=2.0, help="a slow read (SIGHUP), s")
     args = parser.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     robot = Robot(args.tau, args.sag)
     baxter = FakeBaxter(robot, args.ideal_timing)
+    signal.signal(signal.SIGUSR1, lambda *_: setattr(robot, "estopped", True))
+    signal.signal(signal.SIGUSR2, lambda *_: setattr(robot, "estopped", False))
+    signal.signal(
+        signal.SIGHUP, lambda *_: setattr(baxter, "slow_s", 0.0 if baxter.slow_s else args.slow_s)
+    )
     with RR.ServerNodeSetup(f"BaxterJointServer_{os.getpid()}", args.port, argv=[]) as setup:
         node = RR.RobotRaconteurNode.s
         node.RegisterServiceType(SERVICE_DEF)

@@ -18,7 +18,19 @@ BaxterRobotRaconteurDriver's config/*.yml), the Sawyer's from sawyer_description
 
 The robot: each joint follows the last accepted command as a first-order lag (`--tau` s),
 settling `--sag` rad below it on the gravity-loaded joints; `joint_position_command` is the
-last command sent (so a client can keep another arm's command unchanged).
+last command sent (so a client can keep another arm's command unchanged); `ts` is the time
+of the joint sample in the state (TimeSpec3 microseconds).
+
+Failing like the real ones:
+- `--empty-position-command`: `joint_position_command` always empty (BaxterRobot.cs);
+- `--start-mode invalid_state`: disabled in `invalid_state` (the C# driver when disabled);
+  `--start-mode position_command`: enabled and left in position_command by a dead client;
+- SIGUSR1: e-stop (flags `estop`, not enabled, mode `invalid_state`, the joints sag and
+  ignore commands); SIGUSR2: released and re-enabled (back to `halt` only when a client
+  selects it, as the driver);
+- SIGHUP: ROS stops behind the driver (toggles): the seqno keeps counting every 10 ms, but
+  the joint sample and `ts` stay frozen, and `communication_failure` is NOT set;
+- SIGSTOP / SIGKILL from the test: a silent link drop / a dead server.
 """
 
 from __future__ import annotations
@@ -91,7 +103,10 @@ def robot_info_dict(robot: str) -> dict:
 
 
 class FakeStdRobot:
-    def __init__(self, node, robot: str, tau: float, sag: float, enable_delay: float):
+    def __init__(
+        self, node, robot: str, tau: float, sag: float, enable_delay: float,
+        empty_command: bool = False,
+    ):  # fmt: skip
         self.node, self.tau, self.enable_delay = node, tau, enable_delay
         consts = node.GetConstants(ROBOT)
         self.modes, self.flags = consts["RobotCommandMode"], consts["RobotStateFlags"]
@@ -116,6 +131,11 @@ class FakeStdRobot:
         self.lock = threading.Lock()
         self.running = True
         self.robot_state = self.position_command = None  # wires: set by RR before init
+        self.empty_command = empty_command
+        self.estop = False
+        self.frozen = False  # ROS down behind the driver: the joint sample stops
+        self.ts_us = int(time.monotonic() * 1e6)
+        self.stats["estops"] = 0
 
     def RRServiceObjectInit(self, _ctx, _path) -> None:  # noqa: N802 (RR hook name)
         self.state_out = RR.WireBroadcaster(self.robot_state)
@@ -193,18 +213,37 @@ class FakeStdRobot:
                 self._mode = self.modes["invalid_state"]
             if self._mode == self.modes["position_command"] and got[0]:
                 self._accept(got[1], got[3])
-            a = 1.0 - np.exp(-0.01 / self.tau)
-            q_new = self.q + a * (self.cmd - self.sag - self.q)
-            self.qd, self.q = (q_new - self.q) / 0.01, q_new
+            if not self.frozen:
+                a = 1.0 - np.exp(-0.01 / self.tau)
+                goal = self.q - 10 * self.sag if self.estop else self.cmd - self.sag
+                q_new = self.q + a * (goal - self.q)
+                self.qd, self.q = (q_new - self.q) / 0.01, q_new
+                self.ts_us = int(time.monotonic() * 1e6)
             state = self.node.NewStructure(f"{ROBOT}.RobotState")
             state.seqno = self.seqno
+            state.ts = self._ts()
             state.command_mode = self._mode
             flags = self.flags["enabled"] | self.flags["ready"] if self.enabled else 0
+            flags |= self.flags["estop"] if self.estop else 0
             state.robot_state_flags = flags
             state.joint_position = self.q.copy()
             state.joint_velocity = self.qd.copy()
-            state.joint_position_command = self.cmd.copy()
+            state.joint_position_command = np.zeros(0) if self.empty_command else self.cmd.copy()
         self.state_out.OutValue = state
+
+    def _ts(self):
+        ts = self.node.NewStructure("com.robotraconteur.datetime.TimeSpec3")
+        ts.microseconds = self.ts_us
+        return ts
+
+    def set_estop(self, on: bool) -> None:
+        """The e-stop pressed (drops to invalid_state, disabled) or released + re-enabled."""
+        with self.lock:
+            self.estop = on
+            self.enabled = not on
+            self.stats["estops"] += on
+            if on:
+                self._mode = self.modes["invalid_state"]
 
     def _accept(self, cmd, ep: int) -> None:
         if ep != self.last_ep:  # a new client: its seqnos start again
@@ -230,6 +269,7 @@ class FakeStdRobot:
             "mode": names.get(self._mode, self._mode),
             "enabled": self.enabled,
             "speed_ratio": self._speed_ratio,
+            "q": self.q.tolist(),
             # per joint, the largest |accepted command - the command held at start|, rad
             "command_moved": [] if changes is None else changes.max(axis=0).tolist(),
             **self.stats,
@@ -246,6 +286,10 @@ def main() -> None:
     parser.add_argument("--sag", type=float, default=0.005, help="gravity droop, rad")
     parser.add_argument("--enable-delay", type=float, default=0.2, help="enable() takes, s")
     parser.add_argument("--enabled", action="store_true", help="start enabled")
+    parser.add_argument(
+        "--start-mode", default="halt", choices=["halt", "invalid_state", "position_command"]
+    )
+    parser.add_argument("--empty-position-command", action="store_true", help="as the C# driver")
     args = parser.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -253,8 +297,14 @@ def main() -> None:
     with RR.ServerNodeSetup(f"fake_std_robot_{os.getpid()}", args.port, argv=[]) as setup:
         node = RR.RobotRaconteurNode.s
         RegisterStdRobDefServiceTypes(node)
-        robot = FakeStdRobot(node, args.robot, args.tau, args.sag, args.enable_delay)
-        robot.enabled = args.enabled
+        robot = FakeStdRobot(
+            node, args.robot, args.tau, args.sag, args.enable_delay, args.empty_position_command
+        )
+        robot.enabled = args.enabled or args.start_mode == "position_command"
+        robot._mode = robot.modes[args.start_mode]
+        signal.signal(signal.SIGUSR1, lambda *_: robot.set_estop(True))
+        signal.signal(signal.SIGUSR2, lambda *_: robot.set_estop(False))
+        signal.signal(signal.SIGHUP, lambda *_: setattr(robot, "frozen", not robot.frozen))
         node.RegisterService("robot", f"{ROBOT}.Robot", robot)
         port = setup.tcp_transport.GetListenPort()
         print(f"ready rr+tcp://127.0.0.1:{port}?service=robot", flush=True)
