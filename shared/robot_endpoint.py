@@ -187,8 +187,8 @@ class EndpointCore:
         return admitted
 
     def grant(self, req: LeaseRequest) -> LeaseGrant:
-        """robot/lease: the secret token of the lease, to the claimant only."""
-        self._check_fault("lease")
+        """robot/lease: the secret token of the lease, to the claimant only (granted while
+        faulted too: the commands it signs are refused until the fault clears)."""
         try:
             token = self.lease.grant(req.client, time.monotonic(), req.token)
         except NotCommander as exc:

@@ -5,8 +5,11 @@ services.rr_bridge` -> `flextrack check-robot`, and what the fake saw afterwards
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -19,6 +22,7 @@ from fakes.lag_arm import LagArm
 from typer.testing import CliRunner
 
 from services.coordinator.cli.deploy import commands
+from services.coordinator.clients.robot import RobotClient
 from services.coordinator.context import CliContext
 from services.rr_bridge.arm import ArmConnectionError, connect_arm
 from services.rr_bridge.bench import delay_by_xcorr, excitation
@@ -27,16 +31,20 @@ from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 from services.rr_bridge.service import BridgeBackend, robot_info
 from shared import keys
+from shared.codec import decode
 from shared.messages import (
     FLAG_FAULT,
     FLAG_STALE_STATE,
+    InfoRequest,
     JointCommand,
     JointState,
     ResetRequest,
+    RobotInfo,
     now,
 )
 from shared.robot_description import load_arm
 from shared.transport import (
+    RemoteError,
     RequestRejected,
     ZenohSettings,
     free_port,
@@ -271,9 +279,12 @@ class _BridgeProcess:
                 cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
             )  # fmt: skip
 
-    def stop(self) -> None:
+    def stop(self, code: int = 0) -> float:
+        """SIGTERM; the exit code must be `code`. Returns how long the exit took, s."""
+        t0 = time.monotonic()
         self.proc.terminate()
-        assert self.proc.wait(10) == 0, self.log.read_text()
+        assert self.proc.wait(10) == code, self.log.read_text()
+        return time.monotonic() - t0
 
 
 def _check_robot(endpoint: str, robot: str, tmp_path: Path) -> tuple[int, dict]:
@@ -423,7 +434,8 @@ def test_a_reported_fault_ends_a_motion_and_clears_without_a_jump():
     assert m.done.is_set() and "robot faulted: robot reports estop" in m.failed
     assert _refusals(bridge) == (False, "fault")
     arm.fault = ""
-    state = bridge.tick(0.07)
+    assert bridge.tick(0.07).flags & FLAG_FAULT and arm.recoveries == 1  # re-entering
+    state = bridge.tick(0.08)  # ... and the robot reports nothing wrong: cleared
     assert not state.flags & FLAG_FAULT and bridge.endpoint.fault == "" and arm.recoveries == 1
     np.testing.assert_allclose(state.applied, arm.commands[-1])
     assert np.max(np.abs(state.applied - before)) > 0.15  # held where it is, not before
@@ -448,3 +460,197 @@ def test_an_arm_that_stops_following_its_setpoint_is_a_latched_fault():
         state = bridge.tick(t)
     assert state.flags & FLAG_FAULT  # latched: restart the bridge after re-enabling
     assert np.max(np.abs(state.applied - state.position)) < 0.01
+
+
+# --- faults against fakes that fail like the real servers (issue 24) -------------------------
+class _Robot:
+    """A running bridge on a fake, watched over Zenoh: its states, info, a signed client."""
+
+    def __init__(self, fake, tmp_path, zenoh_router, script, fake_args=(), bridge_args=()):
+        self.url = fake(script, *fake_args)
+        self.fake = fake.procs[-1]
+        self.robot = f"f{len(fake.procs)}{script[:3]}"
+        self.endpoint = zenoh_router.endpoint
+        self.bridge = _BridgeProcess(self.url, self.robot, zenoh_router.endpoint,
+                                     tmp_path / "bridge.log", *bridge_args)  # fmt: skip
+        self.session = open_session(ZenohSettings(connect=(zenoh_router.endpoint,)))
+        self.states: list[JointState] = []
+        self._sub = self.session.declare_subscriber(keys.robot_state(self.robot), self._on)
+
+    def _on(self, sample) -> None:
+        self.states.append(decode(sample.payload.to_bytes(), JointState, {"J": 7}))
+
+    def up(self) -> _Robot:
+        wait_for_service(self.session, "rr_bridge", robot=self.robot, timeout=30)
+        return self
+
+    def info(self) -> RobotInfo:
+        return request(self.session, keys.robot_info(self.robot), InfoRequest(), RobotInfo, 5.0)
+
+    def wait_flag(self, flag: int, present: bool = True, timeout: float = 5.0) -> JointState:
+        t_end, n = time.monotonic() + timeout, len(self.states)
+        while time.monotonic() < t_end:
+            new = self.states[n:]
+            hit = [st for st in new if bool(st.flags & flag) == present]
+            if hit:
+                return hit[-1]
+            time.sleep(0.02)
+        raise AssertionError(f"no state with flag {flag} {'set' if present else 'clear'}")
+
+    def signal(self, sig) -> None:
+        os.kill(self.fake.pid, sig)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
+@pytest.fixture
+def faulty(fake, tmp_path, zenoh_router):
+    """start(script, fake_args, bridge_args) -> a `_Robot`; everything is stopped after."""
+    made: list[_Robot] = []
+
+    def start(script, fake_args=(), bridge_args=()) -> _Robot:
+        made.append(_Robot(fake, tmp_path, zenoh_router, script, fake_args, bridge_args))
+        return made[-1]
+
+    yield start
+    for r in made:
+        with contextlib.suppress(Exception):
+            os.kill(r.fake.pid, signal.SIGCONT)
+        if r.bridge.proc.poll() is None:
+            r.bridge.proc.kill()
+            r.bridge.proc.wait(10)
+        r.close()
+
+
+def _refused_step(r: _Robot) -> RemoteError:
+    with RobotClient(r.session, r.robot, timeout=5.0) as client, pytest.raises(RemoteError) as e:
+        client.step(ARM.home)
+    return e.value
+
+
+@pytest.mark.integration
+def test_std_robot_left_in_position_command_needs_takeover(faulty):
+    """A robot a killed client left in position_command: refused with the way out (exit 5,
+    "--takeover"); with --takeover it is halted, driven, and left halted."""
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left", "--start-mode", "position_command"))
+    assert r.bridge.proc.wait(60) == 5
+    assert "--takeover" in r.bridge.log.read_text()
+    again = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b2.log"),
+                           "--takeover")  # fmt: skip
+    try:
+        wait_for_service(r.session, "rr_bridge", robot=r.robot, timeout=30)
+        with RobotClient(r.session, r.robot) as client:
+            state = client.step(ARM.home)
+        assert state.position.shape == (7,) and not state.flags & FLAG_FAULT
+    finally:
+        again.stop()
+    assert _stop_fake(r.fake)["mode"] == "halt"
+
+
+@pytest.mark.integration
+def test_std_robot_disabled_in_invalid_state_with_no_position_command(faulty):
+    """The C# driver: disabled in invalid_state at connect, joint_position_command always
+    empty. The bridge enables it and holds the other arm at its measured pose."""
+    r = faulty("std_robot_rr.py", ("--robot", "baxter", "--start-mode", "invalid_state",
+                                   "--empty-position-command", "--sag", "0.005")).up()  # fmt: skip
+    with RobotClient(r.session, r.robot) as client:
+        for _ in range(5):
+            client.step(ARM.home)
+    r.bridge.stop()
+    seen = _stop_fake(r.fake)
+    assert seen["enable_calls"] == 1 and seen["commands"] > 5 and seen["mode"] == "halt"
+    assert max(seen["command_moved"][7:]) <= 0.005 + 1e-9, seen  # the right arm: its own pose
+
+
+@pytest.mark.integration
+def test_std_robot_estop_faults_and_re_enable_resumes_where_the_arm_is(faulty):
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
+    r.wait_flag(FLAG_FAULT, present=False)
+    r.signal(signal.SIGUSR1)  # e-stop
+    r.wait_flag(FLAG_FAULT)
+    assert "e-stop" in r.info().parameters["fault"]
+    err = _refused_step(r)
+    assert err.code == "fault" and "e-stop" in err.message and "\n" not in err.message
+    time.sleep(0.5)  # the arm sags meanwhile
+    r.signal(signal.SIGUSR2)  # released, re-enabled: the bridge re-enters position_command
+    state = r.wait_flag(FLAG_FAULT, present=False)
+    assert np.max(np.abs(state.applied - state.position)) < 0.05  # held where it sagged to
+    assert r.info().parameters["fault"] == ""
+    with RobotClient(r.session, r.robot) as client:
+        assert not client.step(state.applied).flags & FLAG_FAULT
+    r.bridge.stop()
+
+
+@pytest.mark.integration
+def test_std_robot_state_stale_by_its_own_timestamp(faulty):
+    """ROS down behind the driver: the seqno counts on, the timestamp stops; the bridge
+    faults on the timestamp and recovers when it moves again."""
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
+    r.wait_flag(FLAG_FAULT, present=False)
+    r.signal(signal.SIGHUP)
+    r.wait_flag(FLAG_FAULT, timeout=3.0)
+    assert "timestamp" in r.info().parameters["fault"]
+    r.signal(signal.SIGHUP)
+    r.wait_flag(FLAG_FAULT, present=False, timeout=3.0)
+    r.bridge.stop()
+
+
+@pytest.mark.integration
+def test_std_robot_silent_link_drop_is_seen_within_a_second(faulty):
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
+    r.wait_flag(FLAG_FAULT, present=False)
+    t0 = time.monotonic()
+    r.signal(signal.SIGSTOP)  # the server freezes: TCP stays open, nothing arrives
+    r.wait_flag(FLAG_FAULT, timeout=5.0)
+    assert time.monotonic() - t0 < 2.0
+    assert "link is silent" in r.info().parameters["fault"]
+    assert _refused_step(r).code == "fault"
+    r.signal(signal.SIGCONT)  # the states flow again: re-synced to the measured pose
+    state = r.wait_flag(FLAG_FAULT, present=False)
+    assert np.max(np.abs(state.applied - state.position)) < 0.05
+    r.bridge.stop()
+
+
+@pytest.mark.integration
+def test_baxter_rr_link_drop_mid_run_faults_and_exits_3(faulty):
+    r = faulty("baxter_rr.py").up()
+    r.wait_flag(FLAG_FAULT, present=False)
+    r.fake.kill()
+    r.fake.wait(10)
+    r.wait_flag(FLAG_FAULT, timeout=5.0)
+    assert "link to the robot lost" in r.info().parameters["fault"]
+    assert r.bridge.stop(code=3) < 5.0
+
+
+@pytest.mark.integration
+def test_baxter_rr_slow_server_costs_one_bounded_tick_not_a_stall(faulty):
+    r = faulty("baxter_rr.py", ("--slow-s", "3")).up()
+    r.wait_flag(FLAG_FAULT, present=False)
+    r.signal(signal.SIGHUP)  # every read now takes 3 s: past the 0.5 s call deadline
+    t0 = time.monotonic()
+    r.wait_flag(FLAG_FAULT, timeout=5.0)
+    assert time.monotonic() - t0 < 2.0
+    assert "Timeout" in r.info().parameters["fault"] or "timeout" in r.info().parameters["fault"]
+    assert r.bridge.stop(code=3) < 5.0  # SIGTERM is not held for 10 s by a slow call
+
+
+@pytest.mark.integration
+def test_baxter_rr_estop_it_cannot_report_is_caught_and_re_enable_does_not_jump(faulty):
+    """baxter_rr cannot report an e-stop: the arm stops following its held setpoint, the
+    bridge faults, and the server's setpoint follows the arm, so after re-enable the server
+    does not drive the arm back to the old setpoint."""
+    r = faulty("baxter_rr.py").up()
+    before = r.wait_flag(FLAG_FAULT, present=False)
+    r.signal(signal.SIGUSR1)
+    r.wait_flag(FLAG_FAULT, timeout=5.0)
+    assert "e-stopped or disabled" in r.info().parameters["fault"]
+    time.sleep(0.3)
+    at_enable = r.states[-1]
+    r.signal(signal.SIGUSR2)  # re-enabled
+    time.sleep(1.0)
+    r.bridge.stop(code=3)
+    q_left = np.array(_stop_fake(r.fake)["q"][:7])
+    assert np.max(np.abs(q_left - before.position)) > 0.2  # it stayed where it sagged to
+    assert np.max(np.abs(q_left - at_enable.position)) < 0.05

@@ -50,6 +50,8 @@ log = logging.getLogger("flextrack.rr_bridge")
 
 HOLD_ERROR_RAD = 0.25  # an arm this far from a setpoint it has held for HOLD_ERROR_S ...
 HOLD_ERROR_S = 0.5  # ... is not following it: e-stopped or disabled (baxter_rr cannot say)
+FOLLOW_RAD = 0.02  # faulted: the held setpoint is moved to the measured pose this far away
+RECOVER_EVERY_S = 0.2  # a faulted robot is asked to re-enter position mode this often
 
 
 class MotionFailed(RuntimeError):
@@ -108,6 +110,7 @@ class Bridge:
         self.lease = self.endpoint.lease  # one commander at a time
         self._latched = False  # a fault only a restart clears (lost link, hold error)
         self._hold_error_ticks = 0
+        self._next_recover = -np.inf  # when to try `recover` next (tick time, s)
         self._last_q = self.filter.applied.copy()  # the last measured pose, for fault states
         self._fallback = False  # JointCommand.fallback of the current real-time target
         self._lock = threading.Lock()
@@ -195,8 +198,10 @@ class Bridge:
         except Exception as exc:  # link lost, a call past its deadline, the robot refusing
             self._latched = self._latched or not isinstance(exc, ArmFault)
             return self._fault_tick(t, _reason(exc), None)
-        if sample.fault or (self.endpoint.fault and not self._recovered(sample)):
+        if self.endpoint.fault and not self._recovered(sample, t):
             return self._fault_tick(t, sample.fault or self.endpoint.fault, sample)
+        if sample.fault:
+            return self._fault_tick(t, sample.fault, sample)
         q, qd = sample.position, sample.velocity
         self._last_q = q
         with self._lock:
@@ -253,15 +258,22 @@ class Bridge:
             " e-stopped or disabled? (re-enable it, then restart the bridge)"
         )
 
-    def _recovered(self, sample: Sample) -> bool:
-        """After a fault the robot no longer reports: back in position mode, holding the
-        measured pose (never an old setpoint), and the fault cleared. False if latched."""
+    def _recovered(self, sample: Sample, t: float) -> bool:
+        """After a fault the robot reported: back in position mode (the adapter's
+        `recover`, tried every RECOVER_EVERY_S, a blocking call), then once the robot reports
+        nothing wrong, holding the measured pose (never an old setpoint) and the fault
+        cleared. False while it cannot, and always when latched."""
         if self._latched:
             return False
-        try:
-            getattr(self.arm, "recover", lambda: None)()
-        except Exception as exc:
-            log.debug("not recovered yet: %s", exc)
+        if t >= self._next_recover:
+            self._next_recover = t + RECOVER_EVERY_S
+            try:
+                getattr(self.arm, "recover", lambda: None)()
+            except Exception as exc:
+                log.debug("not recovered yet: %s", exc)
+                return False
+            return False  # the next state shows whether it worked
+        if sample.fault:
             return False
         with self._lock:
             self.filter.reset(sample.position)
@@ -281,7 +293,10 @@ class Bridge:
                 m.failed = f"motion stopped: robot faulted: {reason}"
                 m.done.set()
             self.playout.reset()
-            self.filter.reset(q)  # the setpoint follows the arm: no jump on re-enable
+            # the setpoint follows the arm (no drive back on re-enable), but only once it is
+            # FOLLOW_RAD away: holding each measured pose would make a sagging arm creep down
+            far = float(np.max(np.abs(q - self.filter.applied))) > FOLLOW_RAD
+            self.filter.reset(q if far else self.filter.applied)
             tick, setpoint = self.tick_count, self.filter.applied.copy()
         if sample is not None:
             try:

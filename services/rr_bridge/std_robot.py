@@ -22,8 +22,9 @@ robotraconteur_abstract_robot expect (e.g. BaxterRobotRaconteurDriver):
   has).
 - Faults, read from every state (`Sample.fault`): any e-stop flag, `error`/`fatal_error`,
   `communication_failure`, not `enabled`/`ready`, a mode other than position_command, and a
-  `ts` that has not moved for STALE_STATE_S. A state wire value older than LINK_TIMEOUT_S
-  raises (a silent link drop). `recover()` re-enters position_command once they clear.
+  `ts` that has not moved for STALE_STATE_S, and no state for LINK_TIMEOUT_S (a silent link
+  drop: the wire value expires, `InValueLifespan`); a closed connection raises (latched).
+  `recover()` re-enters position_command once they clear.
 - On close the robot is put back in `halt`. The speed ratio is read at connect and reported
   (RobotInfo parameters "speed_ratio"), never changed: it does not scale
   `position_command` on these drivers.
@@ -117,6 +118,7 @@ class StdRobotRRArm:
         self._seqno, self._state_seqno, self._last_seqno = 0, 0, None
         self._flags = flags
         self._last_ts, self._ts_moved = -1, time.monotonic()
+        self._seqno_moved = time.monotonic()
         others = np.setdiff1d(np.arange(n), self._index)
         self.identity = ArmIdentity(
             desc, f"{STD_ROBOT}.Robot {reported.source} ({n} joints)",
@@ -178,7 +180,7 @@ class StdRobotRRArm:
 
     def _ts_fresh(self, state) -> tuple[bool, str]:
         """(the joint sample moved, a stale fault): by the robot's own timestamp `ts`."""
-        ts = int(getattr(getattr(state, "ts", None), "microseconds", 0) or 0)
+        ts = _microseconds(getattr(state, "ts", None))
         now = time.monotonic()
         if ts == 0:  # a driver that does not stamp its states: the seqno alone
             return True, ""
@@ -194,9 +196,24 @@ class StdRobotRRArm:
         return False, ""
 
     def read(self) -> Sample:
-        state = self._state.InValue  # raises when older than LINK_TIMEOUT_S: link lost
-        seqno = int(state.seqno)
+        try:
+            state = self._state.InValue  # raises when older than LINK_TIMEOUT_S
+        except Exception as exc:
+            if type(exc).__name__ != "ValueNotSetException":
+                raise  # the connection itself is gone: a lost link (latched)
+            raise ArmFault(
+                f"no robot_state for {LINK_TIMEOUT_S} s: the link is silent (dropped, or the "
+                "driver stalled)"
+            ) from exc
+        seqno, now = int(state.seqno), time.monotonic()
         moved, stale = self._ts_fresh(state)
+        if seqno != self._last_seqno:
+            self._seqno_moved = now
+        elif now - self._seqno_moved > STALE_STATE_S:
+            stale = (
+                f"no new robot_state for {now - self._seqno_moved:.2f} s: the link is silent "
+                "(dropped, or the driver stalled)"
+            )
         fresh = seqno != self._last_seqno and moved
         self._last_seqno = self._state_seqno = seqno
         self._mode_now = int(state.command_mode)
@@ -255,6 +272,14 @@ class StdRobotRRArm:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _microseconds(ts) -> int:
+    """A TimeSpec3 (a namedarray: numpy record with `microseconds`) as an int; 0 if unset."""
+    try:
+        return int(np.asarray(ts["microseconds"]).ravel()[0])
+    except (TypeError, KeyError, IndexError, ValueError):
+        return 0
 
 
 def _other_arm_hold(state, reported: ReportedJoints, index: np.ndarray) -> np.ndarray:

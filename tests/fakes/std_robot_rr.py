@@ -232,8 +232,9 @@ class FakeStdRobot:
         self.state_out.OutValue = state
 
     def _ts(self):
-        ts = self.node.NewStructure("com.robotraconteur.datetime.TimeSpec3")
-        ts.microseconds = self.ts_us
+        dtype = self.node.GetNamedArrayDType("com.robotraconteur.datetime.TimeSpec3")
+        ts = np.zeros((1,), dtype=dtype)
+        ts[0]["microseconds"] = self.ts_us
         return ts
 
     def set_estop(self, on: bool) -> None:

@@ -163,7 +163,24 @@ class RobotClient:
         if not self._claimed:
             self.lease.claim(wait_s)
             self._claimed = True
+            self._publishers()  # declared before any clock starts: a first sample is late
         return self.client
+
+    def _publishers(self) -> tuple[zenoh.Publisher, zenoh.Publisher]:
+        """The real-time command and feedforward publishers (declared once)."""
+        if self._publisher is None:
+            self._publisher = self.session.declare_publisher(
+                keys.robot_command(self.robot),
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        if self._ff_publisher is None:
+            self._ff_publisher = self.session.declare_publisher(
+                keys.robot_feedforward(self.robot), priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )  # fmt: skip
+        return self._publisher, self._ff_publisher
 
     def _ask(self, key: str, msg: Any, cls: type, timeout: float, **kw: Any) -> Any:
         """A commanding request, signed; after a "busy" refusal (our lease lapsed and was
@@ -256,19 +273,12 @@ class RobotClient:
         """Real-time mode: publish one setpoint; returns its sequence number. `fallback`:
         computed without feedforward (the robot flags it, FLAG_FEEDFORWARD_LATE)."""
         client = self.commander_id()
-        if self._publisher is None:
-            self._publisher = self.session.declare_publisher(
-                keys.robot_command(self.robot),
-                priority=zenoh.Priority.REAL_TIME,
-                express=True,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
         seq = self._next_seq()
         msg = JointCommand(
             seq=seq, stamp=now(), position=np.asarray(command, float), client=client,
             fallback=fallback,
         )  # fmt: skip
-        self._publisher.put(encode(self.lease.sign(msg)))
+        self._publishers()[0].put(encode(self.lease.sign(msg)))
         return seq
 
     def send_feedforward(
@@ -283,18 +293,13 @@ class RobotClient:
         q_d(n) and, once known, q_f(n) (None: later); the robot plays it at its own tick.
         Returns the message's sequence number."""
         client = self.commander_id()
-        if self._ff_publisher is None:
-            self._ff_publisher = self.session.declare_publisher(
-                keys.robot_feedforward(self.robot), priority=zenoh.Priority.REAL_TIME,
-                express=True,
-            )  # fmt: skip
         seq = self._next_seq()
         msg = FeedforwardCommand(
             seq=seq, stamp=now(), index=int(index), desired=np.asarray(desired, float),
             feedforward=None if feedforward is None else np.asarray(feedforward, float),
             gain=float(gain), delay=int(delay), client=client,
         )  # fmt: skip
-        self._ff_publisher.put(encode(self.lease.sign(msg)))
+        self._publishers()[1].put(encode(self.lease.sign(msg)))
         return seq
 
     def close(self) -> None:

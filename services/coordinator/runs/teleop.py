@@ -57,6 +57,7 @@ from shared import keys
 from shared.codec import DecodeError, decode, encode
 from shared.errors import FlextrackError
 from shared.messages import (
+    FLAG_FAULT,
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
     DesiredSetpoint,
@@ -163,8 +164,17 @@ class LiveGate:
         return self.driven and self.lost_ticks >= INPUT_GONE_TICKS
 
 
-def check_commander(commander: str, robot, ticks: int) -> None:
-    """One line, not a silent dead recording, when the robot obeys someone else."""
+def check_commander(commander: str, robot, ticks: int, faulted: bool = False) -> None:
+    """One line, not a silent dead recording, when the robot obeys someone else or has
+    faulted (its states flag FLAG_FAULT; robot/info says why)."""
+    if faulted:
+        try:
+            why = robot.info(refresh=True).parameters.get("fault", "") or "see robot/info"
+        except Exception as exc:  # the line must come out whatever the robot answers
+            why = f"robot/info: {exc}"
+        raise CommandRefused(
+            f"robot {robot.robot!r} faulted: {why}; it refuses commands and holds the arm"
+        )
     if ticks >= REFUSED_TICKS and commander and commander != robot.client:
         raise CommandRefused(
             f"robot {robot.robot!r} is commanded by {commander}: our commands are refused "
@@ -224,6 +234,7 @@ class _States:
     ):
         self.position: np.ndarray | None = None
         self.commander = ""  # the robot's command lease holder, as its state says
+        self.fault = False  # the newest state flags FLAG_FAULT
         self.log: list[tuple[float, JointState]] = []
         self._dims = {"J": joints}
         self._sub = session.declare_subscriber(
@@ -234,6 +245,7 @@ class _States:
     def _on_state(self, payload: bytes) -> None:
         state = decode(payload, JointState, self._dims)
         self.position, self.commander = state.position, state.commander
+        self.fault = bool(state.flags & FLAG_FAULT)
         self.log.append((time.time(), state))
 
     def close(self) -> None:
@@ -622,7 +634,7 @@ def _relay_until_end(
         if run.input_gone:
             return f"the teleop input stopped (no twists for {INPUT_GONE_TICKS} ticks)"
         t = max(run.order, default=0)  # the teleop's tick: skipped ticks still count
-        check_commander(run.states.commander, env.robot, len(run.order))
+        check_commander(run.states.commander, env.robot, len(run.order), run.states.fault)
         if t_end is not None and time.monotonic() >= t_end:
             return "duration"
         if end_at is None and player is not None and not player.is_alive():
@@ -700,7 +712,7 @@ def _send_ahead(
             i, sent = sent, sent + 1
             q_f = desired[i] if feedforward is None else feedforward[i]
             env.robot.send_feedforward(i, desired[i], q_f, gain, delay)
-        check_commander(states.commander, env.robot, sent)
+        check_commander(states.commander, env.robot, sent, states.fault)
         return sent >= len(desired)
 
     return work
@@ -727,7 +739,7 @@ def _command_each_tick(
         measured = states.position if states.position is not None else desired[i]
         q_c = tracker.command(measured)
         env.robot.send_command(desired[0] if q_c is None else q_c)
-        check_commander(states.commander, env.robot, i)
+        check_commander(states.commander, env.robot, i, states.fault)
         return i + 1 >= len(desired)
 
     return work
