@@ -7,9 +7,10 @@ The check moves the arm only a little: joint 0 by `move_rad` around the pose it 
 reset, and one over-limit command whose effect the endpoint's rate limit bounds to one tick.
 Points: announced, info, arm, reset, state_rate, command_response, clamp, rate_limit,
 feedforward (optional mode),
-bad_commands, stale_dropped, watchdog, limits, step, trajectory, lease (one commander at a
-time: a second client is refused and flagged while the first holds the lease, and
-accepted once the first has left).
+bad_commands, stale_dropped, watchdog, limits, step, trajectory, pose_policy (a reset pose
+outside the limits is refused, not clamped), fault (none reported), lease (one commander at
+a time: a second client, and unsigned commands under the holder's id, are refused and
+flagged while the first holds the lease; the second is accepted once the first has left).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from shared import keys
 from shared.codec import DecodeError, encode
 from shared.messages import (
     FLAG_CLAMPED,
+    FLAG_FAULT,
     FLAG_FEEDFORWARD_LATE,
     FLAG_NOT_COMMANDER,
     FLAG_RATE_LIMITED,
@@ -114,6 +116,8 @@ def run_conformance(
         if hold is not None:
             results.append(_feedforward_point(session, robot, info, recorder, cfg, hold, first))
             results += _lockstep_points(session, robot, info, cfg, hold, first)
+            results.append(_pose_point(session, robot, info, recorder, cfg, first))
+            results.append(_fault_point(session, robot, info, recorder, cfg))
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
     finally:
         # leave the arm where the check found it (at its reset pose), then let go
@@ -564,6 +568,64 @@ def _lockstep_points(
     else:
         out.append(_ok("trajectory", True, "not offered (optional)"))
     return out
+
+
+def _pose_point(
+    session: zenoh.Session,
+    robot: str,
+    info: RobotInfo,
+    rec: StateRecorder,
+    cfg: ConformanceConfig,
+    cmd: Commander,
+) -> CheckResult:
+    """The pose policy: a reset pose outside the limits is refused (bad_request), not
+    clamped, and the arm does not move."""
+    J = len(info.joint_names)
+    before = rec.latest(J)
+    pose = np.clip((info.lower + info.upper) / 2, info.lower, info.upper)
+    pose[0] = info.upper[0] + 0.1
+    t0 = time.monotonic()
+    try:
+        reset = cmd.signed(ResetRequest(0, time.time(), position=pose, client=cmd.client))
+        request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
+        return _ok("pose_policy", False, "a reset pose outside the limits was ACCEPTED")
+    except RemoteError as exc:
+        refused = exc.code == "bad_request"
+        why = f"refused ({exc.code}: {exc.message[:80]})"
+    except NoReply:
+        return _ok("pose_policy", False, "no reply to a reset pose outside the limits")
+    time.sleep(0.1)
+    after = [s for _, s in rec.since(t0, J)]
+    moved = (
+        before is not None
+        and bool(after)
+        and float(np.max(np.abs(after[-1].applied - before.applied))) > 1e-6
+    )
+    return _ok(
+        "pose_policy", refused and not moved,
+        f"reset pose {pose[0]:.3f} > upper {info.upper[0]:.3f} on {info.joint_names[0]}: "
+        f"{why}; the arm {'MOVED' if moved else 'did not move'}",
+    )  # fmt: skip
+
+
+def _fault_point(
+    session: zenoh.Session, robot: str, info: RobotInfo, rec: StateRecorder,
+    cfg: ConformanceConfig,
+) -> CheckResult:  # fmt: skip
+    """A healthy endpoint reports no fault: robot/info parameters["fault"] empty and no
+    state flagged FLAG_FAULT during the check (a faulted robot fails with its reason)."""
+    try:
+        now_info = request(
+            session, keys.robot_info(robot), InfoRequest(), RobotInfo, cfg.query_timeout_s
+        )
+    except (NoReply, RemoteError, DecodeError) as exc:
+        return _ok("fault", False, f"robot/info: {exc}")
+    if "fault" not in now_info.parameters:
+        return _ok("fault", False, "robot/info parameters have no 'fault' (the contract's)")
+    reason = now_info.parameters["fault"]
+    faulted = sum(bool(s.flags & FLAG_FAULT) for _, s in rec.since(0.0, len(info.joint_names)))
+    detail = f"faulted: {reason}" if reason else f"no fault reported; {faulted} states flagged"
+    return _ok("fault", not reason and faulted == 0, detail)
 
 
 def _lease_point(
