@@ -116,12 +116,37 @@ def _service(queries: list[str], subscribes: list[str], publishes: list[str], na
 
 
 COMMANDERS = pattern(keys.alive, ANY, COMMANDER_SERVICE, ANY)  # command lease tokens
-_ROBOT = {
-    **_service(ROBOT_QUERIES, [_R["command"], _R["feedforward"]], [_R["state"]], "robot_emulator"),
-    # the command lease: the robot watches its commanders' liveliness tokens
-    "declare_liveliness_subscriber": (COMMANDERS,),
-    "liveliness_query": (COMMANDERS,),
+# The robot ids each robot identity may serve: in protected mode only it publishes that
+# robot's state, answers its queries and announces it, so an emulator (or a bridge) cannot
+# pose as another robot id's endpoint (issue 25). To add a robot, list it here and
+# regenerate the router configs (`python -m shared.access --write ...`).
+ROBOT_IDS: dict[str, tuple[str, ...]] = {
+    "robot_emulator": (keys.DEFAULT_ROBOT,),
+    "rr_bridge": (keys.DEFAULT_ROBOT,),
 }
+_ROBOT_KEYS = {
+    "command": keys.robot_command, "feedforward": keys.robot_feedforward,
+    "state": keys.robot_state, "step": keys.robot_step, "trajectory": keys.robot_trajectory,
+    "reset": keys.robot_reset, "info": keys.robot_info, "lease": keys.robot_lease,
+}  # fmt: skip
+
+
+def _robot_identity(service: str) -> dict[str, tuple[str, ...]]:
+    """What a robot endpoint's identity may do: only on the robot ids it serves."""
+    ids = ROBOT_IDS[service]
+    own = {name: [fn(r) for r in ids] for name, fn in _ROBOT_KEYS.items()}
+    queries = [k for name in ("step", "trajectory", "reset", "info", "lease") for k in own[name]]
+    rules = _service(queries, own["command"] + own["feedforward"], own["state"], service)
+    commanders = tuple(pattern(keys.alive, r, COMMANDER_SERVICE, ANY) for r in ids)
+    return {
+        **rules,
+        "liveliness_token": tuple(pattern(keys.alive, r, service, ANY) for r in ids),
+        # the command lease: the robot watches its commanders' liveliness tokens
+        "declare_liveliness_subscriber": commanders,
+        "liveliness_query": commanders,
+    }
+
+
 IDENTITIES: dict[str, Identity] = {
     i.user: i
     for i in [
@@ -138,11 +163,15 @@ IDENTITIES: dict[str, Identity] = {
                 "query": (*ROBOT_QUERIES, *INFERENCE_QUERIES, TELEOP_RESET),
             },
         ),
-        Identity("robot_emulator", "serve the robot endpoint, publish its state", _ROBOT),
+        Identity(
+            "robot_emulator",
+            "serve the robot endpoint of its robot ids (ROBOT_IDS), publish their state",
+            _robot_identity("robot_emulator"),
+        ),
         Identity(
             "rr_bridge",
-            "serve the robot endpoint for a real arm, publish its state",
-            {**_ROBOT, "liveliness_token": (alive_pattern("rr_bridge"),)},
+            "serve the robot endpoint of a real arm's robot ids (ROBOT_IDS), publish its state",
+            _robot_identity("rr_bridge"),
         ),
         Identity(
             "inference",

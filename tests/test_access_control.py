@@ -342,3 +342,22 @@ def test_exactly_the_allowed_set_gets_through(world: World, user: str) -> None:
         "teleop": ("put", keys.teleop_desired(ROBOT)),
     }[user]
     assert own[1] in got[own[0]]
+
+
+def test_a_robot_identity_serves_only_its_own_robot_ids() -> None:
+    """Issue 25 item 2: in protected mode only the identity of a robot id publishes that
+    id's state, answers its queries and announces it; another id, or every id at once
+    (a wildcard), is refused by the router."""
+    for user in ("robot_emulator", "rr_bridge"):
+        assert access.ROBOT_IDS[user] == (ROBOT,)
+        assert allowed(user, "put", keys.robot_state(ROBOT))
+        assert allowed(user, "declare_queryable", keys.robot_lease(ROBOT))
+        assert allowed(user, "liveliness_token", keys.alive(ROBOT, user, "0"))
+        for other in ("baxter-2", "other"):
+            assert not allowed(user, "put", keys.robot_state(other))
+            for fn in (keys.robot_info, keys.robot_step, keys.robot_lease):
+                assert not allowed(user, "declare_queryable", fn(other))
+            assert not allowed(user, "liveliness_token", keys.alive(other, user, "0"))
+        assert not allowed(user, "put", "flextrack/*/robot/state")
+        other_service = "rr_bridge" if user == "robot_emulator" else "robot_emulator"
+        assert not allowed(user, "liveliness_token", keys.alive(ROBOT, other_service, "0"))
