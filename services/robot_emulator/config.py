@@ -34,6 +34,8 @@ from __future__ import annotations
 import zlib
 from dataclasses import asdict, dataclass, fields, replace
 
+from shared.robot_endpoint import LEASE_TIMEOUT_S, RATE_HZ, WATCHDOG_TIMEOUT_S
+
 Joint7 = tuple[float, float, float, float, float, float, float]
 PLANTS = ("baxter", "ideal", "twin")
 DEFAULT_PLANT = "baxter"
@@ -52,7 +54,7 @@ class EmulatorConfig:
     # tracking errors by < 1 mrad.
     physics_hz: float = 500.0
     # Command/measurement rate of the outside world, Hz (published [SDK]: 100 Hz).
-    rate_hz: float = 100.0
+    rate_hz: float = RATE_HZ
 
     # --- spring and link ---------------------------------------------------------------
     # Torsion-spring stiffness, Nm/rad. Published [RPI].
@@ -206,11 +208,11 @@ class EmulatorConfig:
     limit_stop_damping: float = 50.0
     # Real-time mode: hold the last position when no command arrives for this long, s
     # (published [SDK]: Baxter's joint command timeout is 0.2 s).
-    watchdog_timeout_s: float = 0.2
+    watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S
     # Command lease (one commander at a time): a holder silent this long loses it, s. Five
     # watchdog timeouts: the arm already holds still; the holder's liveliness token ends
     # the lease at once when it stops or dies (shared/command_lease.py).
-    lease_timeout_s: float = 1.0
+    lease_timeout_s: float = LEASE_TIMEOUT_S
     # Open the PyBullet GUI instead of DIRECT (one GUI per process).
     gui: bool = False
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from shared.robot_endpoint import LEASE_TIMEOUT_S, RATE_HZ, WATCHDOG_TIMEOUT_S
+
 
 @dataclass(frozen=True)
 class BridgeConfig:
@@ -16,13 +18,13 @@ class BridgeConfig:
     # Which Baxter limb the 7-joint commands go to (its own URDF description and limits).
     limb: str = "left"
     # Command/measurement rate, Hz: Baxter's joint command rate and the protocol's.
-    rate_hz: float = 100.0
+    rate_hz: float = RATE_HZ
     # Hold the last setpoint after this long without a command, s (Baxter's own timeout).
-    watchdog_timeout_s: float = 0.2
+    watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S
     # Command lease (one commander at a time): a holder silent this long loses it, s. Five
     # watchdog timeouts: the arm already holds still; the holder's liveliness token ends
     # the lease at once when it stops or dies (shared/command_lease.py).
-    lease_timeout_s: float = 1.0
+    lease_timeout_s: float = LEASE_TIMEOUT_S
     # Baxter's joint position speed ratio (0..1) set at connect. 1.0 because the bridge
     # already rate-limits every setpoint to the URDF velocity limits; a lower ratio would
     # add a second, unmodelled lag to what the learned models see.

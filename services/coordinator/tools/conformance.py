@@ -45,6 +45,7 @@ from shared.messages import (
 from shared.periodic import run_periodic
 from shared.robot import state_losses
 from shared.robot_description import ArmDescription
+from shared.robot_endpoint import RATE_HZ, WATCHDOG_TIMEOUT_S
 from shared.transport import NoReply, RemoteError, discover, request
 
 ROBOT_SERVICES = ("robot_emulator", "rr_bridge")
@@ -54,12 +55,14 @@ ROBOT_SERVICES = ("robot_emulator", "rr_bridge")
 class ConformanceConfig:
     """Tolerances and durations of the check (defaults: the contract's numbers)."""
 
-    rate_hz: float = 100.0  # contract: state and command rate, Hz
+    rate_hz: float = RATE_HZ  # contract: state and command rate, Hz
     rate_tolerance: float = 0.1  # relative deviation of the measured state rate allowed
     stream_s: float = 1.5  # real-time stream used for rate and response, s
     move_rad: float = 0.05  # joint-0 move of the response check, rad (small: real arms)
     min_moved: float = 0.3  # fraction of move_rad the measured joint must follow
-    watchdog_timeout_s: float = 0.2  # contract: hold after this long without commands
+    watchdog_timeout_s: float = (
+        WATCHDOG_TIMEOUT_S  # contract: hold after this long without commands
+    )
     watchdog_wait_s: float = 0.6  # how long the check stops commanding, s
     limit_tolerance: float = 1e-3  # measured positions may overshoot limits by this, rad
     query_timeout_s: float = 10.0  # per query; a real robot's reset is a slow move
