@@ -632,7 +632,7 @@ def test_baxter_rr_slow_server_costs_one_bounded_tick_not_a_stall(faulty):
     t0 = time.monotonic()
     r.wait_flag(FLAG_FAULT, timeout=5.0)
     assert time.monotonic() - t0 < 2.0
-    assert "Timeout" in r.info().parameters["fault"] or "timeout" in r.info().parameters["fault"]
+    assert "missed its deadline" in r.info().parameters["fault"]
     assert r.bridge.stop(code=3) < 5.0  # SIGTERM is not held for 10 s by a slow call
 
 
@@ -654,3 +654,15 @@ def test_baxter_rr_estop_it_cannot_report_is_caught_and_re_enable_does_not_jump(
     q_left = np.array(_stop_fake(r.fake)["q"][:7])
     assert np.max(np.abs(q_left - before.position)) > 0.2  # it stayed where it sagged to
     assert np.max(np.abs(q_left - at_enable.position)) < 0.05
+
+
+def test_a_call_past_its_deadline_faults_until_the_next_reads_succeed():
+    """A slow server or host (RR RequestTimeout): the server holds the last setpoint
+    meanwhile, so the fault clears once reads succeed again (unlike a closed link)."""
+    arm, bridge = _faulted_bridge()
+    arm.fail = TimeoutError("RobotRaconteur.RequestTimeout Request timeout")
+    assert bridge.tick(0.1).flags & FLAG_FAULT
+    assert "missed its deadline" in bridge.endpoint.fault
+    arm.fail = None
+    bridge.tick(0.11)  # recover() asked
+    assert not bridge.tick(0.12).flags & FLAG_FAULT and bridge.endpoint.fault == ""

@@ -17,8 +17,9 @@ a disable baxter_rr_bridge cannot report) fault the endpoint: every command is r
 the reason, every state is flagged FLAG_FAULT, a playing motion ends with the reason, and the
 setpoint follows the measured pose, so a re-enabled arm holds where it is instead of driving
 back to an old setpoint. A fault the robot reports clears when the robot is ready again and
-the adapter re-entered position mode (`recover`); a lost link and a hold error latch until
-the bridge is restarted.
+the adapter re-entered position mode (`recover`), and a call that missed its deadline when
+the next ones do; a lost link (closed connection) and a hold error latch until the bridge is
+restarted.
 """
 
 from __future__ import annotations
@@ -196,7 +197,7 @@ class Bridge:
         try:
             sample = self.arm.read()
         except Exception as exc:  # link lost, a call past its deadline, the robot refusing
-            self._latched = self._latched or not isinstance(exc, ArmFault)
+            self._latched = self._latched or not _passing(exc)
             return self._fault_tick(t, _reason(exc), None)
         if self.endpoint.fault and not self._recovered(sample, t):
             return self._fault_tick(t, sample.fault or self.endpoint.fault, sample)
@@ -231,7 +232,7 @@ class Bridge:
         try:
             self.arm.command(setpoint)
         except Exception as exc:
-            self._latched = self._latched or not isinstance(exc, ArmFault)
+            self._latched = self._latched or not _passing(exc)
             return self._fault_tick(t, _reason(exc), sample)
         state = self.endpoint.published(JointState(
             seq=0, stamp=now(), tick=tick, position=q, velocity=qd, applied=setpoint,
@@ -340,10 +341,19 @@ class Bridge:
         return True
 
 
+def _passing(exc: BaseException) -> bool:
+    """A fault that may clear: one the robot reported, or a call past its deadline (a slow
+    server or host: the server holds the last setpoint meanwhile, and the next read says
+    where the arm is). A closed connection, or anything else, is a lost link: latched."""
+    return isinstance(exc, ArmFault | TimeoutError) or "Timeout" in type(exc).__name__
+
+
 def _reason(exc: BaseException) -> str:
     if isinstance(exc, ArmFault):
         return str(exc)
     text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if _passing(exc):
+        return f"a robot call missed its deadline ({type(exc).__name__}: {text})"
     return f"link to the robot lost ({type(exc).__name__}: {text})"
 
 
