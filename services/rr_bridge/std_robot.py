@@ -124,7 +124,11 @@ class StdRobotRRArm:
             desc, f"{STD_ROBOT}.Robot {reported.source} ({n} joints)",
             {"server": "robotraconteur_standard_robot", "device": reported.source,
              "joint_index": self._index.tolist(), "joints_served": n,
-             "speed_ratio": self._speed_ratio},
+             "speed_ratio": self._speed_ratio,
+             # BaxterRobot.cs selects POSITION_MODE and never sets its speed: the arm moves at
+             # Baxter's own position-mode ratio (default 0.3, latched), which RR cannot read;
+             # speed_ratio above does not scale position_command
+             "position_mode_speed": "the driver's own (not readable; Baxter's default 0.3)"},
         )  # fmt: skip
         log.info(
             "connected to %s (%s, %s limb = joints %s of %d, other joints held: %s)",
