@@ -531,19 +531,25 @@ def _refused_step(r: _Robot) -> RemoteError:
 
 
 @pytest.mark.integration
-def test_std_robot_left_in_position_command_needs_takeover(faulty):
-    """A robot a killed client left in position_command: refused with the way out (exit 5,
-    "--takeover"); with --takeover it is halted, driven, and left halted."""
-    r = faulty("std_robot_rr.py", ("--robot", "baxter-left", "--start-mode", "position_command"))
-    assert r.bridge.proc.wait(60) == 5
-    assert "--takeover" in r.bridge.log.read_text()
-    again = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b2.log"),
+def test_a_killed_bridge_leaves_position_command_and_takeover_drives_again(faulty):
+    """SIGKILL a bridge: the standard robot stays in position_command (neither abstract
+    robot reacts to its client going). The next bridge is refused with the way out (exit 5,
+    "--takeover"); one started with --takeover halts it, drives it, and leaves it halted."""
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
+    r.bridge.proc.kill()
+    r.bridge.proc.wait(10)
+    refused = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b2.log"))
+    assert refused.proc.wait(60) == 5
+    assert "--takeover" in refused.log.read_text()
+    again = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b3.log"),
                            "--takeover")  # fmt: skip
     try:
+        goal = ARM.home + np.array([0.03, 0, 0, 0, 0, 0, 0])
         wait_for_service(r.session, "rr_bridge", robot=r.robot, timeout=30)
         with RobotClient(r.session, r.robot) as client:
-            state = client.step(ARM.home)
-        assert state.position.shape == (7,) and not state.flags & FLAG_FAULT
+            for _ in range(40):
+                state = client.step(goal)
+        assert not state.flags & FLAG_FAULT and abs(state.position[0] - goal[0]) < 0.02
     finally:
         again.stop()
     assert _stop_fake(r.fake)["mode"] == "halt"
