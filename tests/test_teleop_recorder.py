@@ -262,3 +262,18 @@ def test_teleop_study_notes_say_which_fallbacks_followed_a_host_stall():
     assert notes["host_stalls"] == {"late_over_5ms": 2}
     assert notes["attributed_to_host"]["fallback_ticks"] == 2
     assert notes["attributed_to_host"]["fallback_after_host_stall"] == 1  # 40: 6 ms is too little
+
+
+def test_a_faulted_robot_stops_the_run_in_one_line_naming_why() -> None:
+    """States flagged FLAG_FAULT: the run stops with the robot's own reason (robot/info),
+    in one line, instead of recording an arm that no longer moves."""
+    from types import SimpleNamespace
+
+    from services.coordinator.clients.robot import CommandRefused
+
+    info = SimpleNamespace(parameters={"fault": "robot reports an e-stop (state flags 0x4)"})
+    robot = SimpleNamespace(robot="baxter", client="me", info=lambda refresh=False: info)
+    teleop_run.check_commander("me", robot, 1, faulted=False)  # healthy: nothing
+    with pytest.raises(CommandRefused) as err:
+        teleop_run.check_commander("me", robot, 1, faulted=True)
+    assert "faulted: robot reports an e-stop" in str(err.value) and "\n" not in str(err.value)
