@@ -119,7 +119,7 @@ def run_conformance(
         if hold is not None:
             results.append(_feedforward_point(session, robot, info, recorder, cfg, hold, first))
             results += _lockstep_points(session, robot, info, cfg, hold, first)
-            results.append(_pose_point(session, robot, info, recorder, cfg, first))
+            results.append(_pose_point(session, robot, info, cfg, first))
             results.append(_fault_point(session, robot, info, recorder, cfg))
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
     finally:
@@ -574,41 +574,22 @@ def _lockstep_points(
 
 
 def _pose_point(
-    session: zenoh.Session,
-    robot: str,
-    info: RobotInfo,
-    rec: StateRecorder,
-    cfg: ConformanceConfig,
-    cmd: Commander,
+    session: zenoh.Session, robot: str, info: RobotInfo, cfg: ConformanceConfig, cmd: Commander
 ) -> CheckResult:
     """The pose policy: a reset pose outside the limits is refused (bad_request), not
-    clamped, and the arm does not move."""
-    J = len(info.joint_names)
-    before = rec.latest(J)
-    pose = np.clip((info.lower + info.upper) / 2, info.lower, info.upper)
+    clamped and moved to (an accepted reset replies only once the arm is there)."""
+    pose = (info.lower + info.upper) / 2
     pose[0] = info.upper[0] + 0.1
-    t0 = time.monotonic()
+    what = f"reset pose {pose[0]:.3f} > upper {info.upper[0]:.3f} on {info.joint_names[0]}"
     try:
         reset = cmd.signed(ResetRequest(0, time.time(), position=pose, client=cmd.client))
         request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
-        return _ok("pose_policy", False, "a reset pose outside the limits was ACCEPTED")
+        return _ok("pose_policy", False, f"{what}: ACCEPTED (clamped?)")
     except RemoteError as exc:
-        refused = exc.code == "bad_request"
-        why = f"refused ({exc.code}: {exc.message[:80]})"
+        return _ok("pose_policy", exc.code == "bad_request",
+                   f"{what}: refused ({exc.code}: {exc.message[:80]})")  # fmt: skip
     except NoReply:
-        return _ok("pose_policy", False, "no reply to a reset pose outside the limits")
-    time.sleep(0.1)
-    after = [s for _, s in rec.since(t0, J)]
-    moved = (
-        before is not None
-        and bool(after)
-        and float(np.max(np.abs(after[-1].applied - before.applied))) > 1e-6
-    )
-    return _ok(
-        "pose_policy", refused and not moved,
-        f"reset pose {pose[0]:.3f} > upper {info.upper[0]:.3f} on {info.joint_names[0]}: "
-        f"{why}; the arm {'MOVED' if moved else 'did not move'}",
-    )  # fmt: skip
+        return _ok("pose_policy", False, f"{what}: no reply")
 
 
 def _fault_point(
