@@ -672,3 +672,38 @@ def test_a_call_past_its_deadline_faults_until_the_next_reads_succeed():
     arm.fail = None
     bridge.tick(0.11)  # recover() asked
     assert not bridge.tick(0.12).flags & FLAG_FAULT and bridge.endpoint.fault == ""
+
+
+@pytest.mark.integration
+def test_baxter_rr_legacy_server_text_is_driven(faulty):
+    """The Python 2 server registers `option version 0.4` / `end object` and no
+    solveIKfast: the bridge connects, steps and restores the speed ratio the same."""
+    r = faulty("baxter_rr.py", ("--legacy",)).up()
+    with RobotClient(r.session, r.robot) as client:
+        state = client.step(ARM.home)
+    assert not state.flags & FLAG_FAULT
+    r.bridge.stop()
+    assert _stop_fake(r.fake)["speed_ratio"] == {"left": 0.3, "right": 0.3}
+
+
+@pytest.mark.integration
+def test_two_bridges_on_one_baxter_rr_server_each_drive_only_their_limb(faulty, tmp_path):
+    """One bridge per arm on one server: each commands only its own limb; they share the
+    speed ratio (the server's), which the last to exit leaves at the restore value."""
+    left = faulty("baxter_rr.py").up()
+    right = _BridgeProcess(left.url, "tworight", left.endpoint, tmp_path / "right.log",
+                           "--limb", "right")  # fmt: skip
+    try:
+        wait_for_service(left.session, "rr_bridge", robot="tworight", timeout=30)
+        goal = ARM.home + np.array([0.03, 0, 0, 0, 0, 0, 0])
+        with RobotClient(left.session, left.robot) as client:
+            for _ in range(20):
+                client.step(goal)
+        info = request(left.session, keys.robot_info("tworight"), InfoRequest(), RobotInfo, 5.0)
+        assert info.model == "baxter_right_arm" and info.parameters["fault"] == ""
+    finally:
+        right.stop()
+    left.bridge.stop()
+    seen = _stop_fake(left.fake)
+    assert seen["setpoint_moved"]["left"] > 0.02 and seen["setpoint_moved"]["right"] < 0.01, seen
+    assert seen["speed_ratio"] == {"left": 0.3, "right": 0.3}

@@ -71,6 +71,14 @@ object Baxter
     function double[] solveIKfast(double[] positions, double[] quaternions, string limb_choice)
 end
 """
+# The text the Python 2 server registers (jointcontroller_host.py: `option version 0.4`,
+# `end object`, no solveIKfast): `--legacy` serves this one
+LEGACY_SERVICE_DEF = (
+    SERVICE_DEF.replace("stdver 0.9", "option version 0.4")
+    .replace("    function double[] solveIKfast(double[] positions, double[] quaternions, "
+             "string limb_choice)\n", "")
+    .replace("\nend\n", "\nend object\n")
+)  # fmt: skip
 LIMBS = {"left": "left", "l": "left", "right": "right", "r": "right"}
 SIDE = {"left": slice(0, 7), "right": slice(7, 14)}
 GRAVITY_JOINTS = np.array([0, 1, 0, 1, 0, 1, 0] * 2, dtype=bool)  # s1, e1, w1 of each arm
@@ -250,6 +258,7 @@ def main() -> None:
     parser.add_argument("--sag", type=float, default=0.005, help="gravity droop, rad")
     parser.add_argument("--ideal-timing", action="store_true", help="no server threads")
     parser.add_argument("--slow-s", type=float, default=2.0, help="a slow read (SIGHUP), s")
+    parser.add_argument("--legacy", action="store_true", help="the Python 2 server's text")
     args = parser.parse_args()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -263,7 +272,7 @@ def main() -> None:
     )
     with RR.ServerNodeSetup(f"BaxterJointServer_{os.getpid()}", args.port, argv=[]) as setup:
         node = RR.RobotRaconteurNode.s
-        node.RegisterServiceType(SERVICE_DEF)
+        node.RegisterServiceType(LEGACY_SERVICE_DEF if args.legacy else SERVICE_DEF)
         node.RegisterService("Baxter", "BaxterJoint_Interface.Baxter", baxter)
         port = setup.tcp_transport.GetListenPort()
         print(f"ready rr+tcp://127.0.0.1:{port}?service=Baxter", flush=True)
