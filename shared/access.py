@@ -128,6 +128,7 @@ _ROBOT_KEYS = {
     "command": keys.robot_command, "feedforward": keys.robot_feedforward,
     "state": keys.robot_state, "step": keys.robot_step, "trajectory": keys.robot_trajectory,
     "reset": keys.robot_reset, "info": keys.robot_info, "lease": keys.robot_lease,
+    "feedforward_filter": keys.robot_feedforward_filter,
 }  # fmt: skip
 
 
@@ -135,7 +136,8 @@ def _robot_identity(service: str) -> dict[str, tuple[str, ...]]:
     """What a robot endpoint's identity may do: only on the robot ids it serves."""
     ids = ROBOT_IDS[service]
     own = {name: [fn(r) for r in ids] for name, fn in _ROBOT_KEYS.items()}
-    queries = [k for name in ("step", "trajectory", "reset", "info", "lease") for k in own[name]]
+    served = ("step", "trajectory", "reset", "info", "lease", "feedforward_filter")
+    queries = [k for name in served for k in own[name]]
     rules = _service(queries, own["command"] + own["feedforward"], own["state"], service)
     commanders = tuple(pattern(keys.alive, r, COMMANDER_SERVICE, ANY) for r in ids)
     return {

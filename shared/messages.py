@@ -116,6 +116,7 @@ class FeedforwardFilter:
     kind: str = "fir"
     model: str = ""  # provenance, e.g. "linear <checkpoint fingerprint>"
     client: str = ""  # commander id: the filter serves this client's streams only
+    auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
 
 
 @message("TrajectoryRequest", 2)

@@ -8,7 +8,7 @@ What lives here, once:
 - the contract's constants: `WATCHDOG_TIMEOUT_S` (hold after 0.2 s without commands),
   `LEASE_TIMEOUT_S` (1.0 s), `RATE_HZ`, `MODES`, `MAX_TRAJECTORY_TICKS`;
 - the keys served (`serve_endpoint`: robot/{command,feedforward,state,step,trajectory,
-  reset,info,lease}) and the commanders' liveliness watch;
+  reset,info,lease,feedforward_filter}) and the commanders' liveliness watch;
 - the command lease with its secret token (shared/command_lease.py) for every commanding
   message, and `robot/lease` that grants it;
 - the pose policy: a pose the robot is asked to rest at (reset, a trajectory's start) must be
@@ -45,6 +45,7 @@ from shared.messages import (
     FLAG_FAULT,
     FLAG_NOT_COMMANDER,
     FeedforwardCommand,
+    FeedforwardFilter,
     InfoRequest,
     JointCommand,
     JointState,
@@ -97,6 +98,8 @@ class Backend(Protocol):
     def take_command(self, cmd: JointCommand) -> None: ...
 
     def take_feedforward(self, cmd: FeedforwardCommand) -> None: ...
+
+    def take_feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo: ...
 
     def info_parameters(self) -> dict: ...
 
@@ -255,6 +258,11 @@ class EndpointCore:
         if self.admit(cmd, f"feedforward command index {cmd.index}"):
             backend.take_feedforward(cmd)
 
+    def feedforward_filter(self, msg: FeedforwardFilter, backend: Backend) -> RobotInfo:
+        """robot/feedforward_filter: the linear q_f a late learned one falls back to."""
+        with self.lease_for(msg, "feedforward filter"):
+            return backend.take_feedforward_filter(msg)
+
     def info(self, parameters: dict | None = None, seq: int = 0) -> RobotInfo:
         params = {"watchdog_timeout_s": WATCHDOG_TIMEOUT_S, "lease_timeout_s": self.lease.timeout_s,
                   **(parameters or {}), "fault": self.fault, "faults": self.faults}  # fmt: skip
@@ -286,6 +294,8 @@ def serve_endpoint(
                lambda m: core.trajectory(m, backend), dims=dims)  # fmt: skip
     node.serve(keys.robot_reset(robot), ResetRequest, lambda m: core.reset(m, backend), dims=dims)
     node.serve(keys.robot_lease(robot), LeaseRequest, core.grant)
+    node.serve(keys.robot_feedforward_filter(robot), FeedforwardFilter,
+               lambda m: core.feedforward_filter(m, backend), dims=dims)  # fmt: skip
     # read-only: a flood of info queries costs a cached reply each (20 ms old at most), and
     # a deep ring keeps a legitimate query behind the flood instead of dropping it
     node.serve(keys.robot_info(robot), InfoRequest, info, dims=dims, cache_s=0.02, depth=1024)

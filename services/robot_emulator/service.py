@@ -318,12 +318,16 @@ class EmulatorCore:
                 self.mode = "realtime"
 
     def feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo:
-        """Feedforward mode (queryable): the linear filter played when the learned q_f is late."""
+        return self.endpoint.feedforward_filter(msg, self)
+
+    def take_feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo:
+        """Feedforward mode (queryable, lease checked): the linear filter played when the
+        learned q_f is late."""
         try:
             linear = LinearFilter.from_message(msg, self.arm.dof)
         except FeedforwardRejected as exc:
             raise RequestRejected(f"feedforward filter: {exc}") from exc
-        with self._lease(msg.client, "feedforward filter"), self._locked("a feedforward filter"):
+        with self._locked("a feedforward filter"):
             self.playout.set_filter(linear)
         log.info("feedforward filter %s", "cleared" if linear is None else linear.model or "set")
         return self.info(InfoRequest())

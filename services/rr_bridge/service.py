@@ -12,7 +12,7 @@ import numpy as np
 from services.rr_bridge.arm import ArmIdentity
 from services.rr_bridge.bridge import Bridge, Motion, MotionFailed
 from services.rr_bridge.config import BridgeConfig
-from shared.feedforward_mode import FeedforwardRejected
+from shared.feedforward_mode import FeedforwardRejected, LinearFilter
 from shared.messages import (
     FeedforwardCommand,
     FeedforwardFilter,
@@ -76,6 +76,15 @@ class BridgeBackend:
                 log.debug("feedforward index %d dropped (stale, or a motion is playing)", msg.index)
         except FeedforwardRejected as exc:
             log.warning("refused feedforward index %d: %s", msg.index, exc)
+
+    def take_feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo:
+        """The linear filter the playout runs when the client's learned q_f is late."""
+        try:
+            linear = LinearFilter.from_message(msg, len(self.bridge.desc.joint_names))
+        except FeedforwardRejected as exc:
+            raise RequestRejected(f"feedforward filter: {exc}") from exc
+        self.bridge.set_feedforward_filter(linear)
+        return self.info(InfoRequest())
 
     def _run(self, motion: Motion) -> Motion:
         try:

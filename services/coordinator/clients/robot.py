@@ -226,8 +226,7 @@ class RobotClient:
         """Give the robot the linear filter it plays when our learned q_f is late (feedforward
         mode); RemoteError if it refuses it. Raises NoReply from an endpoint without it."""
         spec = replace(spec, seq=self._next_seq(), stamp=now(), client=self.commander_id())
-        key = keys.robot_feedforward_filter(self.robot)
-        return request(self.session, key, spec, RobotInfo, self.timeout, self.dims)
+        return self._ask(keys.robot_feedforward_filter(self.robot), spec, RobotInfo, self.timeout)
 
     def reset(self, position: np.ndarray | None = None) -> JointState:
         msg = ResetRequest(
