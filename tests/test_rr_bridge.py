@@ -658,8 +658,11 @@ def test_baxter_rr_estop_it_cannot_report_is_caught_and_re_enable_does_not_jump(
     time.sleep(1.0)
     r.bridge.stop(code=3)
     q_left = np.array(_stop_fake(r.fake)["q"][:7])
-    assert np.max(np.abs(q_left - before.position)) > 0.2  # it stayed where it sagged to
-    assert np.max(np.abs(q_left - at_enable.position)) < 0.05
+    # it stayed where it sagged to (it may sag on until the re-enable reaches the fake),
+    # never driven back toward the setpoint it had before the e-stop
+    away_then = np.max(np.abs(at_enable.position - before.position))
+    away_now = np.max(np.abs(q_left - before.position))
+    assert away_then > 0.2 and away_now > away_then - 0.03, (away_then, away_now)
 
 
 def test_a_call_past_its_deadline_faults_until_the_next_reads_succeed():
