@@ -28,7 +28,6 @@ command lease; a robot commanded by another client ends the run in one line
 
 from __future__ import annotations
 
-import itertools
 import logging
 import threading
 import time
@@ -58,10 +57,10 @@ from shared import keys
 from shared.codec import DecodeError, decode, encode
 from shared.errors import FlextrackError
 from shared.messages import (
+    FLAG_FAULT,
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
     DesiredSetpoint,
-    FeedforwardCommand,
     FeedforwardFilter,
     FeedforwardSample,
     InfoRequest,
@@ -165,8 +164,17 @@ class LiveGate:
         return self.driven and self.lost_ticks >= INPUT_GONE_TICKS
 
 
-def check_commander(commander: str, robot, ticks: int) -> None:
-    """One line, not a silent dead recording, when the robot obeys someone else."""
+def check_commander(commander: str, robot, ticks: int, faulted: bool = False) -> None:
+    """One line, not a silent dead recording, when the robot obeys someone else or has
+    faulted (its states flag FLAG_FAULT; robot/info says why)."""
+    if faulted:
+        try:
+            why = robot.info(refresh=True).parameters.get("fault", "") or "see robot/info"
+        except Exception as exc:  # the line must come out whatever the robot answers
+            why = f"robot/info: {exc}"
+        raise CommandRefused(
+            f"robot {robot.robot!r} faulted: {why}; it refuses commands and holds the arm"
+        )
     if ticks >= REFUSED_TICKS and commander and commander != robot.client:
         raise CommandRefused(
             f"robot {robot.robot!r} is commanded by {commander}: our commands are refused "
@@ -226,6 +234,7 @@ class _States:
     ):
         self.position: np.ndarray | None = None
         self.commander = ""  # the robot's command lease holder, as its state says
+        self.fault = False  # the newest state flags FLAG_FAULT
         self.log: list[tuple[float, JointState]] = []
         self._dims = {"J": joints}
         self._sub = session.declare_subscriber(
@@ -236,6 +245,7 @@ class _States:
     def _on_state(self, payload: bytes) -> None:
         state = decode(payload, JointState, self._dims)
         self.position, self.commander = state.position, state.commander
+        self.fault = bool(state.flags & FLAG_FAULT)
         self.log.append((time.time(), state))
 
     def close(self) -> None:
@@ -391,10 +401,8 @@ class _CompensatedRun:
         self.sent_at: dict[int, float] = {}  # full FeedforwardCommand sent to the robot
         self.latencies: list[float] = []
         self.tracker = CompensatedTracker(gain, self.delay, use_feedforward)
-        self._seq = itertools.count(1)
         rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
         self.stream_pub = session.declare_publisher(keys.stream_desired(rid, self.stream), **rt)
-        self.robot_pub = session.declare_publisher(keys.robot_feedforward(rid), **rt)
         self.states = _States(session, rid, self.joints, rt_priority)
         self._subs = [
             session.declare_subscriber(keys.teleop_desired(rid), zenoh.handlers.RingChannel(1024)),
@@ -408,11 +416,7 @@ class _CompensatedRun:
         ]
 
     def _send_robot(self, n: int, q_d: np.ndarray, q_f: np.ndarray | None) -> None:
-        msg = FeedforwardCommand(
-            seq=next(self._seq), stamp=now(), index=n, desired=q_d, feedforward=q_f,
-            gain=self.gain, delay=self.delay, client=self.client,
-        )  # fmt: skip
-        self.robot_pub.put(encode(msg))
+        self.env.robot.send_feedforward(n, q_d, q_f, self.gain, self.delay)
 
     def _on_desired(self, payload: bytes) -> None:
         msg = decode(payload, DesiredSetpoint, {"J": self.joints})
@@ -482,7 +486,6 @@ class _CompensatedRun:
             thread.join(timeout=1.0)
         self.states.close()
         self.stream_pub.undeclare()
-        self.robot_pub.undeclare()
 
     def result(self) -> RealtimeRun:
         if self.robot:
@@ -631,7 +634,7 @@ def _relay_until_end(
         if run.input_gone:
             return f"the teleop input stopped (no twists for {INPUT_GONE_TICKS} ticks)"
         t = max(run.order, default=0)  # the teleop's tick: skipped ticks still count
-        check_commander(run.states.commander, env.robot, len(run.order))
+        check_commander(run.states.commander, env.robot, len(run.order), run.states.fault)
         if t_end is not None and time.monotonic() >= t_end:
             return "duration"
         if end_at is None and player is not None and not player.is_alive():
@@ -661,11 +664,8 @@ def run_baseline_replay(
     joints = len(env.robot.info().joint_names)
     states = _States(env.node.session, env.robot.robot, joints)
     tracker = CompensatedTracker(gain, delay, use_feedforward=feedforward is not None)
-    pub = env.node.session.declare_publisher(
-        keys.robot_feedforward(env.robot.robot), priority=zenoh.Priority.REAL_TIME, express=True
-    )
     if robot:
-        work = _send_ahead(env, pub, states, desired_stream, feedforward, gain, delay)
+        work = _send_ahead(env, states, desired_stream, feedforward, gain, delay)
     else:
         work = _command_each_tick(env, states, tracker, desired_stream, feedforward)
     ended = "replayed"
@@ -678,7 +678,6 @@ def run_baseline_replay(
     except KeyboardInterrupt:
         ended = "Ctrl-C"
     finally:
-        pub.undeclare()
         states.close()
     record = _replay_record(robot, states, tracker, desired_stream, feedforward, stream_index)
     return RealtimeRun(
@@ -689,7 +688,6 @@ def run_baseline_replay(
 
 def _send_ahead(
     env: Live,
-    pub: zenoh.Publisher,
     states: _States,
     desired: np.ndarray,
     feedforward: np.ndarray | None,
@@ -706,19 +704,15 @@ def _send_ahead(
     out at once: the robot buffers them by index and plays each at its own tick, so this
     burst is never applied as one, and every later sample is on time again."""
     sent = 0
-    client = env.robot.commander_id()
+    env.robot.commander_id()  # the lease, claimed before the clock starts
 
     def work(k: int, _now: float) -> bool:
         nonlocal sent
         while sent <= min(k, len(desired) - 1):
             i, sent = sent, sent + 1
             q_f = desired[i] if feedforward is None else feedforward[i]
-            msg = FeedforwardCommand(
-                seq=i + 1, stamp=now(), index=i, desired=desired[i], feedforward=q_f, gain=gain,
-                delay=delay, client=client,
-            )  # fmt: skip
-            pub.put(encode(msg))
-        check_commander(states.commander, env.robot, sent)
+            env.robot.send_feedforward(i, desired[i], q_f, gain, delay)
+        check_commander(states.commander, env.robot, sent, states.fault)
         return sent >= len(desired)
 
     return work
@@ -745,7 +739,7 @@ def _command_each_tick(
         measured = states.position if states.position is not None else desired[i]
         q_c = tracker.command(measured)
         env.robot.send_command(desired[0] if q_c is None else q_c)
-        check_commander(states.commander, env.robot, i)
+        check_commander(states.commander, env.robot, i, states.fault)
         return i + 1 >= len(desired)
 
     return work

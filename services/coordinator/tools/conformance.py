@@ -7,9 +7,10 @@ The check moves the arm only a little: joint 0 by `move_rad` around the pose it 
 reset, and one over-limit command whose effect the endpoint's rate limit bounds to one tick.
 Points: announced, info, arm, reset, state_rate, command_response, clamp, rate_limit,
 feedforward (optional mode),
-bad_commands, stale_dropped, watchdog, limits, step, trajectory, lease (one commander at a
-time: a second client is refused and flagged while the first holds the lease, and
-accepted once the first has left).
+bad_commands, stale_dropped, watchdog, limits, step, trajectory, pose_policy (a reset pose
+outside the limits is refused, not clamped), fault (none reported), lease (one commander at
+a time: a second client, and unsigned commands under the holder's id, are refused and
+flagged while the first holds the lease; the second is accepted once the first has left).
 """
 
 from __future__ import annotations
@@ -27,12 +28,12 @@ from shared import keys
 from shared.codec import DecodeError, encode
 from shared.messages import (
     FLAG_CLAMPED,
+    FLAG_FAULT,
     FLAG_FEEDFORWARD_LATE,
     FLAG_NOT_COMMANDER,
     FLAG_RATE_LIMITED,
     FLAG_STALE_DROPPED,
     FLAG_WATCHDOG_HOLD,
-    FeedforwardCommand,
     InfoRequest,
     JointCommand,
     JointState,
@@ -44,6 +45,7 @@ from shared.messages import (
 from shared.periodic import run_periodic
 from shared.robot import state_losses
 from shared.robot_description import ArmDescription
+from shared.robot_endpoint import RATE_HZ, WATCHDOG_TIMEOUT_S
 from shared.transport import NoReply, RemoteError, discover, request
 
 ROBOT_SERVICES = ("robot_emulator", "rr_bridge")
@@ -53,12 +55,14 @@ ROBOT_SERVICES = ("robot_emulator", "rr_bridge")
 class ConformanceConfig:
     """Tolerances and durations of the check (defaults: the contract's numbers)."""
 
-    rate_hz: float = 100.0  # contract: state and command rate, Hz
+    rate_hz: float = RATE_HZ  # contract: state and command rate, Hz
     rate_tolerance: float = 0.1  # relative deviation of the measured state rate allowed
     stream_s: float = 1.5  # real-time stream used for rate and response, s
     move_rad: float = 0.05  # joint-0 move of the response check, rad (small: real arms)
     min_moved: float = 0.3  # fraction of move_rad the measured joint must follow
-    watchdog_timeout_s: float = 0.2  # contract: hold after this long without commands
+    watchdog_timeout_s: float = (
+        WATCHDOG_TIMEOUT_S  # contract: hold after this long without commands
+    )
     watchdog_wait_s: float = 0.6  # how long the check stops commanding, s
     limit_tolerance: float = 1e-3  # measured positions may overshoot limits by this, rad
     query_timeout_s: float = 10.0  # per query; a real robot's reset is a slow move
@@ -113,16 +117,16 @@ def run_conformance(
         points, hold = _realtime_points(session, robot, info, recorder, first, cfg, J)
         results += points
         if hold is not None:
-            results.append(
-                _feedforward_point(session, robot, info, recorder, cfg, hold, first.client)
-            )
-            results += _lockstep_points(session, robot, info, cfg, hold, first.client)
+            results.append(_feedforward_point(session, robot, info, recorder, cfg, hold, first))
+            results += _lockstep_points(session, robot, info, cfg, hold, first)
+            results.append(_pose_point(session, robot, info, cfg, first))
+            results.append(_fault_point(session, robot, info, recorder, cfg))
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
     finally:
         # leave the arm where the check found it (at its reset pose), then let go
         last = second if first.token is None else first
         with contextlib.suppress(NoReply, RemoteError, DecodeError):
-            reset = ResetRequest(0, time.time(), client=last.client)
+            reset = last.signed(ResetRequest(0, time.time(), client=last.client))
             request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
         first.close()
         second.close()
@@ -211,7 +215,7 @@ def _reset_point(
         start = request(
             session,
             keys.robot_reset(robot),
-            ResetRequest(0, time.time(), client=cmd.client),
+            cmd.signed(ResetRequest(0, time.time(), client=cmd.client)),
             JointState,
             cfg.query_timeout_s,
             {"J": J},
@@ -362,7 +366,7 @@ def _bad_command_points(
         cmd.seq += 1
         bad_seqs.append(cmd.seq)
         bad = JointCommand(seq=cmd.seq, stamp=time.time(), position=position, client=cmd.client)
-        cmd.pub.put(encode(bad))
+        cmd.pub.put(encode(cmd.signed(bad)))
         cmd.stream(np.repeat(hold[None], 3, axis=0))
     cmd.pub.put(b"\x93not a flextrack message")
     cmd.stream(np.repeat(hold[None], 5, axis=0))
@@ -427,33 +431,24 @@ class _FeedforwardPlan:
 
 
 def _stream_feedforward(
-    session: zenoh.Session, robot: str, plan: _FeedforwardPlan, rate_hz: float, client: str
+    plan: _FeedforwardPlan, rate_hz: float, cmd: Commander
 ) -> tuple[float, dict[int, float]]:
-    """Publish one FeedforwardCommand per index at `rate_hz`; returns the monotonic time the
-    stream began and the send time of each index."""
-    pub = session.declare_publisher(
-        keys.robot_feedforward(robot), priority=zenoh.Priority.REAL_TIME, express=True
-    )
+    """Send one FeedforwardCommand per index at `rate_hz` (RobotClient.send_feedforward);
+    returns the monotonic time the stream began and the send time of each index."""
     sent: dict[int, float] = {}
+    cmd.signed(None)  # the lease claimed before the stream's clock starts
 
     def work(n: int, _now: float) -> bool:
         if n >= plan.n_ticks:  # a stall longer than run_periodic's catch-up skipped past the end
             return True
         ff = None if n in plan.late else plan.q_f[n]
-        msg = FeedforwardCommand(
-            seq=n + 1, stamp=time.time(), index=n, desired=plan.q_d[n], feedforward=ff,
-            gain=plan.gain, delay=plan.delay, client=client,
-        )  # fmt: skip
         sent[n] = time.monotonic()
-        pub.put(encode(msg))
+        cmd.robot.send_feedforward(n, plan.q_d[n], ff, plan.gain, plan.delay)
         return n + 1 >= plan.n_ticks
 
     t0 = time.monotonic()
-    try:
-        run_periodic(work, 1.0 / rate_hz, lambda: False)
-        time.sleep((plan.delay + 5) / rate_hz)  # the last indices are played `delay` later
-    finally:
-        pub.undeclare()
+    run_periodic(work, 1.0 / rate_hz, lambda: False)
+    time.sleep((plan.delay + 5) / rate_hz)  # the last indices are played `delay` later
     return t0, sent
 
 
@@ -483,7 +478,7 @@ def _feedforward_point(
     rec: StateRecorder,
     cfg: ConformanceConfig,
     hold: np.ndarray,
-    client: str,
+    cmd: Commander,
 ) -> CheckResult:
     """Feedforward mode (optional): stream q_d(n) and q_f(n) by index, two indices without
     q_f; the robot must play every index `delay` ticks after it arrived, apply
@@ -494,7 +489,7 @@ def _feedforward_point(
         return _ok("feedforward", True, "not offered (optional)")
     J, plan = len(hold), _FeedforwardPlan.around(hold, cfg.move_rad)
     n_ticks, delay, late = plan.n_ticks, plan.delay, plan.late
-    t0, sent = _stream_feedforward(session, robot, plan, cfg.rate_hz, client)
+    t0, sent = _stream_feedforward(plan, cfg.rate_hz, cmd)
     states = [s for _, s in rec.since(t0, J)]
     arrivals = {s.command_seq: t for t, s in rec.since(t0, J) if 0 <= s.command_seq < n_ticks}
     played = [(i, s) for i, s in enumerate(states) if 0 <= s.command_seq < n_ticks]
@@ -528,14 +523,16 @@ def _lockstep_points(
     info: RobotInfo,
     cfg: ConformanceConfig,
     hold: np.ndarray,
-    client: str,
+    commander: Commander,
 ) -> list[CheckResult]:
     """robot/step and robot/trajectory, if offered, commanding the pose the arm holds."""
+    client = commander.client
     out = []
     J = len(hold)
     if "step" in info.modes:
         try:
             bad = JointCommand(seq=1, stamp=time.time(), position=np.zeros(J + 1), client=client)
+            bad = commander.signed(bad)
             request(session, keys.robot_step(robot), bad, JointState, cfg.query_timeout_s)
             refused = "ACCEPTED a wrong-length step"
         except RemoteError as exc:
@@ -543,7 +540,9 @@ def _lockstep_points(
         except NoReply:
             refused = "no reply to a wrong-length step"
         try:
-            cmd = JointCommand(seq=2, stamp=time.time(), position=hold, client=client)
+            cmd = commander.signed(
+                JointCommand(seq=2, stamp=time.time(), position=hold, client=client)
+            )
             s = request(
                 session, keys.robot_step(robot), cmd, JointState, cfg.query_timeout_s, {"J": J}
             )
@@ -556,6 +555,7 @@ def _lockstep_points(
         n = 20
         rows = np.repeat(hold[None], n, axis=0)
         req = TrajectoryRequest(seq=3, stamp=time.time(), command=rows, start=hold, client=client)
+        req = commander.signed(req)
         try:
             r = request(
                 session,
@@ -571,6 +571,45 @@ def _lockstep_points(
     else:
         out.append(_ok("trajectory", True, "not offered (optional)"))
     return out
+
+
+def _pose_point(
+    session: zenoh.Session, robot: str, info: RobotInfo, cfg: ConformanceConfig, cmd: Commander
+) -> CheckResult:
+    """The pose policy: a reset pose outside the limits is refused (bad_request), not
+    clamped and moved to (an accepted reset replies only once the arm is there)."""
+    pose = (info.lower + info.upper) / 2
+    pose[0] = info.upper[0] + 0.1
+    what = f"reset pose {pose[0]:.3f} > upper {info.upper[0]:.3f} on {info.joint_names[0]}"
+    try:
+        reset = cmd.signed(ResetRequest(0, time.time(), position=pose, client=cmd.client))
+        request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
+        return _ok("pose_policy", False, f"{what}: ACCEPTED (clamped?)")
+    except RemoteError as exc:
+        return _ok("pose_policy", exc.code == "bad_request",
+                   f"{what}: refused ({exc.code}: {exc.message[:80]})")  # fmt: skip
+    except NoReply:
+        return _ok("pose_policy", False, f"{what}: no reply")
+
+
+def _fault_point(
+    session: zenoh.Session, robot: str, info: RobotInfo, rec: StateRecorder,
+    cfg: ConformanceConfig,
+) -> CheckResult:  # fmt: skip
+    """A healthy endpoint reports no fault: robot/info parameters["fault"] empty and no
+    state flagged FLAG_FAULT during the check (a faulted robot fails with its reason)."""
+    try:
+        now_info = request(
+            session, keys.robot_info(robot), InfoRequest(), RobotInfo, cfg.query_timeout_s
+        )
+    except (NoReply, RemoteError, DecodeError) as exc:
+        return _ok("fault", False, f"robot/info: {exc}")
+    if "fault" not in now_info.parameters:
+        return _ok("fault", False, "robot/info parameters have no 'fault' (the contract's)")
+    reason = now_info.parameters["fault"]
+    faulted = sum(bool(s.flags & FLAG_FAULT) for _, s in rec.since(0.0, len(info.joint_names)))
+    detail = f"faulted: {reason}" if reason else f"no fault reported; {faulted} states flagged"
+    return _ok("fault", not reason and faulted == 0, detail)
 
 
 def _lease_point(
@@ -590,9 +629,13 @@ def _lease_point(
     other = hold.copy()
     other[0] = hold[0] - cfg.move_rad if hold[0] - cfg.move_rad > -np.pi else hold[0] + cfg.move_rad
     t0 = time.monotonic()
-    for _ in range(20):  # interleaved at 100 Hz: the holder keeps its lease alive
+    for k in range(20):  # interleaved at 100 Hz: the holder keeps its lease alive
         first.send(hold)
         second.send(other)
+        # a spoofer: the holder's public id (it is in every state) without its lease token
+        spoof = JointCommand(seq=first.seq + 1000 + k, stamp=time.time(), position=other,
+                             client=first.client)  # fmt: skip
+        second.pub.put(encode(spoof))
         time.sleep(first.period)
     try:
         reset = ResetRequest(0, time.time(), position=other, client=second.client)
@@ -615,8 +658,9 @@ def _lease_point(
     passed = named and flagged and not obeyed and "refused" in reset_refused and bool(taken)
     detail = (
         f"while {first.client} held it: states name {'it' if named else 'SOMEONE ELSE'}, "
-        f"FLAG_NOT_COMMANDER {'set' if flagged else 'MISSING'}, second client's commands "
-        f"{'APPLIED' if obeyed else 'refused'}, {reset_refused or 'reset: no busy refusal'}; "
+        f"FLAG_NOT_COMMANDER {'set' if flagged else 'MISSING'}, second client's commands and "
+        f"unsigned ones under its id {'APPLIED' if obeyed else 'refused'}, "
+        f"{reset_refused or 'reset: no busy refusal'}; "
         + (
             f"after it left: second client commanding {taken[0] * 1e3:.0f} ms later"
             + ("" if moved else " (no command applied)")
