@@ -135,7 +135,7 @@ def test_rerun_reuses_everything(demo_run) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout + proc.stderr
-    assert "12/12 already collected" in out
+    assert "14/14 already collected" in out
     assert out.count("reused (--fresh to retrain)") == 3  # forward, inverse, linear
     assert out.count("reusing the saved run") == 4
 
