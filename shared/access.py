@@ -52,7 +52,7 @@ def pattern(key_fn, *ids: str) -> str:
 _R = {
     name: pattern(fn, ANY)
     for name, fn in [("command", keys.robot_command), ("feedforward", keys.robot_feedforward),
-                     ("state", keys.robot_state),
+                     ("state", keys.robot_state), ("stop", keys.robot_stop),
                      ("step", keys.robot_step), ("trajectory", keys.robot_trajectory),
                      ("reset", keys.robot_reset), ("info", keys.robot_info),
                      ("feedforward_filter", keys.robot_feedforward_filter),
@@ -75,8 +75,8 @@ ALIVE_ANY = pattern(keys.alive, ANY, ANY, ANY)  # flextrack/*/alive/*/*
 INFO_QUERIES = [_R["info"], pattern(keys.inference_info, ANY), TELEOP_INFO]
 # every pub/sub stream: what watching means
 STREAMS = [
-    _R["state"], _R["command"], _R["feedforward"], STREAM_DESIRED, STREAM_FEEDFORWARD, ILC_PROGRESS,
-    TELEOP_TWIST, TELEOP_DESIRED,
+    _R["state"], _R["command"], _R["feedforward"], _R["stop"], STREAM_DESIRED, STREAM_FEEDFORWARD,
+    ILC_PROGRESS, TELEOP_TWIST, TELEOP_DESIRED,
 ]  # fmt: skip
 
 
@@ -128,7 +128,7 @@ _ROBOT_KEYS = {
     "command": keys.robot_command, "feedforward": keys.robot_feedforward,
     "state": keys.robot_state, "step": keys.robot_step, "trajectory": keys.robot_trajectory,
     "reset": keys.robot_reset, "info": keys.robot_info, "lease": keys.robot_lease,
-    "feedforward_filter": keys.robot_feedforward_filter,
+    "feedforward_filter": keys.robot_feedforward_filter, "stop": keys.robot_stop,
 }  # fmt: skip
 
 
@@ -138,7 +138,8 @@ def _robot_identity(service: str) -> dict[str, tuple[str, ...]]:
     own = {name: [fn(r) for r in ids] for name, fn in _ROBOT_KEYS.items()}
     served = ("step", "trajectory", "reset", "info", "lease", "feedforward_filter")
     queries = [k for name in served for k in own[name]]
-    rules = _service(queries, own["command"] + own["feedforward"], own["state"], service)
+    subscribes = own["command"] + own["feedforward"] + own["stop"]
+    rules = _service(queries, subscribes, own["state"], service)
     commanders = tuple(pattern(keys.alive, r, COMMANDER_SERVICE, ANY) for r in ids)
     return {
         **rules,
@@ -188,13 +189,14 @@ IDENTITIES: dict[str, Identity] = {
             {
                 **_service(
                     [TELEOP_RESET, TELEOP_INFO],
-                    [TELEOP_TWIST, TELEOP_DESIRED],
+                    [TELEOP_TWIST, TELEOP_DESIRED, _R["state"]],
                     [TELEOP_DESIRED],
                     "teleop",
                 ),
                 # one q_d source per robot: a teleop sees the others, and as the input of a
-                # running one it sends that one twists
-                "put": (TELEOP_DESIRED, TELEOP_TWIST),
+                # running one it sends that one twists; it stops the robot when input stops
+                # (robot/stop) and reads where the robot held (robot/state)
+                "put": (TELEOP_DESIRED, TELEOP_TWIST, _R["stop"]),
                 "declare_liveliness_subscriber": (alive_pattern("teleop"),),
                 "liveliness_query": (alive_pattern("teleop"),),
             },

@@ -22,7 +22,11 @@ playout delay without costing anything:
   FLAG_FEEDFORWARD_LATE | FLAG_FEEDFORWARD_LINEAR; with no filter, the baseline law with
   q_f = q_d(n), FLAG_FEEDFORWARD_LATE. Each tick counts at its level: learned, linear, none;
 - missing: q_d(n) missing too -> the previous setpoint is held, FLAG_FEEDFORWARD_LATE;
-- stale: an index already played, or one more than `capacity` ahead, is dropped and counted.
+- stale: an index already played, or one more than `capacity` ahead, is dropped and counted;
+- stopped: `stop()` (a StopCommand: the operator let go) holds the pose measured at the next
+  tick, law and q_f off, FLAG_STOPPED, while the buffer keeps being consumed at its clock, so
+  the stop overtakes the reference delay; `resume()` ends the hold when the sample that
+  arrives with it is due (`delay` ticks later), so motion restarts on the reference.
 
 Limit: the anchor is fixed for a stream, so a client clock running at a different rate
 than the robot's drifts the buffer (1 tick per 20 000 at 50 ppm: minutes of margin for
@@ -43,6 +47,7 @@ import numpy as np
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
+    FLAG_STOPPED,
     FeedforwardCommand,
     FeedforwardFilter,
 )
@@ -158,6 +163,8 @@ class PlayoutStats:
     linear: int = 0  # ... of those, played with the robot's linear filter's q_f
     held: int = 0  # ticks with no q_d either: setpoint held
     stale: int = 0  # commands dropped: index already played or too far ahead
+    stopped: int = 0  # ticks held by a stop (StopCommand), law off
+    stops: int = 0  # stops that took effect
 
     def as_dict(self) -> dict[str, int]:
         return {f"feedforward_{k}": v for k, v in self.__dict__.items()}
@@ -173,7 +180,7 @@ class TickCommand:
 
     target: np.ndarray | None  # q_c to submit to the safety filter; None: hold the setpoint
     index: int  # reference index n played (-1: none yet)
-    flags: int  # 0, FLAG_FEEDFORWARD_LATE, or that | FLAG_FEEDFORWARD_LINEAR
+    flags: int  # 0, FLAG_FEEDFORWARD_LATE, or that | FLAG_FEEDFORWARD_LINEAR; FLAG_STOPPED
 
 
 @dataclass
@@ -216,6 +223,26 @@ class _Entry:
 
 
 @dataclass
+class _Stop:
+    """A stop's state: requested (held from the next tick), the pose, when it ends."""
+
+    requested: bool = False
+    pose: np.ndarray | None = None  # the q measured at the first held tick
+    resume_tick: int | None = None  # the tick that plays the reference again
+
+    def held(self, tick: int, q: np.ndarray) -> np.ndarray | None:
+        """The pose to hold at `tick`, or None once the hold is over (or there is none)."""
+        if not self.requested:
+            return None
+        if self.resume_tick is not None and tick >= self.resume_tick:
+            self.requested, self.pose, self.resume_tick = False, None, None
+            return None
+        if self.pose is None:
+            self.pose = np.array(q, dtype=float)
+        return self.pose.copy()  # a constant setpoint: braking harder only rings (measured)
+
+
+@dataclass
 class FeedforwardPlayout:
     """By-index buffer and the law at the robot's tick. Not thread-safe: the endpoint calls
     it under the lock that guards its tick."""
@@ -249,6 +276,26 @@ class FeedforwardPlayout:
         self._next: int | None = None  # next index to play (None: nothing played yet)
         self._gain = 0.0
         self._previous_desired: np.ndarray | None = None
+        self._stop = _Stop()
+        self._source = ""  # the teleop whose StopCommands this stream obeys
+
+    def stop(self, source: str) -> bool:
+        """Hold the arm from the next tick on at the q measured then; False (nothing
+        changes) unless a stream plays the q_d of `source`. A stop while held keeps the
+        held pose."""
+        if self._anchor is None or not source or source != self._source:
+            return False
+        self._stop.requested, self._stop.resume_tick = True, None
+        return True
+
+    def resume(self, source: str) -> None:
+        """End a hold when the sample arriving now is due: `delay` ticks after the next."""
+        if source == self._source and self._stop.requested and self._stop.resume_tick is None:
+            self._stop.resume_tick = self._tick + self._delay
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop.requested
 
     @property
     def active(self) -> bool:
@@ -282,6 +329,7 @@ class FeedforwardPlayout:
         n = int(cmd.index)
         if self._anchor is None:
             self._anchor, self._delay = self._tick - n, int(cmd.delay)
+            self._source = str(cmd.source)
         due = self._next if self._next is not None else n
         if n < due or n - due > self.capacity:
             self.stats.stale += 1
@@ -318,6 +366,15 @@ class FeedforwardPlayout:
             self._previous_desired = self._past[old] = entry.desired
         self._next = n + 1
         entry = self._entries.get(n)
+        first_held = self._stop.requested and self._stop.pose is None
+        hold = self._stop.held(tick, q)
+        if hold is not None:
+            self.stats.stopped += 1
+            self.stats.stops += first_held
+            if entry is not None:  # consumed: q_d(n) is q_d(n - 1) of the next law tick
+                self._previous_desired = self._past[n] = self._entries.pop(n).desired
+            self._forget_before(n)
+            return TickCommand(hold, n, FLAG_STOPPED)
         if entry is None:
             self.stats.held += 1
             return TickCommand(None, n, FLAG_FEEDFORWARD_LATE)

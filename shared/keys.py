@@ -41,6 +41,11 @@ def robot_feedforward_filter(robot: str) -> str:
     return _k(robot, "robot", "feedforward_filter")
 
 
+def robot_stop(robot: str) -> str:
+    """Pub/sub, teleop -> robot, on input stop/resume, StopCommand (overtakes the reference)."""
+    return _k(robot, "robot", "stop")
+
+
 def robot_state(robot: str) -> str:
     """Pub/sub, robot -> clients, 100 Hz, JointState."""
     return _k(robot, "robot", "state")

@@ -29,6 +29,7 @@ FLAG_FEEDFORWARD_LINEAR = 128  # with FLAG_FEEDFORWARD_LATE: the q_f played was 
 # linear filter's (FeedforwardFilter) on the reference it holds, not the baseline q_f = q_d
 FLAG_FAULT = 256  # the robot is faulted (link lost, e-stop, disabled, error, stale state):
 # it refuses every command and holds; robot/info parameters["fault"] says why
+FLAG_STOPPED = 512  # feedforward mode: a StopCommand holds the arm at its pose (law and q_f off)
 
 
 def now() -> float:
@@ -71,7 +72,7 @@ class JointState:
     commander: str = ""  # client holding the command lease ("" when nobody does)
 
 
-@message("FeedforwardCommand", 2)
+@message("FeedforwardCommand", 3)
 @dataclass
 class FeedforwardCommand:
     """Feedforward command mode (shared/feedforward_mode.py): reference sample n for the law
@@ -87,6 +88,28 @@ class FeedforwardCommand:
     delay: int = 0  # playout delay: ticks from q_d(n)'s arrival to applying n (read at start)
     client: str = ""  # commander id for the command lease, as in JointCommand
     auth: str = ""  # shared.command_lease.sign(msg, lease token): proves the lease holder
+    source: str = ""  # the teleop instance whose q_d the stream plays: only its StopCommands
+    # hold the stream (read at start); "" (a replay, a study): no stop holds it
+
+
+@message("StopCommand", 1)
+@dataclass
+class StopCommand:
+    """Stop now (hold=True) or resume (hold=False), ahead of the buffered reference.
+
+    The teleop service sends it the tick its input stops (a key released, Space) and the
+    tick motion resumes. A robot playing a feedforward stream holds the pose it measures at
+    its next tick, feedforward off, flagging FLAG_STOPPED, and keeps consuming the buffer;
+    on resume it plays the reference again from the sample due `delay` ticks later (the one
+    sent with the resume). Only a stream whose FeedforwardCommand.source is this `source`
+    obeys (a replay of a recorded run does not stop when someone lets go of a key); anything
+    else ignores it. It can only ever hold the arm, so no command lease is needed; repeats
+    are harmless (idempotent)."""
+
+    seq: int
+    stamp: float
+    hold: bool = True
+    source: str = ""  # the teleop instance that sent it
 
 
 @message("FeedforwardFilter", 1)
@@ -358,15 +381,19 @@ class ModelInfo:
 # --- teleop service ------------------------------------------------------------------------
 
 
-@message("Twist", 1)
+@message("Twist", 2)
 @dataclass
 class Twist:
-    """Commanded end-effector velocity v_d: angular (rad/s) then linear (m/s), base frame."""
+    """Commanded end-effector velocity v_d: angular (rad/s) then linear (m/s), in `frame`;
+    or a joint jog (`joint_velocity`, the twist ignored), or a move toward home (`home`)."""
 
     seq: int
     stamp: float
     twist: np.ndarray = array_field((6,))
     deadman: bool = True
+    frame: str = "base"  # "base" or "tool" (the tool frame of the current q_d)
+    joint_velocity: np.ndarray | None = array_field(("J",), optional=True)  # rad/s: joint jog
+    home: bool = False  # every joint toward the home pose, while held
 
 
 @message("DesiredSetpoint", 2)

@@ -123,6 +123,14 @@ def apply_realtime_priority(priority: int | None) -> bool:
     return False
 
 
+def background_priority() -> None:
+    """This process at nice 19, the lowest CPU share that is never starved (SCHED_IDLE could
+    starve it on a saturated host, so a recorder would never start or finish its file). For
+    observers such as the recorder child: they then yield the CPU to the 100 Hz paths."""
+    with contextlib.suppress(OSError):
+        os.nice(19 - os.nice(0))
+
+
 @contextlib.contextmanager
 def normal_priority() -> Iterator[None]:
     """The calling thread at normal priority while inside, its own policy again after: start

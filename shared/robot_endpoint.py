@@ -7,7 +7,7 @@ What lives here, once:
 
 - the contract's constants: `WATCHDOG_TIMEOUT_S` (hold after 0.2 s without commands),
   `LEASE_TIMEOUT_S` (1.0 s), `RATE_HZ`, `MODES`, `MAX_TRAJECTORY_TICKS`;
-- the keys served (`serve_endpoint`: robot/{command,feedforward,state,step,trajectory,
+- the keys served (`serve_endpoint`: robot/{command,feedforward,stop,state,step,trajectory,
   reset,info,lease,feedforward_filter}) and the commanders' liveliness watch;
 - the command lease with its secret token (shared/command_lease.py) for every commanding
   message, and `robot/lease` that grants it;
@@ -53,6 +53,7 @@ from shared.messages import (
     LeaseRequest,
     ResetRequest,
     RobotInfo,
+    StopCommand,
     TrajectoryRequest,
     TrajectoryResponse,
     now,
@@ -100,6 +101,8 @@ class Backend(Protocol):
     def take_feedforward(self, cmd: FeedforwardCommand) -> None: ...
 
     def take_feedforward_filter(self, msg: FeedforwardFilter) -> RobotInfo: ...
+
+    def take_stop(self, cmd: StopCommand) -> None: ...
 
     def info_parameters(self) -> dict: ...
 
@@ -258,6 +261,11 @@ class EndpointCore:
         if self.admit(cmd, f"feedforward command index {cmd.index}"):
             backend.take_feedforward(cmd)
 
+    def stop(self, cmd: StopCommand, backend: Backend) -> None:
+        """robot/stop: hold (or resume) a feedforward stream whose source sent it. It can only
+        ever hold the arm, so it needs no lease and is taken while faulted too."""
+        backend.take_stop(cmd)
+
     def feedforward_filter(self, msg: FeedforwardFilter, backend: Backend) -> RobotInfo:
         """robot/feedforward_filter: the linear q_f a late learned one falls back to."""
         with self.lease_for(msg, "feedforward filter"):
@@ -288,6 +296,8 @@ def serve_endpoint(
                    lambda m, _k="": core.command(m, backend), dims=dims)  # fmt: skip
     node.subscribe(keys.robot_feedforward(robot), FeedforwardCommand,
                    lambda m, _k="": core.feedforward(m, backend), dims=dims)  # fmt: skip
+    node.subscribe(keys.robot_stop(robot), StopCommand,
+                   lambda m, _k="": core.stop(m, backend), dims=None)  # fmt: skip
     node.serve(keys.robot_step(robot), JointCommand, lambda m: core.step(m, backend), dims=dims,
                realtime=True)  # fmt: skip
     node.serve(keys.robot_trajectory(robot), TrajectoryRequest,

@@ -27,6 +27,7 @@ from shared.messages import (
     FLAG_NOT_COMMANDER,
     FLAG_RATE_LIMITED,
     FLAG_STALE_DROPPED,
+    FLAG_STOPPED,
     FLAG_WATCHDOG_HOLD,
     ErrorReply,
     FeedforwardCommand,
@@ -36,9 +37,11 @@ from shared.messages import (
     JointState,
     ResetRequest,
     RobotInfo,
+    StopCommand,
     TrajectoryRequest,
     TrajectoryResponse,
 )
+from shared.motion import slow_path
 from shared.robot_description import load_arm
 from shared.transport import (
     RemoteError,
@@ -109,6 +112,31 @@ def test_core_step_sessions_restart_seq_after_a_pause():
         time.sleep(0.1)  # longer than the timeout: a new client may start over
         fresh = core.step(cmd(1, ARM.home))
         assert not fresh.flags & FLAG_STALE_DROPPED and fresh.command_seq == 1
+
+
+def test_core_stop_holds_the_measured_pose_ahead_of_the_reference():
+    """A StopCommand holds the q measured at the tick before (FLAG_STOPPED) while the buffered
+    reference keeps moving; a resume plays it again `delay` ticks later; lockstep ignores it."""
+    with SeaArm(EmulatorConfig(seed=2)) as sim:
+        core = EmulatorCore(sim)
+        core.reset(ResetRequest(seq=1, stamp=0.0, client=CLIENT))
+        core.stop(StopCommand(seq=1, stamp=0.0, source="kbd"))  # lockstep, no stream: nothing
+        delay, states = 3, []
+        for n in range(40):
+            q_d = ARM.home + 0.002 * n
+            core.feedforward(FeedforwardCommand(
+                seq=n, stamp=0.0, index=n, desired=q_d, feedforward=q_d, gain=0.4,
+                delay=delay, client=CLIENT, source="kbd",
+            ))  # fmt: skip
+            if n in (10, 20):
+                core.stop(StopCommand(seq=n, stamp=0.0, hold=n == 10, source="kbd"))
+            states.append(core.realtime_tick())
+        held = [i for i, s in enumerate(states) if s.flags & FLAG_STOPPED]
+        assert held == list(range(10, 20 + delay))
+        for i in held[1:]:  # the first step back may be rate limited (the safety filter)
+            np.testing.assert_array_equal(states[i].applied, states[9].position)
+        assert states[20 + delay].command_seq == 20 + delay - delay
+        assert core.info(InfoRequest()).parameters["feedforward_stops"] == 1
 
 
 def test_core_feedforward_mode_runs_the_law_at_its_tick():
@@ -432,6 +460,56 @@ def test_realtime_stream_stale_and_watchdog(live):
     assert all(np.array_equal(s.applied, tail[0].applied) for s in tail)
     info = request(session, keys.robot_info(ROBOT), InfoRequest(), RobotInfo)
     assert info.parameters["mode"] == "realtime" and info.parameters["realtime_ticks"] > 0
+
+
+@pytest.mark.integration
+def test_a_realtime_reset_moves_like_an_arm_never_in_one_sample(live):
+    """In real time the arm goes far (commands along a slow path), then a reset brings it home:
+    along a bounded-velocity path, every published state within the velocity limit times
+    one tick (times the tick gap) of the one before, measured and applied alike."""
+    session, _ = live
+    raw: list[bytes] = []
+    lock = threading.Lock()
+
+    def on_state(sample) -> None:
+        with lock:
+            raw.append(sample.payload.to_bytes())
+
+    far = ARM.home + np.array([0.6, 0.3, 0.5, -0.4, 0.8, 0.5, -0.6])
+    sub = session.declare_subscriber(keys.robot_state(ROBOT), on_state)
+    pub = session.declare_publisher(keys.robot_command(ROBOT))
+    try:
+        request(session, keys.robot_reset(ROBOT), ResetRequest(seq=1, stamp=0.0, client=CLIENT),
+                JointState)  # fmt: skip
+        path = slow_path(ARM.home, far, 0.3 * ARM.velocity_limit, 100.0)
+        for seq, row in enumerate([*path, *[far] * 30], start=1):  # real-time commands there
+            pub.put(encode(cmd(seq, row)))
+            time.sleep(0.01)
+        t0 = time.monotonic()
+        reply = request(
+            session, keys.robot_reset(ROBOT), ResetRequest(seq=2, stamp=0.0, client=CLIENT),
+            JointState, timeout=15.0,
+        )  # fmt: skip
+        took = time.monotonic() - t0
+        for seq in range(1, 11):  # real time again: from the pose it rests at, no jump either
+            pub.put(encode(cmd(seq, ARM.home)))
+            time.sleep(0.01)
+        time.sleep(0.1)
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+    with lock:
+        states = [decode(b, JointState, {"J": 7}) for b in raw]
+    assert np.max(np.abs(reply.position - ARM.home)) < 0.05  # home, at rest
+    assert took > 0.5  # a move, not a teleport (0.8 rad at <= 0.9 x 4 rad/s, then 0.5 s held)
+    step = ARM.velocity_limit / 100.0
+    encoder = 2 * np.pi / 2**14
+    for a, b in itertools.pairwise(states):
+        gap = b.tick - a.tick if b.tick > a.tick else 1  # the reset restarts the tick count
+        assert np.all(np.abs(b.applied - a.applied) <= step * gap + 1e-9), (a.tick, b.tick)
+        jump = np.abs(b.position - a.position)
+        assert np.all(jump <= step * gap + 2 * encoder), (a.tick, b.tick, jump)
+    assert any(np.max(np.abs(s.position - far)) < 0.1 for s in states)  # it got there
 
 
 @pytest.mark.integration

@@ -17,18 +17,21 @@ from shared.feedforward_mode import (
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
+    FLAG_STOPPED,
     FeedforwardCommand,
     FeedforwardFilter,
 )
 
 J = 3
 K = 0.4
+TELEOP = "kbd-1"  # the teleop instance whose q_d a stream plays
 
 
-def _cmd(n: int, q_d: np.ndarray, q_f: np.ndarray | None = None, delay: int = 0, gain=K):
+def _cmd(n: int, q_d: np.ndarray, q_f: np.ndarray | None = None, delay: int = 0, gain=K, source=""):
     return FeedforwardCommand(
-        seq=n, stamp=0.0, index=n, desired=q_d, feedforward=q_f, gain=gain, delay=delay
-    )
+        seq=n, stamp=0.0, index=n, desired=q_d, feedforward=q_f, gain=gain, delay=delay,
+        source=source,
+    )  # fmt: skip
 
 
 def _trajectory(n: int = 60) -> tuple[np.ndarray, np.ndarray]:
@@ -257,3 +260,60 @@ def test_a_malformed_filter_is_refused_in_one_line(change: dict, why: str) -> No
 
 def test_a_filter_message_without_taps_clears_it() -> None:
     assert LinearFilter.from_message(FeedforwardFilter(seq=1, stamp=0.0), J) is None
+
+
+def test_a_stop_overtakes_the_buffered_reference_and_resume_plays_it_again() -> None:
+    """Stop: from the next tick the pose measured then is held (FLAG_STOPPED), whatever the
+    buffer holds, while the buffer is consumed at its clock; resume: the hold ends when the
+    sample sent with the resume is due, `delay` ticks later, and the law runs again."""
+    delay = 5
+    q_d, q_f = _trajectory(40)
+    playout = FeedforwardPlayout(J)
+    assert not playout.stop(TELEOP)  # no stream: nothing to stop
+    q = q_d[0].copy()
+    flags, targets, held_at = [], [], None
+    for n in range(len(q_d)):
+        playout.submit(_cmd(n, q_d[n], q_f[n], delay=delay, source=TELEOP))
+        if n == 12:
+            assert not playout.stop("another-teleop")  # not the q_d this stream plays
+            assert playout.stop(TELEOP)
+            held_at = q.copy()
+        if n == 20:
+            playout.resume("another-teleop")  # nothing
+            playout.resume(TELEOP)
+        tick = playout.next_command(q, n / 100.0)
+        flags.append(tick.flags)
+        targets.append(tick.target)
+        if tick.target is not None:
+            q = _plant(q, tick.target)
+    stopped = [i for i, f in enumerate(flags) if f & FLAG_STOPPED]
+    assert stopped == list(range(12, 20 + delay))  # at once; until the resume's sample is due
+    for i in stopped:
+        np.testing.assert_array_equal(targets[i], held_at)
+    assert playout.stats.stops == 1 and playout.stats.stopped == len(stopped)
+    after = 20 + delay
+    assert flags[after] == 0 and not playout.stopped
+    # the law again, on the index due at that tick: q_f(n) - k (q - q_d(n - 1))
+    assert targets[after] is not None and not np.allclose(targets[after], held_at)
+
+
+def test_a_repeated_stop_keeps_the_held_pose_and_a_resume_without_stop_changes_nothing() -> None:
+    playout = FeedforwardPlayout(J)
+    q_d, q_f = _trajectory(30)
+    playout.resume(TELEOP)  # nothing held: no effect
+    playout.submit(_cmd(0, q_d[0], q_f[0], source=TELEOP))
+    first = playout.next_command(q_d[0], 0.0)
+    assert first.flags == 0
+    playout.stop(TELEOP)
+    playout.submit(_cmd(1, q_d[1], q_f[1]))
+    a = playout.next_command(q_d[1], 0.01)
+    playout.stop(TELEOP)  # the teleop repeats its order: same pose
+    playout.submit(_cmd(2, q_d[2], q_f[2]))
+    b = playout.next_command(q_d[5], 0.02)
+    assert a.flags & FLAG_STOPPED and b.flags & FLAG_STOPPED
+    np.testing.assert_array_equal(a.target, b.target)
+    np.testing.assert_array_equal(a.target, q_d[1])
+    playout.reset()  # a new stream is not held, and one with no source obeys no stop
+    assert not playout.stopped
+    playout.submit(_cmd(0, q_d[0], q_f[0]))
+    assert not playout.stop("") and not playout.stop(TELEOP)

@@ -21,7 +21,7 @@ from services.inference.linear import LinearInverse
 from services.inference.models import ModelConfig, build_model
 from shared.realtime import realtime_section
 from shared.robot_description import load_arm
-from shared.teleop_script import random_user_script
+from shared.teleop_script import TwistScript, random_user_script
 from shared.transport import ZenohSettings, free_port
 
 pytestmark = pytest.mark.integration
@@ -65,7 +65,12 @@ def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> N
     write_checkpoint(models / "inverse.pt", identity, arm.fingerprint())
     fir = LinearInverse(ModelConfig("linear", 7, 50, hidden=1, layers=1, linear_skip=True))
     write_checkpoint(models / "linear.pt", fir, arm.fingerprint())  # zero taps: q_f = q_d
-    script = random_user_script(seed=2, duration_s=6.0)
+    # the tool keeps moving (slow circles) through the kill: a still reference would be held on
+    # a stop (the operator letting go), not tracked with the baseline law
+    t = np.arange(0, 6.01, 0.1)
+    twist = np.zeros((len(t), 6))
+    twist[:, 3], twist[:, 4] = 0.02 * np.cos(t), 0.02 * np.sin(t)
+    script = TwistScript(t, twist, np.ones(len(t), bool), "linear", "circles")
     # the chain as `flextrack --rt-priority` runs it (a normal process where not permitted):
     # on a loaded shared host the compensation before the kill is otherwise a matter of luck
     ctx = _ctx(tmp_path, rt_priority=RT_PRIORITY)
@@ -100,10 +105,12 @@ def test_teleop_loop_falls_back_when_the_feedforward_stream_stops(tmp_path) -> N
     # tick (flagged fallback by the robot), never a hold or a stale q_f.
     played = np.array(sorted(run.timing["applied_stamp"]))
     got_qf = set(run.timing["feedforward_at"])
-    never = np.array([n not in got_qf for n in played])
+    # (a tick the robot held on a stop, the operator letting go, runs no law at all)
+    law = ~data["stopped"]
+    never = np.array([n not in got_qf for n in played]) & law
     assert fallback[never].all(), f"ticks {played[never & ~fallback][:5]} lacked q_f, no fallback"
-    after = played > max(got_qf)  # the stream died: every later tick
-    assert after.sum() > 100 and fallback[after].all() and fallback[-150:].all()
+    after = (played > max(got_qf)) & law  # the stream died: every later tick with the law
+    assert after.sum() > 100 and fallback[after].all() and fallback[-150:][law[-150:]].all()
     assert (~fallback).sum() > 50  # before the kill the robot compensated (0.5 s at least)
     assert any("no q_f, the robot's linear FIR" in e for e in run.record.events)
     # the levels the robot played: the learned q_f before, its linear filter after; "none"

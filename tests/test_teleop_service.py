@@ -8,6 +8,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +21,16 @@ from services.teleop.inputs import ScriptSource
 from services.teleop.service import TeleopService
 from shared import keys
 from shared.codec import decode, encode
-from shared.messages import DesiredSetpoint, InfoRequest, ResetRequest, TeleopInfo, Twist
+from shared.messages import (
+    FLAG_STOPPED,
+    DesiredSetpoint,
+    InfoRequest,
+    JointState,
+    ResetRequest,
+    StopCommand,
+    TeleopInfo,
+    Twist,
+)
 from shared.periodic import run_periodic
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, save_script
@@ -51,7 +61,9 @@ def test_adapter_declares_then_announces_and_publishes() -> None:
     node = FakeNode()
     service = TeleopService(node, ARM, TeleopConfig(time_limit_s=None))  # type: ignore[arg-type]
     service.declare()
-    assert node.announced and [p.key for p in node.publishers] == [keys.teleop_desired("fake")]
+    assert node.announced and [p.key for p in node.publishers] == [
+        keys.teleop_desired("fake"), keys.robot_stop("fake"),
+    ]  # fmt: skip
     service.tick(0, time.monotonic())
     first = decode(node.publishers[0].sent[-1], DesiredSetpoint, {"J": 7})
     assert first.status == "input_lost" and np.array_equal(first.position, ARM.home)
@@ -70,6 +82,37 @@ def test_adapter_declares_then_announces_and_publishes() -> None:
         node.query(
             keys.teleop_reset("fake"), ResetRequest(seq=2, stamp=0.0, position=ARM.upper + 1.0)
         )
+
+
+def test_adapter_stops_the_robot_when_the_input_stops_and_restarts_at_its_held_pose() -> None:
+    """Stop now: the tick the twist stops, a StopCommand(hold) goes to robot/stop (ahead of
+    q_d); the robot's held pose (FLAG_STOPPED state) becomes q_d; motion sends a resume."""
+    node = FakeNode()
+    service = TeleopService(node, ARM, TeleopConfig(time_limit_s=None))  # type: ignore[arg-type]
+    service.declare()
+    stops = node.publishers[1]
+    twist = Twist(seq=1, stamp=0.0, twist=np.array([0, 0, 0, 0.05, 0, 0]))
+    t = time.monotonic()
+    node.send(keys.teleop_twist("fake"), twist)
+    service.tick(0, t)
+    assert not decode(stops.sent[-1], StopCommand).hold  # motion: resume (harmless at start)
+    node.send(keys.teleop_twist("fake"), replace(twist, deadman=False))  # the key let go
+    service.tick(1, t + 0.01)
+    sent = decode(stops.sent[-1], StopCommand)
+    assert sent.hold and len(stops.sent) == 2
+    held = ARM.home + 0.03
+    z = np.zeros(7)
+    node.send(keys.robot_state("fake"), JointState(
+        seq=1, stamp=0.0, tick=5, position=held, velocity=z, applied=held, flags=FLAG_STOPPED,
+    ))  # fmt: skip
+    service.tick(2, t + 0.02)
+    np.testing.assert_array_equal(service.controller.q_d, held)  # restarts where the arm is
+    node.send(keys.teleop_twist("fake"), twist)
+    service.tick(3, t + 0.03)
+    assert not decode(stops.sent[-1], StopCommand).hold
+    moved = decode(node.publishers[0].sent[-1], DesiredSetpoint, {"J": 7})
+    assert np.max(np.abs(moved.position - held)) < 0.01  # from the held pose on
+    assert service.info().parameters["stops"] == 1
 
 
 def test_adapter_with_script_reports_end() -> None:

@@ -4,6 +4,7 @@ Endpoints (keys in shared/keys.py, messages in shared/messages.py; J = 7 joints)
 
     robot_command     sub        JointCommand          real-time setpoints (any rate, newest wins)
     robot_feedforward sub        FeedforwardCommand    feedforward mode: the law at our tick
+    robot_stop        sub        StopCommand           hold now / resume, ahead of the reference
     robot_state       pub 100 Hz JointState            measured q, q', applied setpoint, flags
     robot_step        queryable  JointCommand -> JointState          one tick, lockstep
     robot_trajectory  queryable  TrajectoryRequest -> TrajectoryResponse  N ticks, lockstep
@@ -14,9 +15,13 @@ Endpoints (keys in shared/keys.py, messages in shared/messages.py; J = 7 joints)
 Modes. The simulation is one object guarded by one lock. It starts in mode "realtime": a
 drift-free 100 Hz wall-clock loop steps it and publishes `robot_state`; the newest
 command received is the target, and with no command for the watchdog timeout the arm
-holds its last setpoint (FLAG_WATCHDOG_HOLD). Any step, trajectory or reset request
-switches to mode "lockstep": the wall-clock loop stops stepping and publishing, and the
-robot only moves when asked, as fast as it can (after a reset, the first step is tick 1).
+holds its last setpoint (FLAG_WATCHDOG_HOLD). A reset while that loop runs moves the arm
+to its pose along a bounded-velocity path, one row per published tick (shared/motion.py,
+RESET_*), never in one sample, and once it has held there rests it exactly at the pose
+(the residual is below one tick's velocity limit) and replies, as a reset without the loop.
+Any step, trajectory or reset request switches to mode "lockstep": the wall-clock loop
+stops stepping and publishing, and the robot only moves when asked, as fast as it can
+(after a reset, the first step is tick 1).
 The next real-time command switches back to "realtime". A FeedforwardCommand stream
 (shared/feedforward_mode.py) also runs in "realtime": each tick plays the due index,
 q_c = q_f(n) - k (q - q_d(n - 1)) with the q measured at the previous tick, and reports n
@@ -49,6 +54,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -70,10 +76,12 @@ from shared.messages import (
     JointState,
     ResetRequest,
     RobotInfo,
+    StopCommand,
     TrajectoryRequest,
     TrajectoryResponse,
     now,
 )
+from shared.motion import slow_path
 from shared.periodic import LoopStats, run_periodic
 from shared.robot_endpoint import MAX_TRAJECTORY_TICKS, EndpointCore, serve_endpoint
 from shared.safety import CommandFilter, CommandRejected
@@ -96,6 +104,31 @@ BUSY_WAIT_S = 0.1
 # the loop skipped are simulated with the setpoint held (no state is published for them:
 # nobody read the robot then). Past 1 s the arm has long settled on the held setpoint.
 MAX_HELD_TICKS = 100
+# A reset while the wall-clock loop runs moves the arm there along a bounded-velocity path
+# (shared/motion.py), one row per tick, as a real arm must, instead of teleporting it: peak
+# joint speed RESET_SPEED_FRACTION of the velocity limit, faster (up to RESET_SPEED_MAX of
+# it) for a move that would take longer than RESET_MAX_S; then the goal is held until the arm
+# is within RESET_AT_REST of one tick's limit of it (at most RESET_SETTLE_TICKS), and the arm
+# rests exactly there (the lockstep reset): that last step stays below one tick's limit too.
+# Below half the limit: a measurement can be 20 ms old (sea_arm.py), so two
+# published samples can be two ticks of motion apart, and those must stay within one tick's
+# limit too (a full-range 3.4 rad move then takes 7.9 s, within a client's 10 s timeout).
+RESET_SPEED_FRACTION = 0.3
+RESET_SPEED_MAX = 0.45
+RESET_MAX_S = 4.0
+RESET_SETTLE_TICKS = 300
+RESET_AT_REST = 0.5
+LOOP_ALIVE_S = 1.0  # the wall-clock loop ticked this recently: the arm is live, resets move it
+
+
+@dataclass
+class _ResetMove:
+    """A real-time reset under way: rows left to play, then ticks to hold the goal."""
+
+    rows: deque
+    goal: np.ndarray
+    settle: int = RESET_SETTLE_TICKS
+    done: threading.Event = field(default_factory=threading.Event)
 
 
 class EmulatorCore:
@@ -126,6 +159,9 @@ class EmulatorCore:
         self._jitter_s: deque[float] = deque(maxlen=30_000)  # lateness of real-time ticks
         self.playout = FeedforwardPlayout(self.arm.dof, c.rate_hz)  # feedforward command mode
         self._ff_time = -np.inf  # monotonic arrival time of the last FeedforwardCommand, s
+        self.loop_running = False  # EmulatorService's wall-clock loop drives realtime_tick
+        self._loop_tick = -np.inf  # monotonic time of the last wall-clock tick, s
+        self._move: _ResetMove | None = None  # a real-time reset under way
         self._reset_locked(self.arm.home)
 
     # helpers -----------------------------------------------------------------------------
@@ -209,11 +245,50 @@ class EmulatorCore:
 
     # motions (the Backend of shared.robot_endpoint) ---------------------------------------
     def play_reset(self, q0: np.ndarray) -> JointState:
-        """Rest at q0 (a checked pose): the one place a reset motion is played."""
+        """Rest at q0 (a checked pose): the one place a reset motion is played. While the
+        wall-clock loop drives the arm in real time, it first moves there along
+        shared.motion.slow_path, one row per published tick (never in one sample)."""
         with self._locked("a reset"):
-            self.mode = "lockstep"  # the arm waits at rest until the next command
-            q, qd = self._reset_locked(q0)
-            return self._state(q, qd, q0, 0, -1)
+            live = self.loop_running and time.monotonic() - self._loop_tick < LOOP_ALIVE_S
+            if self.mode != "realtime" or not live:
+                self.mode = "lockstep"  # the arm waits at rest until the next command
+                q, qd = self._reset_locked(q0)
+                return self._state(q, qd, q0, 0, -1)
+            move = self._start_move(q0)
+        return self._wait_move(move)
+
+    def _start_move(self, q0: np.ndarray) -> _ResetMove:
+        """A real-time reset: the path from the setpoint to q0 (under the lock)."""
+        v = self.arm.velocity_limit
+        start = self.filter.applied.copy()
+        need = np.abs(q0 - start) * np.pi / 2 / RESET_MAX_S  # peak speed for RESET_MAX_S
+        speed = np.clip(need, RESET_SPEED_FRACTION * v, RESET_SPEED_MAX * v)
+        self.playout.reset()
+        self._move = _ResetMove(deque(slow_path(start, q0, speed, self.config.rate_hz)), q0)
+        return self._move
+
+    def _wait_move(self, move: _ResetMove) -> JointState:
+        ticks = len(move.rows) + move.settle
+        if not move.done.wait(2.0 * ticks / self.config.rate_hz + 2.0):
+            with self.lock:
+                if self._move is move:
+                    self._move = None  # the arm holds where the move had brought it
+            raise RequestRejected(f"reset: the {ticks}-tick move did not finish; retry")
+        with self._locked("a reset"):  # at rest there: the lockstep contract from here on
+            self.mode = "lockstep"
+            q, qd = self._reset_locked(move.goal)
+            return self._state(q, qd, move.goal, 0, -1)
+
+    def _move_tick(self, now_s: float) -> bool:
+        """Submit this tick's row of a real-time reset (under the lock); True on its last."""
+        move = self._move
+        assert move is not None
+        row = move.rows.popleft() if move.rows else move.goal
+        if not move.rows:
+            move.settle -= 1
+        self.filter.submit(row, None, now=now_s)
+        off = np.abs(self._q - move.goal) / self.filter.max_step  # in ticks of the limit
+        return move.settle <= 0 or (not move.rows and float(np.max(off)) < RESET_AT_REST)
 
     def play_step(self, cmd: JointCommand) -> JointState:
         """Lockstep: apply one command, advance one tick, return the measurement.
@@ -280,6 +355,8 @@ class EmulatorCore:
             if not got:
                 log.warning("dropped real-time command seq %s: busy with %s", cmd.seq, self._busy)
                 return
+            if self._move is not None:
+                return  # a real-time reset is moving the arm
             try:
                 accepted = self.filter.submit(cmd.position, cmd.seq, now=time.monotonic())
             except CommandRejected as exc:
@@ -303,6 +380,8 @@ class EmulatorCore:
             if not got:
                 log.warning("dropped feedforward index %s: busy with %s", cmd.index, self._busy)
                 return
+            if self._move is not None:
+                return  # a real-time reset is moving the arm
             silent = time.monotonic() - self._ff_time > self.config.watchdog_timeout_s
             if silent and self.playout.active and cmd.index < self.playout.next_index:
                 self.playout.reset()  # after a watchdog hold, an older index is a new stream
@@ -332,6 +411,17 @@ class EmulatorCore:
         log.info("feedforward filter %s", "cleared" if linear is None else linear.model or "set")
         return self.info(InfoRequest())
 
+    def stop(self, msg: StopCommand, _key: str = "") -> None:
+        self.endpoint.stop(msg, self)
+
+    def take_stop(self, msg: StopCommand) -> None:
+        """StopCommand (subscriber, no lease): a feedforward stream holds the arm at its next
+        tick, or resumes on its reference (shared/feedforward_mode.py); anything else ignores
+        it."""
+        with self._held(BUSY_WAIT_S) as got:
+            if got and self.mode == "realtime":
+                self.playout.stop(msg.source) if msg.hold else self.playout.resume(msg.source)
+
     def _feedforward_tick(self, now_s: float) -> TickCommand | None:
         """Submit this tick's q_c of a feedforward stream to the filter (under the lock)."""
         if not self.playout.active:
@@ -357,8 +447,9 @@ class EmulatorCore:
             self.missed_ticks += missed_ticks
             for _ in range(min(missed_ticks, MAX_HELD_TICKS)):
                 self._q, _qd = self.sim.tick(self.filter.applied)
-            now_s = time.monotonic()
-            ff = self._feedforward_tick(now_s)
+            now_s = self._loop_tick = time.monotonic()
+            moved = self._move_tick(now_s) if self._move is not None else None
+            ff = self._feedforward_tick(now_s) if moved is None else None
             applied = self.filter.step(now=now_s)
             q, qd = self.sim.tick(applied.position)
             self._q = q
@@ -369,6 +460,9 @@ class EmulatorCore:
                 flags |= FLAG_FEEDFORWARD_LATE
             if ff is not None:
                 flags, cseq = flags | ff.flags, ff.index
+            if moved:
+                self._move, move = None, self._move
+                move.done.set()
             return self.endpoint.published(self._state(q, qd, applied.position, flags, cseq, 0))
 
     def jitter_stats(self) -> dict:
@@ -393,6 +487,7 @@ class EmulatorService:
         core.endpoint.instance = core.endpoint.instance or node.instance  # who answers info
         self._state_pub = serve_endpoint(node, core.endpoint, core, core.info)
         self._stop = threading.Event()
+        core.loop_running = True  # resets in real time now move the arm (EmulatorCore.reset)
         self._loop = threading.Thread(target=self._run_loop, name="realtime-100Hz", daemon=True)
         self._loop.start()
         node.announce()  # only now is every endpoint declared

@@ -42,6 +42,7 @@ from shared.messages import (
     JointState,
     now,
 )
+from shared.motion import slow_path  # one home: the emulator's real-time resets use it too
 from shared.periodic import LoopStats, run_periodic
 from shared.robot_description import ArmDescription
 from shared.robot_endpoint import EndpointCore
@@ -76,14 +77,6 @@ class Motion:
     failed: str = ""  # why the motion ended early (a fault), "" when it played
     _next: int = 0
     _settle_ticks: int = 0
-
-
-def slow_path(start: np.ndarray, goal: np.ndarray, speed: float, rate_hz: float) -> np.ndarray:
-    """Rows from start to goal (rad) with peak joint speed `speed` (rad/s): a cosine blend."""
-    distance = float(np.max(np.abs(goal - start)))
-    n = max(1, int(np.ceil(distance / speed * rate_hz * np.pi / 2)))  # cosine peak = pi/2 avg
-    s = (1 - np.cos(np.linspace(0, np.pi, n + 1)[1:])) / 2
-    return start + np.outer(s, goal - start)
 
 
 class Bridge:
@@ -155,6 +148,12 @@ class Bridge:
         """The linear q_f the playout falls back to when the learned one is late."""
         with self._lock:
             self.playout.set_filter(linear)
+
+    def stop(self, hold: bool, source: str) -> None:
+        """A StopCommand: a feedforward stream of `source` holds at the next tick, or resumes."""
+        with self._lock:
+            if not self._motions:
+                self.playout.stop(source) if hold else self.playout.resume(source)
 
     def run(self, motion: Motion, timeout: float | None = None) -> Motion:
         """Queue `motion` for the tick loop and wait until it has played (MotionFailed on

@@ -20,6 +20,7 @@ from shared.messages import (
     JointCommand,
     JointState,
     RobotInfo,
+    StopCommand,
     TrajectoryRequest,
     TrajectoryResponse,
     now,
@@ -85,6 +86,10 @@ class BridgeBackend:
             raise RequestRejected(f"feedforward filter: {exc}") from exc
         self.bridge.set_feedforward_filter(linear)
         return self.info(InfoRequest())
+
+    def take_stop(self, msg: StopCommand) -> None:
+        """robot/stop (no lease): a feedforward stream of msg.source holds, or resumes."""
+        self.bridge.stop(msg.hold, msg.source)
 
     def _run(self, motion: Motion) -> Motion:
         try:

@@ -27,6 +27,7 @@ from typing import Protocol
 import numpy as np
 
 from services.teleop.controller import TwistSample
+from services.teleop.jog import JogSample
 from services.teleop.keyboard import KEY_DIRECTIONS, KeyboardState, parse_keys
 from shared.teleop_script import TwistScript
 
@@ -54,10 +55,14 @@ class LatestTwist:
         self._sample: TwistSample | None = None
         self.received = 0
 
-    def put(self, twist: np.ndarray, deadman: bool, arrival_s: float | None = None) -> None:
-        sample = TwistSample(
+    def put(
+        self, twist: np.ndarray, deadman: bool, arrival_s: float | None = None,
+        joints: np.ndarray | None = None, frame: str = "base", home: bool = False,
+    ) -> None:  # fmt: skip
+        sample = JogSample(
             np.array(twist, dtype=float), bool(deadman),
             time.monotonic() if arrival_s is None else arrival_s,
+            None if joints is None else np.array(joints, dtype=float), frame, bool(home),
         )  # fmt: skip
         with self._lock:
             self._sample = sample

@@ -17,6 +17,10 @@ A POSIX terminal sends bytes, not key presses and releases. What this module mak
   held together only while you alternate them; with the kitty protocol, truly.
 - **Speed.** `+` / `-` scale both speeds by `speed_step`; `--speed` sets the start.
   Space stops at once (forgets every held key); `q` or Ctrl-C quits.
+- **Jog like MoveIt Servo.** `1`-`7` jog one joint (held), `n` flips the joint direction;
+  `t` switches the motion keys between the base frame and the tool frame; `h` (held) moves
+  every joint home; `x` switches step jog on (one press = one fixed step: 1 cm, 0.05 rad)
+  and off; `[` / `]` shorten / lengthen the hold timing of terminals without releases.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.teleop.controller import TwistSample
+from services.teleop.jog import JogSample
 
 # key name -> (twist index, sign): [omega_x, omega_y, omega_z, v_x, v_y, v_z]
 KEY_DIRECTIONS: dict[str, tuple[int, float]] = {
@@ -41,11 +45,18 @@ KEY_MAP_TEXT = (
     ("a / d  or  Left / Right", "tool +y / -y (left / right)"),
     ("r / f  or  PgUp / PgDn", "tool +z / -z (up / down)"),
     ("i / k   j / l   u / o", "roll   pitch   yaw  (+ / -)"),
-    ("+ / -", "speed up / down"),
+    ("1 ... 7,  n", "jog joint 1-7 (held); n flips the joint direction"),
+    ("t", "motion keys in the base / tool frame"),
+    ("h", "home: every joint toward the home pose (held)"),
+    ("x", "step jog on / off: one press = one step (1 cm, 0.05 rad)"),
+    ("+ / -   [ / ]", "speed up / down   hold timing shorter / longer"),
     ("space", "stop now"),
     ("q  or  Ctrl-C", "quit"),
 )
 """What the screen shows, in the order it shows it."""
+JOINT_KEYS = tuple("1234567")
+HOLD_KEYS = (*KEY_DIRECTIONS, *JOINT_KEYS, "h")  # keys that move the arm while held
+STEP_M, STEP_RAD = 0.01, 0.05  # one step of step jog: linear, angular / joint
 
 _ARROWS = {"A": "up", "B": "down", "C": "right", "D": "left"}
 _TILDE = {"5": "pageup", "6": "pagedown"}
@@ -132,6 +143,10 @@ class KeyboardState:
     releases: bool = False  # the terminal reports key releases (kitty protocol)
     held: dict[str, float] = field(default_factory=dict)  # key -> held until, s
     quit: bool = False  # q or Ctrl-C was pressed
+    joint_speed: float = 0.2  # rad/s of a joint jog (scales with + / -)
+    joint_sign: float = 1.0  # n flips it
+    frame: str = "base"  # t switches "base" / "tool"
+    step: bool = False  # x: one press = one fixed step
 
     def press(self, key: str, now_s: float) -> None:
         """A plain key press (no release events): the auto-repeat path."""
@@ -151,8 +166,14 @@ class KeyboardState:
         elif name in ("-", "_"):
             if ev.kind != "release":
                 self.scale_speed(1.0 / self.speed_step)
-        elif name in KEY_DIRECTIONS:
-            if ev.kind == "release":
+        elif name in ("n", "t", "x", "[", "]"):
+            if ev.kind == "press":
+                self.toggle(name)
+        elif name in HOLD_KEYS:
+            if self.step:
+                if ev.kind == "press":  # repeats and releases do not move a step further
+                    self.held[name] = now_s + self.step_s(name)
+            elif ev.kind == "release":
                 self.held.pop(name, None)
             elif self.releases:
                 self.held[name] = now_s + 10 * self.first_hold_s  # until released (safety net)
@@ -160,23 +181,50 @@ class KeyboardState:
                 repeat = name in self.held and self.held[name] >= now_s
                 self.held[name] = now_s + (self.repeat_hold_s if repeat else self.first_hold_s)
 
+    def toggle(self, name: str) -> None:
+        """n: joint direction, t: frame, x: step jog, [ / ]: hold timing x 0.8 / x 1.25."""
+        if name == "n":
+            self.joint_sign = -self.joint_sign
+        elif name == "t":
+            self.frame = "tool" if self.frame == "base" else "base"
+        elif name == "x":
+            self.step = not self.step
+            self.held.clear()
+        else:
+            f = 0.8 if name == "[" else 1.25
+            self.first_hold_s = float(np.clip(self.first_hold_s * f, 0.2, 2.0))
+            self.repeat_hold_s = float(np.clip(self.repeat_hold_s * f, 0.05, 0.5))
+
+    def step_s(self, key: str) -> float:
+        """How long one step of `key` moves at the current speed, s."""
+        if key in KEY_DIRECTIONS:
+            index, _ = KEY_DIRECTIONS[key]
+            return STEP_RAD / self.angular_speed if index < 3 else STEP_M / self.linear_speed
+        return STEP_RAD / self.joint_speed
+
     def scale_speed(self, factor: float) -> None:
         """Scale both speeds, keeping the linear one within [min, max]."""
         new = float(np.clip(self.linear_speed * factor, self.min_linear_speed,
                             self.max_linear_speed))  # fmt: skip
         self.angular_speed *= new / self.linear_speed
+        self.joint_speed *= new / self.linear_speed
         self.linear_speed = new
 
     def active(self, now_s: float) -> list[str]:
         """Keys held at now_s, in key-map order."""
         for key in [k for k, until in self.held.items() if until < now_s]:
             del self.held[key]
-        return [k for k in KEY_DIRECTIONS if k in self.held]
+        return [k for k in HOLD_KEYS if k in self.held]
 
-    def sample(self, now_s: float) -> TwistSample:
-        twist = np.zeros(6)
+    def sample(self, now_s: float) -> JogSample:
+        """Home beats a joint jog beats the motion keys (each held key adds its direction)."""
+        twist, joints = np.zeros(6), np.zeros(len(JOINT_KEYS))
         keys = self.active(now_s)
         for key in keys:
-            index, sign = KEY_DIRECTIONS[key]
-            twist[index] += sign * (self.angular_speed if index < 3 else self.linear_speed)
-        return TwistSample(twist, bool(keys), now_s)
+            if key in KEY_DIRECTIONS:
+                index, sign = KEY_DIRECTIONS[key]
+                twist[index] += sign * (self.angular_speed if index < 3 else self.linear_speed)
+            elif key in JOINT_KEYS:
+                joints[JOINT_KEYS.index(key)] += self.joint_sign * self.joint_speed
+        jog = None if not np.any(joints) else joints
+        return JogSample(twist, bool(keys), now_s, jog, self.frame, "h" in keys, self.joint_speed)

@@ -7,6 +7,11 @@ DesiredSetpoint on keys.teleop_desired (with the tick's status). keys.teleop_res
 Malformed Twist samples (bad bytes, NaN, wrong size) are logged and dropped by the
 subscription; the loop never stops for them.
 
+Stop now (services/teleop/stop.py): the tick the input stops moving the arm it sends a
+StopCommand on keys.robot_stop, which the robot obeys at once, ahead of the ~290 ms reference
+delay; it restarts q_d at the pose the robot holds (its JointState), and sends a resume the
+tick motion starts again.
+
 `run_script` (offline, deterministic q_d of a scripted session) lives in
 `services.teleop.controller` and is re-exported here for the experiments.
 """
@@ -22,12 +27,16 @@ import numpy as np
 from services.teleop.config import TeleopConfig
 from services.teleop.controller import ScriptRun, TeleopController, run_script, setpoint_message
 from services.teleop.inputs import InputSource, LatestTwist, ScriptSource
+from services.teleop.jog import FRAMES, is_joint_jog, jog_tick, tool_to_base
+from services.teleop.stop import StopGate, commands_motion
 from shared import keys
 from shared.codec import encode
 from shared.messages import (
     DesiredSetpoint,
     InfoRequest,
+    JointState,
     ResetRequest,
+    StopCommand,
     TeleopInfo,
     Twist,
     now,
@@ -54,6 +63,7 @@ class TeleopService:
         start: np.ndarray | None = None,
         exit_at_end: bool = False,
         on_publish: OnPublish | None = None,
+        stop_robot: bool = True,
     ):
         self.node = node
         self.on_publish = on_publish  # e.g. the screen's Monitor: sees every q_d sent
@@ -69,6 +79,10 @@ class TeleopService:
         self._last_status = ""
         self._source_failing = False  # log a failing input device once, not 100 times a second
         self.stats = LoopStats()  # the 100 Hz loop's, read by the info queryable while it runs
+        self.stop_robot = stop_robot  # send StopCommands when the input stops (stop.py)
+        self.stop_gate = StopGate()
+        self._stop_pub = None
+        self._robot_state: JointState | None = None  # newest, for the held pose
 
     def declare(self) -> None:
         """Declare every endpoint, then announce liveliness (service name 'teleop')."""
@@ -78,6 +92,12 @@ class TeleopService:
             self.node.subscribe(
                 keys.teleop_twist(robot), Twist, self._on_twist, dims=None, latest_only=True
             )
+        if self.stop_robot:
+            self._stop_pub = self.node.publisher(keys.robot_stop(robot))
+            self.node.subscribe(
+                keys.robot_state(robot), JointState, self._on_state, dims={"J": self.arm.dof},
+                latest_only=True,
+            )  # fmt: skip
         self.node.serve(keys.teleop_reset(robot), ResetRequest, self._on_reset, dims={"J": 7})
         # read-only, as robot/info: a flood costs a cached reply each
         self.node.serve(keys.teleop_info(robot), InfoRequest, self.info, cache_s=0.02, depth=1024)
@@ -90,6 +110,7 @@ class TeleopService:
         params: dict = {
             "ticks": st.ticks, "missed": st.missed, "skipped": st.skipped,
             "max_late_ms": 1e3 * st.max_late_s, "catch_up_ticks": self.config.catch_up_ticks,
+            "stops": self.stop_gate.stops,
         }  # fmt: skip
         statuses = dict(self._statuses)  # a copy: the loop thread adds to it meanwhile
         params |= {f"status_{k}": v for k, v in statuses.items()}
@@ -100,7 +121,40 @@ class TeleopService:
         )  # fmt: skip
 
     def _on_twist(self, msg: Twist, _key: str) -> None:
-        self.latest.put(msg.twist, msg.deadman)
+        joints = msg.joint_velocity
+        bad_jog = joints is not None and (
+            np.shape(joints) != (self.arm.dof,) or not np.all(np.isfinite(joints))
+        )
+        if msg.frame not in FRAMES or bad_jog:
+            log.debug("dropped a twist with frame %r / joint jog %s", msg.frame, joints)
+            return  # the input times out: v_d = 0, as for any malformed twist
+        self.latest.put(msg.twist, msg.deadman, joints=joints, frame=msg.frame, home=msg.home)
+
+    def _step(self, sample, now_s: float):
+        """A joint jog / home move integrates q_d directly; anything else (a tool-frame twist
+        turned into the base frame) goes through the controller's QP (under the lock)."""
+        if is_joint_jog(sample, now_s, self.config):
+            tick = jog_tick(self.controller.q_d, sample, self.arm, self.config)
+            self.controller.q_d = tick.q_d.copy()
+            return tick
+        if sample is not None:
+            sample = tool_to_base(sample, self.arm, self.controller.q_d)
+        return self.controller.step(sample, now_s)
+
+    def _on_state(self, msg: JointState, _key: str) -> None:
+        self._robot_state = msg
+
+    def _stop_order(self, moving: bool) -> None:
+        """Hold / resume the robot ahead of the reference; restart q_d at its held pose."""
+        order = self.stop_gate.tick(moving)
+        if order is not None and self._stop_pub is not None:
+            msg = StopCommand(seq=self.node.next_seq(), stamp=now(), hold=order,
+                              source=getattr(self.node, "instance", ""))  # fmt: skip
+            self._stop_pub.put(encode(msg))
+        pose = self.stop_gate.held_pose(self._robot_state)
+        if pose is not None:
+            with self._lock:
+                self.controller.q_d = np.clip(pose, self.arm.lower, self.arm.upper)
 
     def _on_reset(self, req: ResetRequest) -> DesiredSetpoint:
         try:
@@ -125,7 +179,9 @@ class TeleopService:
             self._source_failing = True
             sample = None
         with self._lock:
-            tick = self.controller.step(sample, now_s)
+            tick = self._step(sample, now_s)
+        if self.stop_robot:
+            self._stop_order(commands_motion(tick.status, tick.v_d))
         msg = setpoint_message(index, tick, self.controller, getattr(self.node, "instance", ""))
         if self._pub is not None:
             self._pub.put(encode(msg))

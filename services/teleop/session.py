@@ -36,6 +36,7 @@ from collections.abc import Callable, Iterator
 import numpy as np
 
 from services.teleop.inputs import InputSource
+from services.teleop.jog import JogSample
 from services.teleop.screen import Monitor, MonitorLogHandler, render
 from shared import keys
 from shared.codec import encode
@@ -185,8 +186,10 @@ def run_as_input(
                 log.warning("another input also sends twists to teleop service %s", service)
         sample = source.read(now_s)
         if sample is not None:
+            jog = {"frame": sample.frame, "joint_velocity": sample.joints, "home": sample.home}
             msg = Twist(seq=index + 1, stamp=now(), twist=np.asarray(sample.twist, float),
-                        deadman=bool(sample.deadman))  # fmt: skip
+                        deadman=bool(sample.deadman),
+                        **(jog if isinstance(sample, JogSample) else {}))  # fmt: skip
             others.sent(msg.stamp)
             pub.put(encode(msg))
         return bool(getattr(source, "quit_requested", False)) or gone.is_set()

@@ -3,6 +3,7 @@
 flextrack bench emulator            # human tables
 flextrack bench emulator --json     # one JSON object on stdout
 flextrack bench realtime --seconds 60 --json   # the teleop chain end to end, idle + CPU hog
+flextrack bench stop --json         # key released / Space -> the arm stopped, drift
 flextrack bench bridge --url 'rr+tcp://baxter-pc:58654?service=Baxter'   # moves the arm
 """
 
@@ -22,7 +23,7 @@ from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
 from services.coordinator.runs.collect import collect
 from services.coordinator.runs.host_stalls import HostStallProbe
-from services.coordinator.runs.teleop import RT_PRIORITY
+from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
 from services.coordinator.tools.bench_emulator import (
@@ -185,6 +186,33 @@ def bench_realtime(
         env.inference.reload(str(directory))
         res = run_bench(env, seconds, slack, gain, hog_core, ctx.obj.rt_priority, console.print)
     emit(res, json_output, "bench realtime")
+
+
+@commands.command("stop")
+def bench_stop(
+    ctx: typer.Context,
+    json_output: bool = JSON,
+    releases: int = typer.Option(20, min=1, help="key releases to time"),
+    spaces: int = typer.Option(10, min=0, help="Space presses (key still held) to time"),
+    speed: float = typer.Option(0.05, help="linear key speed, m/s (the keyboard's default)"),
+    models: Path = MODELS,
+    slack: int = typer.Option(DEFAULT_SLACK, help="jitter-buffer slack D, ticks"),
+    gain: float = typer.Option(DEFAULT_GAIN, help="feedback gain k"),
+) -> None:
+    """Scripted key presses and releases on the live chain with BRNN compensation: release
+    (and Space) -> the robot holds / the arm has stopped, and the drift after letting go."""
+    from services.coordinator.tools.bench_stop import bench_stop as run_bench
+
+    directory = models_dir(ctx.obj, models)
+    if not (directory / "inverse.pt").is_file():
+        raise typer.BadParameter(f"no inverse model in {directory}: run `flextrack train inverse`")
+    with (
+        realtime_section(ctx.obj.rt_priority),
+        live(ctx.obj, ["robot_emulator", "inference", "teleop"], models_dir=directory) as env,
+    ):
+        env.inference.reload(str(directory))
+        res = run_bench(env, releases, spaces, gain, slack, speed=speed, log=console.print)
+    emit(res, json_output, "bench stop")
 
 
 @commands.command("inference")

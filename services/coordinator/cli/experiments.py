@@ -21,7 +21,12 @@ from rich.table import Table
 from services.coordinator.cli.output import JSON, console, print_json
 from services.coordinator.clients.live import Live, live
 from services.coordinator.context import CliContext
-from services.coordinator.results.report import gain_over_linear_line, study_table, write_report
+from services.coordinator.results.report import (
+    gain_over_linear_line,
+    markdown_table,
+    study_table,
+    write_report,
+)
 from services.coordinator.results.study_store import load_study, save_study
 from services.coordinator.science import trajectories
 from services.coordinator.science.coupling import coupling_trajectory, peak_deviation, plot_coupling
@@ -328,8 +333,9 @@ def teleop(
 def _record_live(
     cli: CliContext, env: Live, duration: float, compensate: bool, baseline: bool, gain: float
 ) -> tuple[Path, dict, dict]:
-    """A person drives, this records (then replays the baseline); returns where the
-    recording goes, the runs by method, and their provenance."""
+    """A person drives, this records (then replays the baseline and, with a linear model,
+    the linear FIR); returns where the recording goes, the runs by method, and their
+    provenance. Ctrl-C during a replay ends the replays and keeps everything recorded."""
     from services.coordinator.runs.teleop import run_compensated, settle, stream_lookahead
 
     lookahead = stream_lookahead(env)
@@ -349,39 +355,65 @@ def _record_live(
             f"replaying the recorded q_d without compensation (baseline, "
             f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
         )
-        _baseline_replay(env, run, runs, gain, lookahead)
+        try:
+            if _replay(env, run, runs, gain, lookahead, "baseline"):
+                _replay(env, run, runs, gain, lookahead, "linear")
+        except KeyboardInterrupt:  # between two steps of a replay: keep what we have
+            console.print("replays skipped (Ctrl-C): saving what was recorded")
     return out, runs, {"gain": gain, "lookahead": lookahead, "source": run.source,
                        "ended": run.ended}  # fmt: skip
 
 
-def _baseline_replay(env: Live, run, runs: dict, gain: float, lookahead: int) -> None:
+def _replay(env: Live, run, runs: dict, gain: float, lookahead: int, method: str) -> bool:
+    """Replay the recorded q_d as `method` ("baseline", or "linear" when the inference
+    service has a linear model) into runs[method]; False when Ctrl-C stopped it."""
     from services.coordinator.runs.teleop import run_baseline_replay
 
-    try:
-        env.robot.reset(load_arm().home)
-        replay = run_baseline_replay(
-            env, run.desired_stream, gain, lookahead, stream_index=run.stream_index
-        )
-    except KeyboardInterrupt:
-        console.print("baseline replay skipped (Ctrl-C)")
-        return
+    feedforward = None
+    if method == "linear":
+        if "linear" not in env.inference.info().models:
+            return True
+        console.print("replaying with the linear FIR baseline (Ctrl-C skips it)")
+        feedforward = env.inference.filter(run.desired_stream, model="linear").feedforward
+    env.robot.reset(load_arm().home)
+    replay = run_baseline_replay(
+        env, run.desired_stream, gain, lookahead, feedforward=feedforward,
+        stream_index=run.stream_index,
+    )  # fmt: skip
     if replay.ended == "Ctrl-C":
-        console.print("baseline replay stopped by Ctrl-C: compared over the replayed part")
-    held = sum(replay.record.fallback)
+        console.print(f"{method} replay stopped by Ctrl-C: compared over the replayed part")
+    held = sum(replay.record.fallback) if method == "baseline" else 0
     if held:
         console.print(
             f"[yellow]baseline replay: the robot held the arm on {held} of "
             f"{len(replay.record.fallback)} ticks (their q_d came too late)[/]"
         )
-    runs["baseline"] = replay
+    if len(replay.record.actual):
+        runs[method] = replay
+    return replay.ended != "Ctrl-C"
+
+
+def coverage_line(runs: dict, main: str, compared: int) -> str:
+    """What the comparison covers, in words: every run's ticks and why it ended."""
+    whole = len(runs[main].record.actual)
+    parts = [
+        f"{name} {len(r.record.actual)} ticks ({r.ended or 'done'})" for name, r in runs.items()
+    ]
+    if compared >= whole:
+        return f"Compared over the whole drive, {whole} ticks: " + ", ".join(parts) + "."
+    return (
+        f"Compared over the {compared} of {whole} ticks every run covers (the rest of the "
+        f"drive has no comparison; its own table is above): " + ", ".join(parts) + "."
+    )
 
 
 def _save_live(out: Path, runs: dict, provenance: dict) -> None:
-    """The raw run (.npz) and, as for the scripted study, the table and Fig. 9."""
-    from services.coordinator.results.report import markdown_table, plot_joint_study
+    """The raw run (.npz), the table (.md, .json) and the figure (.png): the whole drive
+    always, and the comparison over the ticks every run covers, saying so."""
     from services.coordinator.runs.teleop import teleop_study
 
-    main = runs.get("brnn_realtime") or runs["baseline"]
+    main_name = "brnn_realtime" if "brnn_realtime" in runs else "baseline"
+    main = runs[main_name]
     data = main.record.arrays()
     if len(data["actual"]) < 2:
         console.print(
@@ -394,22 +426,67 @@ def _save_live(out: Path, runs: dict, provenance: dict) -> None:
     np.savez_compressed(
         out.with_suffix(".npz"), **data, **raw, events=np.array(main.record.events, dtype=str)
     )
-    title = "Live teleoperation, " + (
-        "real-time BRNN vs baseline (Table IV)" if len(runs) > 1 else f"{next(iter(runs))} only"
-    )
-    study = teleop_study(runs, provenance["gain"], provenance, title)
-    figure = plot_joint_study(study, out.with_suffix(".png"))
-    out.with_suffix(".md").write_text(markdown_table(study))
-    # the runs' notes too: fallback ticks, stream latency, lost samples, reference delay
-    notes = {n: {k: v for k, v in r.notes.items() if k != "events"} for n, r in study.runs.items()}
-    table = {**study_table(study), "notes": notes}
+    gain = provenance["gain"]
+    whole = teleop_study({main_name: main}, gain, provenance, f"Live teleoperation, the whole "
+                         f"drive ({method_title(main_name)})")  # fmt: skip
+    compared = whole
+    if len(runs) > 1:
+        title = "Live teleoperation, real-time BRNN vs baseline (Table IV)"
+        compared = teleop_study(runs, gain, provenance, title)
+    line = coverage_line(runs, main_name, len(compared.desired))
+    figure_samples = _live_figure(out.with_suffix(".png"), whole, runs, main_name)
+    text = markdown_table(whole)
+    if compared is not whole:
+        text += "\n" + markdown_table(compared)
+    out.with_suffix(".md").write_text(text + f"\n{line}\n")
+    notes = _notes(compared)
+    table = {
+        **study_table(compared), "notes": notes, "coverage": line,
+        "whole_drive": {**study_table(whole), "notes": _notes(whole)},
+        "figure": {"samples": figure_samples},
+    }  # fmt: skip
     out.with_suffix(".json").write_text(json.dumps(table, indent=2, default=str))
-    print_study(study)
-    fallback = {n: r.notes.get("fallback_ticks", 0) for n, r in study.runs.items()}
+    print_study(whole)
+    if compared is not whole:
+        print_study(compared)
+    _saved_line(out, data, provenance, notes, line)
+
+
+def _notes(study: StudyResult) -> dict:
+    """Each run's notes (fallback ticks, latency, lost samples, reference delay), no events."""
+    return {n: {k: v for k, v in r.notes.items() if k != "events"} for n, r in study.runs.items()}
+
+
+def _live_figure(path: Path, whole: StudyResult, runs: dict, main_name: str) -> int:
+    """Fig. 9 of the whole drive: every run at the main run's q_d samples (NaN where it has
+    none), the error panel, the main run's fallback ticks shaded."""
+    from services.coordinator.results.report import plot_live
+
+    main = runs[main_name].record.arrays()
+    n = len(whole.desired)
+    rows = {int(i): r for r, i in enumerate(main["index"][:n])}
+    actual = {}
+    for name, run in runs.items():
+        a = run.record.arrays()
+        q = np.full((n, whole.desired.shape[1]), np.nan)
+        if name == main_name or len(a["index"]) != len(a["actual"]):
+            q[: min(n, len(a["actual"]))] = a["actual"][:n]
+        else:
+            for i, row in zip(a["index"], a["actual"], strict=True):
+                if int(i) in rows:
+                    q[rows[int(i)]] = row
+        actual[name] = q
+    return plot_live(whole.desired, actual, main["fallback"][:n], whole.axes, whole.title, path)
+
+
+def _saved_line(out: Path, data: dict, provenance: dict, notes: dict, coverage: str) -> None:
+    fallback = {n: r.get("fallback_ticks", 0) for n, r in notes.items()}
     latency = notes.get("brnn_realtime", {}).get("stream_latency_p99_ms")
+    console.print(coverage)
     console.print(
         f"{len(data['actual'])} ticks ({provenance.get('ended')}), fallback ticks "
         f"{fallback}"
         + ("" if latency is None else f", BRNN stream latency p99 {latency:.0f} ms")
-        + f"; data: {out.with_suffix('.npz')}; figure: {figure}; table: {out.with_suffix('.md')}"
+        + f"; data: {out.with_suffix('.npz')}; figure: {out.with_suffix('.png')}; "
+        f"table: {out.with_suffix('.md')}"
     )

@@ -287,16 +287,18 @@ class RobotClient:
         feedforward: np.ndarray | None = None,
         gain: float = 0.0,
         delay: int = 0,
+        source: str = "",
     ) -> int:
         """Feedforward command mode (shared/feedforward_mode.py): reference sample `index`,
         q_d(n) and, once known, q_f(n) (None: later); the robot plays it at its own tick.
-        Returns the message's sequence number."""
+        `source`: the teleop instance whose StopCommands hold the stream ("" for a replay or
+        a study: no stop holds it); signed with the rest. Returns the message's seq."""
         client = self.commander_id()
         seq = self._next_seq()
         msg = FeedforwardCommand(
             seq=seq, stamp=now(), index=int(index), desired=np.asarray(desired, float),
             feedforward=None if feedforward is None else np.asarray(feedforward, float),
-            gain=float(gain), delay=int(delay), client=client,
+            gain=float(gain), delay=int(delay), client=client, source=source,
         )  # fmt: skip
         self._publishers()[1].put(encode(self.lease.sign(msg)))
         return seq

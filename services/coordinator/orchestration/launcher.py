@@ -360,16 +360,16 @@ def ensure_services(
     """Use the running services in `needed` or start the missing ones for the `with` body.
 
     If the context carries `record` (a path: the CLI's `--record FILE.mcap`), every
-    flextrack/** stream of the body is recorded to that MCAP file as well.
+    flextrack/** stream of the body is recorded to that MCAP file as well, by a child
+    process (`flextrack record`): its decoding and writing never share this process's
+    interpreter with the 100 Hz relay (in-process it cost 5 % fallback ticks, issue 27).
     """
     services = EmbeddedServices(ctx, needed, emulators, models_dir)
     record = getattr(ctx, "record", None)
     with services, contextlib.ExitStack() as stack:
         if record:
-            from services.coordinator.tools.observe import recording  # mcap only when asked
+            from services.coordinator.tools.observe import recording_process
 
-            session = stack.enter_context(
-                transport.open_session(replace(ctx.settings, mode="client"), retries=5.0)
-            )
-            stack.enter_context(recording(session, Path(record)))
+            log = Workdir(ctx.workdir.resolve()).logs / "record.log"
+            stack.enter_context(recording_process(ctx.settings, Path(record), log))
         yield services

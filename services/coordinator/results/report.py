@@ -190,6 +190,62 @@ def plot_joint_study(study: StudyResult, path: Path, methods: list[str] | None =
     return path
 
 
+def _spans(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) row ranges where `mask` is True."""
+    edges = np.diff(np.concatenate([[0], mask.astype(int), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True))
+
+
+def plot_live(
+    desired: np.ndarray,
+    actual: dict[str, np.ndarray],
+    fallback: np.ndarray,
+    axes_names: list[str],
+    title: str,
+    path: Path,
+) -> int:
+    """A live teleop run (Fig. 9 style) over the whole drive: desired vs actual per joint for
+    every method (NaN rows: a run that did not cover them, not drawn), the tracking error's
+    largest joint per method in a last panel, and the main run's fallback ticks shaded.
+    Returns the number of samples drawn."""
+    t = np.arange(len(desired)) / 100.0
+    n = desired.shape[1]
+    rows = (n + 2) // 2
+    fig, axes = plt.subplots(rows, 2, figsize=(13, 2.3 * rows), sharex=True)
+    axes = axes.ravel()
+    shaded = _spans(np.asarray(fallback, bool))
+    for j in range(n + 1):
+        ax = axes[j]
+        for a, b in shaded:
+            ax.axvspan(t[a], t[min(b, len(t) - 1)], color="tab:red", alpha=0.15, lw=0)
+        if j == n:
+            for m, q in actual.items():
+                err = np.max(np.abs(q - desired), axis=1) * 1e3
+                ax.plot(t, err, color=method_color(m), lw=0.9)
+            ax.set_ylabel("max |e| (mrad)")
+        else:
+            ax.plot(t, desired[:, j], "k--", lw=1.2, label="desired")
+            for m, q in actual.items():
+                ax.plot(t, q[:, j], color=method_color(m), lw=0.9, label=method_title(m))
+            ax.set_ylabel(f"{axes_names[j]} (rad)")
+        ax.grid(alpha=0.3)
+    for ax in axes[n + 1 :]:
+        ax.axis("off")
+    for ax in axes[max(n - 1, 0) : n + 1]:
+        ax.set_xlabel("time (s)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    if shaded:
+        handles.append(plt.Rectangle((0, 0), 1, 1, color="tab:red", alpha=0.15))
+        labels.append("fallback ticks (no q_f)")
+    fig.suptitle(title, y=0.995)
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 5), fontsize=9,
+               bbox_to_anchor=(0.5, 0.965))  # fmt: skip
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return len(t)
+
+
 def plot_cartesian_study(study: StudyResult, arm: ArmDescription, path: Path) -> Path:
     """x, y, z of desired and actual tool paths, plus the x-y trace (paper Fig. 8)."""
     desired = tool_positions(arm, study.desired)

@@ -60,6 +60,7 @@ from shared.messages import (
     FLAG_FAULT,
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
+    FLAG_STOPPED,
     DesiredSetpoint,
     FeedforwardFilter,
     FeedforwardSample,
@@ -305,20 +306,28 @@ def _record_from_states(
         if use_feedforward
         else ("no q_d in time, the robot held", "q_d back")
     )
+    stopped = False
     for n in sorted(applied):
         s = applied[n]
-        late = bool(s.flags & FLAG_FEEDFORWARD_LATE)
+        held = bool(s.flags & FLAG_STOPPED)  # the operator let go: the robot held its pose
+        late = bool(s.flags & FLAG_FEEDFORWARD_LATE) and not held
         if late != falling_back:
             linear = use_feedforward and bool(s.flags & FLAG_FEEDFORWARD_LINEAR)
             why = "no q_f, the robot's linear FIR + feedback" if linear else missing
             record.events.append(f"sample {n}: {why if late else back}")
             falling_back = late
+        if held != stopped:
+            record.events.append(f"sample {n}: {'stopped: held' if held else 'motion resumed'}")
+            stopped = held
         q_f = feedforward.get(n) if use_feedforward and not late else None
-        record.desired.append(desired[n])
-        record.feedforward.append(desired[n] if q_f is None else q_f)
+        # a held tick's reference is the pose held (what the arm was asked to do)
+        q_d = s.applied if held else desired[n]
+        record.desired.append(q_d)
+        record.feedforward.append(q_d if held or q_f is None else q_f)
         record.command.append(s.applied)
         record.actual.append(s.position)
         record.fallback.append(late)
+        record.stopped.append(held)
         record.index.append(sample_of(n))
     return record, applied
 
@@ -326,10 +335,12 @@ def _record_from_states(
 def feedforward_levels(applied: dict[int, JointState]) -> dict[str, int]:
     """Ticks per feedforward level from the robot's flags on the states that applied each
     index: learned (no flag), linear (late, the robot's linear filter), none (late: q_f = q_d,
-    or the robot held for lack of q_d)."""
-    levels = {"learned": 0, "linear": 0, "none": 0}
+    or the robot held for lack of q_d); held (a stop: the operator let go, no law ran)."""
+    levels = {"learned": 0, "linear": 0, "none": 0, "held": 0}
     for s in applied.values():
-        if not s.flags & FLAG_FEEDFORWARD_LATE:
+        if s.flags & FLAG_STOPPED:
+            levels["held"] += 1
+        elif not s.flags & FLAG_FEEDFORWARD_LATE:
             levels["learned"] += 1
         elif s.flags & FLAG_FEEDFORWARD_LINEAR:
             levels["linear"] += 1
@@ -416,7 +427,8 @@ class _CompensatedRun:
         ]
 
     def _send_robot(self, n: int, q_d: np.ndarray, q_f: np.ndarray | None) -> None:
-        self.env.robot.send_feedforward(n, q_d, q_f, self.gain, self.delay)
+        # source: the teleop's stops hold this stream, never a replay's
+        self.env.robot.send_feedforward(n, q_d, q_f, self.gain, self.delay, source=self.gate.source)
 
     def _on_desired(self, payload: bytes) -> None:
         msg = decode(payload, DesiredSetpoint, {"J": self.joints})
@@ -512,7 +524,9 @@ class _CompensatedRun:
             "applied_stamp": {n: s.stamp for n, s in applied.items()},
             "robot_missed_at": missed_at,
         }
-        stream = np.array([self.desired[n] for n in self.order])
+        # held ticks: the pose held is the reference both runs are measured against
+        held = {n: st.applied for n, st in applied.items() if st.flags & FLAG_STOPPED}
+        stream = np.array([held.get(n, self.desired[n]) for n in self.order])
         return RealtimeRun(
             record, stream, np.array(self.latencies),
             mode="robot" if self.robot else "coordinator", delay_ticks=self.delay,

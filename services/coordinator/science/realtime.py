@@ -35,6 +35,9 @@ class RealtimeRecord:
     # which q_d sample each row is (the teleop's tick), where known: runs of one stream
     # that lost different samples (a robot tick skipped on a loaded host) align on it
     index: list[int] = field(default_factory=list)
+    # True: the robot held its pose on a stop (the operator let go), no law ran; rows with
+    # no entry (the coordinator's own loop never holds) are False
+    stopped: list[bool] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         n = len(self.actual)  # the last command may not have a measurement yet
@@ -45,6 +48,7 @@ class RealtimeRecord:
             "actual": np.array(self.actual[:n]),
             "fallback": np.array(self.fallback[:n], bool),
             "index": np.array(self.index[:n], dtype=np.int64),
+            "stopped": np.array((self.stopped + [False] * n)[:n], bool),
         }
 
 

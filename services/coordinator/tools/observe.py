@@ -17,6 +17,9 @@ import dataclasses
 import json
 import logging
 import queue
+import signal
+import subprocess
+import sys
 import threading
 import time
 import types
@@ -33,6 +36,7 @@ from mcap.writer import Writer
 
 from shared import messages
 from shared.codec import DecodeError, decode, peek_type
+from shared.realtime import background_priority
 
 log = logging.getLogger("flextrack.record")
 MESSAGE_TYPES: dict[str, type] = {
@@ -201,6 +205,41 @@ class McapRecorder:
     @property
     def dropped(self) -> int:
         return self._samples.dropped
+
+
+@contextlib.contextmanager
+def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -> Iterator[None]:
+    """`flextrack record --out FILE` as a child process around the block: its own session,
+    queue and interpreter (a recorder in the caller's process competes for its GIL with the
+    100 Hz relay), at nice 19 (on a saturated host it yields the CPU to the 100 Hz paths and
+    writes the file from its queue).
+    Starts recording before the block (it waits for the child's line), and stops it with
+    SIGTERM after, so the file is complete."""
+    argv = [sys.executable, "-m", "services.coordinator", "--connect", ",".join(settings.connect)]
+    if settings.config_file:
+        argv += ["--zenoh-config", str(settings.config_file)]
+    argv += ["record", "--out", str(Path(out).resolve())]
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen(
+            argv, stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            preexec_fn=background_priority,  # the child alone
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + timeout_s
+        while b"recording" not in log.read_bytes():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the recorder did not start: {log.read_text()[-500:]}")
+            time.sleep(0.05)
+        yield
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 @contextlib.contextmanager

@@ -1,0 +1,63 @@
+"""Stop now: when the teleop tells the robot to hold or resume, ahead of the reference (pure).
+
+The robot plays q_d L + D ticks (~290 ms) after the teleop made it, so letting go of a key
+would move the arm on for that long (the buffered reference). Instead, the tick the input
+stops the teleop sends a StopCommand(hold=True) on keys.robot_stop: the robot holds the pose
+it measures at its next tick (shared/feedforward_mode.py). While held, q_d restarts from the
+held pose the robot reports (JointState.applied with FLAG_STOPPED), so the motion that
+resumes starts where the arm is, not 290 ms of motion further on; the tick motion resumes it
+sends hold=False and the robot plays the reference again from the sample sent then.
+
+    gate = StopGate()
+    order = gate.tick(moving)          # True: send hold, False: send resume, None: nothing
+    pose = gate.held_pose(state)       # the robot's held pose to restart q_d at, once
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.messages import FLAG_STOPPED, JointState
+
+REPEAT_TICKS = (5, 20)  # the order is sent again this many ticks after it: a lost sample
+
+
+@dataclass
+class StopGate:
+    """Per-tick stop/resume orders and the one-time adoption of the robot's held pose."""
+
+    moving: bool = False  # the last tick commanded motion
+    stopped: bool = False  # a stop was sent and no motion since
+    adopted: bool = False  # q_d already restarted at the held pose of this stop
+    since: int = 0  # ticks since the last change
+    stops: int = 0  # stops sent (one per release)
+
+    def tick(self, moving: bool) -> bool | None:
+        """The order for this tick: True hold, False resume, None nothing new."""
+        if moving != self.moving:
+            self.moving, self.since = moving, 0
+            if moving:
+                self.stopped = False
+            else:
+                self.stopped, self.adopted = True, False
+                self.stops += 1
+            return not moving
+        self.since += 1
+        return (not moving) if self.since in REPEAT_TICKS else None
+
+    def held_pose(self, state: JointState | None) -> np.ndarray | None:
+        """The pose the robot holds for our stop (once per stop), or None."""
+        if not self.stopped or self.adopted or state is None or not state.flags & FLAG_STOPPED:
+            return None
+        pose = np.asarray(state.applied, dtype=float)
+        if not np.all(np.isfinite(pose)):
+            return None
+        self.adopted = True
+        return pose
+
+
+def commands_motion(status: str, v_d: np.ndarray) -> bool:
+    """True when a tick's twist moves the arm (a nonzero v_d the QP accepted)."""
+    return status == "ok" and bool(np.any(np.asarray(v_d) != 0.0))

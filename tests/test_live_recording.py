@@ -1,0 +1,80 @@
+"""Recordings never lie: a live run cut short (Ctrl-C in or before a replay) is saved whole,
+and only what every run covers is compared, saying so. The coordinator's own save path, with
+the runs' loops replaced by recorded ones (no Zenoh: the loops have their own tests)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from services.coordinator.cli import experiments
+from services.coordinator.runs import teleop as teleop_run
+from services.coordinator.runs.teleop import RealtimeRun
+from services.coordinator.science.realtime import RealtimeRecord
+from shared.robot_description import load_arm
+
+ARM = load_arm()
+DRIVE = 3000  # the person's 30 s drive
+IDLE = 189  # ticks of the drive before the first key (what the issue's truncated table kept)
+
+
+def _run(ticks: int, ended: str, lag: float, fallback_at: tuple[int, ...] = ()) -> RealtimeRun:
+    t = np.arange(ticks)[:, None] / 100.0
+    moving = np.clip(t - IDLE / 100.0, 0, None)
+    q_d = ARM.home + 0.05 * np.sin(0.8 * moving + np.arange(7))
+    q = ARM.home + 0.05 * np.sin(0.8 * np.clip(moving - lag, 0, None) + np.arange(7))
+    rec = RealtimeRecord(
+        desired=list(q_d), feedforward=list(q_d), command=list(q_d), actual=list(q),
+        fallback=[i in fallback_at for i in range(ticks)], index=list(range(ticks)),
+    )  # fmt: skip
+    return RealtimeRun(rec, q_d, np.array([12.0, 14.0]), mode="robot", ended=ended)
+
+
+class _Env:
+    """What _record_live touches besides the patched loops."""
+
+    def __init__(self, interrupt_reset: bool):
+        self.interrupt_reset = interrupt_reset
+        self.robot = SimpleNamespace(reset=self._reset)
+        self.inference = SimpleNamespace(info=lambda: SimpleNamespace(models={"inverse": {}}))
+
+    def _reset(self, _q) -> None:
+        if self.interrupt_reset:
+            raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("interrupt_reset", [False, True], ids=["in-replay", "before-replay"])
+def test_ctrl_c_at_the_baseline_keeps_the_whole_drive(monkeypatch, tmp_path, interrupt_reset):
+    drive = _run(DRIVE, "Ctrl-C", lag=0.05, fallback_at=(500, 501, 502))
+    replay = _run(IDLE, "Ctrl-C", lag=0.1)  # the baseline stopped by Ctrl-C after 1.9 s
+    monkeypatch.setattr(teleop_run, "stream_lookahead", lambda env: 24)
+    monkeypatch.setattr(teleop_run, "settle", lambda env, q0: None)
+    monkeypatch.setattr(teleop_run, "run_compensated", lambda *a, **k: drive)
+    monkeypatch.setattr(teleop_run, "run_baseline_replay", lambda *a, **k: replay)
+    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    env = _Env(interrupt_reset)
+    out, runs, meta = experiments._record_live(cli, env, 30.0, True, True, 0.4)
+    assert set(runs) == ({"brnn_realtime"} if interrupt_reset else {"brnn_realtime", "baseline"})
+    experiments._save_live(out, runs, {**meta, "models": {}})
+
+    table = json.loads(out.with_suffix(".json").read_text())
+    md = out.with_suffix(".md").read_text()
+    assert table["whole_drive"]["samples"] == DRIVE  # the whole drive, not the first 189
+    assert table["figure"]["samples"] == DRIVE
+    assert np.load(out.with_suffix(".npz"))["actual"].shape == (DRIVE, 7)
+    assert Path(out.with_suffix(".png")).stat().st_size > 0
+    assert "the whole drive" in md and "left_s0" in md
+    if interrupt_reset:
+        assert table["samples"] == DRIVE and "whole drive, 3000 ticks" in table["coverage"]
+    else:  # compared over what both runs cover, and the table says so
+        assert table["samples"] == IDLE and set(table["methods"]) == {"brnn_realtime", "baseline"}
+        assert f"the {IDLE} of {DRIVE} ticks every run covers" in md
+        assert "baseline 189 ticks (Ctrl-C)" in table["coverage"]
+    whole = table["whole_drive"]["methods"]["brnn_realtime"]
+    assert max(whole["linf"]) > 0.001  # the drive's motion is scored, not the idle start
+    assert table["whole_drive"]["notes"]["brnn_realtime"]["fallback_ticks"] == 3
+    assert table["notes"]["brnn_realtime"]["fallback_ticks"] == (0 if not interrupt_reset else 3)
