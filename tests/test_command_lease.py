@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from shared.codec import decode, encode
 from shared.command_lease import CommandLease, NotCommander, mac, sign
-from shared.messages import JointCommand
+from shared.messages import FeedforwardCommand, JointCommand
 
 
 def test_first_client_gets_the_lease_and_others_are_refused_naming_it():
@@ -109,6 +111,23 @@ def test_the_signature_survives_the_codec_round_trip():
     msg = sign(_cmd(5, q=0.123456789), token)
     back = decode(encode(msg), JointCommand, {"J": 7})
     assert back.auth == msg.auth == mac(back, token)
+
+
+def test_a_feedforward_commands_source_is_signed_with_the_rest():
+    """FeedforwardCommand v3 carries `source` (whose stops hold the stream) and `auth`: a
+    source rewritten on the way breaks the MAC, so nobody redirects who may stop a stream."""
+    lease = CommandLease(timeout_s=1.0)
+    token = lease.grant("alice", now=0.0)
+    msg = FeedforwardCommand(seq=1, stamp=0.0, index=0, desired=np.zeros(7), client="alice",
+                             source="teleop-a")  # fmt: skip
+    signed = sign(msg, token)
+    back = decode(encode(signed), FeedforwardCommand, {"J": 7})
+    assert back.source == "teleop-a" and back.auth == mac(back, token)
+    lease.claim("alice", now=0.01, msg=back)
+    forged = sign(dataclasses.replace(msg, seq=2), token)
+    forged.source = "teleop-b"  # only the source altered on the way
+    with pytest.raises(NotCommander, match="forged"):
+        lease.claim("alice", now=0.02, msg=forged)
 
 
 def test_a_token_stays_valid_after_a_pause_until_another_client_is_granted():

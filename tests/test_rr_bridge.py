@@ -35,11 +35,14 @@ from shared.codec import decode
 from shared.messages import (
     FLAG_FAULT,
     FLAG_STALE_STATE,
+    FLAG_STOPPED,
+    FeedforwardCommand,
     InfoRequest,
     JointCommand,
     JointState,
     ResetRequest,
     RobotInfo,
+    StopCommand,
     now,
 )
 from shared.robot_description import load_arm
@@ -710,3 +713,24 @@ def test_two_bridges_on_one_baxter_rr_server_each_drive_only_their_limb(faulty, 
     seen = _stop_fake(left.fake)
     assert seen["setpoint_moved"]["left"] > 0.02 and seen["setpoint_moved"]["right"] < 0.01, seen
     assert seen["speed_ratio"] == {"left": 0.3, "right": 0.3}
+
+
+def test_a_stop_through_the_endpoint_core_holds_the_bridges_stream_of_that_source_only():
+    """robot/stop reaches the bridge through shared.robot_endpoint (EndpointCore.stop ->
+    BridgeBackend.take_stop): a stop from another source is ignored, its own holds the
+    stream (FLAG_STOPPED) and a resume plays the reference again."""
+    bridge = Bridge(LagArm(ARM.home), ARM, BridgeConfig(url="rr+tcp://unused"))
+    backend = BridgeBackend(bridge, BridgeConfig(url="rr+tcp://unused"))
+    stops = {5: ("other", True), 10: ("kbd", True), 20: ("kbd", False)}
+    held = []
+    for n in range(30):
+        q_d = ARM.home + 0.001 * n
+        cmd = FeedforwardCommand(seq=n + 1, stamp=0.0, index=n, desired=q_d, feedforward=q_d,
+                                 delay=2, client="c", source="kbd")  # fmt: skip
+        assert bridge.submit_feedforward(cmd, n * 0.01)
+        if n in stops:
+            source, hold = stops[n]
+            bridge.endpoint.stop(StopCommand(seq=n, stamp=0.0, hold=hold, source=source), backend)
+        held.append(bool(bridge.tick(n * 0.01).flags & FLAG_STOPPED))
+    assert not any(held[:10]), "a stop from another source holds nothing"
+    assert all(held[11:20]) and not any(held[25:]), held

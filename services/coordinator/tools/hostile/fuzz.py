@@ -27,6 +27,7 @@ from shared.messages import (
     ModelInfo,
     ReloadRequest,
     ResetRequest,
+    StopCommand,
     StreamSample,
     TrajectoryRequest,
     Twist,
@@ -66,6 +67,7 @@ def targets(arm) -> list[tuple[str, bytes]]:
     return [
         (keys.robot_command(ROBOT), cmd),
         (keys.robot_feedforward(ROBOT), cmd),
+        (keys.robot_stop(ROBOT), encode(StopCommand(seq=1, stamp=0.0, source=ATTACKER))),
         (keys.stream_desired(ROBOT, "fuzz"), encode(StreamSample(seq=1, stamp=0.0, position=q))),
         (keys.teleop_twist(ROBOT), encode(Twist(seq=1, stamp=0.0, twist=np.zeros(6)))),
         (keys.robot_step(ROBOT), cmd),

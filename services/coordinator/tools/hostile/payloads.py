@@ -48,7 +48,7 @@ def _payloads() -> dict[str, Callable[[], bytes]]:
 QUERIES = (keys.robot_trajectory, keys.robot_step, keys.robot_reset, keys.robot_info,
            keys.inference_filter, keys.inference_ilc, keys.inference_info, keys.teleop_reset,
            keys.teleop_info)  # fmt: skip
-PUTS = (keys.robot_command, keys.robot_feedforward, keys.teleop_twist,
+PUTS = (keys.robot_command, keys.robot_feedforward, keys.robot_stop, keys.teleop_twist,
         lambda r: keys.stream_desired(r, "hostile"))  # fmt: skip
 
 
