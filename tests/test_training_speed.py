@@ -64,5 +64,9 @@ def test_retained_memory_stops_page_faults_of_training_iterations() -> None:
         return float(subprocess.run(argv, capture_output=True, text=True, check=True).stdout)
 
     default, retained = faults(False), faults(True)
-    # measured 2480 and 130 page faults per iteration at this batch (8100 and 0 at 256)
-    assert retained < default / 5, (default, retained)
+    # measured 2480 and 130 page faults per iteration at this batch (8100 and 0 at 256). glibc's
+    # own mmap threshold is dynamic (it rises after an mmapped block is freed), so the default
+    # sometimes faults little too (once 82): what must hold is that retaining keeps the count
+    # low, and well below the default whenever the default faults.
+    assert retained < 300, (default, retained)
+    assert default < 1000 or retained < default / 5, (default, retained)
