@@ -54,7 +54,9 @@ class LinearInverse(nn.Module):
         return self.config.window // 2
 
     def features(self, window: Tensor) -> Tensor:
-        """`_features` (below) in torch, without the constant column (the layer's bias)."""
+        """Per window: the deviations from the centre sample, the centre (about the data's
+        mean), the slow-past channels at the window's first sample (about the centre); the
+        constant is the layer's bias. The fit (`fit_linear`) uses this very function."""
         J = self.config.joints
         K = self.config.input_width // J - 1
         centre = window[:, self.anchor_index(), :J]
@@ -90,17 +92,6 @@ def _windows(tr: TrajectoryData, config: ModelConfig) -> tuple[np.ndarray, np.nd
     return w, tr.q_d
 
 
-def _features(w: np.ndarray, mean: np.ndarray, a: int, J: int, bias: bool = True) -> np.ndarray:
-    """Per window: the deviations from the centre sample, the centre (about the data's
-    mean), the slow-past channels at the window's first sample (about the centre), 1."""
-    centre = w[:, a, :J]
-    rel = (w[:, :, :J] - centre[:, None, :]).reshape(len(w), -1)
-    K = w.shape[2] // J - 1
-    mem = (w[:, 0, J:] - np.tile(centre, (1, K))).reshape(len(w), -1)
-    parts = [rel, centre - mean, mem] + ([np.ones((len(w), 1))] if bias else [])
-    return np.concatenate(parts, axis=1)
-
-
 def fit_linear(
     dataset: Dataset,
     window: int = 50,
@@ -124,24 +115,26 @@ def fit_linear(
         memory_s=DEFAULT_MEMORY_S if memory_s is None else tuple(memory_s),
         rate_hz=float(dataset.meta["rate_hz"]),
     )  # fmt: skip
+    model = LinearInverse(config)
     mean = np.mean(np.concatenate([by_id[i].q for i in train_ids]), axis=0)
-    n_feat = window * J + J + (config.input_width - J) + 1
+    with torch.no_grad():
+        model.in_mean.copy_(torch.as_tensor(mean))
+    n_feat = model.fir.in_features + 1
     XtX = np.zeros((n_feat, n_feat))
     XtY = np.zeros((n_feat, J))
     n = 0
     for i in train_ids:
         w, y = _windows(by_id[i], config)
-        X = _features(w, mean, a, J)
+        with torch.no_grad():
+            X = model.features(torch.from_numpy(np.ascontiguousarray(w))).numpy()
+        X = np.concatenate([X, np.ones((len(X), 1))], axis=1)
         R = y - w[:, a, :J]  # the residual around the centre sample (what the FIR adds)
         XtX += X.T @ X
         XtY += X.T @ R
         n += len(X)
     lam = RIDGE * np.trace(XtX) / n_feat
     coef = np.linalg.solve(XtX + lam * np.eye(n_feat), XtY)  # (n_feat, J)
-
-    model = LinearInverse(config)
     with torch.no_grad():
-        model.in_mean.copy_(torch.as_tensor(mean))
         model.fir.weight.copy_(torch.as_tensor(coef[:-1].T))
         model.fir.bias.copy_(torch.as_tensor(coef[-1]))
     model.eval()
@@ -151,7 +144,8 @@ def fit_linear(
         count = 0
         for i in ids:
             w, y = _windows(by_id[i], config)
-            pred = w[:, a, :J] + _features(w, mean, a, J) @ coef
+            with torch.no_grad():
+                pred = model(torch.from_numpy(np.ascontiguousarray(w))).numpy()
             err += float(((pred - y) ** 2).sum())
             base += float(((w[:, a, :J] - y) ** 2).sum())
             count += y.size

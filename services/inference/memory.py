@@ -85,7 +85,3 @@ class MemoryBank:
             self._m = np.tile(x, (len(self.a), 1))
         self._m = self.a * self._m + (1.0 - self.a) * x
         return np.concatenate([x, self._m.ravel()])
-
-    def peek(self) -> np.ndarray | None:
-        """The current averages (K, J), or None before the first sample."""
-        return None if self._m is None else self._m.copy()
