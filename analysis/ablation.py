@@ -34,6 +34,7 @@ import numpy as np
 
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
+from services.coordinator.science.metrics import mean_improvement, noise_floor, tracking_error
 from services.coordinator.science.robot_ilc import RobotIlcConfig, robot_ilc
 from services.coordinator.science.studies import STUDIES
 from services.inference.feedforward import brnn_filter
@@ -110,25 +111,21 @@ def collect(bench: Bench, root: Path, n: int) -> Dataset:
     return ds
 
 
-def reduction(base: np.ndarray, err: np.ndarray) -> float:
-    return float(100.0 * np.mean(1.0 - err / base))
-
-
-def l2(actual: np.ndarray, q_d: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.sum((actual - q_d) ** 2, axis=0))
-
-
 def study_row(bench: Bench, q_d: np.ndarray, filters: dict, setup: Setup) -> dict:
     first, again = bench.closed_loop(q_d, q_d), bench.closed_loop(q_d, q_d)
-    base = l2(first, q_d)
-    row = {"baseline_l2": float(base.mean())}
-    row["floor"] = reduction(base, l2(first, again) / np.sqrt(2.0))
+    base = tracking_error(first, q_d)
+
+    def reduction(actual: np.ndarray) -> float:
+        return mean_improvement(base, tracking_error(actual, q_d))
+
+    row = {"baseline_l2": base.mean_l2}
+    row["floor"] = mean_improvement(base, noise_floor(first, again))
     for name, model in filters.items():
-        row[name] = reduction(base, l2(bench.closed_loop(q_d, brnn_filter(model, q_d)), q_d))
+        row[name] = reduction(bench.closed_loop(q_d, brnn_filter(model, q_d)))
     ilc = robot_ilc(
         bench.open_loop, q_d, clamp=bench.clamp, config=RobotIlcConfig(setup.ilc_iterations)
     )
-    row["ilc"] = reduction(base, l2(bench.closed_loop(q_d, ilc.input), q_d))
+    row["ilc"] = reduction(bench.closed_loop(q_d, ilc.input))
     return row
 
 

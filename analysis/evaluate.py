@@ -13,19 +13,19 @@ from __future__ import annotations
 import argparse
 import json
 
-import numpy as np
-
 from analysis.ablation import GAIN, STUDY_NAMES, Bench
 from services.coordinator.science.cartesian import tool_positions
+from services.coordinator.science.metrics import (
+    learnable_share,
+    mean_improvement,
+    noise_floor,
+    tracking_error,
+)
 from services.coordinator.science.studies import STUDIES
 from services.inference.feedforward import brnn_filter
 from services.inference.models import load_checkpoint
 from services.robot_emulator.config import plant_config
 from shared.robot_description import load_arm
-
-
-def l2(actual: np.ndarray, q_d: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.sum((actual - q_d) ** 2, axis=0))
 
 
 def evaluate(bench: Bench, study: str, models: dict) -> dict:
@@ -34,12 +34,12 @@ def evaluate(bench: Bench, study: str, models: dict) -> dict:
     space = (lambda q: tool_positions(arm, q)) if study == "cartesian" else (lambda q: q)
     first, again = space(bench.closed_loop(q_d, q_d)), space(bench.closed_loop(q_d, q_d))
     target = space(q_d)
-    base, floor = l2(first, target), l2(first, again) / np.sqrt(2.0)
-    row = {"floor_pct": float(100 * np.mean(1 - floor / base))}
+    base, floor = tracking_error(first, target), noise_floor(first, again)
+    row = {"floor_pct": mean_improvement(base, floor)}
     for name, model in models.items():
-        err = l2(space(bench.closed_loop(q_d, brnn_filter(model, q_d))), target)
-        row[name] = float(100 * np.mean(1 - err / base))
-        row[f"{name}_share_pct"] = float(100 * np.mean((base - err) / (base - floor)))
+        err = tracking_error(space(bench.closed_loop(q_d, brnn_filter(model, q_d))), target)
+        row[name] = mean_improvement(base, err)
+        row[f"{name}_share_pct"] = learnable_share(base, err, floor)
     return row
 
 
