@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.coordinator.science.robot_ilc import RobotIlcConfig, error_norm, robot_ilc
+from services.coordinator.science.robot_ilc import (
+    RobotIlcConfig,
+    error_norm,
+    inverse_model_ilc,
+    robot_ilc,
+)
 
 
 def lagging_plant(u: np.ndarray) -> np.ndarray:
@@ -119,3 +124,28 @@ def test_the_noise_guard_does_not_stall_above_the_noise() -> None:
     assert np.any((gains > 0) & (gains < result.repeat_l2))  # steps the old guard refused
     # down to the floor: a measured error is at least the noise's own norm (repeat_l2)
     assert result.errors[-1] < 1.2 * result.repeat_l2
+
+
+def test_inverse_model_ilc_contracts_on_a_lagging_plant() -> None:
+    """An approximate inverse (a 30 % wrong lag) as the learning operator: the error shrinks
+    every trial and the best input beats the inverse's own feedforward by a wide margin."""
+    a = 0.8  # plant: y_t = a y_{t-1} + (1 - a) u_t (first-order lag, rest at u_0)
+
+    def plant(u):
+        y, prev = np.empty_like(u), u[0].copy()
+        for t in range(len(u)):
+            prev = a * prev + (1 - a) * u[t]
+            y[t] = prev
+        return y
+
+    def inverse(y, a_hat=0.7):  # u_t = (y_t - a_hat y_{t-1}) / (1 - a_hat)
+        prev = np.vstack([y[:1], y[:-1]])
+        return (y - a_hat * prev) / (1 - a_hat)
+
+    t = np.linspace(0, 2 * np.pi, 300)[:, None]
+    q_d = np.hstack([np.sin(t), 0.5 * np.cos(2 * t)])
+    res = inverse_model_ilc(plant, q_d, inverse, iterations=5)
+    assert res.trials == 5
+    assert all(b < a_ for a_, b in zip(res.errors, res.errors[1:], strict=False)), res.errors
+    assert res.errors[-1] < 0.2 * res.errors[0]
+    assert np.allclose(plant(res.input), res.output)

@@ -170,3 +170,36 @@ def robot_ilc(
             break
     result.input, result.output, result.trials = u, y, plant.trials
     return result
+
+
+Inverse = Callable[[np.ndarray], np.ndarray]  # a path (N x J) -> the input that gives it
+
+
+def inverse_model_ilc(
+    plant: Plant,
+    desired: np.ndarray,
+    inverse: Inverse,
+    iterations: int = 3,
+    clamp: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> RobotIlcResult:
+    """ILC whose learning operator is an approximate inverse F of the plant (issue 23's
+    ILC-derived targets): u_0 = F(q_d), u_{k+1} = u_k + F(q_d) - F(y_k). One trial per
+    iteration (the gradient ILC above needs 1 + len(alphas)); for a linear F this is
+    u_{k+1} = u_k + L (q_d - y_k), which contracts the error while F's error is smaller than
+    the plant's gain. No noise guard: the best trial is kept, and `errors` lists every
+    trial's l2 error, so a caller sees what it converged to."""
+    clamp = clamp or (lambda v: v)
+    q_d = np.asarray(desired, float)
+    target = inverse(q_d)
+    u = clamp(target.copy())
+    result = RobotIlcResult(input=u, output=np.zeros_like(q_d), errors=[])
+    best = np.inf
+    for _ in range(max(1, iterations)):
+        y = plant(u)
+        err = error_norm(y, q_d)
+        result.errors.append(err)
+        result.trials += 1
+        if err < best:
+            best, result.input, result.output = err, u, y
+        u = clamp(u + target - inverse(y))
+    return result
