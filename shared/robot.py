@@ -92,6 +92,27 @@ def state_losses(log: list[tuple[float, JointState]]) -> tuple[int, int, list[fl
     return lost, missed, missed_at
 
 
+class RobotFaulted(FlextrackError, RuntimeError):
+    """The robot endpoint is faulted (docs/protocol.md point 9: link lost, e-stop, disabled,
+    error, stale state): it refuses every command and holds the arm. Every client stops on
+    it in one line, the robot's own reason in it; `code` and `message` as a refusal's."""
+
+    code = "fault"
+
+    def __init__(self, robot: str, reason: str):
+        self.robot, self.reason = robot, " ".join(str(reason).split()) or "see robot/info"
+        self.message = self.reason
+        super().__init__(
+            f"robot {robot!r} faulted: {self.reason}; it refuses commands and holds the arm"
+        )
+
+    @classmethod
+    def from_refusal(cls, robot: str, message: str) -> RobotFaulted:
+        """From a refusal's text ("step refused: robot faulted: <why>", "motion stopped:
+        robot faulted: <why>"): the reason alone."""
+        return cls(robot, message.rsplit("robot faulted:", 1)[-1].strip())
+
+
 class ImplausibleEndpoint(FlextrackError, RuntimeError):
     """A robot endpoint whose replies contradict what it claims to be (a fake announced
     under a robot id, or a broken bridge): nothing it sends may be recorded."""

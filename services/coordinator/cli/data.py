@@ -126,7 +126,13 @@ def collect_cmd(
 
 
 def _print_collected(report: CollectReport) -> None:
-    """Every failed attempt, the counts, and the exit status (130 interrupted, 1 unfinished)."""
+    """Every failed attempt, the counts, and the exit status (130 interrupted, 1 unfinished);
+    a run the robots' faults stopped ends in one line saying why and what is kept."""
+    if line := report.fault_line():
+        console.print(line, soft_wrap=True)
+        raise typer.Exit(130 if report.interrupted else 1)
+    for name, why in report.faults.items():  # the other robots finished its work
+        console.print(f"[yellow]retired[/] {name}: {why}", soft_wrap=True)
     for f in report.failures:
         console.print(f"[yellow]failed[/] {f.trajectory} on {f.endpoint}: {f.error}")
     console.print(

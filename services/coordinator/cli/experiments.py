@@ -350,7 +350,10 @@ def _record_live(
         use_feedforward=compensate, rt_priority=cli.rt_priority or None,
     )  # fmt: skip
     runs = {"brnn_realtime" if compensate else "baseline": run}
-    if compensate and baseline and len(run.record.command) > 1:
+    if run.fault:  # the robot holds the arm: no replays, what was recorded is saved
+        console.print(f"[red]{run.fault}[/]: saving the {len(run.record.command)} ticks "
+                      "recorded; no replays", soft_wrap=True)  # fmt: skip
+    elif compensate and baseline and len(run.record.command) > 1:
         console.print(
             f"replaying the recorded q_d without compensation (baseline, "
             f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
@@ -366,7 +369,8 @@ def _record_live(
 
 def _replay(env: Live, run, runs: dict, gain: float, lookahead: int, method: str) -> bool:
     """Replay the recorded q_d as `method` ("baseline", or "linear" when the inference
-    service has a linear model) into runs[method]; False when Ctrl-C stopped it."""
+    service has a linear model) into runs[method]; False when Ctrl-C or a robot fault
+    stopped it."""
     from services.coordinator.runs.teleop import run_baseline_replay
 
     feedforward = None
@@ -382,6 +386,9 @@ def _replay(env: Live, run, runs: dict, gain: float, lookahead: int, method: str
     )  # fmt: skip
     if replay.ended == "Ctrl-C":
         console.print(f"{method} replay stopped by Ctrl-C: compared over the replayed part")
+    if replay.fault:
+        console.print(f"[red]{replay.fault}[/]: {method} replay ended there (compared over "
+                      "the replayed part); no more replays", soft_wrap=True)  # fmt: skip
     held = sum(replay.record.fallback) if method == "baseline" else 0
     if held:
         console.print(
@@ -390,7 +397,7 @@ def _replay(env: Live, run, runs: dict, gain: float, lookahead: int, method: str
         )
     if len(replay.record.actual):
         runs[method] = replay
-    return replay.ended != "Ctrl-C"
+    return replay.ended != "Ctrl-C" and not replay.fault
 
 
 def coverage_line(runs: dict, main: str, compared: int) -> str:

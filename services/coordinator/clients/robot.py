@@ -14,7 +14,8 @@ declares the liveliness token that ends the lease when the client closes or dies
 claims the lease on robot/lease: the robot's reply holds a secret token, and every command
 and commanding request is signed with it (shared/command_lease.py), so nobody who merely
 reads the id in the robot's states can command under it. A robot commanded by someone
-else refuses with code "busy" (`CommandRefused` at the claim).
+else refuses with code "busy" (`CommandRefused` at the claim); a faulted robot refuses
+with code "fault", raised as `shared.robot.RobotFaulted` (one line with the robot's reason).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ from shared.messages import (
     TrajectoryResponse,
     now,
 )
-from shared.robot import ImplausibleEndpoint, lag_contradiction
+from shared.robot import ImplausibleEndpoint, RobotFaulted, lag_contradiction
 from shared.robot_description import ArmDescription, load_arm
 from shared.transport import (
     Node,
@@ -189,11 +190,26 @@ class RobotClient:
         try:
             return request(self.session, key, self.lease.sign(msg), cls, timeout, self.dims, **kw)
         except RemoteError as exc:
+            if exc.code == "fault":
+                raise RobotFaulted.from_refusal(self.robot, exc.message) from exc
             if exc.code != "busy" or self.lease.token == "":
                 raise
         self.lease.claim()  # CommandRefused if another client holds it now
         msg.seq = self._next_seq()
-        return request(self.session, key, self.lease.sign(msg), cls, timeout, self.dims, **kw)
+        try:
+            return request(self.session, key, self.lease.sign(msg), cls, timeout, self.dims, **kw)
+        except RemoteError as exc:
+            if exc.code == "fault":
+                raise RobotFaulted.from_refusal(self.robot, exc.message) from exc
+            raise
+
+    def fault(self) -> str:
+        """Why the robot says it is faulted now (robot/info parameters["fault"]; "" when it
+        is not), or why its info could not be read: for the one line a client stops with."""
+        try:
+            return str(self.info(refresh=True).parameters.get("fault", ""))
+        except FlextrackError as exc:
+            return f"robot/info: {exc}"
 
     def _next_seq(self) -> int:
         return next(self._seq)

@@ -12,7 +12,12 @@ throughput (each emulator is its own process; the threads here only wait on repl
 finished trajectory is written atomically by `Dataset.write`; ids already on disk are
 skipped, so rerunning after a crash or Ctrl-C continues where it stopped without duplicates
 or losses. A trajectory whose robot fails is put back on the queue for another robot; a
-robot that fails `max_endpoint_failures` times in a row is retired.
+robot that fails `max_endpoint_failures` times in a row is retired. A robot that reports a
+fault (`RobotFaulted`: link lost, e-stop, ...; it refuses every command and holds the arm) is
+retired at once and its trajectory goes back on the queue uncounted (it is the robot's
+failure, not the trajectory's): the other robots go on, and with none left the run stops
+with `report.faults` saying why, in one line (`fault_line`). The trajectory in flight is
+then simply not written: `Dataset.write` is atomic, nothing half-written is ever on disk.
 
 A dead robot is noticed within seconds, not after a long request timeout: the request runs
 on a thread of its own while the worker polls `alive(robot_id)` (its liveliness token, gone
@@ -35,7 +40,7 @@ import numpy as np
 
 from shared.dataset import Dataset
 from shared.errors import FlextrackError
-from shared.robot import ImplausibleEndpoint, Robot, lag_contradiction
+from shared.robot import ImplausibleEndpoint, Robot, RobotFaulted, lag_contradiction
 
 
 @dataclass
@@ -141,7 +146,19 @@ class CollectReport:
     interrupted: bool = False  # Ctrl-C (or KeyboardInterrupt from an endpoint)
     damaged: list[tuple[str, str]] = field(default_factory=list)  # (file, problem) of each
     # file on disk that failed its check and was set aside to be collected again
+    faults: dict[str, str] = field(default_factory=dict)  # endpoint -> why it faulted
     seconds: float = 0.0  # wall time of this run
+
+    def fault_line(self) -> str:
+        """One line for a run the robots' faults stopped ("" when none did)."""
+        if not self.faults or not self.remaining:
+            return ""
+        return (
+            f"collect stopped: {'; '.join(self.faults.values())}. The {len(self.written)} "
+            f"trajectories written by this run are kept ({self.skipped + len(self.written)} of "
+            f"{self.total} on disk, {self.remaining} remaining): rerun the same command once "
+            "the robot is ready"
+        )
 
     @property
     def remaining(self) -> int:
@@ -252,6 +269,12 @@ class _Collection:
     def failed(self, name: str, tid: str, e: Exception, strikes: int) -> int:
         """Record a failed attempt and requeue (or give up on) its trajectory; the endpoint's
         strikes after it (a lost endpoint is retired at once: its work is requeued)."""
+        if isinstance(e, RobotFaulted):  # the robot's failure: retired, the trajectory kept
+            with self.lock:
+                self.report.faults[name] = str(e)
+                self.report.retired.append(name)
+                self.work.put(tid)
+            return self.max_endpoint_failures
         retire = isinstance(e, EndpointLost | ImplausibleEndpoint)  # no second chance
         strikes = self.max_endpoint_failures if retire else strikes + 1
         with self.lock:

@@ -23,7 +23,9 @@ q_d for 10 s: a starved host stalls a live teleop for a second) or its input goi
 was recorded, and so does Ctrl-C. q_d comes from one teleop service (`DesiredSetpoint.source`;
 another one's setpoints are ignored). Every command names this client for the robot's
 command lease; a robot commanded by another client ends the run in one line
-(`CommandRefused`).
+(`CommandRefused`). A robot that faults (its states flag FLAG_FAULT, or it refuses with code
+"fault") ends a run too, with the robot's reason in one line (`RealtimeRun.fault`), keeping
+every tick recorded up to it; the scripted study then saves what it has as teleop_partial.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ from shared.messages import (
 )
 from shared.periodic import run_periodic
 from shared.realtime import drop_realtime_priority, settle_heap, try_realtime_priority
-from shared.robot import state_losses
+from shared.robot import RobotFaulted, state_losses
 from shared.robot_description import load_arm
 from shared.teleop_script import TwistScript, load_script
 from shared.transport import NoReply, RemoteError, discover, request
@@ -99,6 +101,7 @@ QD_GONE_S = 10.0  # ... then this long (a starved host stalls a live teleop for 
 INPUT_GONE_TICKS = 100  # live: this many q_d ticks in a row with the input lost, after
 # driving, mean the person's input is gone (ticks, not wall time: a stalled host pauses both)
 REFUSED_TICKS = 50  # ticks the robot may name another commander before we give up
+FAULTED = "robot faulted"  # RealtimeRun.ended of a run the robot's fault ended (`fault`: why)
 log = logging.getLogger("flextrack.coordinator")
 
 
@@ -119,6 +122,7 @@ class RealtimeRun:
     # ticks per feedforward level the robot played (robot mode): the learned q_f, the robot's
     # linear filter's (the learned one late), none (q_f = q_d, or held without q_d)
     levels: dict = field(default_factory=dict)
+    fault: str = ""  # the robot's fault, in one line, when one ended the run (ended FAULTED)
 
     def fallback_at(self) -> list[float]:
         """When each fallback tick was applied at the robot (robot mode; time.time() s)."""
@@ -173,9 +177,7 @@ def check_commander(commander: str, robot, ticks: int, faulted: bool = False) ->
             why = robot.info(refresh=True).parameters.get("fault", "") or "see robot/info"
         except Exception as exc:  # the line must come out whatever the robot answers
             why = f"robot/info: {exc}"
-        raise CommandRefused(
-            f"robot {robot.robot!r} faulted: {why}; it refuses commands and holds the arm"
-        )
+        raise RobotFaulted(robot.robot, why)
     if ticks >= REFUSED_TICKS and commander and commander != robot.client:
         raise CommandRefused(
             f"robot {robot.robot!r} is commanded by {commander}: our commands are refused "
@@ -564,7 +566,7 @@ def run_compensated(
     if robot and use_feedforward:
         give_robot_linear_filter(env, log)
     run = _CompensatedRun(env, gain, lookahead, slack, use_feedforward, robot, rt_priority, gate)
-    stop = threading.Event()
+    stop, fault = threading.Event(), ""
     player = _start_player(env, script, stop, twists, rt_priority)
     try:
         ended = _relay_until_end(run, env, player, script is not None, duration_s, tail_s, log)
@@ -572,6 +574,9 @@ def run_compensated(
     except KeyboardInterrupt:
         ended = "Ctrl-C"
         log("teleop: stopped by Ctrl-C; keeping what was recorded")
+    except RobotFaulted as exc:  # the robot holds the arm: end here, keep what was recorded
+        ended, fault = FAULTED, str(exc)
+        log(f"teleop: {exc}; ending the run with what was recorded")
     finally:
         stop.set()
         if player is not None:
@@ -579,8 +584,8 @@ def run_compensated(
         run.close()
         drop_realtime_priority()
     result = run.result()
-    result.ended = ended
-    if script is None and ended not in ("duration", "Ctrl-C"):
+    result.ended, result.fault = ended, fault
+    if script is None and ended not in ("duration", "Ctrl-C", FAULTED):
         ticks = len(result.record.command)
         log(f"teleop: {ended}; ending the run with the {ticks} ticks recorded")
     return result
@@ -682,7 +687,7 @@ def run_baseline_replay(
         work = _send_ahead(env, states, desired_stream, feedforward, gain, delay)
     else:
         work = _command_each_tick(env, states, tracker, desired_stream, feedforward)
-    ended = "replayed"
+    ended, fault = "replayed", ""
     settle_heap()
     try:
         if len(desired_stream):
@@ -691,12 +696,14 @@ def run_baseline_replay(
         time.sleep(((delay if robot else slack) + 4) / RATE_HZ)
     except KeyboardInterrupt:
         ended = "Ctrl-C"
+    except RobotFaulted as exc:  # the robot holds the arm: the replay ends, its ticks kept
+        ended, fault = FAULTED, str(exc)
     finally:
         states.close()
     record = _replay_record(robot, states, tracker, desired_stream, feedforward, stream_index)
     return RealtimeRun(
         record, desired_stream, np.array([]), mode="robot" if robot else "coordinator",
-        delay_ticks=delay, ended=ended,
+        delay_ticks=delay, ended=ended, fault=fault,
     )  # fmt: skip
 
 
@@ -854,6 +861,8 @@ def run_teleop_study(
         "reference_delay_ms": delay * 1e3 / RATE_HZ,
         "control_law": compensated.mode,
     }
+    if compensated.fault:
+        raise partial_teleop_study(compensated, gain, provenance, compensated.fault, log)
     if (gone := inference_gone(env)) is not None:
         why = f"the inference service stopped answering during the compensated run ({gone})"
         raise partial_teleop_study(compensated, gain, provenance, why, log)
@@ -861,12 +870,12 @@ def run_teleop_study(
     try:
         env.robot.reset(arm.home)
         stream, index = compensated.desired_stream, compensated.stream_index
-        runs["baseline"] = run_baseline_replay(env, stream, gain, lookahead, slack,
-                                               stream_index=index)  # fmt: skip
+        runs["baseline"] = _unfaulted(run_baseline_replay(env, stream, gain, lookahead, slack,
+                                                          stream_index=index))  # fmt: skip
         log("teleop: replaying the baseline again (the run-to-run noise floor)")
         env.robot.reset(arm.home)
-        runs[FLOOR_REPEAT] = run_baseline_replay(
-            env, stream, gain, lookahead, slack, stream_index=index
+        runs[FLOOR_REPEAT] = _unfaulted(
+            run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
         )
         _linear_replay(env, compensated, runs, gain, lookahead, slack, log)
     except FlextrackError as exc:
@@ -874,6 +883,17 @@ def run_teleop_study(
         raise partial_teleop_study(compensated, gain, provenance, why, log) from exc
     runs["brnn_realtime"] = compensated
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
+
+
+def _unfaulted(run: RealtimeRun) -> RealtimeRun:
+    """`run`, unless the robot's fault ended it (then FaultedRun with the robot's line)."""
+    if run.fault:
+        raise FaultedRun(run.fault)
+    return run
+
+
+class FaultedRun(FlextrackError, RuntimeError):
+    """A run the robot's fault ended (its message: the robot's one line)."""
 
 
 def _linear_replay(
@@ -898,10 +918,10 @@ def _linear_replay(
         log(f"teleop: linear FIR replay skipped: the inference service did not answer ({exc})")
         return
     env.robot.reset(load_arm().home)
-    runs["linear"] = run_baseline_replay(
+    runs["linear"] = _unfaulted(run_baseline_replay(
         env, compensated.desired_stream, gain, lookahead, slack, feedforward=q_f,
         stream_index=compensated.stream_index,
-    )  # fmt: skip
+    ))  # fmt: skip
 
 
 def inference_gone(env: Live, timeout_s: float = 2.0) -> str | None:
