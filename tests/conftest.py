@@ -1,4 +1,5 @@
-"""Shared fixtures: a loopback Zenoh router on a free port (one per test or per module).
+"""Shared fixtures: a loopback Zenoh router on a free port (one per test or per module), and
+fake Robot Raconteur servers with a bridge on them (`fake`, `faulty`: tests/fakes/bridged.py).
 
     def test_x(zenoh_router):            # ZenohRouter(endpoint, settings)
         with open_session(zenoh_router.settings) as s: ...
@@ -9,12 +10,15 @@ module, scope="module"); everything else gets a fresh router per test.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import signal
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import pytest
+from fakes.bridged import BridgedRobot, start_fake
 
 from shared.transport import Router, ZenohSettings, free_port
 
@@ -60,3 +64,43 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def fake():
+    """start(script, *args) -> url of a tests/fakes/<script> server; `start.procs` are the
+    processes; every fake started is stopped at the end."""
+    procs = []
+
+    def start(script: str, *args: str) -> str:
+        proc, url = start_fake(script, *args)
+        procs.append(proc)
+        return url
+
+    start.procs = procs
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+@pytest.fixture
+def faulty(fake, tmp_path, zenoh_router):
+    """start(script, fake_args, bridge_args) -> a `BridgedRobot` (a fake, a bridge process on
+    it, a session watching its states); everything is stopped after."""
+    made: list[BridgedRobot] = []
+
+    def start(script, fake_args=(), bridge_args=()) -> BridgedRobot:
+        r = BridgedRobot(fake, tmp_path, zenoh_router.endpoint, script, fake_args, bridge_args)
+        made.append(r)
+        return r
+
+    yield start
+    for r in made:
+        with contextlib.suppress(Exception):
+            os.kill(r.fake.pid, signal.SIGCONT)
+        if r.bridge.proc.poll() is None:
+            r.bridge.proc.kill()
+            r.bridge.proc.wait(10)
+        r.close()

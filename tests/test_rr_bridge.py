@@ -5,10 +5,8 @@ services.rr_bridge` -> `flextrack check-robot`, and what the fake saw afterwards
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes.bridged import REPO, BridgedRobot, BridgeProcess, stop_fake
 from fakes.lag_arm import LagArm
 from typer.testing import CliRunner
 
@@ -31,7 +30,6 @@ from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 from services.rr_bridge.service import BridgeBackend, robot_info
 from shared import keys
-from shared.codec import decode
 from shared.messages import (
     FLAG_FAULT,
     FLAG_STALE_STATE,
@@ -45,9 +43,9 @@ from shared.messages import (
     StopCommand,
     now,
 )
+from shared.robot import RobotFaulted
 from shared.robot_description import load_arm
 from shared.transport import (
-    RemoteError,
     RequestRejected,
     ZenohSettings,
     free_port,
@@ -56,7 +54,6 @@ from shared.transport import (
     wait_for_service,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm()
 
 
@@ -168,7 +165,7 @@ def test_match_arm_selects_a_limb_of_the_14_joint_driver():
 
 def test_match_arm_refuses_other_robots_naming_both():
     sawyer = ReportedJoints(
-        "rr+tcp://x (Rethink_Robotics Sawyer)", tuple(f"right_j{i}" for i in range(7))
+        "rr+tcp://x (RethinkBridgedRobotics Sawyer)", tuple(f"right_j{i}" for i in range(7))
     )
     with pytest.raises(ArmMismatch, match=r"Sawyer.*right_j0.*baxter_left_arm \(7 joints left_s0"):
         match_arm(sawyer, "left")
@@ -181,44 +178,6 @@ def test_match_arm_refuses_other_robots_naming_both():
 
 
 # --- the adapters against the timing-faithful fakes, in process --------------------------------
-def _start_fake(script: str, *args: str):
-    proc = subprocess.Popen(
-        [sys.executable, str(REPO / "tests" / "fakes" / script), "--port", str(free_port()), *args],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    line = proc.stdout.readline()
-    if not line.startswith("ready "):
-        proc.kill()
-        raise AssertionError(f"{script} did not start: {line!r}")
-    return proc, line.split()[1]
-
-
-def _stop_fake(proc) -> dict:
-    """Stop a fake; what it saw (its last stdout line, JSON)."""
-    proc.terminate()
-    out = proc.communicate(timeout=10)[0]
-    return json.loads(out.strip().splitlines()[-1])
-
-
-@pytest.fixture
-def fake():
-    """start(script, *args) -> url; every fake started is stopped at the end."""
-    procs = []
-
-    def start(script: str, *args: str) -> str:
-        proc, url = _start_fake(script, *args)
-        procs.append(proc)
-        return url
-
-    start.procs = procs
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-
-
 def _read_for(arm, seconds: float) -> list:
     samples, t0 = [], time.monotonic()
     for k in range(int(seconds * 100)):
@@ -242,7 +201,7 @@ def test_baxter_fake_repeats_samples_and_the_adapter_marks_them(fake):
     identical = sum(np.array_equal(a.position, b.position) for a, b in pairs)
     # how many depends on the host's load (the server's threads oversleep); never none
     assert repeated == identical and 0 < repeated < len(samples), repeated
-    seen = _stop_fake(fake.procs[0])
+    seen = stop_fake(fake.procs[0])
     assert seen["speed_ratio"] == {"left": 0.3, "right": 0.3}
     assert seen["mode_calls"] == 0 and seen["commands"]["right"] == 0
     assert seen["setpoint_moved"]["right"] == 0.0
@@ -265,31 +224,13 @@ def test_std_robot_fake_enables_switches_halt_first_and_drops_old_state_seqnos(f
         arm.command(arm.initial_setpoint + 0.1)
         time.sleep(0.1)
         assert np.max(np.abs(arm.read().position - samples[-1].position)) < 1e-3
-    seen = _stop_fake(fake.procs[0])
+    seen = stop_fake(fake.procs[0])
     assert seen["enable_calls"] == 1 and seen["enabled"] and seen["mode"] == "halt"
     assert seen["dropped_state_seqno"] >= 1 and seen["dropped_seqno"] == 0
     assert seen["speed_ratio"] == 1.0  # never touched
 
 
 # --- end to end on loopback: fake -> bridge process -> check-robot -----------------------------
-class _BridgeProcess:
-    def __init__(self, url: str, robot: str, endpoint: str, log: Path, *args: str):
-        self.log = log
-        with open(log, "w") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "services.rr_bridge", "--robot", robot, "--url", url,
-                 "--connect", endpoint, *args],
-                cwd=REPO, stdout=out, stderr=subprocess.STDOUT,
-            )  # fmt: skip
-
-    def stop(self, code: int = 0) -> float:
-        """SIGTERM; the exit code must be `code`. Returns how long the exit took, s."""
-        t0 = time.monotonic()
-        self.proc.terminate()
-        assert self.proc.wait(10) == code, self.log.read_text()
-        return time.monotonic() - t0
-
-
 def _check_robot(endpoint: str, robot: str, tmp_path: Path) -> tuple[int, dict]:
     ctx = CliContext(settings=ZenohSettings(connect=(endpoint,)), workdir=tmp_path)
     args = ["check-robot", "--robot", robot, "--json", "--rate-tolerance", "0.5"]
@@ -313,7 +254,7 @@ def test_bridge_end_to_end_passes_check_robot(fake, tmp_path, script, args, limb
     standard robot: never changed), and the standard robot halted."""
     url = fake(script, *args)
     endpoint = zenoh_router.endpoint
-    bridge = _BridgeProcess(url, "rrbaxter", endpoint, tmp_path / "bridge.log", "--limb", limb)
+    bridge = BridgeProcess(url, "rrbaxter", endpoint, tmp_path / "bridge.log", "--limb", limb)
     try:
         with open_session(ZenohSettings(connect=(endpoint,))) as s:
             wait_for_service(s, "rr_bridge", robot="rrbaxter", timeout=30)
@@ -326,7 +267,7 @@ def test_bridge_end_to_end_passes_check_robot(fake, tmp_path, script, args, limb
         assert "law exact" in ff["detail"], ff  # the bridge runs the law at its own tick
     finally:
         bridge.stop()
-    seen = _stop_fake(fake.procs[0])
+    seen = stop_fake(fake.procs[0])
     other = "right" if limb == "left" else "left"
     if script == "baxter_rr.py":
         assert seen["speed_ratio"] == {"left": 0.3, "right": 0.3}, seen
@@ -345,7 +286,7 @@ def test_bridge_end_to_end_passes_check_robot(fake, tmp_path, script, args, limb
 def test_std14_left_arm_is_driven_and_the_right_arm_untouched(fake, tmp_path, zenoh_router):
     url = fake("std_robot_rr.py", "--robot", "baxter")
     endpoint = zenoh_router.endpoint
-    bridge = _BridgeProcess(url, "rrleft", endpoint, tmp_path / "bridge.log")
+    bridge = BridgeProcess(url, "rrleft", endpoint, tmp_path / "bridge.log")
     try:
         with open_session(ZenohSettings(connect=(endpoint,))) as s:
             wait_for_service(s, "rr_bridge", robot="rrleft", timeout=30)
@@ -357,7 +298,7 @@ def test_std14_left_arm_is_driven_and_the_right_arm_untouched(fake, tmp_path, ze
         assert abs(state.position[0] - goal[0]) < 0.02, state.position
     finally:
         bridge.stop()
-    seen = _stop_fake(fake.procs[0])
+    seen = stop_fake(fake.procs[0])
     moved = np.array(seen["command_moved"])
     assert moved[0] > 0.04 and np.all(moved[7:] == 0.0), seen
     assert seen["mode"] == "halt", seen
@@ -369,13 +310,13 @@ def test_a_non_baxter_robot_is_refused_and_check_robot_fails(fake, tmp_path, zen
     (exit 2, naming both), so check-robot on that robot id fails."""
     url = fake("std_robot_rr.py", "--robot", "sawyer")
     endpoint = zenoh_router.endpoint
-    bridge = _BridgeProcess(url, "sawyer", endpoint, tmp_path / "bridge.log")
+    bridge = BridgeProcess(url, "sawyer", endpoint, tmp_path / "bridge.log")
     assert bridge.proc.wait(60) == 2
     out = bridge.log.read_text()
     assert "Sawyer" in out and "right_j0" in out and "baxter_left_arm" in out, out
     code, report = _check_robot(endpoint, "sawyer", tmp_path)
     assert code == 1 and not report["passed"]
-    seen = _stop_fake(fake.procs[0])
+    seen = stop_fake(fake.procs[0])
     assert seen["commands"] == 0 and seen["mode"] == "halt" and seen["enable_calls"] == 0
 
 
@@ -466,69 +407,8 @@ def test_an_arm_that_stops_following_its_setpoint_is_a_latched_fault():
 
 
 # --- faults against fakes that fail like the real servers (issue 24) -------------------------
-class _Robot:
-    """A running bridge on a fake, watched over Zenoh: its states, info, a signed client."""
-
-    def __init__(self, fake, tmp_path, zenoh_router, script, fake_args=(), bridge_args=()):
-        self.url = fake(script, *fake_args)
-        self.fake = fake.procs[-1]
-        self.robot = f"f{len(fake.procs)}{script[:3]}"
-        self.endpoint = zenoh_router.endpoint
-        self.bridge = _BridgeProcess(self.url, self.robot, zenoh_router.endpoint,
-                                     tmp_path / "bridge.log", *bridge_args)  # fmt: skip
-        self.session = open_session(ZenohSettings(connect=(zenoh_router.endpoint,)))
-        self.states: list[JointState] = []
-        self._sub = self.session.declare_subscriber(keys.robot_state(self.robot), self._on)
-
-    def _on(self, sample) -> None:
-        self.states.append(decode(sample.payload.to_bytes(), JointState, {"J": 7}))
-
-    def up(self) -> _Robot:
-        wait_for_service(self.session, "rr_bridge", robot=self.robot, timeout=30)
-        return self
-
-    def info(self) -> RobotInfo:
-        return request(self.session, keys.robot_info(self.robot), InfoRequest(), RobotInfo, 5.0)
-
-    def wait_flag(self, flag: int, present: bool = True, timeout: float = 5.0) -> JointState:
-        t_end, n = time.monotonic() + timeout, len(self.states)
-        while time.monotonic() < t_end:
-            new = self.states[n:]
-            hit = [st for st in new if bool(st.flags & flag) == present]
-            if hit:
-                return hit[-1]
-            time.sleep(0.02)
-        raise AssertionError(f"no state with flag {flag} {'set' if present else 'clear'}")
-
-    def signal(self, sig) -> None:
-        os.kill(self.fake.pid, sig)
-
-    def close(self) -> None:
-        self._sub.undeclare()
-        self.session.close()
-
-
-@pytest.fixture
-def faulty(fake, tmp_path, zenoh_router):
-    """start(script, fake_args, bridge_args) -> a `_Robot`; everything is stopped after."""
-    made: list[_Robot] = []
-
-    def start(script, fake_args=(), bridge_args=()) -> _Robot:
-        made.append(_Robot(fake, tmp_path, zenoh_router, script, fake_args, bridge_args))
-        return made[-1]
-
-    yield start
-    for r in made:
-        with contextlib.suppress(Exception):
-            os.kill(r.fake.pid, signal.SIGCONT)
-        if r.bridge.proc.poll() is None:
-            r.bridge.proc.kill()
-            r.bridge.proc.wait(10)
-        r.close()
-
-
-def _refused_step(r: _Robot) -> RemoteError:
-    with RobotClient(r.session, r.robot, timeout=5.0) as client, pytest.raises(RemoteError) as e:
+def _refused_step(r: BridgedRobot) -> RobotFaulted:
+    with RobotClient(r.session, r.robot, timeout=5.0) as client, pytest.raises(RobotFaulted) as e:
         client.step(ARM.home)
     return e.value
 
@@ -541,10 +421,10 @@ def test_a_killed_bridge_leaves_position_command_and_takeover_drives_again(fault
     r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
     r.bridge.proc.kill()
     r.bridge.proc.wait(10)
-    refused = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b2.log"))
+    refused = BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b2.log"))
     assert refused.proc.wait(60) == 5
     assert "--takeover" in refused.log.read_text()
-    again = _BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b3.log"),
+    again = BridgeProcess(r.url, r.robot, r.endpoint, r.bridge.log.with_name("b3.log"),
                            "--takeover")  # fmt: skip
     try:
         goal = ARM.home + np.array([0.03, 0, 0, 0, 0, 0, 0])
@@ -555,7 +435,7 @@ def test_a_killed_bridge_leaves_position_command_and_takeover_drives_again(fault
         assert not state.flags & FLAG_FAULT and abs(state.position[0] - goal[0]) < 0.02
     finally:
         again.stop()
-    assert _stop_fake(r.fake)["mode"] == "halt"
+    assert stop_fake(r.fake)["mode"] == "halt"
 
 
 @pytest.mark.integration
@@ -568,7 +448,7 @@ def test_std_robot_disabled_in_invalid_state_with_no_position_command(faulty):
         for _ in range(5):
             client.step(ARM.home)
     r.bridge.stop()
-    seen = _stop_fake(r.fake)
+    seen = stop_fake(r.fake)
     assert seen["enable_calls"] == 1 and seen["commands"] > 5 and seen["mode"] == "halt"
     assert max(seen["command_moved"][7:]) <= 0.005 + 1e-9, seen  # the right arm: its own pose
 
@@ -660,7 +540,7 @@ def test_baxter_rr_estop_it_cannot_report_is_caught_and_re_enable_does_not_jump(
     r.signal(signal.SIGUSR2)  # re-enabled
     time.sleep(1.0)
     r.bridge.stop(code=3)
-    q_left = np.array(_stop_fake(r.fake)["q"][:7])
+    q_left = np.array(stop_fake(r.fake)["q"][:7])
     # it stayed where it sagged to (it may sag on until the re-enable reaches the fake),
     # never driven back toward the setpoint it had before the e-stop
     away_then = np.max(np.abs(at_enable.position - before.position))
@@ -689,7 +569,7 @@ def test_baxter_rr_legacy_server_text_is_driven(faulty):
         state = client.step(ARM.home)
     assert not state.flags & FLAG_FAULT
     r.bridge.stop()
-    assert _stop_fake(r.fake)["speed_ratio"] == {"left": 0.3, "right": 0.3}
+    assert stop_fake(r.fake)["speed_ratio"] == {"left": 0.3, "right": 0.3}
 
 
 @pytest.mark.integration
@@ -697,7 +577,7 @@ def test_two_bridges_on_one_baxter_rr_server_each_drive_only_their_limb(faulty, 
     """One bridge per arm on one server: each commands only its own limb; they share the
     speed ratio (the server's), which the last to exit leaves at the restore value."""
     left = faulty("baxter_rr.py").up()
-    right = _BridgeProcess(left.url, "tworight", left.endpoint, tmp_path / "right.log",
+    right = BridgeProcess(left.url, "tworight", left.endpoint, tmp_path / "right.log",
                            "--limb", "right")  # fmt: skip
     try:
         wait_for_service(left.session, "rr_bridge", robot="tworight", timeout=30)
@@ -710,7 +590,7 @@ def test_two_bridges_on_one_baxter_rr_server_each_drive_only_their_limb(faulty, 
     finally:
         right.stop()
     left.bridge.stop()
-    seen = _stop_fake(left.fake)
+    seen = stop_fake(left.fake)
     assert seen["setpoint_moved"]["left"] > 0.02 and seen["setpoint_moved"]["right"] < 0.01, seen
     assert seen["speed_ratio"] == {"left": 0.3, "right": 0.3}
 

@@ -12,8 +12,9 @@ setpoint (watchdog hold) until a new real-time stream starts.
 Faults (the robot contract's, shared/robot_endpoint.py): a read that raises (link lost, a call
 past its deadline, the robot leaving position_command), a sample the adapter marks faulted
 (e-stop, disabled, error, communication_failure, a robot-side timestamp that stopped) or an
-arm that does not follow its held setpoint (`HOLD_ERROR_RAD` for `HOLD_ERROR_S`: an e-stop or
-a disable baxter_rr_bridge cannot report) fault the endpoint: every command is refused with
+arm that does not follow its setpoint (`HOLD_ERROR_RAD` from a held one, `MOTION_ERROR_RAD`
+from a moving one, for `HOLD_ERROR_S`: an e-stop or a disable baxter_rr_bridge cannot report)
+fault the endpoint: every command is refused with
 the reason, every state is flagged FLAG_FAULT, a playing motion ends with the reason, and the
 setpoint follows the measured pose, so a re-enabled arm holds where it is instead of driving
 back to an old setpoint. A fault the robot reports clears when the robot is ready again and
@@ -52,6 +53,7 @@ log = logging.getLogger("flextrack.rr_bridge")
 
 HOLD_ERROR_RAD = 0.25  # an arm this far from a setpoint it has held for HOLD_ERROR_S ...
 HOLD_ERROR_S = 0.5  # ... is not following it: e-stopped or disabled (baxter_rr cannot say)
+MOTION_ERROR_RAD = 0.5  # the same while the setpoint moves (a motion, a stream): it lags
 FOLLOW_RAD = 0.02  # faulted: the held setpoint is moved to the measured pose this far away
 RECOVER_EVERY_S = 0.2  # a faulted robot is asked to re-enter position mode this often
 
@@ -226,7 +228,7 @@ class Bridge:
             tick = self.tick_count
         if not sample.fresh:
             flags |= FLAG_STALE_STATE
-        if self._not_following(q, motion is None and self.filter.holding):
+        if self._not_following(q, setpoint, self._bound(motion)):
             return self._fault_tick(t, self._hold_error(q), sample)
         try:
             self.arm.command(setpoint)
@@ -242,9 +244,19 @@ class Bridge:
         return state
 
     # faults ------------------------------------------------------------------------------
-    def _not_following(self, q: np.ndarray, holding: bool) -> bool:
-        """The arm has been far from a held setpoint for HOLD_ERROR_S (e-stop or disable)."""
-        far = holding and float(np.max(np.abs(q - self.filter.applied))) > HOLD_ERROR_RAD
+    def _bound(self, motion: Motion | None) -> float:
+        """How far the arm may be from its setpoint: HOLD_ERROR_RAD while it holds one (a
+        watchdog hold, or a motion settling at its last row), MOTION_ERROR_RAD while the
+        setpoint moves (a motion's rows, a real-time stream: a flexible arm lags it)."""
+        if motion is None:
+            return HOLD_ERROR_RAD if self.filter.holding else MOTION_ERROR_RAD
+        return HOLD_ERROR_RAD if motion._next > len(motion.rows) else MOTION_ERROR_RAD
+
+    def _not_following(self, q: np.ndarray, setpoint: np.ndarray, bound: float) -> bool:
+        """The arm has been farther than `bound` from its setpoint for HOLD_ERROR_S (e-stop or
+        disable, which baxter_rr cannot report): also during a motion, so a collection that
+        keeps the bridge busy with trajectories never records an e-stopped arm for long."""
+        far = float(np.max(np.abs(q - setpoint))) > bound
         self._hold_error_ticks = self._hold_error_ticks + 1 if far else 0
         if self._hold_error_ticks > HOLD_ERROR_S * self.config.rate_hz:
             self._latched = True
