@@ -6,7 +6,7 @@ Robot Raconteur bridge (services/rr_bridge) both serve through `EndpointCore` an
 What lives here, once:
 
 - the contract's constants: `WATCHDOG_TIMEOUT_S` (hold after 0.2 s without commands),
-  `LEASE_TIMEOUT_S` (1.0 s), `RATE_HZ`, `MODES`, `MAX_TRAJECTORY_TICKS`;
+  `LEASE_TIMEOUT_S` (1.0 s), `RATE_HZ`, `MODES`, `MAX_TRAJECTORY_TICKS`, `STALE_STATE_S`;
 - the keys served (`serve_endpoint`: robot/{command,feedforward,stop,state,step,trajectory,
   reset,info,lease,feedforward_filter}) and the commanders' liveliness watch;
 - the command lease with its secret token (shared/command_lease.py) for every commanding
@@ -19,6 +19,8 @@ What lives here, once:
   makes the endpoint refuse every command (code "fault", streams dropped), flag every state
   FLAG_FAULT and report the reason in `robot/info` parameters["fault"], until `clear_fault`;
 - state numbering: published states count up by one (`seq`), the backend stamps its tick;
+- staleness: `StaleWatch` judges a robot-side state by the robot's own timestamp (bound
+  `STALE_STATE_S`), for the bridge's adapters and the emulator alike;
 - `RobotInfo`: names, limits, fingerprint, modes, and the endpoint's liveliness instance.
 
     core = EndpointCore(robot_id="baxter", kind="bridge", arm=desc, instance=node.instance)
@@ -67,6 +69,10 @@ WATCHDOG_TIMEOUT_S = 0.2  # hold the last setpoint after this long without a com
 LEASE_TIMEOUT_S = DEFAULT_LEASE_TIMEOUT_S  # a silent lease holder loses it after this long
 MODES = ("realtime", "step", "trajectory", "feedforward")
 MAX_TRAJECTORY_TICKS = 10_000  # rows of one trajectory request (100 s of motion)
+# A robot-side state whose own timestamp has not moved for this long is stale (a driver may
+# count its seqno on over a repeated sample, ROS down behind it): the endpoint faults, and the
+# fault clears when the timestamp moves again (StaleWatch)
+STALE_STATE_S = 0.25
 
 
 class ArmLike(Protocol):
@@ -105,6 +111,28 @@ class Backend(Protocol):
     def take_stop(self, cmd: StopCommand) -> None: ...
 
     def info_parameters(self) -> dict: ...
+
+
+class StaleWatch:
+    """Staleness of the robot-side state by the robot's own timestamp (its clock, its tick:
+    never a seqno alone), for every endpoint: the bridge's standard-robot adapter feeds it the
+    driver's `ts`, the emulator its sensor's sample tick. Pure (the clock is passed in)."""
+
+    def __init__(self, bound_s: float = STALE_STATE_S):
+        self.bound_s = bound_s
+        self._stamp: float | None = None
+        self._moved = -np.inf
+
+    def observe(self, stamp: float, now_s: float) -> tuple[bool, str]:
+        """(the sample is new: its stamp moved since the last call, why the state is stale
+        beyond the bound or "")."""
+        if stamp != self._stamp:
+            self._stamp, self._moved = stamp, now_s
+            return True, ""
+        age = now_s - self._moved
+        if age > self.bound_s:
+            return False, f"robot state stale: its own timestamp has not moved for {age:.2f} s"
+        return False, ""
 
 
 class EndpointCore:

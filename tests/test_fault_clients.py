@@ -197,9 +197,11 @@ def test_a_fault_mid_run_stops_the_client_in_one_line_and_loses_nothing(
     with RobotClient(r.session, r.robot, timeout=5.0) as again, pytest.raises(RobotFaulted) as no:
         again.step(ARM.home)
     assert f.reason in no.value.reason and f.reason in r.info().parameters["fault"]
-    # 1. holding: every state since flags the fault and the hold, no command applied
-    n = len(r.states)
-    time.sleep(0.3)
+    # 1. holding: every state since flags the fault and the hold, no command applied (a
+    # slow server's ticks each wait out the call deadline: a few states a second then)
+    n, t_end = len(r.states), time.monotonic() + 3.0
+    while len(r.states) < n + 5 and time.monotonic() < t_end:
+        time.sleep(0.05)
     after = r.states[n:]
     assert after and all(s.flags & FLAG_FAULT and s.flags & FLAG_WATCHDOG_HOLD for s in after)
     assert all(s.command_seq == -1 for s in after)

@@ -11,12 +11,16 @@
 Modes, endpoints and the safety layer are described in services/robot_emulator/service.py;
 every model parameter is in services/robot_emulator/config.py and is reported by the
 info queryable. Stop with Ctrl-C (SIGINT) or SIGTERM: the session is closed cleanly.
+A real arm's faults on request (`flextrack check-robot --drill`, tests): SIGUSR1 e-stops it
+(every command refused with the reason, the arm holds), SIGUSR2 releases it, SIGHUP freezes
+its sensor (the endpoint faults on the stale state) and unfreezes it.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 
 from services.robot_emulator.config import DEFAULT_PLANT, PLANTS, EmulatorConfig, plant_config
 from services.robot_emulator.sea_arm import SeaArm
@@ -71,6 +75,16 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     return plant_config(args.plant, robot_id=keys.check_id(args.robot), gui=args.gui, **overrides)
 
 
+def emulate_faults(core: EmulatorCore) -> None:
+    """A real arm's faults on request (docs/protocol.md point 9), e.g. for `flextrack
+    check-robot --drill`: SIGUSR1 e-stops the arm (commands refused, the arm holds),
+    SIGUSR2 releases it; SIGHUP freezes the sensor (stale state) or unfreezes it. The
+    handlers only set flags: the 100 Hz tick applies them."""
+    signal.signal(signal.SIGUSR1, lambda *_: setattr(core, "estop", True))
+    signal.signal(signal.SIGUSR2, lambda *_: setattr(core, "estop", False))
+    signal.signal(signal.SIGHUP, lambda *_: setattr(core, "sensor_frozen", not core.sensor_frozen))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -86,6 +100,7 @@ def main(argv: list[str] | None = None) -> None:
         core = EmulatorCore(sim)
         with Node(settings, config.robot_id, "robot_emulator", args.instance) as node:
             node.install_signal_handlers()
+            emulate_faults(core)
             service = EmulatorService(core, node)
             log.info(
                 "robot_emulator %s/%s ready: plant %s, %.0f Hz physics, %.0f Hz commands",

@@ -69,6 +69,7 @@ from shared.feedforward_mode import (
 )
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
+    FLAG_STALE_STATE,
     FeedforwardCommand,
     FeedforwardFilter,
     InfoRequest,
@@ -83,7 +84,12 @@ from shared.messages import (
 )
 from shared.motion import slow_path
 from shared.periodic import LoopStats, run_periodic
-from shared.robot_endpoint import MAX_TRAJECTORY_TICKS, EndpointCore, serve_endpoint
+from shared.robot_endpoint import (
+    MAX_TRAJECTORY_TICKS,
+    EndpointCore,
+    StaleWatch,
+    serve_endpoint,
+)
 from shared.safety import CommandFilter, CommandRejected
 from shared.transport import Node, RequestRejected
 
@@ -119,6 +125,7 @@ RESET_MAX_S = 4.0
 RESET_SETTLE_TICKS = 300
 RESET_AT_REST = 0.5
 LOOP_ALIVE_S = 1.0  # the wall-clock loop ticked this recently: the arm is live, resets move it
+ESTOP = "e-stop (emulated: SIGUSR1; SIGUSR2 releases it)"  # the emulated e-stop's fault
 
 
 @dataclass
@@ -129,6 +136,7 @@ class _ResetMove:
     goal: np.ndarray
     settle: int = RESET_SETTLE_TICKS
     done: threading.Event = field(default_factory=threading.Event)
+    failed: str = ""  # why the move ended early (a fault)
 
 
 class EmulatorCore:
@@ -162,6 +170,16 @@ class EmulatorCore:
         self.loop_running = False  # EmulatorService's wall-clock loop drives realtime_tick
         self._loop_tick = -np.inf  # monotonic time of the last wall-clock tick, s
         self._move: _ResetMove | None = None  # a real-time reset under way
+        # faults as a real arm has them (docs/protocol.md point 9), emulated on request (the
+        # process's signals, __main__.py): an e-stop, and a sensor whose samples stop (the
+        # endpoint sees it by the sample's own tick, StaleWatch, as the bridge by `ts`)
+        self.estop = False  # requested: the next tick faults the endpoint and holds the arm
+        self.sensor_frozen = False  # requested: q stops updating (the sample tick stops)
+        self._estopped = False  # the e-stop as the tick applied it
+        self._frozen: tuple[np.ndarray, np.ndarray, int] | None = None
+        self._stale = StaleWatch()
+        self._stale_fault = False  # the endpoint's fault is the stale sensor's
+        self._fault_held = False  # the arm was made to hold for the current fault
         self._reset_locked(self.arm.home)
 
     # helpers -----------------------------------------------------------------------------
@@ -274,6 +292,8 @@ class EmulatorCore:
                 if self._move is move:
                     self._move = None  # the arm holds where the move had brought it
             raise RequestRejected(f"reset: the {ticks}-tick move did not finish; retry")
+        if move.failed:
+            raise RequestRejected(move.failed, code="fault")
         with self._locked("a reset"):  # at rest there: the lockstep contract from here on
             self.mode = "lockstep"
             q, qd = self._reset_locked(move.goal)
@@ -329,6 +349,11 @@ class EmulatorCore:
             flags = np.zeros(n, dtype=np.int64)
             budget = REQUEST_BUDGET_S
             for i in range(n):
+                if i % 50 == 0 and i and self.endpoint.fault:
+                    self._q = Q[i - 1]
+                    raise RequestRejected(
+                        f"motion stopped: robot faulted: {self.endpoint.fault}", code="fault"
+                    )
                 if i % 50 == 0 and i and time.perf_counter() - t0 > budget:
                     self._q = Q[i - 1]
                     raise RequestRejected(
@@ -441,6 +466,7 @@ class EmulatorCore:
         skipped (setpoint held, see MAX_HELD_TICKS); None (nothing done) in lockstep mode.
         Published states count up by one (`seq`) and carry the robot's tick, so a
         subscriber tells a state lost on the way (seq gap) from a missed tick (tick gap)."""
+        self._emulated_estop()  # also in lockstep: a trajectory checks the fault as it plays
         with self._held(1.0 / self.config.rate_hz) as got:
             if not got or self.mode != "realtime":  # not got: a lockstep request holds the arm
                 return None
@@ -448,14 +474,15 @@ class EmulatorCore:
             for _ in range(min(missed_ticks, MAX_HELD_TICKS)):
                 self._q, _qd = self.sim.tick(self.filter.applied)
             now_s = self._loop_tick = time.monotonic()
+            self._hold_if_faulted()
             moved = self._move_tick(now_s) if self._move is not None else None
             ff = self._feedforward_tick(now_s) if moved is None else None
             applied = self.filter.step(now=now_s)
-            q, qd = self.sim.tick(applied.position)
+            q, qd, fresh = self._sensor(*self.sim.tick(applied.position), now_s)
             self._q = q
             with self._stats_lock:
                 self._jitter_s.append(lateness_s)
-            flags, cseq = applied.flags, applied.command_seq
+            flags, cseq = applied.flags | (0 if fresh else FLAG_STALE_STATE), applied.command_seq
             if self._fallback:
                 flags |= FLAG_FEEDFORWARD_LATE
             if ff is not None:
@@ -464,6 +491,54 @@ class EmulatorCore:
                 self._move, move = None, self._move
                 move.done.set()
             return self.endpoint.published(self._state(q, qd, applied.position, flags, cseq, 0))
+
+    # emulated faults ------------------------------------------------------------------------
+    def _emulated_estop(self) -> None:
+        """Apply a requested e-stop (or its release): the endpoint refuses every command."""
+        if self.estop == self._estopped:
+            return
+        self._estopped = self.estop
+        if self.estop:
+            self.endpoint.set_fault(ESTOP)
+            self._stale_fault = False
+        elif self.endpoint.fault == ESTOP:
+            self.endpoint.clear_fault()
+
+    def _hold_if_faulted(self) -> None:
+        """Faulted: once, the arm holds its setpoint now (a reset move ends with the reason,
+        a stream or a feedforward playout is dropped). Under the lock."""
+        if not self.endpoint.fault:
+            self._fault_held = False
+            return
+        if self._fault_held:
+            return
+        self._fault_held = True
+        self.filter.reset(self.filter.applied)
+        self.playout.reset()
+        if self._move is not None:
+            self._move, move = None, self._move
+            move.failed = f"reset stopped: robot faulted: {self.endpoint.fault}"
+            move.done.set()
+
+    def _sensor(
+        self, q: np.ndarray, qd: np.ndarray, now_s: float
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
+        """What the arm's sensor reports this tick, and whether it is a new sample: a frozen
+        sensor repeats its last one, and past STALE_STATE_S the endpoint faults until the
+        samples move again (judged by the sample's own tick, shared StaleWatch)."""
+        if self.sensor_frozen and self._frozen is None:
+            self._frozen = (q, qd, self.sim.tick_count)
+        elif not self.sensor_frozen:
+            self._frozen = None
+        q, qd, tick = self._frozen or (q, qd, self.sim.tick_count)
+        fresh, stale = self._stale.observe(float(tick), now_s)
+        if stale and not self.endpoint.fault:
+            self.endpoint.set_fault(stale)
+            self._stale_fault = True
+        elif fresh and self._stale_fault:
+            self.endpoint.clear_fault()
+            self._stale_fault = False
+        return q, qd, fresh
 
     def jitter_stats(self) -> dict:
         """Lateness of real-time ticks against their drift-free schedule, ms."""

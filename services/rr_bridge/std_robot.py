@@ -41,7 +41,6 @@ import numpy as np
 from services.rr_bridge.arm import (
     CALL_TIMEOUT_S,
     LINK_TIMEOUT_S,
-    STALE_STATE_S,
     STD_ROBOT,
     ArmFault,
     ArmIdentity,
@@ -50,6 +49,7 @@ from services.rr_bridge.arm import (
     Sample,
 )
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
+from shared.robot_endpoint import STALE_STATE_S, StaleWatch
 
 log = logging.getLogger("flextrack.rr_bridge")
 
@@ -117,7 +117,7 @@ class StdRobotRRArm:
         self.initial_setpoint = self._hold[self._index].copy()
         self._seqno, self._state_seqno, self._last_seqno = 0, 0, None
         self._flags = flags
-        self._last_ts, self._ts_moved = -1, time.monotonic()
+        self._stale = StaleWatch()  # the robot's own timestamp `ts` (shared/robot_endpoint.py)
         self._seqno_moved = time.monotonic()
         others = np.setdiff1d(np.arange(n), self._index)
         self.identity = ArmIdentity(
@@ -185,19 +185,10 @@ class StdRobotRRArm:
     def _ts_fresh(self, state) -> tuple[bool, str]:
         """(the joint sample moved, a stale fault): by the robot's own timestamp `ts`."""
         ts = _microseconds(getattr(state, "ts", None))
-        now = time.monotonic()
         if ts == 0:  # a driver that does not stamp its states: the seqno alone
             return True, ""
-        if ts != self._last_ts:
-            self._last_ts, self._ts_moved = ts, now
-            return True, ""
-        age = now - self._ts_moved
-        if age > STALE_STATE_S:
-            return False, (
-                f"robot state stale: its timestamp has not moved for {age:.2f} s while its "
-                "seqno counts on (ROS down behind the driver?)"
-            )
-        return False, ""
+        moved, stale = self._stale.observe(ts, time.monotonic())
+        return moved, stale and f"{stale} while its seqno counts on (ROS down behind the driver?)"
 
     def read(self) -> Sample:
         try:
