@@ -7,6 +7,8 @@ point itself is checked with the contract's 10 % in `flextrack check-robot` by d
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import threading
@@ -38,6 +40,7 @@ from shared.transport import Node, ZenohSettings, open_session, wait_for_service
 REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm()
 LOOSE = ConformanceConfig(rate_tolerance=0.5)
+DRILL = ConformanceConfig(rate_tolerance=0.5, drill_wait_s=5.0)
 IDENTITY = ArmIdentity(ARM, "test")
 ARMS = (ARM, load_arm(limb="right"))
 
@@ -115,12 +118,48 @@ def test_emulator_passes_check_robot(router_endpoint, tmp_path):
 
 
 @pytest.mark.integration
+def test_emulator_passes_the_fault_drills(router_endpoint, tmp_path):
+    """check-robot's drills on the emulator, which fails like a real arm on request (SIGHUP
+    freezes its sensor, SIGUSR1 / SIGUSR2 e-stop and release it): stale state detected and
+    cleared, commands refused under the e-stop, holding; and halt_on_close."""
+    with open(tmp_path / "emulator.log", "w") as log:
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "services.robot_emulator", "--robot", "drill",
+             "--connect", router_endpoint],
+            cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    signals = {"stale": signal.SIGHUP, "resume": signal.SIGHUP, "estop": signal.SIGUSR1,
+               "release": signal.SIGUSR2}  # fmt: skip
+    asked: list[str] = []
+
+    def drill(step: str) -> None:
+        asked.append(step)
+        os.kill(emulator.pid, signals[step])
+
+    try:
+        with open_session(ZenohSettings(connect=(router_endpoint,))) as s:
+            wait_for_service(s, "robot_emulator", robot="drill", timeout=60)
+            results = run_conformance(s, "drill", ARMS, DRILL, drill)
+    finally:
+        emulator.terminate()
+        emulator.wait(10)
+    by_name = {r.name: r for r in results}
+    assert all(r.passed for r in results), [(r.name, r.detail) for r in results if not r.passed]
+    assert asked == ["stale", "resume", "estop", "release"]
+    assert "timestamp" in by_name["stale"].detail and "cleared" in by_name["stale"].detail
+    assert "e-stop" in by_name["estop"].detail and "cleared" in by_name["estop"].detail
+    assert "lease free" in by_name["halt_on_close"].detail
+
+
+@pytest.mark.integration
 def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
-    """The same bridge logic with its watchdog and limits switched off must fail exactly
-    those points: the check is not a rubber stamp."""
+    """The same bridge logic with its watchdog and limits switched off, and an arm whose
+    stalled state its adapter cannot tell, must fail exactly those points (the e-stop it
+    reports passes): the check is not a rubber stamp."""
     config = BridgeConfig(url="rr+tcp://fake", robot_id="unsafe")
     settings = ZenohSettings(connect=(router_endpoint,))
-    bridge = Bridge(LagArm(ARM.home), ARM, config)
+    arm = LagArm(ARM.home)
+    bridge = Bridge(arm, ARM, config)
     bridge.filter.watchdog_timeout_s = float("inf")
     bridge.filter.lower = np.full(7, -np.inf)
     bridge.filter.upper = np.full(7, np.inf)
@@ -136,9 +175,18 @@ def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
         loop.start()
         try:
             with open_session(settings) as s:
-                results = run_conformance(s, "unsafe", ARM, LOOSE)
+                results = run_conformance(
+                    s, "unsafe", ARM, DRILL, lambda step: _lag_drill(arm, step)
+                )
         finally:
             node.stop()
             loop.join(5)
     failed = {r.name for r in results if not r.passed}
-    assert failed == {"clamp", "watchdog"}, [(r.name, r.detail) for r in results]
+    assert failed == {"clamp", "watchdog", "stale"}, [(r.name, r.detail) for r in results]
+
+
+def _lag_drill(arm: LagArm, step: str) -> None:
+    """The drills on a LagArm: its state freezes unseen (no stale detection), or it reports
+    an e-stop."""
+    arm.frozen = step == "stale"
+    arm.fault = "robot reports an e-stop" if step == "estop" else ""

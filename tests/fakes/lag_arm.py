@@ -22,6 +22,8 @@ class LagArm:
         self.fail: Exception | None = None
         self.fault = ""
         self.following = True
+        self.frozen = False  # True: every read repeats the last sample (a stalled driver that
+        # the adapter cannot tell: no stale detection of its own)
         self.recoveries = 0
 
     def read(self) -> Sample:
@@ -29,6 +31,8 @@ class LagArm:
             raise self.fail
         if self.fault:
             return Sample(self.q.copy(), self.qd.copy(), fault=self.fault)
+        if self.frozen and hasattr(self, "_last"):
+            return Sample(*self._last, fresh=False)
         self._reads = getattr(self, "_reads", 0) + 1
         if self.stale_every and self._reads % self.stale_every == 0 and hasattr(self, "_last"):
             return Sample(*self._last, fresh=False)

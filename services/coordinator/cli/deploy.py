@@ -193,8 +193,20 @@ def check_robot(
     rate_tolerance: float = typer.Option(
         0.1, "--rate-tolerance", help="relative deviation from the 100 Hz state rate allowed"
     ),
+    drill: bool = typer.Option(
+        False,
+        "--drill",
+        help="also the fault drills: you stop the robot's state and press "
+        "the e-stop when asked (stale, estop points)",
+    ),
 ) -> None:
-    """Check a live robot endpoint against the contract in docs/protocol.md (moves it a little)."""
+    """Check a live robot endpoint against the contract in docs/protocol.md (moves it a little).
+
+    With --drill, at the end, it asks you (on stderr) to stop the robot's state (pause its
+    driver, pull its network cable), then to let it flow again, then to press the e-stop,
+    then to release it and re-enable the arm; it waits for each (up to 30 s). The emulator
+    takes these as signals: kill -HUP (freeze / unfreeze its sensor), -USR1 / -USR2 (e-stop /
+    release)."""
     from services.coordinator.tools.conformance import (
         ConformanceConfig,
         results_json,
@@ -211,7 +223,7 @@ def check_robot(
         fail(f"no zenoh router at {cli.settings.router_endpoint} (start one: flextrack up)")
     with transport.open_session(replace(cli.settings, mode="client"), retries=2.0) as session:
         config = ConformanceConfig(move_rad=move, rate_tolerance=rate_tolerance)
-        results = run_conformance(session, robot_id, arms, config)
+        results = run_conformance(session, robot_id, arms, config, _ask if drill else None)
     if as_json:
         print_json({"robot": robot_id, **results_json(results)}, indent=2)
     else:
@@ -223,6 +235,23 @@ def check_robot(
         console.print(table)
     if not all(r.passed for r in results):
         raise typer.Exit(1)
+
+
+DRILLS = {
+    "stale": "make the robot's state stop now: pause its driver (kill -STOP) or pull its "
+    "network cable (the emulator: kill -HUP)",
+    "resume": "let the robot's state flow again (kill -CONT, the cable back; the emulator: "
+    "kill -HUP again)",
+    "estop": "press the e-stop now (the emulator: kill -USR1)",
+    "release": "release the e-stop and re-enable the arm (the emulator: kill -USR2)",
+}
+
+
+def _ask(step: str) -> None:
+    """A drill's instruction to the person at the arm (stderr; the check then waits)."""
+    from services.coordinator.cli.output import console as err
+
+    err.print(f"[bold yellow]DRILL:[/] {DRILLS[step]}; waiting up to 30 s", soft_wrap=True)
 
 
 def _zenoh_session(cli: CliContext):

@@ -10,14 +10,22 @@ feedforward (optional mode),
 bad_commands, stale_dropped, watchdog, limits, step, trajectory, pose_policy (a reset pose
 outside the limits is refused, not clamped), fault (none reported), lease (one commander at
 a time: a second client, and unsigned commands under the holder's id, are refused and
-flagged while the first holds the lease; the second is accepted once the first has left).
+flagged while the first holds the lease; the second is accepted once the first has left),
+halt_on_close (a client that closes mid-stream leaves the arm holding where the stream
+left it, the lease free at once), and two drills, run only with `--drill` (a person makes
+the robot fail when asked; without it they pass as "not drilled"): stale (the robot's state
+stops: FLAG_FAULT within `stale_bound_s` of the last fresh state, states still published,
+commands refused, cleared once it flows again) and estop (the e-stop pressed: every state
+faulted and holding, a reset refused with code "fault" and the reason, streamed commands not
+applied; after the release and re-enable the arm holds where it is, or the fault is latched
+until the endpoint restarts, as the bridge's is for an e-stop it cannot see).
 """
 
 from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -33,6 +41,7 @@ from shared.messages import (
     FLAG_NOT_COMMANDER,
     FLAG_RATE_LIMITED,
     FLAG_STALE_DROPPED,
+    FLAG_STALE_STATE,
     FLAG_WATCHDOG_HOLD,
     InfoRequest,
     JointCommand,
@@ -66,6 +75,8 @@ class ConformanceConfig:
     watchdog_wait_s: float = 0.6  # how long the check stops commanding, s
     limit_tolerance: float = 1e-3  # measured positions may overshoot limits by this, rad
     query_timeout_s: float = 10.0  # per query; a real robot's reset is a slow move
+    drill_wait_s: float = 30.0  # a drill's fault (or its clearing) must show within this, s
+    stale_bound_s: float = 1.0  # stale or silent state -> FLAG_FAULT within this, s
 
 
 @dataclass
@@ -80,14 +91,20 @@ def _ok(name: str, passed: bool, detail: str, value: float | None = None) -> Che
     return CheckResult(name, bool(passed), detail, None if value is None else float(value))
 
 
+Drill = Callable[[str], None]  # asks for a fault: "stale", "resume", "estop", "release"
+
+
 def run_conformance(
     session: zenoh.Session,
     robot: str,
     arm: ArmDescription | Sequence[ArmDescription] | None = None,
     config: ConformanceConfig | None = None,
+    drill: Drill | None = None,
 ) -> list[CheckResult]:
     """Run every contract point against `flextrack/<robot>/robot/**`; never raises for a
-    non-conforming robot (that is a failed point), only for a broken network."""
+    non-conforming robot (that is a failed point), only for a broken network. `drill`
+    (optional) makes the robot fail on request, for the `stale` and `estop` points: a person
+    at the arm (`flextrack check-robot --drill` prompts them), or a test's fake."""
     cfg = config or ConformanceConfig()
     results: list[CheckResult] = []
     found = [s for s in discover(session, robot=robot, timeout=1.0) if s.service in ROBOT_SERVICES]
@@ -113,6 +130,7 @@ def run_conformance(
     recorder = StateRecorder(session, robot)
     first = Commander(session, robot, cfg.rate_hz, name="check-robot")
     second = Commander(session, robot, cfg.rate_hz, name="check-robot-2")
+    last: Commander | None = None
     try:
         points, hold = _realtime_points(session, robot, info, recorder, first, cfg, J)
         results += points
@@ -122,14 +140,19 @@ def run_conformance(
             results.append(_pose_point(session, robot, info, cfg, first))
             results.append(_fault_point(session, robot, info, recorder, cfg))
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
+            results.append(_halt_on_close_point(recorder, second, hold, cfg))
+            last = Commander(session, robot, cfg.rate_hz, name="check-robot-3")
+            results.append(_stale_point(session, robot, recorder, last, cfg, drill, J))
+            results.append(_estop_point(session, robot, info, recorder, last, cfg, drill))
     finally:
         # leave the arm where the check found it (at its reset pose), then let go
-        last = second if first.token is None else first
+        last = next((c for c in (first, second, last) if c is not None and c.token), first)
         with contextlib.suppress(NoReply, RemoteError, DecodeError):
             reset = last.signed(ResetRequest(0, time.time(), client=last.client))
             request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
-        first.close()
-        second.close()
+        for c in (first, second, last):
+            if c is not None:
+                c.close()
         recorder.close()
     return results
 
@@ -669,6 +692,172 @@ def _lease_point(
         )
     )
     return _ok("lease", passed, detail, taken[0] if taken else None)
+
+
+def _halt_on_close_point(
+    rec: StateRecorder, cmd: Commander, hold: np.ndarray, cfg: ConformanceConfig
+) -> CheckResult:
+    """A client that closes mid-stream (its token goes, no last command): the lease is free
+    at once, and after the watchdog timeout the arm holds where the stream left it (every
+    state FLAG_WATCHDOG_HOLD, the setpoint still), never driven anywhere else."""
+    J = len(hold)
+    start = rec.latest(J)
+    if start is None:
+        return _ok("halt_on_close", False, "no JointState on robot/state")
+    goal = start.applied.copy()
+    goal[0] = hold[0]  # back toward the pose the check holds: a small move
+    rows = start.applied + np.outer(np.linspace(0.0, 1.0, int(0.3 * cfg.rate_hz)),
+                                    goal - start.applied)  # fmt: skip
+    cmd.stream(rows)  # moving when it closes
+    last_before = rec.latest(J)
+    t_close = time.monotonic()
+    cmd.close()
+    time.sleep(cfg.watchdog_timeout_s + 0.5)
+    after = rec.since(t_close, J)
+    freed = [t - t_close for t, s in after if s.commander == ""]
+    late = [s for t, s in after if t >= t_close + cfg.watchdog_timeout_s + 0.1]
+    held = bool(late) and all(s.flags & FLAG_WATCHDOG_HOLD for s in late)
+    still = bool(late) and all(np.allclose(s.applied, late[0].applied, atol=1e-9) for s in late)
+    max_step = float(np.max(np.abs(goal - start.applied))) + 1e-6
+    where = (
+        last_before is not None
+        and bool(late)
+        and (float(np.max(np.abs(late[0].applied - last_before.applied))) <= max_step)
+    )
+    passed = bool(freed) and freed[0] < 0.5 and held and still and where
+    return _ok(
+        "halt_on_close",
+        passed,
+        (f"lease free {freed[0] * 1e3:.0f} ms after the client closed" if freed
+         else "lease NOT freed after the client closed")
+        + f"; {len(late)} states later: hold flag {'on' if held else 'MISSING'}, setpoint "
+        + ("held" if still else "MOVED")
+        + (" where the stream left it" if where else " NOT where the stream left it"),
+        freed[0] if freed else None,
+    )  # fmt: skip
+
+
+def _first_fault(
+    rec: StateRecorder, J: int, t0: float, present: bool, timeout: float
+) -> tuple[float, JointState] | None:
+    """The first state since `t0` whose FLAG_FAULT is `present` (arrival, state), or None."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for t, s in rec.since(t0, J):
+            if bool(s.flags & FLAG_FAULT) == present:
+                return t, s
+        time.sleep(0.02)
+    return None
+
+
+def _refused_for_fault(
+    session: zenoh.Session, robot: str, cmd: Commander, pose: np.ndarray, cfg: ConformanceConfig
+) -> str:
+    """ "" if a reset to `pose` is refused with code "fault" and a reason, else what happened."""
+    try:
+        reset = cmd.signed(ResetRequest(0, time.time(), position=pose, client=cmd.client))
+        request(session, keys.robot_reset(robot), reset, JointState, cfg.query_timeout_s)
+        return "a reset was ACCEPTED"
+    except RemoteError as exc:
+        return "" if exc.code == "fault" and exc.message else f"reset refused {exc.code}"
+    except NoReply:
+        return "no reply to a reset"
+
+
+def _fault_reason(session: zenoh.Session, robot: str, cfg: ConformanceConfig) -> str:
+    try:
+        info = request(session, keys.robot_info(robot), InfoRequest(), RobotInfo,
+                       cfg.query_timeout_s)  # fmt: skip
+    except (NoReply, RemoteError, DecodeError):
+        return ""
+    return str(info.parameters.get("fault", ""))
+
+
+NOT_DRILLED = "not drilled (flextrack check-robot --drill asks you to make the robot fail)"
+
+
+def _stale_point(
+    session: zenoh.Session, robot: str, rec: StateRecorder, cmd: Commander,
+    cfg: ConformanceConfig, drill: Drill | None, J: int,
+) -> CheckResult:  # fmt: skip
+    """Drill "stale": the robot's state stops (a paused driver, a pulled cable). The endpoint
+    must fault within `stale_bound_s` of the last fresh state, keep publishing (flagged),
+    refuse commands with the reason, and clear once the state flows again ("resume")."""
+    if drill is None:
+        return _ok("stale", True, NOT_DRILLED)
+    t0 = time.monotonic()
+    drill("stale")
+    got = _first_fault(rec, J, t0, True, cfg.drill_wait_s)
+    if got is None:
+        drill("resume")
+        return _ok("stale", False, f"no state flagged FLAG_FAULT within {cfg.drill_wait_s:g} s")
+    t_fault, faulted = got
+    fresh = [t for t, s in rec.since(t0 - 1.0, J) if t < t_fault
+             and not s.flags & (FLAG_STALE_STATE | FLAG_FAULT)]  # fmt: skip
+    seen_s = t_fault - fresh[-1] if fresh else float("nan")
+    reason = _fault_reason(session, robot, cfg)
+    refusal = _refused_for_fault(session, robot, cmd, faulted.applied, cfg)
+    t1 = time.monotonic()
+    time.sleep(0.5)
+    published = len(rec.since(t1, J))
+    t2 = time.monotonic()
+    drill("resume")
+    back = _first_fault(rec, J, t2, False, cfg.drill_wait_s)
+    passed = seen_s <= cfg.stale_bound_s and bool(reason) and not refusal and published >= 1
+    passed = passed and back is not None
+    return _ok(
+        "stale",
+        passed,
+        f"faulted {seen_s:.2f} s after the last fresh state (bound {cfg.stale_bound_s:g} s): "
+        f"{reason or 'NO reason in robot/info'}; {published} states in 0.5 s; "
+        f"{refusal or 'reset refused (fault)'}; "
+        + (f"cleared {back[0] - t2:.2f} s after the state flowed again" if back
+           else f"NOT cleared {cfg.drill_wait_s:g} s after the state flowed again"),
+        seen_s,
+    )  # fmt: skip
+
+
+def _estop_point(
+    session: zenoh.Session, robot: str, info: RobotInfo, rec: StateRecorder, cmd: Commander,
+    cfg: ConformanceConfig, drill: Drill | None,
+) -> CheckResult:  # fmt: skip
+    """Drill "estop": while e-stopped every state flags FLAG_FAULT and a hold, a reset is
+    refused with code "fault" and the reason, streamed commands are not applied; after
+    "release" (released and re-enabled) the endpoint holds where the arm is (no drive back
+    to an old setpoint), or stays faulted until it restarts (a latched fault, said so)."""
+    if drill is None:
+        return _ok("estop", True, NOT_DRILLED)
+    J = len(info.joint_names)
+    t0 = time.monotonic()
+    drill("estop")
+    got = _first_fault(rec, J, t0, True, cfg.drill_wait_s)
+    if got is None:
+        return _ok("estop", False, f"no state flagged FLAG_FAULT within {cfg.drill_wait_s:g} s")
+    reason = _fault_reason(session, robot, cfg)
+    refusal = _refused_for_fault(session, robot, cmd, got[1].applied, cfg)
+    target = got[1].applied.copy()
+    target[0] = np.clip(target[0] + cfg.move_rad, info.lower[0], info.upper[0])
+    t1 = time.monotonic()
+    seqs = set(cmd.stream(np.repeat(target[None], int(0.3 * cfg.rate_hz), axis=0)))
+    during = [s for _, s in rec.since(t1, J)]
+    obeyed = any(s.command_seq in seqs for s in during)
+    holding = bool(during) and all(s.flags & FLAG_FAULT and s.flags & FLAG_WATCHDOG_HOLD
+                                   for s in during)  # fmt: skip
+    t2 = time.monotonic()
+    drill("release")
+    back = _first_fault(rec, J, t2, False, cfg.drill_wait_s)
+    jump = float(np.max(np.abs(back[1].applied - back[1].position))) if back else 0.0
+    after = (f"cleared {back[0] - t2:.1f} s after the release, holding {jump:.3f} rad from the "
+             "measured pose" if back else "still faulted after the release (latched: restart "
+             "the endpoint)")  # fmt: skip
+    passed = bool(reason) and not refusal and not obeyed and holding and jump < 0.05
+    return _ok(
+        "estop",
+        passed,
+        f"{reason or 'NO reason in robot/info'}; {refusal or 'reset refused (fault)'}; "
+        f"streamed commands {'APPLIED' if obeyed else 'not applied'}; {len(during)} states "
+        f"{'faulted and holding' if holding else 'NOT all faulted and holding'}; {after}",
+    )
 
 
 def results_json(results: list[CheckResult]) -> dict:
