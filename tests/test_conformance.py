@@ -154,8 +154,9 @@ def test_emulator_passes_the_fault_drills(router_endpoint, tmp_path):
 @pytest.mark.integration
 def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
     """The same bridge logic with its watchdog and limits switched off, and an arm whose
-    stalled state its adapter cannot tell, must fail exactly those points (the e-stop it
-    reports passes): the check is not a rubber stamp."""
+    stalled state its adapter cannot tell, must fail exactly those points (no watchdog: a
+    closed client leaves it driving too; the e-stop it reports passes): the check is not a
+    rubber stamp."""
     config = BridgeConfig(url="rr+tcp://fake", robot_id="unsafe")
     settings = ZenohSettings(connect=(router_endpoint,))
     arm = LagArm(ARM.home)
@@ -182,7 +183,9 @@ def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
             node.stop()
             loop.join(5)
     failed = {r.name for r in results if not r.passed}
-    assert failed == {"clamp", "watchdog", "stale"}, [(r.name, r.detail) for r in results]
+    assert failed == {"clamp", "watchdog", "halt_on_close", "stale"}, [
+        (r.name, r.detail) for r in results
+    ]
 
 
 def _lag_drill(arm: LagArm, step: str) -> None:

@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 from services.coordinator.cli.deploy import commands
 from services.coordinator.clients.robot import RobotClient
 from services.coordinator.context import CliContext
+from services.coordinator.tools.conformance import ConformanceConfig, run_conformance
 from services.rr_bridge.arm import ArmConnectionError, connect_arm
 from services.rr_bridge.bench import delay_by_xcorr, excitation
 from services.rr_bridge.bridge import Bridge, Motion, slow_path
@@ -614,3 +615,35 @@ def test_a_stop_through_the_endpoint_core_holds_the_bridges_stream_of_that_sourc
         held.append(bool(bridge.tick(n * 0.01).flags & FLAG_STOPPED))
     assert not any(held[:10]), "a stop from another source holds nothing"
     assert all(held[11:20]) and not any(held[25:]), held
+
+
+# check-robot's fault drills on the bridge, each fake failing like its real server when asked
+DRILL_SIGNALS = {
+    "std": ("std_robot_rr.py", ("--robot", "baxter-left"),
+            {"stale": signal.SIGHUP, "resume": signal.SIGHUP, "estop": signal.SIGUSR1,
+             "release": signal.SIGUSR2}),
+    "baxter_rr": ("baxter_rr.py", (),
+                  {"stale": signal.SIGSTOP, "resume": signal.SIGCONT, "estop": signal.SIGUSR1,
+                   "release": signal.SIGUSR2}),
+}  # fmt: skip
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("server", ["std", pytest.param("baxter_rr", marks=pytest.mark.slow)])
+def test_bridge_passes_the_fault_drills(faulty, server):
+    """Stale state (the standard driver's frozen `ts`; baxter_rr: a frozen server, past the
+    call deadline) detected within the bound and cleared; under the e-stop commands refused
+    with the reason and the arm held; after the release the standard robot holds where it
+    is, baxter_rr's e-stop (which it cannot report) stays latched until a restart."""
+    script, args, signals = DRILL_SIGNALS[server]
+    r = faulty(script, args).up()
+    cfg = ConformanceConfig(rate_tolerance=0.5, drill_wait_s=5.0)
+    with open_session(ZenohSettings(connect=(r.endpoint,))) as session:
+        results = run_conformance(session, r.robot, (ARM, load_arm(limb="right")), cfg,
+                                  lambda step: r.signal(signals[step]))  # fmt: skip
+    by_name = {p.name: p for p in results}
+    assert all(p.passed for p in results), [(p.name, p.detail) for p in results if not p.passed]
+    assert "cleared" in by_name["stale"].detail
+    latched = server == "baxter_rr"
+    assert ("latched" in by_name["estop"].detail) == latched, by_name["estop"].detail
+    r.bridge.stop(code=3 if latched else 0)
