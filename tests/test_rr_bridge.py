@@ -133,6 +133,20 @@ def test_bridge_starts_from_the_arm_setpoint_not_its_drooping_pose():
     np.testing.assert_allclose(bridge.tick(0.0).applied, ARM.home)
 
 
+def test_bridge_limits_setpoints_to_the_arms_own_position_mode_speed():
+    """The standard Baxter driver moves at Baxter's position-mode ratio (0.3 by default),
+    whatever the bridge asks: the filter's velocity limit is scaled by the arm's ratio, so
+    an applied setpoint is one the arm can follow."""
+    arm = LagArm(ARM.home)
+    arm.speed_scale = 0.3
+    bridge = Bridge(arm, ARM, BridgeConfig(url="rr+tcp://unused"))
+    np.testing.assert_allclose(bridge.filter.max_step, ARM.velocity_limit * 0.3 / 100.0)
+    assert bridge.submit(ARM.home + 0.5, 1, 0.0)
+    state = bridge.tick(0.0)
+    np.testing.assert_allclose(np.abs(state.applied - ARM.home), ARM.velocity_limit * 0.003)
+    assert BridgeBackend(bridge, bridge.config).info_parameters()["velocity_scale"] == 0.3
+
+
 def test_bench_excitation_is_gentle_and_xcorr_finds_a_known_delay():
     rows = excitation(ARM.home, joint=2, amplitude=0.05, seconds=10.0, rate_hz=100.0)
     assert np.max(np.abs(rows[:, 2] - ARM.home[2])) == pytest.approx(0.05)
@@ -297,6 +311,10 @@ def test_std14_left_arm_is_driven_and_the_right_arm_untouched(fake, tmp_path, ze
                 key, dims = keys.robot_step("rrleft"), {"J": 7}
                 state = request(s, key, msg, JointState, 10.0, dims, realtime=True)
         assert abs(state.position[0] - goal[0]) < 0.02, state.position
+        with open_session(ZenohSettings(connect=(endpoint,))) as s:
+            info = request(s, keys.robot_info("rrleft"), InfoRequest(), RobotInfo, 5.0)
+        assert info.parameters["position_mode_speed"] == 0.3  # Baxter's, honoured
+        assert info.parameters["velocity_scale"] == 0.3
     finally:
         bridge.stop()
     seen = stop_fake(fake.procs[0])

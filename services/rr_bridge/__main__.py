@@ -53,6 +53,7 @@ def connect_with_retries(
             return connect_arm(
                 config.url, interface, config.limb, config.position_mode_speed,
                 config.restore_position_speed, config.set_position_mode, takeover=takeover,
+                driver_speed_ratio=config.driver_speed_ratio,
             )  # fmt: skip
         except RobotUnreachable as exc:
             if time.monotonic() + wait > t_end:
@@ -93,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         "--set-position-mode", action="store_true",
         help="baxter_rr_bridge: call setControlMode(0) first (resets BOTH arms' setpoints)",
     )  # fmt: skip
+    parser.add_argument(
+        "--driver-speed-ratio", type=float, default=0.3,
+        help="standard robot: the position-mode speed ratio the arm really moves at "
+        "(BaxterRobotRaconteurDriver never sets it: Baxter's default 0.3; 1.0 if a baxter_rr "
+        "bridge left it there); the velocity limits are scaled by it",
+    )  # fmt: skip
     parser.add_argument("--reset-speed", type=float, default=0.3, help="slow-move peak, rad/s")
     parser.add_argument(
         "--takeover", action="store_true",
@@ -111,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         position_mode_speed=None if args.position_speed < 0 else min(args.position_speed, 1.0),
         restore_position_speed=min(max(args.restore_position_speed, 0.0), 1.0),
         set_position_mode=args.set_position_mode, reset_speed=args.reset_speed,
+        driver_speed_ratio=min(max(args.driver_speed_ratio, 0.05), 1.0),
     )  # fmt: skip
     try:
         arm = connect_with_retries(config, args.interface, args.takeover, args.connect_timeout)

@@ -87,6 +87,9 @@ class RobotArm(Protocol):
     """What the bridge drives. Positions in rad, velocities in rad/s, one value per joint."""
 
     identity: ArmIdentity
+    # the position-mode speed ratio the arm moves at (0..1]: the bridge scales the velocity
+    # limit of its safety filter by it (an arm without it: 1.0)
+    speed_scale: float
     # the limb's setpoint when we connected (rad), where the bridge starts holding: not the
     # measured pose, which on a compliant arm under gravity sits below it (holding that
     # would make the arm droop); None: unknown, hold the measured pose
@@ -164,6 +167,7 @@ def connect_arm(
     set_position_mode: bool = False,
     timeout: float = 10.0,
     takeover: bool = False,
+    driver_speed_ratio: float = 0.3,
 ) -> RobotArm:
     """Connect and wrap: "baxter" (baxter_rr_bridge shape), "robot" (standard robot), or
     "auto" (decided by the object's type). The speed options are baxter_rr_bridge's (see
@@ -179,5 +183,5 @@ def connect_arm(
     if interface == "auto":
         interface = "robot" if conn.object_type().startswith(STD_ROBOT + ".") else "baxter"
     if interface == "robot":
-        return StdRobotRRArm(conn, limb, timeout, takeover)
+        return StdRobotRRArm(conn, limb, timeout, takeover, driver_speed_ratio)
     return BaxterRRArm(conn, limb, position_mode_speed, restore_position_speed, set_position_mode)

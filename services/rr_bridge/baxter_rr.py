@@ -99,6 +99,9 @@ class BaxterRRArm:
             log.warning("setControlMode(0): both arms' setpoints reset to their measured poses")
             self.obj.setControlMode(MODE_POSITION)
         self._restore = None
+        # the ratio the arm moves at (the bridge scales its velocity limit by it); left
+        # alone (None): unknown, assumed 1.0 as the ratio the bridge normally sets
+        self.speed_scale = 1.0 if position_mode_speed is None else float(position_mode_speed)
         if position_mode_speed is not None:
             self.obj.setPositionModeSpeed(float(position_mode_speed))  # both arms: server-wide
             self._restore = float(restore_position_speed)

@@ -95,9 +95,13 @@ class Bridge:
         self.endpoint = endpoint or EndpointCore(
             config.robot_id, "bridge", desc, config.rate_hz, config.lease_timeout_s
         )
+        # the arm's own position-mode speed ratio bounds how fast it can follow: the filter
+        # never asks for more (the standard Baxter driver's 0.3, baxter_rr's set ratio)
+        self.speed_scale = float(getattr(arm, "speed_scale", 1.0))
         self.filter = CommandFilter(
-            desc.lower, desc.upper, desc.velocity_limit, config.rate_hz, config.watchdog_timeout_s
-        )
+            desc.lower, desc.upper, desc.velocity_limit * self.speed_scale, config.rate_hz,
+            config.watchdog_timeout_s,
+        )  # fmt: skip
         start = getattr(arm, "initial_setpoint", None)
         # hold the setpoint the arm had (else where it is): never jump at connect
         self.filter.reset(arm.read().position if start is None else start)

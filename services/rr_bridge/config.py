@@ -33,6 +33,12 @@ class BridgeConfig:
     # ...and sets this on exit, since the server cannot report the ratio it had: Baxter's
     # own default (baxter_interface limb.py `set_joint_position_speed`: 0.3).
     restore_position_speed: float = 0.3
+    # The standard-robot path: the position-mode speed ratio the arm really moves at.
+    # BaxterRobotRaconteurDriver (BaxterRobot.cs) selects POSITION_MODE and never sets it,
+    # and Robot Raconteur cannot read it: Baxter's default 0.3, or what a baxter_rr bridge
+    # left latched (1.0). The safety filter's velocity limit is scaled by it, so the setpoints
+    # the bridge reports as applied are ones the arm can follow, and robot/info says so.
+    driver_speed_ratio: float = 0.3
     # Call baxter_rr_bridge's setControlMode(0) at connect. Off: the server starts in
     # position mode, and the call resets BOTH arms' setpoints to their measured poses.
     set_position_mode: bool = False

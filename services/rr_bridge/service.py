@@ -58,7 +58,8 @@ class BridgeBackend:
         self.bridge, self.config = bridge, config
 
     def info_parameters(self) -> dict:
-        return {"ticks": self.bridge.tick_count, "stale_samples": self.bridge.stale_count}
+        return {"ticks": self.bridge.tick_count, "stale_samples": self.bridge.stale_count,
+                "velocity_scale": self.bridge.speed_scale}  # fmt: skip
 
     def info(self, _req: InfoRequest) -> RobotInfo:
         b = self.bridge

@@ -27,7 +27,11 @@ robotraconteur_abstract_robot expect (e.g. BaxterRobotRaconteurDriver):
   `recover()` re-enters position_command once they clear.
 - On close the robot is put back in `halt`. The speed ratio is read at connect and reported
   (RobotInfo parameters "speed_ratio"), never changed: it does not scale
-  `position_command` on these drivers.
+  `position_command` on these drivers. What does is Baxter's own position-mode speed ratio,
+  which BaxterRobot.cs never sets and RR cannot read: the bridge is told it
+  (`driver_speed_ratio`, default Baxter's 0.3), reports it ("position_mode_speed") and
+  scales its velocity limit by it (`speed_scale`), so it never asks for more than the arm
+  follows.
 """
 
 from __future__ import annotations
@@ -68,9 +72,12 @@ class _Busy(ArmMismatch):
 class StdRobotRRArm:
     def __init__(
         self, conn: RRConnection, limb: str = "left", timeout: float = 10.0,
-        takeover: bool = False,
+        takeover: bool = False, driver_speed_ratio: float = 0.3,
     ):  # fmt: skip
         self.conn = conn
+        # the arm's real position-mode speed (not readable: BridgeConfig.driver_speed_ratio);
+        # the bridge scales its velocity limit by it
+        self.speed_scale = float(driver_speed_ratio)
         node, obj = conn.node, conn.obj
         try:
             consts = node.GetConstants(STD_ROBOT, obj)
@@ -127,8 +134,11 @@ class StdRobotRRArm:
              "speed_ratio": self._speed_ratio,
              # BaxterRobot.cs selects POSITION_MODE and never sets its speed: the arm moves at
              # Baxter's own position-mode ratio (default 0.3, latched), which RR cannot read;
-             # speed_ratio above does not scale position_command
-             "position_mode_speed": "the driver's own (not readable; Baxter's default 0.3)"},
+             # speed_ratio above does not scale position_command. The bridge honours the one
+             # it is told (--driver-speed-ratio): its velocity limit is scaled by it
+             "position_mode_speed": self.speed_scale,
+             "position_mode_speed_source": "--driver-speed-ratio (BaxterRobot.cs never sets "
+             "it, Robot Raconteur cannot read it; Baxter's default 0.3)"},
         )  # fmt: skip
         log.info(
             "connected to %s (%s, %s limb = joints %s of %d, other joints held: %s)",
