@@ -94,3 +94,81 @@ def test_a_lockstep_study_keeps_the_methods_done_when_inference_dies(tmp_path) -
     assert "done: baseline, linear" in str(err.value)
     save_study(partial, tmp_path)
     assert load_study(tmp_path, "sinusoid_partial") is not None
+
+
+FAULT = "robot 'partial' faulted: robot reports an e-stop (state flags 0x4); it refuses commands"
+
+
+def _faulted(run: RealtimeRun) -> RealtimeRun:
+    run.ended, run.fault = teleop_run.FAULTED, FAULT
+    return run
+
+
+@pytest.mark.parametrize("where", ["compensated", "baseline"])
+def test_a_teleop_study_the_robot_faulted_in_keeps_the_compensated_run(
+    zenoh_router, tmp_path, monkeypatch, where
+) -> None:
+    """The robot faults during the compensated run (its ticks up to there are the run), or
+    during the baseline replay: the study stops in one line with the robot's reason, no
+    further replay runs, and the compensated run is saved as teleop_partial."""
+    replays: list[str] = []
+
+    def replay(*_a, **_k) -> RealtimeRun:
+        replays.append("baseline")
+        return _faulted(_compensated(30))
+
+    compensated = _faulted(_compensated(80)) if where == "compensated" else _compensated()
+    monkeypatch.setattr(teleop_run, "stream_lookahead", lambda env: 24)
+    monkeypatch.setattr(teleop_run, "robot_mode", lambda env: True)
+    monkeypatch.setattr(teleop_run, "settle", lambda env, q0: None)
+    monkeypatch.setattr(teleop_run, "inference_gone", lambda env: None)
+    monkeypatch.setattr(teleop_run, "_probed_compensated_run", lambda *a, **k: compensated)
+    monkeypatch.setattr(teleop_run, "run_baseline_replay", replay)
+    monkeypatch.setattr("services.coordinator.cli.experiments.console.print", lambda *a: None)
+    ctx = SimpleNamespace(paths=SimpleNamespace(studies=tmp_path / "studies"), rt_priority=0)
+    with Node(zenoh_router.settings, robot="partial", service="coordinator") as node:
+        robot = SimpleNamespace(robot="partial", reset=lambda q: None)
+        env = Live(node, None, robot, None)  # type: ignore[arg-type]
+        with pytest.raises(StudyInterrupted) as err:
+            run_named_study(ctx, env, "teleop", _config(0.4, "", 0, 0), {"models": "m"})
+    assert replays == ([] if where == "compensated" else ["baseline"])  # none after the fault
+    text = str(err.value)
+    assert "\n" not in text and "faulted: robot reports an e-stop" in text and PARTIAL_STUDY in text
+    saved = load_study(tmp_path / "studies", PARTIAL_STUDY)
+    ticks = 80 if where == "compensated" else 120
+    assert saved is not None and list(saved.runs) == ["brnn_realtime"]
+    assert len(saved.desired) == ticks and "faulted" in saved.provenance["partial"]
+
+
+@pytest.mark.parametrize("where", ["drive", "replay"])
+def test_a_live_drive_the_robot_faulted_in_is_saved_with_one_line(tmp_path, monkeypatch, where):
+    """Live teleop: a fault during the drive ends it (no replays); one during the baseline
+    replay ends the replays (the linear one is not started). Either way one line says why,
+    and what was recorded is saved (.npz, table, figure)."""
+    from services.coordinator.cli import experiments as cli_exp
+
+    drive = _faulted(_compensated(90)) if where == "drive" else _compensated()
+    replays: list[str] = []
+
+    def replay(*_a, feedforward=None, **_k) -> RealtimeRun:
+        replays.append("linear" if feedforward is not None else "baseline")
+        return _faulted(_compensated(50))
+
+    monkeypatch.setattr(teleop_run, "stream_lookahead", lambda env: 24)
+    monkeypatch.setattr(teleop_run, "settle", lambda env, q0: None)
+    monkeypatch.setattr(teleop_run, "run_compensated", lambda *a, **k: drive)
+    monkeypatch.setattr(teleop_run, "run_baseline_replay", replay)
+    lines: list[str] = []
+    monkeypatch.setattr(cli_exp.console, "print", lambda *a, **k: lines.append(str(a[0])))
+    inference = SimpleNamespace(info=lambda: SimpleNamespace(models={"linear": {}}),
+                                filter=lambda q, model: SimpleNamespace(feedforward=q))  # fmt: skip
+    env = SimpleNamespace(robot=SimpleNamespace(reset=lambda q: None), inference=inference)
+    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    out, runs, meta = cli_exp._record_live(cli, env, 60.0, True, True, 0.4)
+    assert replays == ([] if where == "drive" else ["baseline"])
+    said = [x for x in lines if FAULT in x]
+    assert len(said) == 1 and "\n" not in said[0], lines
+    cli_exp._save_live(out, runs, meta)
+    saved = np.load(out.with_suffix(".npz"))
+    assert len(saved["actual"]) == (90 if where == "drive" else 120)
+    assert out.with_suffix(".md").exists() and out.with_suffix(".json").exists()
