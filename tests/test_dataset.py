@@ -14,6 +14,7 @@ import pytest
 from services.coordinator.runs.collect import Deadline, collect
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
+from shared.robot import RobotFaulted
 from shared.robot_description import load_arm
 
 ARM = load_arm()
@@ -136,6 +137,40 @@ def test_failing_endpoint_is_retired_and_its_work_retried_elsewhere(tmp_path) ->
     assert "broken" in report.retired and report.failed == []
     assert report.failures and all(f.endpoint == "broken" for f in report.failures)
     assert report.per_endpoint["good"] == 12
+    _check_complete(ds, q_d)
+
+
+class Faulting(FakeRobot):
+    """A robot that faults (an e-stop) after `fail_after` trajectories: RobotFaulted."""
+
+    def __init__(self, robot: str, fail_after: int):
+        super().__init__(
+            robot, fail_after, lambda _m: RobotFaulted(robot, "robot reports an e-stop")
+        )
+
+
+def test_a_faulted_robot_is_retired_at_once_and_the_others_finish(tmp_path) -> None:
+    """One robot faults: retired at its first refusal (no retry on it), its trajectory goes
+    back on the queue uncounted and the healthy robot collects everything."""
+    ds, q_d = _create(tmp_path / "ds")
+    faulted, good = Faulting("a", fail_after=1), FakeRobot("b")
+    report = collect(ds, q_d, [faulted, good], progress=False)
+    assert report.retired == ["a"] and report.failed == [] and report.failures == []
+    assert len(faulted.calls) == 2 and "e-stop" in report.faults["a"]
+    assert report.fault_line() == ""  # nothing left to say: the work is done
+    _check_complete(ds, q_d)
+
+
+def test_collect_on_a_faulted_robot_stops_in_one_line_keeping_what_was_written(tmp_path):
+    ds, q_d = _create(tmp_path / "ds")
+    report = collect(ds, q_d, [Faulting("baxter", fail_after=3)], progress=False)
+    assert len(report.written) == 3 and report.remaining == 9 and report.failures == []
+    line = report.fault_line()
+    assert "\n" not in line and "robot 'baxter' faulted: robot reports an e-stop" in line
+    assert "3 trajectories written by this run are kept" in line and "9 remaining" in line
+    assert sorted(ds.completed()) == sorted(report.written)
+    again = collect(ds, q_d, [FakeRobot("baxter")], progress=False)  # once it is ready
+    assert len(again.written) == 9
     _check_complete(ds, q_d)
 
 
