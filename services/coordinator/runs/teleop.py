@@ -870,11 +870,11 @@ def run_teleop_study(
     try:
         env.robot.reset(arm.home)
         stream, index = compensated.desired_stream, compensated.stream_index
-        runs["baseline"] = _unfaulted(run_baseline_replay(env, stream, gain, lookahead, slack,
+        runs["baseline"] = unfaulted(run_baseline_replay(env, stream, gain, lookahead, slack,
                                                           stream_index=index))  # fmt: skip
         log("teleop: replaying the baseline again (the run-to-run noise floor)")
         env.robot.reset(arm.home)
-        runs[FLOOR_REPEAT] = _unfaulted(
+        runs[FLOOR_REPEAT] = unfaulted(
             run_baseline_replay(env, stream, gain, lookahead, slack, stream_index=index)
         )
         _linear_replay(env, compensated, runs, gain, lookahead, slack, log)
@@ -885,7 +885,7 @@ def run_teleop_study(
     return teleop_study(runs, gain, provenance, STUDIES["teleop"].title)
 
 
-def _unfaulted(run: RealtimeRun) -> RealtimeRun:
+def unfaulted(run: RealtimeRun) -> RealtimeRun:
     """`run`, unless the robot's fault ended it (then FaultedRun with the robot's line)."""
     if run.fault:
         raise FaultedRun(run.fault)
@@ -918,7 +918,7 @@ def _linear_replay(
         log(f"teleop: linear FIR replay skipped: the inference service did not answer ({exc})")
         return
     env.robot.reset(load_arm().home)
-    runs["linear"] = _unfaulted(run_baseline_replay(
+    runs["linear"] = unfaulted(run_baseline_replay(
         env, compensated.desired_stream, gain, lookahead, slack, feedforward=q_f,
         stream_index=compensated.stream_index,
     ))  # fmt: skip

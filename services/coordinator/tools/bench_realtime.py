@@ -31,6 +31,7 @@ from services.coordinator.runs.teleop import (
     settle,
     stream_lookahead,
     teleop_info,
+    unfaulted,
 )
 from shared.realtime import normal_priority
 from shared.robot_description import load_arm
@@ -193,10 +194,10 @@ def bench_realtime(
             before = env.robot.info(refresh=True).parameters
             teleop_before = teleop_info(env).parameters
             t0 = time.monotonic()
-            run = run_compensated(
+            run = unfaulted(run_compensated(  # a faulted robot's phase measures nothing
                 env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
                 twists=twists, rt_priority=rt_priority or None,
-            )  # fmt: skip
+            ))  # fmt: skip
             host = probe.stop()
             out[phase] = analyse(run, twists, lookahead, slack)
             out[phase]["wall_s"] = time.monotonic() - t0

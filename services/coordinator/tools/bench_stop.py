@@ -40,6 +40,7 @@ from services.coordinator.runs.teleop import (
     run_compensated,
     settle,
     stream_lookahead,
+    unfaulted,
 )
 from shared import keys
 from shared.codec import decode
@@ -154,7 +155,7 @@ def bench_stop(
     seen = _TwistTimes(env.node.session, env.robot.robot)
     log(f"bench stop: {releases} releases + {spaces} Space presses, {script.duration_s:.0f} s")
     try:
-        run = run_compensated(env, script, gain, lookahead, log=log, slack=slack)
+        run = unfaulted(run_compensated(env, script, gain, lookahead, log=log, slack=slack))
     finally:
         states.close()
         seen.close()
