@@ -208,3 +208,18 @@ def test_a_fault_mid_run_stops_the_client_in_one_line_and_loses_nothing(
     r.bridge.stop(code=3)  # exits "stopped while faulted"
     if f.halts:
         assert stop_fake(r.fake)["mode"] == "halt"
+
+
+def test_the_stop_line_is_one_line_on_a_narrow_terminal(monkeypatch):
+    """The CLI's error line (every FlextrackError, RobotFaulted among them) is never wrapped
+    at the terminal's width: one line, whole, as a log or a grep keeps it."""
+    import io
+
+    from rich.console import Console
+
+    from services.coordinator.cli import output
+
+    buf = io.StringIO()
+    monkeypatch.setattr(output, "console", Console(file=buf, width=40))
+    output.error_line(str(RobotFaulted("baxter", "robot reports an e-stop (state flags 0x4)")))
+    assert buf.getvalue().count("\n") == 1 and "holds the arm" in buf.getvalue()

@@ -30,8 +30,9 @@ def print_json(result: object, indent: int | None = None) -> None:
 
 
 def error_line(message: str) -> None:
-    """One clear line on stderr: `error: message`."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    """One clear line on stderr: `error: message` (never wrapped at the terminal's width:
+    one line a log or a grep keeps whole)."""
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
 
 
 def fail(message: str) -> NoReturn:
