@@ -269,11 +269,11 @@ def test_a_faulted_robot_stops_the_run_in_one_line_naming_why() -> None:
     in one line, instead of recording an arm that no longer moves."""
     from types import SimpleNamespace
 
-    from services.coordinator.clients.robot import CommandRefused
+    from shared.robot import RobotFaulted
 
     info = SimpleNamespace(parameters={"fault": "robot reports an e-stop (state flags 0x4)"})
     robot = SimpleNamespace(robot="baxter", client="me", info=lambda refresh=False: info)
     teleop_run.check_commander("me", robot, 1, faulted=False)  # healthy: nothing
-    with pytest.raises(CommandRefused) as err:
+    with pytest.raises(RobotFaulted) as err:
         teleop_run.check_commander("me", robot, 1, faulted=True)
     assert "faulted: robot reports an e-stop" in str(err.value) and "\n" not in str(err.value)

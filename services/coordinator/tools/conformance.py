@@ -145,8 +145,7 @@ def run_conformance(
             results.append(_lease_point(session, robot, recorder, first, second, hold, cfg))
             results.append(_halt_on_close_point(recorder, second, hold, cfg))
             last = Commander(session, robot, cfg.rate_hz, name="check-robot-3")
-            results.append(_stale_point(session, robot, recorder, last, cfg, drill, J))
-            results.append(_estop_point(session, robot, info, recorder, last, cfg, drill))
+            results += _drill_points(session, robot, info, recorder, last, cfg, drill)
     finally:
         # leave the arm where the check found it (at its reset pose), then let go
         last = next((c for c in (first, second, last) if c is not None and c.token), first)
@@ -774,6 +773,17 @@ def _fault_reason(session: zenoh.Session, robot: str, cfg: ConformanceConfig) ->
     except (NoReply, RemoteError, DecodeError):
         return ""
     return str(info.parameters.get("fault", ""))
+
+
+def _drill_points(
+    session: zenoh.Session, robot: str, info: RobotInfo, rec: StateRecorder, cmd: Commander,
+    cfg: ConformanceConfig, drill: Drill | None,
+) -> list[CheckResult]:  # fmt: skip
+    """The points that need the robot to fail on request: stale first (it clears), then the
+    e-stop (a fault the endpoint may latch until it restarts)."""
+    J = len(info.joint_names)
+    return [_stale_point(session, robot, rec, cmd, cfg, drill, J),
+            _estop_point(session, robot, info, rec, cmd, cfg, drill)]  # fmt: skip
 
 
 NOT_DRILLED = "not drilled (flextrack check-robot --drill asks you to make the robot fail)"
