@@ -72,6 +72,7 @@ def _kill(r: BridgedRobot) -> None:
 FAULTS = {
     "link_drop": Fault("baxter_rr.py", (), _kill, "link to the robot lost"),
     "silent_drop": Fault("std_robot_rr.py", STD, _signal(signal.SIGSTOP), "link is silent"),
+    "frozen_server": Fault("baxter_rr.py", (), _signal(signal.SIGSTOP), "deadline"),
     "estop": Fault("std_robot_rr.py", STD, _signal(signal.SIGUSR1), "e-stop", halts=True),
     "estop_unreported": Fault("baxter_rr.py", (), _signal(signal.SIGUSR1), "e-stopped"),
     "stale_timestamp": Fault(
