@@ -74,6 +74,10 @@ FAULTS = {
     "silent_drop": Fault("std_robot_rr.py", STD, _signal(signal.SIGSTOP), "link is silent"),
     "frozen_server": Fault("baxter_rr.py", (), _signal(signal.SIGSTOP), "deadline"),
     "estop": Fault("std_robot_rr.py", STD, _signal(signal.SIGUSR1), "e-stop", halts=True),
+    "disable": Fault("std_robot_rr.py", STD, _signal(signal.SIGALRM), "not enabled", halts=True),
+    "comm_failure": Fault(
+        "std_robot_rr.py", STD, _signal(signal.SIGWINCH), "communication_failure", halts=True
+    ),
     "estop_unreported": Fault("baxter_rr.py", (), _signal(signal.SIGUSR1), "e-stopped"),
     "stale_timestamp": Fault(
         "std_robot_rr.py", STD, _signal(signal.SIGHUP), "timestamp", halts=True

@@ -492,6 +492,26 @@ def test_std_robot_estop_faults_and_re_enable_resumes_where_the_arm_is(faulty):
 
 
 @pytest.mark.integration
+def test_std_robot_disable_and_communication_failure_fault_and_clear(faulty):
+    """The operator disables the arm (SIGALRM: limp, invalid_state), later re-enables it; the
+    driver loses the robot (SIGWINCH: communication_failure, empty joint arrays), later has
+    it back. Each faults with its own reason (never "link lost") and clears holding where
+    the arm is."""
+    r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
+    for sig, reason in ((signal.SIGALRM, "not enabled"), (signal.SIGWINCH, "communication")):
+        r.wait_flag(FLAG_FAULT, present=False)
+        r.signal(sig)
+        r.wait_flag(FLAG_FAULT)
+        assert reason in r.info().parameters["fault"], r.info().parameters["fault"]
+        assert reason in _refused_step(r).message
+        r.signal(sig)  # re-enabled / the robot back
+        state = r.wait_flag(FLAG_FAULT, present=False)
+        assert np.max(np.abs(state.applied - state.position)) < 0.05
+    r.bridge.stop()
+    assert stop_fake(r.fake)["mode"] == "halt"
+
+
+@pytest.mark.integration
 def test_std_robot_state_stale_by_its_own_timestamp(faulty):
     """ROS down behind the driver: the seqno counts on, the timestamp stops; the bridge
     faults on the timestamp and recovers when it moves again."""

@@ -122,6 +122,8 @@ class StdRobotRRArm:
             self._release()
             conn.fail(f"standard robot setup failed: {exc}")
         self.initial_setpoint = self._hold[self._index].copy()
+        self._n = n  # joints the driver serves
+        self._q = np.asarray(state.joint_position, dtype=float)[self._index]  # the last read
         self._seqno, self._state_seqno, self._last_seqno = 0, 0, None
         self._flags = flags
         self._stale = StaleWatch()  # the robot's own timestamp `ts` (shared/robot_endpoint.py)
@@ -222,9 +224,14 @@ class StdRobotRRArm:
         fresh = seqno != self._last_seqno and moved
         self._last_seqno = self._state_seqno = seqno
         self._mode_now = int(state.command_mode)
-        q = np.asarray(state.joint_position, dtype=float)[self._index]
-        qd = np.asarray(state.joint_velocity, dtype=float)[self._index]
-        return Sample(q.copy(), qd.copy(), fresh, self._fault(state) or stale)
+        fault = self._fault(state) or stale
+        q_all = np.asarray(state.joint_position, dtype=float)
+        qd_all = np.asarray(state.joint_velocity, dtype=float)
+        if q_all.shape != (self._n,) or qd_all.shape != (self._n,):  # the driver lost the robot
+            why = f"robot_state carries {q_all.size} joint values, not {self._n}"
+            return Sample(self._q.copy(), np.zeros_like(self._q), False, fault or why)
+        self._q = q_all[self._index]
+        return Sample(self._q.copy(), qd_all[self._index].copy(), fresh, fault)
 
     def hold(self, position: np.ndarray) -> None:
         """Faulted: command `position` while the robot still takes commands."""

@@ -30,6 +30,10 @@ Failing like the real ones:
   selects it, as the driver);
 - SIGHUP: ROS stops behind the driver (toggles): the seqno keeps counting every 10 ms, but
   the joint sample and `ts` stay frozen, and `communication_failure` is NOT set;
+- SIGALRM: the operator disables the arm (toggles; again: re-enabled): not enabled, mode
+  `invalid_state`, the joints go limp and sag; back to `halt` only when a client selects it;
+- SIGWINCH: the driver loses the robot (toggles): `communication_failure` set and the joint
+  arrays empty (the bridge once said "robot_state has 0 joints");
 - SIGSTOP / SIGKILL from the test: a silent link drop / a dead server.
 """
 
@@ -133,6 +137,8 @@ class FakeStdRobot:
         self.robot_state = self.position_command = None  # wires: set by RR before init
         self.empty_command = empty_command
         self.estop = False
+        self.limp = False  # disabled by the operator (SIGALRM): the joints sag
+        self.lost = False  # the driver lost the robot (SIGWINCH): communication_failure
         self.frozen = False  # ROS down behind the driver: the joint sample stops
         self.ts_us = int(time.monotonic() * 1e6)
         self.stats["estops"] = 0
@@ -215,7 +221,7 @@ class FakeStdRobot:
                 self._accept(got[1], got[3])
             if not self.frozen:
                 a = 1.0 - np.exp(-0.01 / self.tau)
-                goal = self.q - 10 * self.sag if self.estop else self.cmd - self.sag
+                goal = self.q - 10 * self.sag if self.estop or self.limp else self.cmd - self.sag
                 q_new = self.q + a * (goal - self.q)
                 self.qd, self.q = (q_new - self.q) / 0.01, q_new
                 self.ts_us = int(time.monotonic() * 1e6)
@@ -225,9 +231,10 @@ class FakeStdRobot:
             state.command_mode = self._mode
             flags = self.flags["enabled"] | self.flags["ready"] if self.enabled else 0
             flags |= self.flags["estop"] if self.estop else 0
+            flags |= self.flags["communication_failure"] if self.lost else 0
             state.robot_state_flags = flags
-            state.joint_position = self.q.copy()
-            state.joint_velocity = self.qd.copy()
+            state.joint_position = np.zeros(0) if self.lost else self.q.copy()
+            state.joint_velocity = np.zeros(0) if self.lost else self.qd.copy()
             state.joint_position_command = np.zeros(0) if self.empty_command else self.cmd.copy()
         self.state_out.OutValue = state
 
@@ -243,6 +250,13 @@ class FakeStdRobot:
             self.estop = on
             self.enabled = not on
             self.stats["estops"] += on
+            if on:
+                self._mode = self.modes["invalid_state"]
+
+    def set_disabled(self, on: bool) -> None:
+        """The operator disables the arm (limp, invalid_state), or enables it again."""
+        with self.lock:
+            self.limp, self.enabled = on, not on
             if on:
                 self._mode = self.modes["invalid_state"]
 
@@ -306,6 +320,8 @@ def main() -> None:
         signal.signal(signal.SIGUSR1, lambda *_: robot.set_estop(True))
         signal.signal(signal.SIGUSR2, lambda *_: robot.set_estop(False))
         signal.signal(signal.SIGHUP, lambda *_: setattr(robot, "frozen", not robot.frozen))
+        signal.signal(signal.SIGALRM, lambda *_: robot.set_disabled(not robot.limp))
+        signal.signal(signal.SIGWINCH, lambda *_: setattr(robot, "lost", not robot.lost))
         node.RegisterService("robot", f"{ROBOT}.Robot", robot)
         port = setup.tcp_transport.GetListenPort()
         print(f"ready rr+tcp://127.0.0.1:{port}?service=robot", flush=True)
