@@ -167,7 +167,7 @@ def test_collect_on_a_faulted_robot_stops_in_one_line_keeping_what_was_written(t
     assert len(report.written) == 3 and report.remaining == 9 and report.failures == []
     line = report.fault_line()
     assert "\n" not in line and "robot 'baxter' faulted: robot reports an e-stop" in line
-    assert "3 trajectories written by this run are kept" in line and "9 remaining" in line
+    assert "written by this run: 3, kept (3 of 12 on disk, 9 remaining)" in line
     assert sorted(ds.completed()) == sorted(report.written)
     again = collect(ds, q_d, [FakeRobot("baxter")], progress=False)  # once it is ready
     assert len(again.written) == 9

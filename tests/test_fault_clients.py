@@ -196,6 +196,7 @@ def test_a_fault_mid_run_stops_the_client_in_one_line_and_loses_nothing(
     r.wait_flag(FLAG_FAULT, present=False)
     args = (tmp_path, monkeypatch) if client == "study" else (tmp_path,)
     line = CLIENTS[client](r, lambda: f.make(r), *args).strip()
+    print(f"{fault}-{client}: {line}")
     # 3. one line, with the robot's reason
     assert "\n" not in line and "faulted" in line and f.reason in line, line
     # 2. refused with the reason, and robot/info says it

@@ -110,6 +110,7 @@ class Bridge:
         self.lease = self.endpoint.lease  # one commander at a time
         self._latched = False  # a fault only a restart clears (lost link, hold error)
         self._hold_error_ticks = 0
+        self._last_bound = HOLD_ERROR_RAD  # the bound the arm broke (for the fault's reason)
         self._next_recover = -np.inf  # when to try `recover` next (tick time, s)
         self._last_q = self.filter.applied.copy()  # the last measured pose, for fault states
         self._fallback = False  # JointCommand.fallback of the current real-time target
@@ -261,6 +262,7 @@ class Bridge:
         disable, which baxter_rr cannot report): also during a motion, so a collection that
         keeps the bridge busy with trajectories never records an e-stopped arm for long."""
         far = float(np.max(np.abs(q - setpoint))) > bound
+        self._last_bound = bound
         self._hold_error_ticks = self._hold_error_ticks + 1 if far else 0
         if self._hold_error_ticks > HOLD_ERROR_S * self.config.rate_hz:
             self._latched = True
@@ -270,8 +272,9 @@ class Bridge:
     def _hold_error(self, q: np.ndarray) -> str:
         err = float(np.max(np.abs(q - self.filter.applied)))
         return (
-            f"the arm is {err:.2f} rad from the setpoint it holds for more than {HOLD_ERROR_S} s:"
-            " e-stopped or disabled? (re-enable it, then restart the bridge)"
+            f"the arm has been more than {self._last_bound:.2f} rad from its setpoint for "
+            f"{HOLD_ERROR_S} s (now {err:.2f} rad): e-stopped or disabled? (re-enable it, then "
+            "restart the bridge)"
         )
 
     def _recovered(self, sample: Sample, t: float) -> bool:

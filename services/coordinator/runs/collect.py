@@ -154,8 +154,8 @@ class CollectReport:
         if not self.faults or not self.remaining:
             return ""
         return (
-            f"collect stopped: {'; '.join(self.faults.values())}. The {len(self.written)} "
-            f"trajectories written by this run are kept ({self.skipped + len(self.written)} of "
+            f"collect stopped: {'; '.join(self.faults.values())}. Trajectories written by "
+            f"this run: {len(self.written)}, kept ({self.skipped + len(self.written)} of "
             f"{self.total} on disk, {self.remaining} remaining): rerun the same command once "
             "the robot is ready"
         )
