@@ -41,6 +41,7 @@ REPO = Path(__file__).resolve().parents[1]
 ARM = load_arm()
 LOOSE = ConformanceConfig(rate_tolerance=0.5)
 DRILL = ConformanceConfig(rate_tolerance=0.5, drill_wait_s=5.0)
+SHORT_DRILL = ConformanceConfig(rate_tolerance=0.5, drill_wait_s=2.0)  # a fault never shows
 IDENTITY = ArmIdentity(ARM, "test")
 ARMS = (ARM, load_arm(limb="right"))
 
@@ -177,7 +178,7 @@ def test_check_robot_catches_missing_watchdog_and_clamping(router_endpoint):
         try:
             with open_session(settings) as s:
                 results = run_conformance(
-                    s, "unsafe", ARM, DRILL, lambda step: _lag_drill(arm, step)
+                    s, "unsafe", ARM, SHORT_DRILL, lambda step: _lag_drill(arm, step)
                 )
         finally:
             node.stop()
