@@ -126,7 +126,7 @@ def test_emulator_passes_the_fault_drills(router_endpoint, tmp_path):
     with open(tmp_path / "emulator.log", "w") as log:
         emulator = subprocess.Popen(
             [sys.executable, "-m", "services.robot_emulator", "--robot", "drill",
-             "--connect", router_endpoint],
+             "--connect", router_endpoint, "--emulate-faults"],
             cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
     signals = {"stale": signal.SIGHUP, "resume": signal.SIGHUP, "estop": signal.SIGUSR1,

@@ -11,9 +11,10 @@
 Modes, endpoints and the safety layer are described in services/robot_emulator/service.py;
 every model parameter is in services/robot_emulator/config.py and is reported by the
 info queryable. Stop with Ctrl-C (SIGINT) or SIGTERM: the session is closed cleanly.
-A real arm's faults on request (`flextrack check-robot --drill`, tests): SIGUSR1 e-stops it
-(every command refused with the reason, the arm holds), SIGUSR2 releases it, SIGHUP freezes
-its sensor (the endpoint faults on the stale state) and unfreezes it.
+With `--emulate-faults`, a real arm's faults on request (`flextrack check-robot --drill`,
+tests): SIGUSR1 e-stops it (every command refused with the reason, the arm holds), SIGUSR2
+releases it, SIGHUP freezes its sensor (the endpoint faults on the stale state) and
+unfreezes it. Without it these signals keep their default (they end the process).
 """
 
 from __future__ import annotations
@@ -59,6 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="SCHED_FIFO priority 1-99 (lockstep requests run normal)",
     )
+    parser.add_argument(
+        "--emulate-faults", action="store_true",
+        help="fail like a real arm on signals (check-robot --drill): SIGUSR1 e-stop, SIGUSR2 "
+        "release, SIGHUP freeze/unfreeze the sensor",
+    )  # fmt: skip
     add_zenoh_arguments(parser)
     return parser
 
@@ -100,7 +106,8 @@ def main(argv: list[str] | None = None) -> None:
         core = EmulatorCore(sim)
         with Node(settings, config.robot_id, "robot_emulator", args.instance) as node:
             node.install_signal_handlers()
-            emulate_faults(core)
+            if args.emulate_faults:
+                emulate_faults(core)
             service = EmulatorService(core, node)
             log.info(
                 "robot_emulator %s/%s ready: plant %s, %.0f Hz physics, %.0f Hz commands",

@@ -204,9 +204,9 @@ def check_robot(
 
     With --drill, at the end, it asks you (on stderr) to stop the robot's state (pause its
     driver, pull its network cable), then to let it flow again, then to press the e-stop,
-    then to release it and re-enable the arm; it waits for each (up to 30 s). The emulator
-    takes these as signals: kill -HUP (freeze / unfreeze its sensor), -USR1 / -USR2 (e-stop /
-    release)."""
+    then to release it and re-enable the arm; it waits for each (up to 30 s). An emulator
+    started with --emulate-faults takes these as signals: kill -HUP (freeze / unfreeze its
+    sensor), -USR1 / -USR2 (e-stop / release)."""
     from services.coordinator.tools.conformance import (
         ConformanceConfig,
         results_json,
@@ -239,7 +239,7 @@ def check_robot(
 
 DRILLS = {
     "stale": "make the robot's state stop now: pause its driver (kill -STOP) or pull its "
-    "network cable (the emulator: kill -HUP)",
+    "network cable (an emulator with --emulate-faults: kill -HUP)",
     "resume": "let the robot's state flow again (kill -CONT, the cable back; the emulator: "
     "kill -HUP again)",
     "estop": "press the e-stop now (the emulator: kill -USR1)",
