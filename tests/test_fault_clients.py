@@ -78,6 +78,7 @@ FAULTS = {
     "comm_failure": Fault(
         "std_robot_rr.py", STD, _signal(signal.SIGWINCH), "communication_failure", halts=True
     ),
+    "error_flag": Fault("std_robot_rr.py", STD, _signal(signal.SIGPWR), "error", halts=True),
     "estop_unreported": Fault("baxter_rr.py", (), _signal(signal.SIGUSR1), "e-stopped"),
     "stale_timestamp": Fault(
         "std_robot_rr.py", STD, _signal(signal.SIGHUP), "timestamp", halts=True

@@ -492,13 +492,15 @@ def test_std_robot_estop_faults_and_re_enable_resumes_where_the_arm_is(faulty):
 
 
 @pytest.mark.integration
-def test_std_robot_disable_and_communication_failure_fault_and_clear(faulty):
+def test_std_robot_disable_communication_failure_and_error_fault_and_clear(faulty):
     """The operator disables the arm (SIGALRM: limp, invalid_state), later re-enables it; the
     driver loses the robot (SIGWINCH: communication_failure, empty joint arrays), later has
-    it back. Each faults with its own reason (never "link lost") and clears holding where
-    the arm is."""
+    it back; the robot reports an error (SIGPWR), later not. Each faults with its own reason
+    (never "link lost") and clears holding where the arm is."""
     r = faulty("std_robot_rr.py", ("--robot", "baxter-left")).up()
-    for sig, reason in ((signal.SIGALRM, "not enabled"), (signal.SIGWINCH, "communication")):
+    faults = ((signal.SIGALRM, "not enabled"), (signal.SIGWINCH, "communication"),
+              (signal.SIGPWR, "reports an error"))  # fmt: skip
+    for sig, reason in faults:
         r.wait_flag(FLAG_FAULT, present=False)
         r.signal(sig)
         r.wait_flag(FLAG_FAULT)

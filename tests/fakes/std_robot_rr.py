@@ -34,6 +34,7 @@ Failing like the real ones:
   `invalid_state`, the joints go limp and sag; back to `halt` only when a client selects it;
 - SIGWINCH: the driver loses the robot (toggles): `communication_failure` set and the joint
   arrays empty (the bridge once said "robot_state has 0 joints");
+- SIGPWR: the robot reports an `error` (toggles; the joints hold);
 - SIGSTOP / SIGKILL from the test: a silent link drop / a dead server.
 """
 
@@ -139,6 +140,7 @@ class FakeStdRobot:
         self.estop = False
         self.limp = False  # disabled by the operator (SIGALRM): the joints sag
         self.lost = False  # the driver lost the robot (SIGWINCH): communication_failure
+        self.error = False  # the robot reports an error (SIGPWR)
         self.frozen = False  # ROS down behind the driver: the joint sample stops
         self.ts_us = int(time.monotonic() * 1e6)
         self.stats["estops"] = 0
@@ -232,6 +234,7 @@ class FakeStdRobot:
             flags = self.flags["enabled"] | self.flags["ready"] if self.enabled else 0
             flags |= self.flags["estop"] if self.estop else 0
             flags |= self.flags["communication_failure"] if self.lost else 0
+            flags |= self.flags["error"] if self.error else 0
             state.robot_state_flags = flags
             state.joint_position = np.zeros(0) if self.lost else self.q.copy()
             state.joint_velocity = np.zeros(0) if self.lost else self.qd.copy()
@@ -322,6 +325,7 @@ def main() -> None:
         signal.signal(signal.SIGHUP, lambda *_: setattr(robot, "frozen", not robot.frozen))
         signal.signal(signal.SIGALRM, lambda *_: robot.set_disabled(not robot.limp))
         signal.signal(signal.SIGWINCH, lambda *_: setattr(robot, "lost", not robot.lost))
+        signal.signal(signal.SIGPWR, lambda *_: setattr(robot, "error", not robot.error))
         node.RegisterService("robot", f"{ROBOT}.Robot", robot)
         port = setup.tcp_transport.GetListenPort()
         print(f"ready rr+tcp://127.0.0.1:{port}?service=robot", flush=True)
