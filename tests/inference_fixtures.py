@@ -74,12 +74,20 @@ def smooth_trajectory(rng: np.random.Generator, N: int, J: int = 7, amp: float =
     return amp * q * env[:, None] / 3 + rng.uniform(-0.3, 0.3, J)
 
 
-def random_model(kind: str, window: int = 10, hidden: int = 8, layers: int = 2, seed: int = 0):
+def random_model(
+    kind: str,
+    window: int = 10,
+    hidden: int = 8,
+    layers: int = 2,
+    seed: int = 0,
+    memory_s: tuple[float, ...] = (),
+):
     """A randomly initialised model of the real class (ForwardGRU / InverseBiGRU), its output
     head and linear skip randomised too (models start them at zero, i.e. at "output = anchor
-    sample")."""
+    sample"); `memory_s`: its slow-past channels."""
     torch.manual_seed(seed)
-    cfg = ModelConfig(kind, 7, window, hidden=hidden, layers=layers, dropout=0.0)
+    cfg = ModelConfig(kind, 7, window, hidden=hidden, layers=layers, dropout=0.0,
+                      memory_s=memory_s)  # fmt: skip
     model = build_model(cfg)
     with torch.no_grad():
         for p in model.head.parameters():

@@ -16,6 +16,7 @@ from services.inference.gauss_newton import WindowJacobian, solve
 from services.inference.ilc import (
     IlcConfig,
     error_weights,
+    memory_of,
     model_gradient,
     predict,
     rest_windows,
@@ -28,12 +29,15 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 def _jacobian(model, u: np.ndarray, stride: int) -> WindowJacobian:
     u_t = torch.as_tensor(u, dtype=next(model.parameters()).dtype)
     with torch.no_grad():
-        windows = rest_windows(u_t, u_t[0], model.config.window)
-    return WindowJacobian.at(model, windows, stride)
+        windows = rest_windows(u_t, u_t[0], model.config.window, memory_of(model))
+    return WindowJacobian.at(model, windows, stride, memory=memory_of(model))
 
 
-def test_exact_jacobian_products_match_finite_differences_and_the_adjoint():
-    model = copy.deepcopy(random_model("forward", window=8, hidden=6, seed=1)).double()
+# slow-past channels of 0.05 and 0.2 s (5 and 20 samples at 100 Hz): longer than the window
+@pytest.mark.parametrize("memory_s", [(), (0.05, 0.2)])
+def test_exact_jacobian_products_match_finite_differences_and_the_adjoint(memory_s):
+    model = random_model("forward", window=8, hidden=6, seed=1, memory_s=memory_s)
+    model = copy.deepcopy(model).double()
     rng = np.random.default_rng(1)
     u = traj(rng, 45)
     jac = _jacobian(model, u, stride=1)  # a knot at every row: no interpolation
@@ -67,8 +71,10 @@ def test_interpolated_jacobian_is_close_and_its_transpose_exact(N):
         assert rel < 1e-12  # a knot at both rows: exact
 
 
-def test_solve_matches_the_dense_damped_least_squares_solution():
-    model = copy.deepcopy(random_model("forward", window=6, hidden=5, seed=3)).double()
+@pytest.mark.parametrize("memory_s", [(), (0.1,)])
+def test_solve_matches_the_dense_damped_least_squares_solution(memory_s):
+    model = random_model("forward", window=6, hidden=5, seed=3, memory_s=memory_s)
+    model = copy.deepcopy(model).double()
     rng = np.random.default_rng(3)
     N, J = 20, 7
     u = traj(rng, N)
@@ -98,4 +104,19 @@ def test_gauss_newton_ilc_reaches_the_exact_reference_with_few_model_passes():
     assert fast.gradient_passes == 0 and fast.jacobians >= 1
     assert fast.forward_passes + 2 * fast.jacobians < ref.gradient_passes / 3
     y = predict(model, fast.u, rest=q_d[0])  # the reported error is the model's
+    assert np.linalg.norm(y - q_d) == pytest.approx(fast.error_history[-1], rel=1e-3)
+
+
+def test_gauss_newton_ilc_with_slow_past_channels_matches_the_exact_adjoint():
+    """A forward GRU with slow-past channels: the Gauss-Newton steps (Jacobian through the
+    averages) reach at least what 40 exact-adjoint iterations reach, in far fewer passes."""
+    model = copy.deepcopy(random_model("forward", window=8, hidden=6, seed=5, memory_s=(0.1, 0.4)))
+    model = model.double()
+    q_d = traj(np.random.default_rng(5), 150, amp=0.2)
+    ref = run_ilc(model, q_d, config=IlcConfig(adjoint="exact", max_iterations=40,
+                                               tolerance=1e-5, floor=0.0))  # fmt: skip
+    fast = run_ilc(model, q_d, config=IlcConfig(jacobian_stride=5, floor=0.0))
+    assert np.all(np.diff(fast.error_history) < 0), fast.reason
+    assert fast.error_history[-1] < 1.05 * ref.error_history[-1], (fast.reason, ref.reason)
+    y = predict(model, fast.u, rest=q_d[0])
     assert np.linalg.norm(y - q_d) == pytest.approx(fast.error_history[-1], rel=1e-3)

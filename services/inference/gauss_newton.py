@@ -36,13 +36,14 @@ from torch import Tensor
 
 
 def window_jacobians(model: torch.nn.Module, windows: Tensor, chunk: int = 256) -> Tensor:
-    """A (M, J, T J): A[m, i] = d y_i / d windows[m] (flattened T x J, time-major) for the
-    windows (M, T, J) rad, in the windows' dtype. One forward pass per chunk and J backward passes
+    """A (M, J, T D): A[m, i] = d y_i / d windows[m] (flattened T x D, time-major) for the
+    windows (M, T, D) rad, in the windows' dtype. One forward pass per chunk and J backward passes
     through its graph, one per output joint (measured 2.4x faster than one pass over J
     copies of the windows, whose activations outgrow the cache); the model's weights need
     no gradient and are frozen meanwhile."""
-    M, T, J = windows.shape
-    out = windows.new_empty(M, J, T * J)
+    M, T, D = windows.shape  # D: J, or J + K J with the slow-past channels
+    J = int(model.config.joints)
+    out = windows.new_empty(M, J, T * D)
     trainable = [p for p in model.parameters() if p.requires_grad]
     for p in trainable:
         p.requires_grad_(False)
@@ -55,7 +56,7 @@ def window_jacobians(model: torch.nn.Module, windows: Tensor, chunk: int = 256) 
                 cot.zero_()
                 cot[:, j] = 1.0
                 (g,) = torch.autograd.grad(y, w, grad_outputs=cot, retain_graph=j < J - 1)
-                out[i : i + len(w), j] = g.reshape(len(w), T * J)
+                out[i : i + len(w), j] = g.reshape(len(w), T * D)
     finally:
         for p in trainable:
             p.requires_grad_(True)
@@ -69,15 +70,28 @@ class WindowJacobian:
     clamped to N-1; row k * stride + i (0 <= i < stride) interpolates knots k and k+1
     linearly. Columns of A_t that fall before t = 0 (the fixed rest) are ignored."""
 
-    def __init__(self, knots: Tensor, positions: list[int], N: int, stride: int):
+    def __init__(
+        self,
+        knots: Tensor,
+        positions: list[int],
+        N: int,
+        stride: int,
+        memory: Callable[[Tensor], Tensor] | None = None,
+        T: int | None = None,
+    ):
         self.N, self.stride = N, stride
         self.J = J = knots.shape[1]
-        self.T = T = knots.shape[2] // J
+        self.T = T = T or knots.shape[2] // J
+        self.D = D = knots.shape[2] // T  # input columns per sample: J, + K J slow past
         self.K = K = len(positions) - 1  # segments between knots
         self.knots = knots
-        # the same with the taps in reverse (column block k multiplies u(t - k)), for J^T:
+        # With slow-past channels the window holds x = [u, m_1(u), ..] (memory.py): linear
+        # in u, so J v = A x(v) with x(v) the averages of v starting at 0 (the rest does not
+        # move) and J^T r = x^T (A^T r), x^T by autograd through the same linear map.
+        self.memory = memory
+        # the same with the taps in reverse (column block k multiplies x(t - k)), for J^T:
         # its overlap-add is then a view with positive strides (see rmatvec)
-        self._knots_r = knots.view(-1, J, T, J).flip(2).reshape(knots.shape)
+        self._knots_r = knots.view(-1, J, T, D).flip(2).reshape(knots.shape)
         self.rows = K * stride  # rows computed (>= N: the last segment is zero-padded)
         p = torch.tensor(positions, dtype=torch.float64)
         t = torch.arange(K * stride, dtype=torch.float64).view(K, stride)
@@ -87,29 +101,49 @@ class WindowJacobian:
         # traffic, and CG to ~1e-3 needs no more (the Jacobian itself is float32 there)
         self.frac = frac.to(self.dtype)
         # J^T's per-row window gradients, T - 1 zero rows past the end (never written)
-        self._g = knots.new_zeros(self.rows + T - 1, T * J)
+        self._g = knots.new_zeros(self.rows + T - 1, T * D)
 
     @staticmethod
     def at(
-        model: torch.nn.Module, windows: Tensor, stride: int = 25, chunk: int = 512
+        model: torch.nn.Module,
+        windows: Tensor,
+        stride: int = 25,
+        chunk: int = 512,
+        memory: Callable[[Tensor], Tensor] | None = None,
     ) -> WindowJacobian:
-        """The Jacobian at the windows (N, T, J) of one input u (`ilc.rest_windows`)."""
-        N = windows.shape[0]
+        """The Jacobian at the windows (N, T, D) of one input u (`ilc.rest_windows`; `memory`
+        the augmentation those windows were built with, `ilc.memory_of`)."""
+        N, T = windows.shape[0], windows.shape[1]
         K = max(1, math.ceil(N / stride))
         positions = [min(k * stride, N - 1) for k in range(K + 1)]
         return WindowJacobian(window_jacobians(model, windows[positions], chunk), positions,
-                              N, stride)  # fmt: skip
+                              N, stride, memory, T)  # fmt: skip
+
+    def _inputs(self, v: Tensor) -> Tensor:
+        """x(v) (N, D): the window columns' change for an input change v (N, J)."""
+        if self.memory is None:
+            return v
+        return self.memory(torch.cat([v.new_zeros(1, self.J), v]))[1:]
+
+    def _inputs_adjoint(self, g: Tensor) -> Tensor:
+        """x^T g: (N, D) -> (N, J), the adjoint of `_inputs`."""
+        if self.memory is None:
+            return g
+        with torch.enable_grad():
+            v = g.new_zeros(self.N, self.J).requires_grad_(True)
+            (out,) = torch.autograd.grad(self._inputs(v), v, grad_outputs=g)
+        return out
 
     def matvec(self, v: Tensor) -> Tensor:
         """J v: the model's output change (N, J) for an input change v (N, J) (`dtype`)."""
-        T, J, K, s = self.T, self.J, self.K, self.stride
-        v = v.to(self.dtype)
-        # windows of v, zero before t = 0 (the rest does not move) and past the end
-        padded = torch.cat([v.new_zeros(T - 1, J), v, v.new_zeros(self.rows - self.N, J)])
-        w = padded.unfold(0, T, 1).transpose(1, 2).reshape(K, s, T * J)
+        T, D, K, s = self.T, self.D, self.K, self.stride
+        x = self._inputs(v.to(self.dtype))
+        # windows of x, zero before t = 0 (the rest does not move) and past the end
+        padded = torch.cat([x.new_zeros(T - 1, D), x, x.new_zeros(self.rows - self.N, D)])
+        w = padded.unfold(0, T, 1).transpose(1, 2).reshape(K, s, T * D)
         y0 = torch.bmm(w, self.knots[:-1].transpose(1, 2))
         y1 = torch.bmm(w, self.knots[1:].transpose(1, 2))
-        return torch.lerp(y0, y1, self.frac).view(self.rows, J)[: self.N]
+        return torch.lerp(y0, y1, self.frac).view(self.rows, self.J)[: self.N]
 
     def rmatvec(self, r: Tensor) -> Tensor:
         """J^T r: the adjoint, (N, J) -> (N, J) (`dtype`)."""
@@ -118,13 +152,14 @@ class WindowJacobian:
         rb = torch.cat([r, r.new_zeros(self.rows - self.N, J)])
         rb = rb.view(K, s, J)
         g = self._g  # row t, block k: d(r . y_t) / du(t - k)
-        gb = g[: self.rows].view(K, s, T * J)
+        D = self.D
+        gb = g[: self.rows].view(K, s, T * D)
         rf = rb * self.frac
         torch.bmm(rf, self._knots_r[1:], out=gb)
         gb.baddbmm_(rb - rf, self._knots_r[:-1])
         # the adjoint of the windowing, overlap-add: out(t) = sum_k g(t + k, block k), a view
         st = g.stride(0)
-        return g.as_strided((self.N, T, J), (st, st + J, 1)).sum(1)
+        return self._inputs_adjoint(g.as_strided((self.N, T, D), (st, st + D, 1)).sum(1))
 
     def preconditioner(self, mu: float) -> Callable[[Tensor], Tensor]:
         """`circulant_inverse` of `mean_taps` for damping mu (kept for the next step)."""
@@ -135,7 +170,9 @@ class WindowJacobian:
     def mean_taps(self) -> Tensor:
         """h (T, J, J), h[k] = dy_t/du_(t-k) averaged over the knots: the LTI approximation
         along this trajectory, for the preconditioner."""
-        return self._knots_r.mean(0).view(self.J, self.T, self.J).permute(1, 0, 2)
+        # the direct taps only: the slow past's are spread over seconds, not T samples
+        taps = self._knots_r.mean(0).view(self.J, self.T, self.D)[:, :, : self.J]
+        return taps.permute(1, 0, 2)
 
 
 def circulant_inverse(h: Tensor, N: int, mu: float) -> Callable[[Tensor], Tensor]:

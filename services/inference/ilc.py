@@ -60,11 +60,13 @@ from torch import Tensor
 
 from services.inference.gauss_newton import WindowJacobian, solve
 from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
+from services.inference.memory import with_memory_torch
 from services.inference.models import forward_windows
 
 ADJOINTS = ("gauss-newton", "exact", "lti")
 TIME_BUDGET = "time budget"  # IlcResult.reason starts with this when the budget stopped it
 ProgressFn = Callable[[int, float], None]  # (iteration, l2 error in rad)
+Memory = Callable[[Tensor], Tensor] | None  # a trajectory (N, J) -> with its slow past (N, D)
 
 
 @dataclass(frozen=True)
@@ -171,11 +173,22 @@ def _dtype(model: torch.nn.Module) -> torch.dtype:
     return next(model.parameters()).dtype
 
 
-def rest_windows(u: Tensor, rest: Tensor, T: int) -> Tensor:
-    """(N, T, J) causal windows of u (N, J) whose samples before t = 0 are the constant `rest`
+def rest_windows(u: Tensor, rest: Tensor, T: int, memory: Memory = None) -> Tensor:
+    """(N, T, D) causal windows of u (N, J) whose samples before t = 0 are the constant `rest`
     (J,): `models.forward_windows` of [rest, u] without its first row, so row t predicts
-    response row t. Differentiable w.r.t. u only."""
-    return forward_windows(torch.cat([rest[None].to(u.dtype), u]), T)[1:]
+    response row t. With `memory` (the model's `memory_of`), each sample carries its
+    slow-past channels (D = J + K J), the averages starting at rest. Differentiable w.r.t. u
+    only."""
+    x = torch.cat([rest[None].to(u.dtype), u])
+    return forward_windows(x if memory is None else memory(x), T)[1:]
+
+
+def memory_of(model: torch.nn.Module) -> Memory:
+    """The forward model's slow-past augmentation (N, J) -> (N, D), or None without one."""
+    cfg = model.config
+    if not cfg.memory_s:
+        return None
+    return lambda x: with_memory_torch(x, cfg.memory_s, cfg.rate_hz)
 
 
 def predict(
@@ -187,7 +200,7 @@ def predict(
     u_t = torch.as_tensor(_as_traj(u, J, T, "u"), dtype=_dtype(model))
     r = u_t[0] if rest is None else torch.as_tensor(rest, dtype=u_t.dtype)
     with torch.inference_mode():
-        w = rest_windows(u_t, r, T)
+        w = rest_windows(u_t, r, T, memory_of(model))
         y = torch.cat([model(w[i : i + chunk]) for i in range(0, len(w), chunk)])
     return y.double().numpy()
 
@@ -209,9 +222,13 @@ class _Objective:
         self.q_d = torch.as_tensor(q_d, dtype=dt)
         self.w = torch.as_tensor(weights, dtype=dt)[:, None]
         self.rest = torch.as_tensor(rest, dtype=dt)
+        self.memory = memory_of(model)
         self.forward_passes = 0  # whole-trajectory passes without autograd
         self.gradient_passes = 0  # whole-trajectory forward+backward passes
         self.jacobians = 0
+
+    def windows(self, u: Tensor) -> Tensor:
+        return rest_windows(u, self.rest, self.T, self.memory)
 
     def _run(self, windows: Tensor) -> Tensor:
         c = self.chunk
@@ -221,22 +238,22 @@ class _Objective:
         """(L, e) without autograd; e = y(u) - q_d (N, J)."""
         self.forward_passes += 1
         with torch.no_grad():
-            e = self._run(rest_windows(u, self.rest, self.T)) - self.q_d
+            e = self._run(self.windows(u)) - self.q_d
             return 0.5 * float((self.w * e * e).sum()), e
 
     def jacobian(self, u: Tensor, stride: int) -> WindowJacobian:
         """dy/du at u (`gauss_newton.WindowJacobian`)."""
         self.jacobians += 1
         with torch.no_grad():
-            windows = rest_windows(u, self.rest, self.T)
-        return WindowJacobian.at(self.model, windows, stride, self.chunk)
+            windows = self.windows(u)
+        return WindowJacobian.at(self.model, windows, stride, self.chunk, self.memory)
 
     def gradient(self, u: Tensor, error: Tensor | None = None) -> tuple[float, Tensor, Tensor]:
         """(L, dL/du, e). With `error` given, back-propagates that (N, J) error instead of
         y(u) - q_d (the robot-measured case) and L is 1/2 |error|_w^2."""
         self.gradient_passes += 1
         with torch.no_grad():
-            windows = rest_windows(u, self.rest, self.T)
+            windows = self.windows(u)
         grad_w = torch.zeros_like(windows)
         errs = []
         total = 0.0
@@ -251,7 +268,7 @@ class _Objective:
                 p.requires_grad_(True)
         # Window gradient -> input gradient: the adjoint of the windowing (overlap-add).
         u_leaf = u.detach().requires_grad_(True)
-        windows = rest_windows(u_leaf, self.rest, self.T)
+        windows = self.windows(u_leaf)
         (g,) = torch.autograd.grad(windows, u_leaf, grad_outputs=grad_w)
         return total, g, torch.cat(errs)
 

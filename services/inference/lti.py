@@ -20,6 +20,8 @@ def _window_joints(model: torch.nn.Module) -> tuple[int, int]:
     cfg = getattr(model, "config", None)
     if cfg is None or getattr(cfg, "kind", None) != "forward":
         raise ValueError(f"the LTI fit needs the forward model (kind 'forward'), got {cfg}")
+    if cfg.memory_s:  # its T + 1 taps would cut the seconds the slow-past channels hold
+        raise ValueError("the LTI fit needs a forward model without slow-past channels")
     return int(cfg.window), int(cfg.joints)
 
 

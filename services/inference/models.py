@@ -71,15 +71,13 @@ class ModelConfig:
     linear_skip: bool = True  # add a linear (FIR) map of the window to the GRU output
     # Time constants (s) of the slow-past channels each input sample carries (memory.py):
     # Baxter's integral position loop remembers seconds, the window 0.5 s. () = none (the
-    # paper's models, and every checkpoint written before issue 23). Inverse kinds only:
-    # the forward model's ILC differentiates through its input windows.
+    # paper's models, and every checkpoint written before issue 23). The forward model's ILC
+    # differentiates through them too (ilc.rest_windows, gauss_newton.WindowJacobian).
     memory_s: tuple[float, ...] = ()
     rate_hz: float = 100.0  # sample rate the memory's time constants are counted at
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "memory_s", check_taus(tuple(self.memory_s)))
-        if self.memory_s and self.kind == "forward":
-            raise ValueError("memory channels are for the inverse kinds, not 'forward'")
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
         if self.kind not in MODEL_KINDS:
