@@ -115,6 +115,30 @@ def test_adapter_stops_the_robot_when_the_input_stops_and_restarts_at_its_held_p
     assert service.info().parameters["stops"] == 1
 
 
+def test_a_still_twist_sends_the_hold_as_it_arrives_not_at_the_next_tick() -> None:
+    """A key let go between ticks: the hold leaves from the twist's thread at once; the next
+    tick adds nothing (no second hold, no resume for q_d it integrated from the older twist)."""
+    node = FakeNode()
+    service = TeleopService(node, ARM, TeleopConfig(time_limit_s=None))  # type: ignore[arg-type]
+    service.declare()
+    stops = node.publishers[1]
+    twist = Twist(seq=1, stamp=0.0, twist=np.array([0, 0, 0, 0.05, 0, 0]))
+    node.send(keys.teleop_twist("fake"), twist)
+    t = time.monotonic()
+    service.tick(0, t)
+    assert len(stops.sent) == 1 and not decode(stops.sent[-1], StopCommand).hold
+    node.send(keys.teleop_twist("fake"), replace(twist, seq=2, twist=np.zeros(6)))  # let go
+    assert len(stops.sent) == 2 and decode(stops.sent[-1], StopCommand).hold  # before a tick
+    node.send(keys.teleop_twist("fake"), replace(twist, seq=3, twist=np.zeros(6)))  # again
+    service.tick(1, t + 0.01)
+    assert len(stops.sent) == 2 and service.info().parameters["stops"] == 1
+    # a tick whose QP still saw the moving twist (it arrived still meanwhile): no resume
+    service.stop_gate.tick(True)
+    service.stop_gate.input_stopped()
+    service._stop_order(True)
+    assert len(stops.sent) == 2
+
+
 def test_adapter_with_script_reports_end() -> None:
     node = FakeNode()
     script = move_script(0.2)

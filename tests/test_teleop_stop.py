@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.teleop.stop import REPEAT_TICKS, StopGate, commands_motion
+from services.teleop.stop import REPEAT_TICKS, StopGate, commands_motion, input_still
 from shared.messages import FLAG_STOPPED, JointState
 
 
@@ -49,3 +49,16 @@ def test_motion_means_a_nonzero_accepted_twist() -> None:
     assert commands_motion("ok", np.array([0, 0, 0, 0.05, 0, 0]))
     assert not commands_motion("ok", np.zeros(6))
     assert not commands_motion("deadman_released", np.array([0, 0, 0, 0.05, 0, 0]))
+
+
+def test_a_still_input_stops_a_moving_gate_once() -> None:
+    v, z = np.array([0, 0, 0, 0.05, 0, 0]), np.zeros(6)
+    assert input_still(True, z, None, False) and input_still(False, v, None, False)
+    assert not input_still(True, v, None, False) and not input_still(True, z, None, True)
+    assert not input_still(True, z, np.eye(7)[2] * 0.2, False)
+    assert input_still(True, z, np.zeros(7), False)
+    gate = StopGate()
+    assert not gate.input_stopped()  # not moving: nothing to stop
+    gate.tick(True)
+    assert gate.input_stopped() and not gate.input_stopped()  # once
+    assert gate.tick(False) is None and gate.stops == 1  # the tick has nothing new to send

@@ -10,7 +10,8 @@ subscription; the loop never stops for them.
 Stop now (services/teleop/stop.py): the tick the input stops moving the arm it sends a
 StopCommand on keys.robot_stop, which the robot obeys at once, ahead of the ~290 ms reference
 delay; it restarts q_d at the pose the robot holds (its JointState), and sends a resume the
-tick motion starts again.
+tick motion starts again. A network twist that asks for no motion (a key let go, Space) sends
+the hold from the twist's own worker thread as it arrives, not at the next tick.
 
 `run_script` (offline, deterministic q_d of a scripted session) lives in
 `services.teleop.controller` and is re-exported here for the experiments.
@@ -28,7 +29,7 @@ from services.teleop.config import TeleopConfig
 from services.teleop.controller import ScriptRun, TeleopController, run_script, setpoint_message
 from services.teleop.inputs import InputSource, LatestTwist, ScriptSource
 from services.teleop.jog import FRAMES, is_joint_jog, jog_tick, tool_to_base
-from services.teleop.stop import StopGate, commands_motion
+from services.teleop.stop import StopGate, commands_motion, input_still
 from shared import keys
 from shared.codec import encode
 from shared.messages import (
@@ -81,6 +82,7 @@ class TeleopService:
         self.stats = LoopStats()  # the 100 Hz loop's, read by the info queryable while it runs
         self.stop_robot = stop_robot  # send StopCommands when the input stops (stop.py)
         self.stop_gate = StopGate()
+        self._stop_lock = threading.Lock()  # the gate: the tick and the twist's thread
         self._stop_pub = None
         self._robot_state: JointState | None = None  # newest, for the held pose
 
@@ -129,6 +131,10 @@ class TeleopService:
             log.debug("dropped a twist with frame %r / joint jog %s", msg.frame, joints)
             return  # the input times out: v_d = 0, as for any malformed twist
         self.latest.put(msg.twist, msg.deadman, joints=joints, frame=msg.frame, home=msg.home)
+        if self.stop_robot and input_still(msg.deadman, msg.twist, joints, msg.home):
+            with self._stop_lock:
+                if self.stop_gate.input_stopped():
+                    self._send_stop(True)
 
     def _step(self, sample, now_s: float):
         """A joint jog / home move integrates q_d directly; anything else (a tool-frame twist
@@ -144,14 +150,27 @@ class TeleopService:
     def _on_state(self, msg: JointState, _key: str) -> None:
         self._robot_state = msg
 
-    def _stop_order(self, moving: bool) -> None:
-        """Hold / resume the robot ahead of the reference; restart q_d at its held pose."""
-        order = self.stop_gate.tick(moving)
-        if order is not None and self._stop_pub is not None:
-            msg = StopCommand(seq=self.node.next_seq(), stamp=now(), hold=order,
+    def _send_stop(self, hold: bool) -> None:
+        if self._stop_pub is not None:
+            msg = StopCommand(seq=self.node.next_seq(), stamp=now(), hold=hold,
                               source=getattr(self.node, "instance", ""))  # fmt: skip
             self._stop_pub.put(encode(msg))
-        pose = self.stop_gate.held_pose(self._robot_state)
+
+    def _stop_order(self, moving: bool) -> None:
+        """Hold / resume the robot ahead of the reference; restart q_d at its held pose.
+        A tick that moved on a twist older than a still one that has arrived since (the
+        twist's thread already sent the hold) is not motion: no resume for it."""
+        with self._stop_lock:
+            if moving and self.source is self.latest:
+                newest = self.latest.read(0.0)
+                moving = newest is None or not input_still(
+                    newest.deadman, newest.twist, getattr(newest, "joints", None),
+                    getattr(newest, "home", False),
+                )  # fmt: skip
+            order = self.stop_gate.tick(moving)
+            if order is not None:
+                self._send_stop(order)
+            pose = self.stop_gate.held_pose(self._robot_state)
         if pose is not None:
             with self._lock:
                 self.controller.q_d = np.clip(pose, self.arm.lower, self.arm.upper)

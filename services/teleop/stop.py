@@ -10,6 +10,7 @@ sends hold=False and the robot plays the reference again from the sample sent th
 
     gate = StopGate()
     order = gate.tick(moving)          # True: send hold, False: send resume, None: nothing
+    gate.input_stopped()               # True: send hold now (the twist arrived still)
     pose = gate.held_pose(state)       # the robot's held pose to restart q_d at, once
 """
 
@@ -47,6 +48,17 @@ class StopGate:
         self.since += 1
         return (not moving) if self.since in REPEAT_TICKS else None
 
+    def input_stopped(self) -> bool:
+        """The input went still between ticks (a twist of no held key arrived): True, the
+        hold to send at once, if the arm was moving; the next tick then has nothing new.
+        Sent from the twist's own thread, this saves the wait for the next tick (0-10 ms)."""
+        if not self.moving:
+            return False
+        self.moving, self.since = False, 0
+        self.stopped, self.adopted = True, False
+        self.stops += 1
+        return True
+
     def held_pose(self, state: JointState | None) -> np.ndarray | None:
         """The pose the robot holds for our stop (once per stop), or None."""
         if not self.stopped or self.adopted or state is None or not state.flags & FLAG_STOPPED:
@@ -56,6 +68,12 @@ class StopGate:
             return None
         self.adopted = True
         return pose
+
+
+def input_still(deadman: bool, twist: np.ndarray, joints: np.ndarray | None, home: bool) -> bool:
+    """True for a twist that asks for no motion: the deadman let go, or nothing held."""
+    jog = joints is not None and bool(np.any(np.asarray(joints) != 0.0))
+    return not deadman or not (home or jog or bool(np.any(np.asarray(twist) != 0.0)))
 
 
 def commands_motion(status: str, v_d: np.ndarray) -> bool:
