@@ -9,10 +9,9 @@ from services.teleop.stop import REPEAT_TICKS, StopGate, commands_motion, input_
 from shared.messages import FLAG_STOPPED, JointState
 
 
-def _state(flags: int, applied: np.ndarray) -> JointState:
-    z = np.zeros(7)
-    return JointState(seq=1, stamp=0.0, tick=1, position=z, velocity=z, applied=applied,
-                      flags=flags)  # fmt: skip
+def _state(flags: int, position: np.ndarray, speed: float = 0.0) -> JointState:
+    return JointState(seq=1, stamp=0.0, tick=1, position=position, velocity=np.full(7, speed),
+                      applied=position + 0.06, flags=flags)  # fmt: skip
 
 
 def test_orders_follow_the_input_and_are_repeated_for_a_lost_sample() -> None:
@@ -27,15 +26,19 @@ def test_orders_follow_the_input_and_are_repeated_for_a_lost_sample() -> None:
     assert gate.stops == 1
 
 
-def test_held_pose_is_adopted_once_per_stop_and_only_while_stopped() -> None:
+def test_held_pose_follows_the_measured_arm_until_it_is_at_rest() -> None:
+    """The measured pose of each held state (not the setpoint, which the stop is still
+    stepping back) until one shows the arm at rest; only while stopped."""
     gate = StopGate()
     pose = np.arange(7) * 0.1
     gate.tick(True)
     assert gate.held_pose(_state(FLAG_STOPPED, pose)) is None  # moving: never
     gate.tick(False)
     assert gate.held_pose(_state(0, pose)) is None  # the robot has not held yet
-    np.testing.assert_array_equal(gate.held_pose(_state(FLAG_STOPPED, pose)), pose)
-    assert gate.held_pose(_state(FLAG_STOPPED, pose + 1)) is None  # once
+    np.testing.assert_array_equal(gate.held_pose(_state(FLAG_STOPPED, pose, 0.2)), pose)
+    coasted = pose + 0.004
+    np.testing.assert_array_equal(gate.held_pose(_state(FLAG_STOPPED, coasted, 0.01)), coasted)
+    assert gate.held_pose(_state(FLAG_STOPPED, pose + 1)) is None  # at rest: adopted
     assert gate.held_pose(None) is None
     gate.tick(True)
     gate.tick(False)  # a new stop: its own held pose

@@ -2,16 +2,16 @@
 
 The robot plays q_d L + D ticks (~290 ms) after the teleop made it, so letting go of a key
 would move the arm on for that long (the buffered reference). Instead, the tick the input
-stops the teleop sends a StopCommand(hold=True) on keys.robot_stop: the robot holds the pose
-it measures at its next tick (shared/feedforward_mode.py). While held, q_d restarts from the
-held pose the robot reports (JointState.applied with FLAG_STOPPED), so the motion that
-resumes starts where the arm is, not 290 ms of motion further on; the tick motion resumes it
-sends hold=False and the robot plays the reference again from the sample sent then.
+stops the teleop sends a StopCommand(hold=True) on keys.robot_stop: the robot stops the arm
+from its next tick (shared/feedforward_mode.py). While held, q_d restarts at the held arm's
+measured pose (JointState.position of FLAG_STOPPED states, until one shows it at rest), so the
+motion that resumes starts where the arm is, not 290 ms of motion further on; the tick motion
+resumes it sends hold=False and the robot plays the reference again from the sample sent then.
 
     gate = StopGate()
     order = gate.tick(moving)          # True: send hold, False: send resume, None: nothing
     gate.input_stopped()               # True: send hold now (the twist arrived still)
-    pose = gate.held_pose(state)       # the robot's held pose to restart q_d at, once
+    pose = gate.held_pose(state)       # the held arm's pose to restart q_d at (until at rest)
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from shared.messages import FLAG_STOPPED, JointState
 
 REPEAT_TICKS = (5, 20)  # the order is sent again this many ticks after it: a lost sample
+AT_REST_RAD_S = 0.05  # every joint slower than this: the held arm is at rest (bench stop's)
 
 
 @dataclass
@@ -60,13 +61,17 @@ class StopGate:
         return True
 
     def held_pose(self, state: JointState | None) -> np.ndarray | None:
-        """The pose the robot holds for our stop (once per stop), or None."""
+        """Where the robot's held arm is (its measured pose), or None: every held state's
+        until one shows the arm at rest (then once more, and no more for this stop). The
+        setpoint is no pose to restart at: on a slow servo it runs ahead of the link and
+        the stop steps it back over a few ticks (rate limited)."""
         if not self.stopped or self.adopted or state is None or not state.flags & FLAG_STOPPED:
             return None
-        pose = np.asarray(state.applied, dtype=float)
-        if not np.all(np.isfinite(pose)):
+        pose = np.asarray(state.position, dtype=float)
+        speed = np.asarray(state.velocity, dtype=float)
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(speed))):
             return None
-        self.adopted = True
+        self.adopted = bool(np.max(np.abs(speed), initial=0.0) < AT_REST_RAD_S)
         return pose
 
 
