@@ -26,9 +26,12 @@ def test_stop_metrics_on_a_coasting_arm() -> None:
         q += v * 0.01
         pos = np.full(7, q)
         flags = FLAG_STOPPED if t >= 1.02 else 0
+        lead = np.linspace(0.01, 0.07, 7) if t < 1.02 else 0.0  # the setpoint ran ahead
         states.append(JointState(seq=k, stamp=t, tick=k, position=pos, velocity=np.full(7, v),
-                                 applied=pos, flags=flags))  # fmt: skip
-    m = stop_metrics(states, t_event=1.0, t_next=1.45)
+                                 applied=pos + lead, flags=flags))  # fmt: skip
+    limit = np.array([1.0, 1.0, 1.0, 1.0, 4.0, 4.0, 4.0])
+    m = stop_metrics(states, t_event=1.0, t_next=1.45, velocity_limit=limit)
+    assert abs(m["lead_mrad"] - 40.0) < 1e-6 and abs(m["return_ms"] - 40.0) < 1e-6  # joint 3
     assert abs(m["to_hold_ms"] - 20) < 1e-6
     assert 50 < m["to_stop_ms"] < 80  # below 0.05 rad/s from t = 1.06 on
     assert 4.0 < m["drift_mrad"] < 12.0 and m["speed_rad_s"] == 0.2

@@ -16,7 +16,12 @@ stamps, one host):
 - `drift_mrad`: the most-moving joint's largest distance, after the event and before the next
   press, from where it was at the event;
 - `speed_rad_s`: the fastest joint at the event; the three numbers above summarise only the
-  events where the arm moved (faster than STOP_SPEED), `<kind>_events` says how many.
+  events where the arm moved (faster than STOP_SPEED), `<kind>_events` says how many;
+- `lead_mrad`, `return_ms`: how far the applied setpoint was ahead of the link at the event
+  (the joint with the longest return), and the time it takes to step back to the link at the
+  arm's velocity limit (the safety filter's and the servo's own cap): a slow position servo
+  needs that lead to move the arm at all, and until the setpoint is back the arm is still
+  driven on, so no stop takes less (a floor of the physics, not of the stop command).
 
 The event's time is when the bench saw the first twist of no held key (its own subscriber on
 teleop/twist, by the twist's seq: a loaded host skips player ticks, so the list of
@@ -76,9 +81,12 @@ def key_script(
     return script, events
 
 
-def stop_metrics(states: list[JointState], t_event: float, t_next: float) -> dict:
-    """to_hold_ms, to_stop_ms and drift_mrad of one stop event at wall time `t_event`, from
-    the robot's states (by their stamps) up to `t_next` (the next press)."""
+def stop_metrics(
+    states: list[JointState], t_event: float, t_next: float, velocity_limit: np.ndarray
+) -> dict:
+    """to_hold_ms, to_stop_ms, drift_mrad, lead_mrad and return_ms of one stop event at wall
+    time `t_event`, from the robot's states (by their stamps) up to `t_next` (the next press),
+    `velocity_limit` (rad/s) the arm's."""
     stamps = np.array([s.stamp for s in states])
     before = np.flatnonzero(stamps <= t_event)
     after = np.flatnonzero((stamps > t_event) & (stamps < t_next))
@@ -97,7 +105,11 @@ def stop_metrics(states: list[JointState], t_event: float, t_next: float) -> dic
             stopped = t[i]
             break
     drift = max(float(np.max(np.abs(s.position - q0))) for s in window)
+    lead = np.abs(states[before[-1]].applied - q0)
+    back = int(np.argmax(lead / velocity_limit))
     return {
+        "lead_mrad": float(lead[back]) * 1e3,
+        "return_ms": float(lead[back] / velocity_limit[back]) * 1e3,
         "to_hold_ms": None if held is None else (held - t_event) * 1e3,
         "to_stop_ms": None if stopped is None else (stopped - t_event) * 1e3,
         "drift_mrad": drift * 1e3,
@@ -150,8 +162,9 @@ def bench_stop(
     """Play the key script through the live chain with BRNN compensation; the stop numbers."""
     script, events = key_script(releases, spaces, press_s, pause_s, speed)
     lookahead = stream_lookahead(env)
-    settle(env, load_arm().home)
-    states = _States(env.node.session, env.robot.robot, len(load_arm().joint_names))
+    arm = load_arm()
+    settle(env, arm.home)
+    states = _States(env.node.session, env.robot.robot, len(arm.joint_names))
     seen = _TwistTimes(env.node.session, env.robot.robot)
     log(f"bench stop: {releases} releases + {spaces} Space presses, {script.duration_s:.0f} s")
     try:
@@ -165,7 +178,8 @@ def bench_stop(
         k, k_next = round(t * RATE_HZ), round((t + pause_s) * RATE_HZ)
         t_event, t_next = seen.first_at_or_after(k, k_next), seen.first_at_or_after(k_next, 10**9)
         if t_event is not None:
-            per[kind].append(stop_metrics(robot_states, t_event, t_next or np.inf))
+            metrics = stop_metrics(robot_states, t_event, t_next or np.inf, arm.velocity_limit)
+            per[kind].append(metrics)
     return _report(per, run, lookahead + slack, speed)
 
 
@@ -183,13 +197,14 @@ def _report(per: dict[str, list[dict]], run, delay: int, speed: float) -> dict:
         # add a second of delay (feedforward_mode.py), and the arm has not started at the event
         moving = [r for r in rows if r.get("speed_rad_s", 0.0) > STOP_SPEED]
         out[f"{kind}_events"] = {"timed": len(rows), "arm_moving": len(moving)}
-        for what in ("to_hold_ms", "to_stop_ms", "drift_mrad"):
+        for what in ("to_hold_ms", "to_stop_ms", "drift_mrad", "lead_mrad", "return_ms"):
             out[f"{kind}_{what}"] = _summary([r.get(what) for r in moving])
         out[f"{kind}_speed_rad_s"] = _summary([r.get("speed_rad_s") for r in rows])
     rel, space = out["release_to_stop_ms"], out["space_to_stop_ms"]
     out["release_to_stop_ms_p99"] = rel.get("p99")
     out["space_to_stop_ms_p99"] = space.get("p99")
     out["release_to_hold_ms_p99"] = out["release_to_hold_ms"].get("p99")
+    out["release_return_ms_p99"] = out["release_return_ms"].get("p99")
     drift = [out[f"{k}_drift_mrad"].get("max") for k in per]
     out["drift_mrad_max"] = max((d for d in drift if d is not None), default=None)
     return out
