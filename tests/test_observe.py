@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -215,3 +216,23 @@ def test_a_sample_mcap_cannot_hold_never_ends_the_recording(network, tmp_path):
         4,
         5,
     ]
+
+
+@pytest.mark.integration
+def test_watching_runs_the_recorder_and_an_extra_subscriber_and_stops_both(network, tmp_path):
+    """bench realtime --watched: the --record recorder and `flextrack echo flextrack/**`
+    (children of their own) are up for the block, and gone after it with the file whole."""
+    from services.coordinator.tools.observe import watching
+
+    settings, _session = network
+    out = tmp_path / "watched.mcap"
+    with open_session(settings) as pub_session, Publisher(pub_session):
+        with watching(settings, out, tmp_path):
+            time.sleep(1.0)
+            kids = subprocess.run(["pgrep", "-P", str(os.getpid()), "-f", "services.coordinator"],
+                                  capture_output=True, text=True).stdout.split()  # fmt: skip
+            assert len(kids) == 2  # the recorder and the extra subscriber
+        after = subprocess.run(["pgrep", "-P", str(os.getpid()), "-f", "services.coordinator"],
+                               capture_output=True, text=True).stdout.split()  # fmt: skip
+    assert after == []
+    assert len(_read_mcap(out)["/flextrack/obs/robot/state"]) > 0

@@ -21,6 +21,7 @@ import typer
 from services.coordinator.cli.experiments import MODELS, models_dir  # one --models option
 from services.coordinator.cli.output import JSON, console, emit
 from services.coordinator.clients.live import live
+from services.coordinator.context import Workdir
 from services.coordinator.runs.collect import collect
 from services.coordinator.runs.host_stalls import HostStallProbe
 from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
@@ -169,11 +170,19 @@ def bench_realtime(
     rt_priority: int = typer.Option(
         RT_PRIORITY, min=0, max=99, help="SCHED_FIFO for the chain's 100 Hz paths (0: off)"
     ),
+    watched: bool = typer.Option(
+        False,
+        "--watched",
+        help="add a phase with the --record recorder and one extra subscriber on "
+        "flextrack/** (`flextrack echo`): their cost in fallback ticks",
+    ),
 ) -> None:
     """Scripted twists -> teleop QP -> BRNN stream -> robot (feedforward mode) for S s, on the
-    quiet machine and with a CPU hog: fallback share, lost samples, end-to-end and per-hop
-    latencies, and the fallback share every slack D would have given."""
+    quiet machine and with a CPU hog (and, --watched, recorded and watched): fallback share,
+    lost samples, end-to-end and per-hop latencies, and the fallback share every slack D
+    would have given."""
     from services.coordinator.tools.bench_realtime import bench_realtime as run_bench
+    from services.coordinator.tools.observe import watching
 
     directory = models_dir(ctx.obj, models)
     if not (directory / "inverse.pt").is_file():
@@ -184,7 +193,12 @@ def bench_realtime(
         live(ctx.obj, ["robot_emulator", "inference", "teleop"], models_dir=directory) as env,
     ):
         env.inference.reload(str(directory))
-        res = run_bench(env, seconds, slack, gain, hog_core, ctx.obj.rt_priority, console.print)
+        logs = Workdir(ctx.obj.workdir.resolve()).logs
+        out = logs / "bench-watched.mcap"
+        watch = (lambda: watching(ctx.obj.settings, out, logs)) if watched else None
+        res = run_bench(
+            env, seconds, slack, gain, hog_core, ctx.obj.rt_priority, console.print, watch
+        )
     emit(res, json_output, "bench realtime")
 
 

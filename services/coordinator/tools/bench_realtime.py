@@ -4,9 +4,13 @@
 
 Each phase runs `run_compensated` (the teleop study's own loop) for S s on a fresh random-user
 script. The hog phase first starts one busy process pinned to one core (bounded in time,
-stopped at the end). Per index n the run keeps when q_d(n), q_f(n) and the robot's state for
-n were seen, so every hop has its own latency, and `fallback_share_by_slack` tells which
-jitter-buffer slack D would have avoided how many fallbacks (how DEFAULT_SLACK was chosen).
+stopped at the end). The watched phase (`--watched`) runs the idle phase's script again with
+what a user adds to a live run, the `--record` recorder and one extra subscriber on
+flextrack/** (tools/observe.py `watching`): `watched_extra_fallback_pct` is its fallback count
+minus the idle phase's, in % of the ticks (issue 27: within 0.1 %). Per index n the run keeps
+when q_d(n), q_f(n) and the robot's state for n were seen, so every hop has its own latency,
+and `fallback_share_by_slack` tells which jitter-buffer slack D would have avoided how many
+fallbacks (how DEFAULT_SLACK was chosen).
 All clocks are time.time() on one host.
 """
 
@@ -160,6 +164,36 @@ def teleop_counters(before: dict, after: dict, lost: dict) -> dict:
     return {"teleop_loop": loop, "lost_samples": int(sum(lost.values())) - skipped_gaps}
 
 
+def _phase(
+    env: Live, seconds: float, gain: float, lookahead: int, slack: int, rt_priority: int
+) -> dict:
+    """One phase: the random user's script (the same every phase) through the live chain."""
+    arm = load_arm()
+    probe = HostStallProbe.start(seconds + 30.0, rt_priority + 1 if rt_priority else 0)
+    try:
+        settle(env, arm.home)
+        script = random_user_script(seed=11, duration_s=seconds)
+        twists: list[float] = []
+        before = env.robot.info(refresh=True).parameters
+        teleop_before = teleop_info(env).parameters
+        t0 = time.monotonic()
+        run = unfaulted(run_compensated(  # a faulted robot's phase measures nothing
+            env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
+            twists=twists, rt_priority=rt_priority or None,
+        ))  # fmt: skip
+        host = probe.stop()
+    finally:
+        probe.stop()  # already stopped after a finished run: a no-op
+    out = analyse(run, twists, lookahead, slack)
+    out["wall_s"] = time.monotonic() - t0
+    out["host_stalls"] = host
+    out["attributed_to_host"] = attribute_to_host(
+        run.fallback_at(), run.timing.get("robot_missed_at", []), host
+    )
+    out |= robot_counters(before, env.robot.info(refresh=True).parameters)
+    return out | teleop_counters(teleop_before, teleop_info(env).parameters, run.lost)
+
+
 def bench_realtime(
     env: Live,
     seconds: float,
@@ -168,8 +202,10 @@ def bench_realtime(
     hog_core: int = 0,
     rt_priority: int = 0,
     log: Callable[[str], None] = print,
+    watch: Callable[[], contextlib.AbstractContextManager] | None = None,
 ) -> dict:
-    """Both phases; returns the bench's JSON object. `slack` None: measured at the start."""
+    """Every phase; returns the bench's JSON object. `slack` None: measured at the start;
+    `watch` (a context manager factory, tools/observe.py `watching`) adds the watched phase."""
     arm = load_arm()
     lookahead = stream_lookahead(env)
     slack, slack_choice = resolve_slack(env, lookahead, slack, lambda m: log(f"bench: {m}"))
@@ -182,41 +218,29 @@ def bench_realtime(
         "cpus": os.cpu_count(),
         "rt_priority": rt_priority,
     }
-    for phase in ("idle", "hog"):
+    for phase in ("idle", "watched", "hog") if watch else ("idle", "hog"):
         hog = start_cpu_hog(seconds + 30.0, hog_core) if phase == "hog" else None
-        probe = HostStallProbe.start(seconds + 30.0, rt_priority + 1 if rt_priority else 0)
+        what = f" with a CPU hog pinned to core {hog_core}" if hog else ""
+        what += " with the recorder and an extra subscriber" if phase == "watched" else ""
+        log(f"bench realtime: {phase} phase, {seconds:.0f} s{what}")
         try:
-            settle(env, arm.home)
-            script = random_user_script(seed=11, duration_s=seconds)
-            twists: list[float] = []
-            log(f"bench realtime: {phase} phase, {seconds:.0f} s" + (
-                f" with a CPU hog pinned to core {hog_core}" if hog else ""))  # fmt: skip
-            before = env.robot.info(refresh=True).parameters
-            teleop_before = teleop_info(env).parameters
-            t0 = time.monotonic()
-            run = unfaulted(run_compensated(  # a faulted robot's phase measures nothing
-                env, script, gain, lookahead, tail_s=0.5, log=lambda _m: None, slack=slack,
-                twists=twists, rt_priority=rt_priority or None,
-            ))  # fmt: skip
-            host = probe.stop()
-            out[phase] = analyse(run, twists, lookahead, slack)
-            out[phase]["wall_s"] = time.monotonic() - t0
-            out[phase]["host_stalls"] = host
-            out[phase]["attributed_to_host"] = attribute_to_host(
-                run.fallback_at(), run.timing.get("robot_missed_at", []), host
-            )
-            out[phase] |= robot_counters(before, env.robot.info(refresh=True).parameters)
-            out[phase] |= teleop_counters(teleop_before, teleop_info(env).parameters, run.lost)
-            log(
-                f"  {phase}: fallback {out[phase]['fallback_share']:.2%} (no feedforward "
-                f"{out[phase]['baseline_share'] or 0:.2%}), lost "
-                f"{out[phase]['lost_samples']}, robot missed {run.robot_missed_ticks} ticks, "
-                f"end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
-            )
+            with watch() if watch and phase == "watched" else contextlib.nullcontext():
+                out[phase] = _phase(env, seconds, gain, lookahead, slack, rt_priority)
         finally:
-            probe.stop()  # already stopped after a finished run: a no-op
             if hog is not None:
                 hog.terminate()
                 hog.wait(timeout=5.0)
+        log(
+            f"  {phase}: fallback {out[phase]['fallback_share']:.2%} (no feedforward "
+            f"{out[phase]['baseline_share'] or 0:.2%}), lost {out[phase]['lost_samples']}, "
+            f"robot missed {out[phase]['robot_missed_ticks']} ticks, "
+            f"end-to-end p99 {out[phase]['end_to_end_p99_ms']}"
+        )
+    if watch:
+        idle, watched = out["idle"], out["watched"]
+        out["watched_extra_fallback_pct"] = 100.0 * (
+            watched["fallback_ticks"] / max(watched["ticks"], 1)
+            - idle["fallback_ticks"] / max(idle["ticks"], 1)
+        )
     env.robot.reset(arm.home)
     return out

@@ -207,6 +207,40 @@ class McapRecorder:
         return self._samples.dropped
 
 
+def cli_argv(settings, *command: str) -> list[str]:
+    """`flextrack <command>` as a child process's argv, on the caller's Zenoh network."""
+    argv = [sys.executable, "-m", "services.coordinator", "--connect", ",".join(settings.connect)]
+    if settings.config_file:
+        argv += ["--zenoh-config", str(settings.config_file)]
+    return [*argv, *command]
+
+
+@contextlib.contextmanager
+def watching(settings, out: Path, logs: Path, key: str = "flextrack/**") -> Iterator[None]:
+    """What a user adds to a live run (issue 27): the `--record` recorder (recording_process,
+    to `out`) and one extra subscriber on `key`, `flextrack echo` decoding and printing every
+    sample, a tool of the user's at normal priority. Both stop after the block."""
+    with recording_process(settings, out, logs / "record.log"):
+        with open(logs / "echo.log", "wb") as sink:
+            proc = subprocess.Popen(
+                cli_argv(settings, "echo", key), stdout=subprocess.DEVNULL, stderr=sink,
+                stdin=subprocess.DEVNULL,
+            )  # fmt: skip
+        try:
+            time.sleep(1.0)  # its session up and subscribed before the run starts
+            if proc.poll() is not None:
+                why = (logs / "echo.log").read_text()[-500:]
+                raise RuntimeError(f"flextrack echo {key} exited: {why}")
+            yield
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
 @contextlib.contextmanager
 def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -> Iterator[None]:
     """`flextrack record --out FILE` as a child process around the block: its own session,
@@ -215,10 +249,7 @@ def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -
     writes the file from its queue).
     Starts recording before the block (it waits for the child's line), and stops it with
     SIGTERM after, so the file is complete."""
-    argv = [sys.executable, "-m", "services.coordinator", "--connect", ",".join(settings.connect)]
-    if settings.config_file:
-        argv += ["--zenoh-config", str(settings.config_file)]
-    argv += ["record", "--out", str(Path(out).resolve())]
+    argv = cli_argv(settings, "record", "--out", str(Path(out).resolve()))
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "wb") as sink:
         proc = subprocess.Popen(
