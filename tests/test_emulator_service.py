@@ -664,6 +664,75 @@ def test_core_arm_keeps_moving_through_missed_ticks_and_states_count_up():
     assert moved[4] > moved[0] * 1.5, moved
 
 
+def _published_jumps_within_the_limit(states: list[JointState], true_q: list) -> None:
+    """Each state's applied setpoint within the velocity limit x one tick (x the tick gap) of
+    the state before, and so the arm's true link angle (+ 2 % of a tick's limit for the
+    spring's overshoot). The measured position is the bridge's newest sample, 0-20 ms old
+    (sea_arm.py): two published samples can be up to one tick more of motion apart."""
+    step = ARM.velocity_limit / 100.0
+    encoder = 2 * np.pi / 2**14
+    for (a, qa), (b, qb) in itertools.pairwise(zip(states, true_q, strict=True)):
+        gap = b.tick - a.tick
+        assert gap >= 1
+        assert np.all(np.abs(b.applied - a.applied) <= step * gap + 1e-9), (a.tick, b.tick)
+        assert np.all(np.abs(qb - qa) <= 1.02 * step * gap), (a.tick, b.tick, qb - qa)
+        jump = np.abs(b.position - a.position)
+        assert np.all(jump <= step * (gap + 1) + 2 * encoder), (a.tick, b.tick, jump)
+
+
+def test_core_no_published_jump_above_the_velocity_limit_in_any_real_time_mode():
+    """Issue 27, every real-time mode the emulator plays, asked to jump: position commands to a
+    far pose; a feedforward stream whose q_f swings 0.6 rad every 15 samples; a stop ahead of
+    it and the resume; q_f late (the robot's linear filter, then none); missed ticks; the
+    watchdog hold of a silent stream; a position command again. Published states move
+    within the velocity limit x one tick (x the tick gap), applied and measured."""
+    far = ARM.home + np.array([0.5, -0.3, 0.4, 0.6, -0.8, 0.7, -0.9])
+    far = np.clip(far, ARM.lower + 0.05, ARM.upper - 0.05)
+    taps = np.zeros((7, 3, 7))
+    taps[:, 1, :] = np.eye(7) * 1.5  # a filter that exaggerates: its q_f jumps too
+    with SeaArm(EmulatorConfig(seed=5)) as sim:
+        c = EmulatorCore(sim)
+        states, true_q = [], []
+
+        def tick(missed: int = 0) -> None:
+            states.append(c.realtime_tick(missed_ticks=missed))
+            true_q.append(sim.true_state[0])
+
+        for seq in range(1, 31):
+            c.command(cmd(seq, far))
+            tick()
+        q0 = states[-1].applied
+        for n in range(140):
+            q_d = q0 + 0.002 * n
+            q_f = q_d + (0.3 if (n // 15) % 2 else -0.3) if n < 100 else None
+            if n == 80:
+                c.take_feedforward_filter(FeedforwardFilter(
+                    seq=1, stamp=0.0, taps=taps, bias=np.zeros(7), in_mean=q0, anchor=1,
+                ))  # fmt: skip
+            if n == 120:
+                c.take_feedforward_filter(FeedforwardFilter(seq=2, stamp=0.0))  # cleared
+            c.feedforward(FeedforwardCommand(
+                seq=n, stamp=0.0, index=n, desired=q_d, feedforward=q_f, gain=0.4, delay=2,
+                client=CLIENT, source="kbd",
+            ))  # fmt: skip
+            if n in (40, 60):
+                c.stop(StopCommand(seq=n, stamp=0.0, hold=n == 40, source="kbd"))
+            tick(3 if n in (50, 90) else 0)
+        time.sleep(0.25)  # the stream goes silent: the watchdog holds
+        for _ in range(5):
+            tick()
+        for seq in range(31, 61):  # a position command far again
+            c.command(cmd(seq, ARM.home))
+            tick()
+    _published_jumps_within_the_limit(states, true_q)
+    flags = [s.flags for s in states]
+    for flag in (FLAG_RATE_LIMITED, FLAG_STOPPED, FLAG_FEEDFORWARD_LATE, FLAG_FEEDFORWARD_LINEAR,
+                 FLAG_WATCHDOG_HOLD):  # fmt: skip
+        assert any(f & flag for f in flags), flag  # every mode was played
+    assert sum(f & FLAG_RATE_LIMITED != 0 for f in flags) > 50  # it was asked to jump
+    assert max(b.tick - a.tick for a, b in itertools.pairwise(states)) == 4  # missed ticks
+
+
 @pytest.mark.integration
 def test_the_lease_cannot_be_taken_by_reading_the_holders_id(live):
     """Issue 25 item 1: a RobotClient claims the lease (robot/lease) and streams; another
