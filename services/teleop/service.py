@@ -9,7 +9,7 @@ subscription; the loop never stops for them.
 
 Stop now (services/teleop/stop.py): the tick the input stops moving the arm it sends a
 StopCommand on keys.robot_stop, which the robot obeys at once, ahead of the ~290 ms reference
-delay; it restarts q_d at the pose the robot holds (its JointState), and sends a resume the
+delay; it restarts q_d where the held arm is (its JointState), and sends a resume the
 tick motion starts again. A network twist that asks for no motion (a key let go, Space) sends
 the hold from the twist's own worker thread as it arrives, not at the next tick.
 
