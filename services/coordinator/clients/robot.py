@@ -147,6 +147,10 @@ class RobotClient:
     robot: str
     timeout: float = 10.0  # s, for single-tick requests
     trajectory_timeout: float = 600.0  # s, a whole 2500-tick trajectory on a slow host
+    # s, a reset: in real time the arm moves there (the emulator: up to ~8 s of path plus
+    # 3 s of settling, and it waits twice that on a host that skips ticks; the bridge: the
+    # arm's own move, 15 s at most), so 10 s timed out after a long drive (issue 27)
+    reset_timeout: float = 30.0
     name: str = "flextrack"  # readable part of the commander id the robot shows
 
     def __post_init__(self) -> None:
@@ -251,7 +255,7 @@ class RobotClient:
             position=None if position is None else np.asarray(position, float),
             client=self.commander_id(),
         )
-        return self._ask(keys.robot_reset(self.robot), msg, JointState, self.timeout)
+        return self._ask(keys.robot_reset(self.robot), msg, JointState, self.reset_timeout)
 
     def step(self, command: np.ndarray) -> JointState:
         """Lockstep: apply one setpoint, get the state one 100 Hz tick later."""
