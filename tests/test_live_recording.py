@@ -78,3 +78,78 @@ def test_ctrl_c_at_the_baseline_keeps_the_whole_drive(monkeypatch, tmp_path, int
     assert max(whole["linf"]) > 0.001  # the drive's motion is scored, not the idle start
     assert table["whole_drive"]["notes"]["brnn_realtime"]["fallback_ticks"] == 3
     assert table["notes"]["brnn_realtime"]["fallback_ticks"] == (0 if not interrupt_reset else 3)
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_path) -> None:
+    """The real chain (emulator, inference, teleop over Zenoh): a person's drive comes in as
+    network twists, the run ends, and Ctrl-C (SIGINT to this process) arrives the moment the
+    baseline replay is announced, before its stream: the table and figure hold the whole
+    drive, and the drive's motion is scored."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from inference_fixtures import write_checkpoint
+
+    from services.coordinator.clients.live import live
+    from services.coordinator.context import CliContext
+    from services.inference.models import ModelConfig, build_model
+    from shared import keys
+    from shared.codec import encode
+    from shared.messages import Twist
+    from shared.transport import ZenohSettings, free_port
+
+    models = tmp_path / "models"
+    models.mkdir()
+    identity = build_model(ModelConfig("inverse", 7, 50, hidden=8, layers=1)).eval()
+    write_checkpoint(models / "inverse.pt", identity, ARM.fingerprint())
+    ctx = CliContext(settings=ZenohSettings(connect=(f"tcp/127.0.0.1:{free_port()}",)),
+                     workdir=tmp_path)  # fmt: skip
+    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    printed = experiments.console.print
+
+    def print_and_interrupt(*args, **kwargs) -> None:  # Ctrl-C when the replay is announced
+        printed(*args, **kwargs)
+        if args and "replaying the recorded q_d" in str(args[0]):
+            os.kill(os.getpid(), signal.SIGINT)
+
+    stop = threading.Event()
+    with live(ctx, ["robot_emulator", "inference", "teleop"], models_dir=models) as env:
+        env.inference.reload(str(models))
+        pub = env.node.session.declare_publisher(keys.teleop_twist(env.robot.robot))
+
+        def drive() -> None:  # a person: slow circles with the deadman held, then lets go
+            t0, seq = time.monotonic(), 0
+            while not stop.is_set() and (t := time.monotonic() - t0) < 5.0:
+                seq += 1
+                v = np.array([0, 0, 0, 0.03 * np.cos(t), 0.03 * np.sin(t), 0.0])
+                pub.put(encode(Twist(seq=seq, stamp=time.time(), twist=v, deadman=t < 4.5)))
+                time.sleep(1 / 30)
+
+        player = threading.Thread(target=drive)
+        player.start()
+        try:
+            experiments.console.print = print_and_interrupt
+            out, runs, meta = experiments._record_live(cli, env, 6.0, True, True, 0.4)
+        finally:
+            experiments.console.print = printed
+            stop.set()
+            player.join()
+            pub.undeclare()
+        experiments._save_live(out, runs, {**meta, "models": {}})
+    drive_ticks = len(runs["brnn_realtime"].record.actual)
+    assert drive_ticks > 400  # ~6 s of the drive
+    table = json.loads(out.with_suffix(".json").read_text())
+    assert table["whole_drive"]["samples"] == drive_ticks
+    assert table["figure"]["samples"] == drive_ticks
+    assert Path(out.with_suffix(".png")).stat().st_size > 0
+    assert "the whole drive" in out.with_suffix(".md").read_text()
+    assert max(table["whole_drive"]["methods"]["brnn_realtime"]["linf"]) > 0.001
+    if "baseline" in runs:  # Ctrl-C landed inside the replay: compared over its part only
+        assert len(runs["baseline"].record.actual) < drive_ticks
+        assert "every run covers" in table["coverage"]
+    else:
+        assert "whole drive" in table["coverage"]

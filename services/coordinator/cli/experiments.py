@@ -354,11 +354,11 @@ def _record_live(
         console.print(f"[red]{run.fault}[/]: saving the {len(run.record.command)} ticks "
                       "recorded; no replays", soft_wrap=True)  # fmt: skip
     elif compensate and baseline and len(run.record.command) > 1:
-        console.print(
-            f"replaying the recorded q_d without compensation (baseline, "
-            f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
-        )
-        try:
+        try:  # from here on a Ctrl-C (anywhere, even in this line) keeps the drive
+            console.print(
+                f"replaying the recorded q_d without compensation (baseline, "
+                f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
+            )
             if _replay(env, run, runs, gain, lookahead, "baseline"):
                 _replay(env, run, runs, gain, lookahead, "linear")
         except KeyboardInterrupt:  # between two steps of a replay: keep what we have
