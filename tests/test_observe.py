@@ -228,7 +228,6 @@ def test_watching_runs_the_recorder_and_an_extra_subscriber_and_stops_both(netwo
     out = tmp_path / "watched.mcap"
     with open_session(settings) as pub_session, Publisher(pub_session):
         with watching(settings, out, tmp_path):
-            time.sleep(1.0)
             kids = subprocess.run(["pgrep", "-P", str(os.getpid()), "-f", "services.coordinator"],
                                   capture_output=True, text=True).stdout.split()  # fmt: skip
             assert len(kids) == 2  # the recorder and the extra subscriber
