@@ -153,3 +153,20 @@ def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_pat
         assert "every run covers" in table["coverage"]
     else:
         assert "whole drive" in table["coverage"]
+
+
+def test_ctrl_c_while_saving_waits_for_the_save() -> None:
+    """The teleop command holds Ctrl-C from the end of the drive through the services'
+    shutdown and the save: a SIGINT there is one line, not a lost recording."""
+    import os
+    import signal
+    import time
+
+    done = []
+    with experiments.ctrl_c_waits("saving what was recorded"):
+        os.kill(os.getpid(), signal.SIGINT)
+        done.append("saved")
+    assert done == ["saved"]
+    with pytest.raises(KeyboardInterrupt):  # the usual Ctrl-C again after it
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.5)

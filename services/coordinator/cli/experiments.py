@@ -9,9 +9,11 @@ flextrack report --out runs/report              # all studies: tables.md/json + 
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -316,18 +318,36 @@ def teleop(
     """
     from shared.realtime import realtime_section
 
-    with (
-        realtime_section(ctx.obj.rt_priority),  # before the session: its threads inherit it
-        live_with_models(ctx.obj, services_for(["teleop"]), models) as (env, provenance),
-    ):
-        if script is not None:
-            result = run_named_study(
-                ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance, teleop_script=script
-            )
-            print_study(result)
-            return
-        out, runs, meta = _record_live(ctx.obj, env, duration, compensate, baseline, gain)
-    _save_live(out, runs, {**provenance, **meta})
+    with ExitStack() as saving:
+        with (
+            realtime_section(ctx.obj.rt_priority),  # before the session: its threads inherit it
+            live_with_models(ctx.obj, services_for(["teleop"]), models) as (env, provenance),
+        ):
+            if script is not None:
+                result = run_named_study(
+                    ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance,
+                    teleop_script=script,
+                )  # fmt: skip
+                print_study(result)
+                return
+            out, runs, meta = _record_live(ctx.obj, env, duration, compensate, baseline, gain)
+            # the services' shutdown and the save: a Ctrl-C now must not lose the drive
+            saving.enter_context(ctrl_c_waits("saving what was recorded"))
+        _save_live(out, runs, {**provenance, **meta})
+
+
+@contextmanager
+def ctrl_c_waits(what: str) -> Iterator[None]:
+    """Ctrl-C (SIGINT) during the block says so in one line and is otherwise ignored: `what`
+    finishes first. The handler before it is restored after (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda *_: console.print(f"Ctrl-C: {what} first"))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _record_live(
