@@ -30,7 +30,7 @@ def _jacobian(model, u: np.ndarray, stride: int) -> WindowJacobian:
     u_t = torch.as_tensor(u, dtype=next(model.parameters()).dtype)
     with torch.no_grad():
         windows = rest_windows(u_t, u_t[0], model.config.window, memory_of(model))
-    return WindowJacobian.at(model, windows, stride, memory=memory_of(model))
+    return WindowJacobian.at(model, windows, stride)
 
 
 # slow-past channels of 0.05 and 0.2 s (5 and 20 samples at 100 Hz): longer than the window
@@ -117,6 +117,7 @@ def test_gauss_newton_ilc_with_slow_past_channels_matches_the_exact_adjoint():
                                                tolerance=1e-5, floor=0.0))  # fmt: skip
     fast = run_ilc(model, q_d, config=IlcConfig(jacobian_stride=5, floor=0.0))
     assert np.all(np.diff(fast.error_history) < 0), fast.reason
-    assert fast.error_history[-1] < 1.05 * ref.error_history[-1], (fast.reason, ref.reason)
+    assert fast.error_history[-1] < 1.05 * ref.error_history[-1] + 1e-9, (fast.reason, ref.reason)
+    assert fast.error_history[-1] < 1e-3 * fast.error_history[0]
     y = predict(model, fast.u, rest=q_d[0])
     assert np.linalg.norm(y - q_d) == pytest.approx(fast.error_history[-1], rel=1e-3)

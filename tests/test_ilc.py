@@ -56,7 +56,7 @@ def test_ilc_converges_on_known_model(adjoint):
     model = FirForwardModel(T=20, nonlinearity=0.2)
     q_d = traj(np.random.default_rng(3), 400)
     seen = []
-    cfg = IlcConfig(max_iterations=40, adjoint=adjoint)
+    cfg = IlcConfig(max_iterations=40, adjoint=adjoint, floor=1e-4)  # converge deep
     res = run_ilc(model, q_d, config=cfg, progress=lambda k, e: seen.append((k, e)))
     hist = np.array(res.error_history)
     assert res.converged, res.reason

@@ -35,8 +35,8 @@ def _meta(cfg: ModelConfig) -> CheckpointMeta:
 def test_shapes_and_raw_units(kind: str) -> None:
     cfg = dataclasses.replace(ModelConfig.default(kind), **SMALL)
     model = build_model(cfg).eval()
-    D = cfg.input_width  # 7 joints (+ 3 x 7 slow-past channels on the inverse)
-    assert (7 if kind == "forward" else 28) == D
+    D = cfg.input_width  # 7 joints + 3 x 7 slow-past channels
+    assert D == 28
     w = torch.randn(4, cfg.window, D)
     assert model(w).shape == (4, 7)
     with pytest.raises(ValueError, match="expects a window"):

@@ -20,7 +20,7 @@ torch.set_num_threads(1)
 if sys.argv[1] == "1":
     assert retain_freed_memory()
 m = build_model(ModelConfig.default("forward")).train()
-w, y = torch.randn(64, 50, 7), torch.randn(64, 7)
+w, y = torch.randn(64, 50, m.config.input_width), torch.randn(64, 7)
 def step():
     m.zero_grad(set_to_none=True)
     ((m(w) - y) ** 2).mean().backward()

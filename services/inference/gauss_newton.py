@@ -34,6 +34,13 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from services.inference.memory import (
+    decay,
+    memory_average,
+    memory_change,
+    memory_change_adjoint,
+)
+
 
 def window_jacobians(model: torch.nn.Module, windows: Tensor, chunk: int = 256) -> Tensor:
     """A (M, J, T D): A[m, i] = d y_i / d windows[m] (flattened T x D, time-major) for the
@@ -76,8 +83,9 @@ class WindowJacobian:
         positions: list[int],
         N: int,
         stride: int,
-        memory: Callable[[Tensor], Tensor] | None = None,
         T: int | None = None,
+        memory_s: tuple[float, ...] = (),
+        rate_hz: float = 100.0,
     ):
         self.N, self.stride = N, stride
         self.J = J = knots.shape[1]
@@ -87,8 +95,8 @@ class WindowJacobian:
         self.knots = knots
         # With slow-past channels the window holds x = [u, m_1(u), ..] (memory.py): linear
         # in u, so J v = A x(v) with x(v) the averages of v starting at 0 (the rest does not
-        # move) and J^T r = x^T (A^T r), x^T by autograd through the same linear map.
-        self.memory = memory
+        # move) and J^T r = x^T (A^T r), x^T the same averages run backwards in time.
+        self.memory_s, self.rate_hz = tuple(memory_s), float(rate_hz)
         # the same with the taps in reverse (column block k multiplies x(t - k)), for J^T:
         # its overlap-add is then a view with positive strides (see rmatvec)
         self._knots_r = knots.view(-1, J, T, D).flip(2).reshape(knots.shape)
@@ -109,30 +117,23 @@ class WindowJacobian:
         windows: Tensor,
         stride: int = 25,
         chunk: int = 512,
-        memory: Callable[[Tensor], Tensor] | None = None,
     ) -> WindowJacobian:
-        """The Jacobian at the windows (N, T, D) of one input u (`ilc.rest_windows`; `memory`
-        the augmentation those windows were built with, `ilc.memory_of`)."""
+        """The Jacobian at the windows (N, T, D) of one input u (`ilc.rest_windows`, with the
+        model's slow-past channels if it has them)."""
         N, T = windows.shape[0], windows.shape[1]
         K = max(1, math.ceil(N / stride))
         positions = [min(k * stride, N - 1) for k in range(K + 1)]
+        cfg = model.config
         return WindowJacobian(window_jacobians(model, windows[positions], chunk), positions,
-                              N, stride, memory, T)  # fmt: skip
+                              N, stride, T, cfg.memory_s, cfg.rate_hz)  # fmt: skip
 
     def _inputs(self, v: Tensor) -> Tensor:
         """x(v) (N, D): the window columns' change for an input change v (N, J)."""
-        if self.memory is None:
-            return v
-        return self.memory(torch.cat([v.new_zeros(1, self.J), v]))[1:]
+        return memory_change(v, self.memory_s, self.rate_hz)
 
     def _inputs_adjoint(self, g: Tensor) -> Tensor:
         """x^T g: (N, D) -> (N, J), the adjoint of `_inputs`."""
-        if self.memory is None:
-            return g
-        with torch.enable_grad():
-            v = g.new_zeros(self.N, self.J).requires_grad_(True)
-            (out,) = torch.autograd.grad(self._inputs(v), v, grad_outputs=g)
-        return out
+        return memory_change_adjoint(g, self.memory_s, self.rate_hz) if self.memory_s else g
 
     def matvec(self, v: Tensor) -> Tensor:
         """J v: the model's output change (N, J) for an input change v (N, J) (`dtype`)."""
@@ -170,9 +171,20 @@ class WindowJacobian:
     def mean_taps(self) -> Tensor:
         """h (T, J, J), h[k] = dy_t/du_(t-k) averaged over the knots: the LTI approximation
         along this trajectory, for the preconditioner."""
-        # the direct taps only: the slow past's are spread over seconds, not T samples
-        taps = self._knots_r.mean(0).view(self.J, self.T, self.D)[:, :, : self.J]
-        return taps.permute(1, 0, 2)
+        J, T = self.J, self.T
+        taps = self._knots_r.mean(0).view(J, T, self.D).permute(1, 0, 2)  # (T, J, D)
+        if not self.memory_s:
+            return taps
+        # Through a slow-past channel, u(t - k) acts for seconds: its taps convolved with the
+        # average's kernel, over the whole trajectory (the preconditioner's circulant is as
+        # long anyway).
+        h = taps.new_zeros(self.N + T, J * J)
+        h[:T] = taps[:, :, :J].reshape(T, J * J)
+        for k, a in enumerate(decay(self.memory_s, self.rate_hz)):
+            channel = taps.new_zeros(self.N + T, J * J)
+            channel[:T] = taps[:, :, (k + 1) * J : (k + 2) * J].reshape(T, J * J)
+            h += memory_average(channel, float(a))
+        return h.view(-1, J, J)
 
 
 def circulant_inverse(h: Tensor, N: int, mu: float) -> Callable[[Tensor], Tensor]:

@@ -83,10 +83,16 @@ class IlcConfig:
     # adjoint at 0.193 (51 forward passes, 8 s CPU)
     adjoint: str = "gauss-newton"  # "gauss-newton" (default), "exact" (steepest descent on the
     # autograd VJP) or "lti" (the paper's variant)
-    floor: float = 1e-4  # rad RMS: stop below this model-predicted error. It is 10x below a
-    # learned model's own accuracy (test RMS ~1e-3 rad) and below encoder resolution (~4e-4
-    # rad at 14 bit), so further passes only polish the model, not the robot's tracking; it
-    # also ends steepest descent's slow tail on the model's ill-conditioned directions
+    floor: float = 1e-3  # rad RMS: stop below this model-predicted error. It is 10x below a
+    # learned forward model's own accuracy (test MSE 2.3-3.7e-4 rad^2, RMS 1.5-1.9e-2 rad),
+    # so further passes only polish the model, not the robot's tracking; it also ends
+    # steepest descent's slow tail on the model's ill-conditioned directions. Measured
+    # (issue 23, 2026-12-20, in process, 200-run set, 2500 steps): with the slow-past
+    # channels 1e-4 took 18 / 19 / 10 iterations and 7.0 / 7.1 / 2.9 s on the sinusoid /
+    # random / Cartesian paths, 1e-3 takes 3 / 4 / 2 and 1.3 / 1.2 / 0.6 s, tracking on the
+    # plant 87.8 / 82.9 / 64.6 vs 87.8 / 82.8 / 65.0 %; without them 1e-3 also stops the
+    # polishing that cost the Cartesian path 8 points (31.7 -> 39.6 %; the others equal). It
+    # was 1e-4, set when the models' error was believed to be ~1e-3 rad RMS.
     start_weight: float = 1.0  # weight of the first T rows, whose windows reach before t = 0
     initial_step: float = 1.0  # first trial alpha: a residual forward model is near identity
     max_backtracks: int = 6  # halvings of alpha before declaring "no descent"
@@ -246,7 +252,7 @@ class _Objective:
         self.jacobians += 1
         with torch.no_grad():
             windows = self.windows(u)
-        return WindowJacobian.at(self.model, windows, stride, self.chunk, self.memory)
+        return WindowJacobian.at(self.model, windows, stride, self.chunk)
 
     def gradient(self, u: Tensor, error: Tensor | None = None) -> tuple[float, Tensor, Tensor]:
         """(L, dL/du, e). With `error` given, back-propagates that (N, J) error instead of

@@ -59,12 +59,41 @@ def with_memory_torch(x: torch.Tensor, taus_s: tuple[float, ...], rate_hz: float
     n = x.shape[-2]
     t = torch.arange(n, dtype=torch.float64)
     out = [x]
-    for a in decay(taus_s, rate_hz):
-        kernel = ((1.0 - a) * a**t).to(x.dtype)
-        spectrum = torch.fft.rfft(x, n=2 * n, dim=-2) * torch.fft.rfft(kernel, n=2 * n)[:, None]
-        m = torch.fft.irfft(spectrum, n=2 * n, dim=-2)[..., :n, :]
+    for a, m in zip(decay(taus_s, rate_hz), _averages(x, taus_s, rate_hz), strict=True):
         out.append(m + (a ** (t + 1)).to(x.dtype)[:, None] * x[..., :1, :])
     return torch.cat(out, dim=-1)
+
+
+def memory_average(x: torch.Tensor, a: float) -> torch.Tensor:
+    """The causal convolution of x (..., N, J) with (1 - a) a^i (by FFT): the average of a
+    signal that was 0 before t = 0."""
+    n = x.shape[-2]
+    kernel = ((1.0 - a) * a ** torch.arange(n, dtype=torch.float64)).to(x.dtype)
+    spectrum = torch.fft.rfft(x, n=2 * n, dim=-2) * torch.fft.rfft(kernel, n=2 * n)[:, None]
+    return torch.fft.irfft(spectrum, n=2 * n, dim=-2)[..., :n, :]
+
+
+def _averages(x: torch.Tensor, taus_s: tuple[float, ...], rate_hz: float) -> list[torch.Tensor]:
+    return [memory_average(x, a) for a in decay(taus_s, rate_hz)]
+
+
+def memory_change(v: torch.Tensor, taus_s: tuple[float, ...], rate_hz: float) -> torch.Tensor:
+    """d with_memory / dx applied to a change v (N, J) of x(t >= 0) that leaves the rest
+    before t = 0 alone: (N, J + K J). Linear in v (the Gauss-Newton ILC's Jacobian)."""
+    return torch.cat([v, *_averages(v, taus_s, rate_hz)], dim=-1) if taus_s else v
+
+
+def memory_change_adjoint(
+    g: torch.Tensor, taus_s: tuple[float, ...], rate_hz: float
+) -> torch.Tensor:
+    """The adjoint of `memory_change`: (N, J + K J) -> (N, J). A causal filter's adjoint is
+    the same filter run backwards in time."""
+    J = g.shape[-1] // (1 + len(taus_s))
+    out = g[..., :J].clone()
+    for k, a in enumerate(decay(taus_s, rate_hz)):
+        block = g[..., (k + 1) * J : (k + 2) * J]
+        out += memory_average(block.flip(-2), a).flip(-2)
+    return out
 
 
 class MemoryBank:

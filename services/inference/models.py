@@ -95,7 +95,9 @@ class ModelConfig:
         """The defaults of the paper's architectures (hidden sizes chosen by measured test
         error, see services/inference/train.py)."""
         if kind == "forward":
-            return ModelConfig("forward", joints, 50, hidden=16, layers=4, dropout=0.5)
+            return ModelConfig(
+                "forward", joints, 50, hidden=16, layers=4, dropout=0.5, memory_s=DEFAULT_MEMORY_S
+            )
         if kind == "inverse":
             return ModelConfig(
                 "inverse", joints, 50, hidden=16, layers=2, dropout=0.0, memory_s=DEFAULT_MEMORY_S
