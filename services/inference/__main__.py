@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from services.inference.ilc import ADJOINTS
+from services.inference.ilc import ADJOINTS, IlcConfig
 from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from services.inference.worker import ComputeWorker
@@ -59,7 +59,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "gauss_newton.py: a few forward passes and one Jacobian), steepest "
                    "descent on the exact VJP of the GRU, or the paper's time-reversed LTI "
                    "adjoint")  # fmt: skip
-    p.add_argument("--ilc-floor", type=float, default=1e-4,
+    p.add_argument("--ilc-floor", type=float, default=IlcConfig.floor,
                    help="rad RMS: ILC stops below this model-predicted error")  # fmt: skip
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="SCHED_FIFO priority 1-99 for the stream thread")  # fmt: skip

@@ -84,7 +84,7 @@ class InferenceConfig:
     # descent) or "lti" (the paper's time-reversed LTI adjoint) for comparison. bench ilc
     # (2500 steps, paper-scale model): Gauss-Newton 0.66 s to error 0.044 rad, 50 exact
     # iterations 23 s to 0.217
-    ilc_floor: float = 1e-4  # rad RMS: ILC stops below this model-predicted error
+    ilc_floor: float = IlcConfig.floor  # rad RMS: ILC stops below this model-predicted error
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 
