@@ -97,6 +97,18 @@ def _ok(name: str, passed: bool, detail: str, value: float | None = None) -> Che
 Drill = Callable[[str], None]  # asks for a fault: "stale", "resume", "estop", "release"
 
 
+def _announced(session, robot: str, attempts: int = 3) -> list:
+    """The robot services announcing `robot`. A liveliness query of 1 s on a router that has
+    just started a session now and then returns nothing (seen on a loaded 2-core host while
+    the same token was visible to wait_for_service a moment before): asked up to 3 times."""
+    for _ in range(attempts):
+        found = [s for s in discover(session, robot=robot, timeout=1.0)
+                 if s.service in ROBOT_SERVICES]  # fmt: skip
+        if found:
+            return found
+    return []
+
+
 def run_conformance(
     session: zenoh.Session,
     robot: str,
@@ -110,7 +122,7 @@ def run_conformance(
     at the arm (`flextrack check-robot --drill` prompts them), or a test's fake."""
     cfg = config or ConformanceConfig()
     results: list[CheckResult] = []
-    found = [s for s in discover(session, robot=robot, timeout=1.0) if s.service in ROBOT_SERVICES]
+    found = _announced(session, robot)
     results.append(
         _ok(
             "announced",
