@@ -12,3 +12,8 @@ from __future__ import annotations
 
 class FlextrackError(Exception):
     """An expected failure whose message is meant for the person at the terminal."""
+
+
+class ConfigError(FlextrackError, ValueError):
+    """A configuration (a command-line option, a config file, a registry entry) that cannot
+    be used; the message says which value and what would be accepted."""

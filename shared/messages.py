@@ -348,6 +348,8 @@ class StreamSample:
     position: np.ndarray = array_field(("J",))
     end: bool = False  # last sample: flush the stream's tail
     reset: bool = False  # start a new stream at this sample
+    model: str = "inverse"  # the streamable model kind that filters it (read when a stream
+    # starts: a stream keeps its model to its end)
 
 
 @message("FeedforwardSample", 1)

@@ -26,14 +26,15 @@ import numpy as np
 import torch
 
 from services.inference.fast_bigru import FastBiGRUWindow
+from services.inference.kind_registry import role_of
 from services.inference.memory import MemoryBank
 from services.inference.models import centered_windows
 
 
 def _check_inverse(model: torch.nn.Module) -> tuple[int, int]:
     cfg = getattr(model, "config", None)
-    if cfg is None or getattr(cfg, "kind", None) not in ("inverse", "linear"):
-        raise ValueError(f"the filter needs an inverse model ('inverse', 'linear'), got {cfg}")
+    if role_of(model) != "inverse":
+        raise ValueError(f"the filter needs an inverse model ('inverse', 'linear', ...), got {cfg}")
     return int(cfg.window), int(cfg.joints)
 
 

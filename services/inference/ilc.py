@@ -59,6 +59,7 @@ import torch
 from torch import Tensor
 
 from services.inference.gauss_newton import WindowJacobian, solve
+from services.inference.kind_registry import role_of
 from services.inference.lti import identify_impulse_response, lti_adjoint, lti_response
 from services.inference.memory import with_memory_torch
 from services.inference.models import forward_windows
@@ -152,8 +153,8 @@ class IlcResult:
 
 def _check_model(model: torch.nn.Module) -> tuple[int, int]:
     cfg = getattr(model, "config", None)
-    if cfg is None or getattr(cfg, "kind", None) != "forward":
-        raise ValueError(f"ILC needs the forward model (kind 'forward'), got {cfg}")
+    if role_of(model) != "forward":
+        raise ValueError(f"ILC needs a forward model (kind 'forward'), got {cfg}")
     return int(cfg.window), int(cfg.joints)
 
 

@@ -25,6 +25,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from torch import Tensor, nn
 
 from services.inference.models import DEFAULT_MEMORY_S, CheckpointMeta, ModelConfig, Normalisation
+from services.inference.splits import split_by_trajectory  # one split rule for all models
 from shared.dataset import Dataset, TrajectoryData
 
 RIDGE = 1e-9  # relative to the mean feature variance: numerical only
@@ -102,8 +103,6 @@ def fit_linear(
     """Least-squares fit on the training trajectories; MSEs (rad^2) on both splits.
     `memory_s`: the slow-past channels' time constants (None: the inverse model's default,
     so the baseline always has the memory the learned models have)."""
-    from services.inference.train import split_by_trajectory  # one split rule for all models
-
     trajs = dataset.load_arrays()
     by_id = {t.id: t for t in trajs}
     train_ids, test_ids = split_by_trajectory([t.id for t in trajs], test_fraction, seed)

@@ -13,13 +13,14 @@ import copy
 import numpy as np
 import torch
 
+from services.inference.kind_registry import role_of
 from services.inference.models import forward_windows
 
 
 def _window_joints(model: torch.nn.Module) -> tuple[int, int]:
     cfg = getattr(model, "config", None)
-    if cfg is None or getattr(cfg, "kind", None) != "forward":
-        raise ValueError(f"the LTI fit needs the forward model (kind 'forward'), got {cfg}")
+    if role_of(model) != "forward":
+        raise ValueError(f"the LTI fit needs a forward model (kind 'forward'), got {cfg}")
     if cfg.memory_s:  # its T + 1 taps would cut the seconds the slow-past channels hold
         raise ValueError("the LTI fit needs a forward model without slow-past channels")
     return int(cfg.window), int(cfg.joints)

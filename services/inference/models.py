@@ -41,18 +41,19 @@ import torch
 from torch import Tensor, nn
 
 from services.inference.fused_gru import gru_sequence
+from services.inference.kind_registry import get_kind
 from services.inference.memory import check_taus, with_memory, with_memory_torch
 from shared.dataset import atomic_write, clean_temporaries, ensure_free_space
+from shared.errors import FlextrackError
 
 CHECKPOINT_FORMAT = "flextrack-checkpoint"
 CHECKPOINT_VERSION = 1
-MODEL_KINDS = ("forward", "inverse", "linear")  # linear: the least-squares FIR baseline
 # The inverse kinds' slow-past channels, s (issue 23; the ablation in docs/results/memory):
 # 0.5 / 1.5 / 4 s span the integral loop's ~1.6 s double pole on both sides.
 DEFAULT_MEMORY_S = (0.5, 1.5, 4.0)
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(FlextrackError, RuntimeError):
     """A checkpoint file is unreadable, of an unknown version, or for another robot."""
 
 
@@ -60,8 +61,8 @@ class CheckpointError(RuntimeError):
 class ModelConfig:
     """Architecture of one model; stored in the checkpoint so it can be rebuilt exactly."""
 
-    kind: str = "forward"  # "forward" (causal GRU, q_d window -> q), "inverse" (BiGRU) or
-    # "linear" (least-squares FIR over the inverse model's window, services/inference/linear.py)
+    kind: str = "forward"  # a registered model kind (services/inference/kinds.py): "forward"
+    # (causal GRU, q_d window -> q), "inverse" (BiGRU), "linear" (least-squares FIR), ...
     joints: int = 7  # J: joints in and out (the paper models all 7 jointly for coupling)
     window: int = 50  # T: samples per input window (paper: 50 at 100 Hz = 0.5 s)
     hidden: int = 16  # GRU hidden units per layer (per direction for the BiGRU)
@@ -78,35 +79,21 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "memory_s", check_taus(tuple(self.memory_s)))
+        role = get_kind(self.kind).role  # ConfigError (a ValueError) for an unknown kind
         if not self.rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {self.rate_hz}")
-        if self.kind not in MODEL_KINDS:
-            raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {self.kind!r}")
         for name in ("joints", "window", "hidden", "layers"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.kind in ("inverse", "linear") and self.window < 2:
+        if role == "inverse" and self.window < 2:
             raise ValueError(f"the inverse model needs window >= 2, got {self.window}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
     @staticmethod
     def default(kind: str, joints: int = 7) -> ModelConfig:
-        """The defaults of the paper's architectures (hidden sizes chosen by measured test
-        error, see services/inference/train.py)."""
-        if kind == "forward":
-            return ModelConfig(
-                "forward", joints, 50, hidden=16, layers=4, dropout=0.5, memory_s=DEFAULT_MEMORY_S
-            )
-        if kind == "inverse":
-            return ModelConfig(
-                "inverse", joints, 50, hidden=16, layers=2, dropout=0.0, memory_s=DEFAULT_MEMORY_S
-            )
-        if kind == "linear":
-            return ModelConfig(
-                "linear", joints, 50, hidden=1, layers=1, dropout=0.0, memory_s=DEFAULT_MEMORY_S
-            )
-        raise ValueError(f"model kind must be one of {MODEL_KINDS}, got {kind!r}")
+        """The kind's default architecture (its registry entry, services/inference/kinds.py)."""
+        return get_kind(kind).default(joints)
 
     @property
     def input_width(self) -> int:
@@ -329,11 +316,8 @@ def _zero_linear(n_in: int, n_out: int) -> nn.Linear:
 
 
 def build_model(config: ModelConfig, normalisation: Normalisation | None = None) -> nn.Module:
-    if config.kind == "linear":
-        from services.inference.linear import LinearInverse  # it imports this module
-
-        return LinearInverse(config, normalisation)
-    return (ForwardGRU if config.kind == "forward" else InverseBiGRU)(config, normalisation)
+    """A new (untrained) model of `config`'s kind, by its registry entry."""
+    return get_kind(config.kind).build(config, normalisation)
 
 
 # ---------------------------------------------------------------- whole-trajectory helpers
@@ -392,7 +376,8 @@ def predict_trajectory(model: _WindowModel, x: Tensor, chunk: int = 4096) -> Ten
     T = model.config.window
     cfg = model.config
     x = with_memory_torch(x, cfg.memory_s, cfg.rate_hz)  # the slow-past channels
-    windows = (forward_windows if model.config.kind == "forward" else centered_windows)(x, T)
+    forward = get_kind(cfg.kind).role == "forward"
+    windows = (forward_windows if forward else centered_windows)(x, T)
     return torch.cat([model(windows[i : i + chunk]) for i in range(0, len(windows), chunk)])
 
 

@@ -1,5 +1,5 @@
-"""The inference service's loaded checkpoints: `<models_dir>/forward.pt` and `inverse.pt`
-(what `flextrack train forward|inverse` writes), validated against the robot's arm.
+"""The inference service's loaded checkpoints: `<models_dir>/<kind>.pt` for every registered
+model kind (what `flextrack train <kind>` writes), validated against the robot's arm.
 
     registry = ModelRegistry(arm.fingerprint(), arm.dof)
     registry.load(Path("runs/models"))          # at start: missing files are fine
@@ -17,16 +17,18 @@ import logging
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
-from services.inference.fast_bigru import FastBiGRUWindow
-from services.inference.models import MODEL_KINDS, CheckpointError, CheckpointMeta, load_checkpoint
+from services.inference.kind_registry import get_kind, kind_names
+from services.inference.models import CheckpointError, CheckpointMeta, load_checkpoint
+from shared.errors import FlextrackError
 
 log = logging.getLogger("flextrack.inference.registry")
 
 
-class ModelUnavailable(LookupError):
+class ModelUnavailable(FlextrackError, LookupError):
     """No usable model of the requested name; the message says what is loaded and why not."""
 
 
@@ -34,13 +36,13 @@ class ModelUnavailable(LookupError):
 class LoadedModel:
     """One checkpoint in memory."""
 
-    name: str  # "forward", "inverse" or "linear"
+    name: str  # its model kind: "forward", "inverse", "linear", ... (kinds.py)
     model: torch.nn.Module  # eval mode, float32
     meta: CheckpointMeta
     path: Path
     fingerprint: str  # sha256 of the checkpoint file (first 16 hex): which weights answered
-    fast: FastBiGRUWindow | None = None  # inverse only: the stream's batch-1 evaluator, built
-    # (and checked against the model) once at load, shared by every stream session
+    fast: Any = None  # the kind's batch-1 evaluator for the stream (FastBiGRUWindow for the
+    # BRNN), built (and checked against the model) once at load, shared by every session
 
     @property
     def window(self) -> int:
@@ -64,7 +66,9 @@ class LoadedModel:
             "created": self.meta.created,
             "iterations": int(self.meta.iterations),
         }
-        if self.name == "inverse":  # samples of future q_d the stream waits for per q_f
+        kind = get_kind(self.name)
+        info["role"], info["streamable"] = kind.role, kind.streamable
+        if kind.inverse:  # samples of future q_d the stream waits for per q_f
             info["lookahead"] = cfg.window - 1 - cfg.window // 2
         return info
 
@@ -98,7 +102,7 @@ class ModelRegistry:
         """Load every known checkpoint of `directory` without touching the current set."""
         directory = Path(directory)
         report = LoadReport(directory)
-        for name in MODEL_KINDS:
+        for name in kind_names():
             path = directory / f"{name}.pt"
             if not path.is_file():
                 report.missing.append(name)
@@ -116,13 +120,13 @@ class ModelRegistry:
                     f"{path} is a {meta.config.joints}-joint model; this arm has {self.joints}"
                 )
                 continue
-            # float32 for the GRUs; the linear FIR stays float64 (its taps nearly cancel)
-            model = (model if name == "linear" else model.float()).eval()
+            kind = get_kind(name)  # its dtype: float32 for the GRUs, float64 for the FIR
+            model = model.to(kind.dtype).eval()
             for p in model.parameters():
                 p.requires_grad_(False)  # autograd still flows to the inputs (ILC)
             with torch.inference_mode():  # torch's lazy init now, not in the first request
                 model(torch.zeros(2, meta.config.window, meta.config.input_width))
-            fast = FastBiGRUWindow.build(model) if name == "inverse" else None
+            fast = kind.fast(model) if kind.fast is not None else None
             report.models[name] = LoadedModel(name, model, meta, path, file_fingerprint(path), fast)
         return report
 
@@ -153,8 +157,8 @@ class ModelRegistry:
             models = self._models
         if name in models:
             return models[name]
-        if name not in MODEL_KINDS:
-            raise ModelUnavailable(f"unknown model {name!r}; known models: {list(MODEL_KINDS)}")
+        if name not in kind_names():
+            raise ModelUnavailable(f"unknown model {name!r}; known models: {list(kind_names())}")
         where = self.directory or "(no models directory)"
         why = ""
         if self.last_report is not None and self.last_report.errors:

@@ -29,6 +29,7 @@ import zenoh
 
 from services.inference.feedforward import StreamingFilter
 from services.inference.ilc import TIME_BUDGET, IlcConfig
+from services.inference.kind_registry import get_kind
 from services.inference.linear import filter_taps
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
@@ -193,11 +194,12 @@ class InferenceService:
     # queryables --------------------------------------------------------------------------
     def handle_filter(self, req: FilterRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()
-        if req.model == "forward":
-            raise RequestRejected(
-                "the filter runs the inverse (BRNN) model; 'forward' is for ILC", "unknown_model"
-            )
         m = self._model(req.model)
+        if not get_kind(m.name).inverse:
+            raise RequestRejected(
+                f"the filter runs an inverse model (BRNN, linear, ...); {m.name!r} is for ILC",
+                "unknown_model",
+            )
         self._check_length("desired", len(req.desired), m)
         q_f = self._compute("filter", {"model": m.name, "desired": req.desired}, t0)
         return self._reply(q_f, t0, m)
@@ -336,10 +338,17 @@ class InferenceService:
         )  # fmt: skip
 
     # stream ------------------------------------------------------------------------------
-    def _session(self, name: str) -> _Session | None:
+    def _streamable(self, model: str) -> LoadedModel:
+        """The loaded model a stream asks for; ModelUnavailable if it cannot be streamed."""
+        current = self.registry.get(model)
+        if not get_kind(current.name).streamable:
+            raise ModelUnavailable(f"model {model!r} cannot be streamed (not a streamable kind)")
+        return current
+
+    def _session(self, name: str, model: str = "inverse") -> _Session | None:
         s = self._sessions.get(name)
         try:
-            current = self.registry.get("inverse")
+            current = self._streamable(model)
         except ModelUnavailable as exc:
             if name not in self._warned_no_model:
                 log.warning("stream %s: dropping samples: %s", name, exc)
@@ -361,7 +370,7 @@ class InferenceService:
             )
             s = _Session(self._filter(current), current, pub)
             self._sessions[name] = s
-            log.info("stream %s opened (window T=%d)", name, current.window)
+            log.info("stream %s opened (%s, window T=%d)", name, current.name, current.window)
         return s
 
     @staticmethod
@@ -378,7 +387,7 @@ class InferenceService:
         """One q_d(t) of session <key chunk>: publish every q_f it completes."""
         arrival = time.perf_counter()
         name = str(key).split("/")[-2]
-        s = self._session(name)
+        s = self._session(name, msg.model)
         if s is None:
             return
         s.last_seen = time.monotonic()

@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from services.inference.kind_registry import describe_kinds, get_kind, kind_names
 from services.inference.memory import check_taus
 from services.inference.models import (
     CheckpointMeta,
@@ -67,6 +68,7 @@ from services.inference.models import (
     build_model,
     save_checkpoint,
 )
+from services.inference.splits import split_by_trajectory
 from shared.dataset import Dataset, DatasetError, DiskFull, TrajectoryData, ensure_free_space
 from shared.robot_description import load_arm
 
@@ -124,17 +126,17 @@ class WindowSet:
     def __init__(self, trajs: list[TrajectoryData], config: ModelConfig) -> None:
         if not trajs:
             raise ValueError("no trajectories to cut windows from")
-        kind, T = config.kind, config.window
+        forward, T = get_kind(config.kind).role == "forward", config.window
         xs, ys, starts = [], [], []
         offset = 0
         for tr in trajs:
             # forward: command rows t-T+1..t -> response row t; inverse: response rows
             # t-T/2..t+T/2-1 -> command row t (models.forward_windows / centered_windows),
             # each input row with its slow-past channels (ModelConfig.model_input)
-            x, y = (tr.q_d, tr.q) if kind == "forward" else (tr.q, tr.q_d)
+            x, y = (tr.q_d, tr.q) if forward else (tr.q, tr.q_d)
             x = config.model_input(x)
-            lead = T - 1 if kind == "forward" else T // 2
-            tail = 0 if kind == "forward" else T - T // 2 - 1
+            lead = T - 1 if forward else T // 2
+            tail = 0 if forward else T - T // 2 - 1
             padded = np.concatenate([np.repeat(x[:1], lead, 0), x, np.repeat(x[-1:], tail, 0)])
             xs.append(padded)
             ys.append(y)
@@ -144,6 +146,7 @@ class WindowSet:
         self.y = torch.as_tensor(np.concatenate(ys), dtype=torch.float32)
         self.start = torch.as_tensor(np.concatenate(starts))
         self.T = T
+        self.anchor = T - 1 if forward else T // 2  # the window's "current" sample
         self.joints = int(self.y.shape[1])
         self._steps = torch.arange(T)
 
@@ -154,11 +157,10 @@ class WindowSet:
         """Windows (B, T, J) and targets (B, J) for window indices idx."""
         return self.x[self.start[idx, None] + self._steps], self.y[idx]
 
-    def baseline_mse(self, idx: torch.Tensor, kind: str) -> float:
+    def baseline_mse(self, idx: torch.Tensor) -> float:
         """MSE (rad^2) of "output = input": the current sample of the window as prediction."""
         w, y = self.batch(idx)
-        anchor = w[:, -1] if kind == "forward" else w[:, self.T // 2]
-        return float(((anchor[:, : self.joints] - y) ** 2).mean())
+        return float(((w[:, self.anchor, : self.joints] - y) ** 2).mean())
 
 
 def adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
@@ -166,16 +168,6 @@ def adam(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
     as the default per-parameter loop (tests/test_training_speed.py) in a fifth of the time
     (measured 0.09 vs 0.47 ms a step for these models, 1 thread)."""
     return torch.optim.Adam(model.parameters(), lr=lr, fused=True)
-
-
-def split_by_trajectory(ids: list[str], test_fraction: float, seed: int) -> tuple[list, list]:
-    """(train ids, test ids): a seeded shuffle, at least one trajectory on each side."""
-    if len(ids) < 2:
-        raise ValueError(f"need at least 2 trajectories to hold one out, have {len(ids)}")
-    order = np.random.default_rng(seed).permutation(len(ids))
-    n_test = min(len(ids) - 1, max(1, round(test_fraction * len(ids))))
-    test = sorted(ids[i] for i in order[:n_test])
-    return [i for i in ids if i not in set(test)], test
 
 
 EVAL_CHUNK = 1024  # windows per evaluation pass. Measured (CPU ms per 1000 windows, 1
@@ -216,57 +208,27 @@ def train(
     ids = [t.id for t in trajs]
     train_ids, test_ids = split_by_trajectory(ids, config.test_fraction, config.seed)
     by_id = {t.id: t for t in trajs}
-    kind = model_config.kind
     train_set = WindowSet([by_id[i] for i in train_ids], model_config)
     test_set = WindowSet([by_id[i] for i in test_ids], model_config)
     gen = torch.Generator().manual_seed(config.seed)
-
-    def sample(ws: WindowSet, n: int) -> torch.Tensor:
-        return torch.randperm(len(ws), generator=gen)[: min(n, len(ws))]
-
     model = build_model(model_config)
     model.fused = config.fused
-    norm_idx = sample(train_set, 50000)
-    model.fit_normalisation(*train_set.batch(norm_idx))
-    eval_train, eval_test = (
-        sample(train_set, config.eval_windows),
-        sample(test_set, config.eval_windows),
-    )
-    opt = adam(model, config.lr)
-    out_std = model.out_std
-    history: list[tuple[int, float, float]] = []
-    bar = _Progress(progress, config.iterations, kind)
+    model.fit_normalisation(*train_set.batch(_sample(train_set, 50000, gen)))
+    bar = _Progress(progress, config.iterations, model_config.kind)
     t0, c0 = time.monotonic(), time.process_time()
-    model.train()
     try:
-        for it in range(1, config.iterations + 1):
-            idx = torch.randint(len(train_set), (config.batch_size,), generator=gen)
-            w, y = train_set.batch(idx)
-            loss = (((model(w) - y) / out_std) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if it % config.eval_every == 0 or it == config.iterations:
-                history.append(
-                    (
-                        it,
-                        evaluate(model, train_set, eval_train),
-                        evaluate(model, test_set, eval_test),
-                    )
-                )
-            bar.update(it, history[-1] if history else None)
+        history = _optimise(model, train_set, test_set, config, gen, bar)
     finally:
         bar.close()
     seconds, cpu_seconds = time.monotonic() - t0, time.process_time() - c0
     model.eval()
     all_test = torch.arange(len(test_set))
     test_mse = evaluate(model, test_set, all_test)
-    train_mse = evaluate(model, train_set, sample(train_set, config.final_train_windows))
-    arm_fp = dataset.robot.arm_fingerprint
+    train_mse = evaluate(model, train_set, _sample(train_set, config.final_train_windows, gen))
     meta = CheckpointMeta(
         config=model_config,
         joint_names=dataset.robot.joint_names,
-        arm_fingerprint=arm_fp,
+        arm_fingerprint=dataset.robot.arm_fingerprint,
         dataset_fingerprint=dataset.fingerprint(),
         train_mse=train_mse,
         test_mse=test_mse,
@@ -274,11 +236,45 @@ def train(
         rate_hz=float(dataset.meta["rate_hz"]),
         robot_model=dataset.robot.robot_model,
         dataset_path=str(dataset.root),
-        baseline_test_mse=test_set.baseline_mse(all_test, kind),
+        baseline_test_mse=test_set.baseline_mse(all_test),
         test_trajectories=tuple(test_ids),
         parameters=model.parameter_count(),
     )
     return TrainResult(model, meta, history, seconds, cpu_seconds)
+
+
+def _sample(ws: WindowSet, n: int, gen: torch.Generator) -> torch.Tensor:
+    """Up to n distinct random window indices of ws."""
+    return torch.randperm(len(ws), generator=gen)[: min(n, len(ws))]
+
+
+def _optimise(
+    model: torch.nn.Module,
+    train_set: WindowSet,
+    test_set: WindowSet,
+    config: TrainConfig,
+    gen: torch.Generator,
+    bar: _Progress,
+) -> list[tuple[int, float, float]]:
+    """The Adam iterations; (iteration, train MSE, test MSE) every `eval_every`."""
+    eval_train = _sample(train_set, config.eval_windows, gen)
+    eval_test = _sample(test_set, config.eval_windows, gen)
+    opt = adam(model, config.lr)
+    out_std = model.out_std
+    history: list[tuple[int, float, float]] = []
+    model.train()
+    for it in range(1, config.iterations + 1):
+        idx = torch.randint(len(train_set), (config.batch_size,), generator=gen)
+        w, y = train_set.batch(idx)
+        loss = (((model(w) - y) / out_std) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if it % config.eval_every == 0 or it == config.iterations:
+            train_mse = evaluate(model, train_set, eval_train)
+            history.append((it, train_mse, evaluate(model, test_set, eval_test)))
+        bar.update(it, history[-1] if history else None)
+    return history
 
 
 PAPER_TEST_WINDOWS = 100 * 2500  # paper scale: 20 % of 500 trajectories x 2500 samples
@@ -408,7 +404,8 @@ def _parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("kind", choices=["forward", "inverse", "linear", "bench"])
+    p.add_argument("kind", nargs="?", choices=[*kind_names(), "bench"])
+    p.add_argument("--list", action="store_true", help="the model kinds (with --json: as JSON)")
     p.add_argument("--dataset", type=Path, help="dataset directory (flextrack collect)")
     p.add_argument("--out", type=Path, help="checkpoint path (default runs/models/<kind>.pt)")
     p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
@@ -443,22 +440,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.list:
+        return _list_kinds(args.json)
     if args.kind == "bench":
-        res = benchmark_training(threads=args.threads)
-        if args.json:
-            print(json.dumps(res))
-        else:
-            ref = res["reference"]
-            for k, s in res["seconds_per_1000_iterations"].items():
-                print(
-                    f"{k:8s} {s:6.1f} s / 1000 iterations, paper scale "
-                    f"{res['paper_scale_seconds_projected'][k] / 60:.1f} min "
-                    f"(nn.GRU: {ref['seconds_per_1000_iterations'][k]:.1f} s, "
-                    f"{ref['paper_scale_seconds_projected'][k] / 60:.1f} min)"
-                )
-        return 0
-    if args.dataset is None:
-        print("error: --dataset DIR is required (written by `flextrack collect`)", file=sys.stderr)
+        return _bench(args)
+    if args.kind is None or args.dataset is None:
+        print("error: KIND and --dataset DIR (written by `flextrack collect`) are required; "
+              f"kinds: {', '.join(kind_names())}", file=sys.stderr)  # fmt: skip
         return 2
     arm = load_arm()
     try:
@@ -469,18 +457,10 @@ def main(argv: list[str] | None = None) -> int:
     except (DatasetError, DiskFull) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.kind == "linear":
-        return _fit_linear(args, dataset)
-    cfg = ModelConfig.default(args.kind, len(dataset.robot.joint_names))
-    overrides = {
-        k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None
-    }
-    if args.memory is not None and args.kind != "forward":
-        overrides["memory_s"] = args.memory
-    rate = float(dataset.meta["rate_hz"])
-    cfg = replace(
-        cfg, window=args.window, linear_skip=not args.no_linear_skip, rate_hz=rate, **overrides
-    )
+    kind = get_kind(args.kind)
+    if kind.fit is not None:
+        return _fit(args, dataset, out)
+    cfg = _model_config(args, dataset)
     tc = TrainConfig(
         iterations=args.iterations, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
         threads=args.threads, test_fraction=args.test_fraction, fused=not args.reference_gru,
@@ -496,23 +476,72 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     m = result.meta
+    _summary(args, out, m, result.seconds, result.cpu_seconds)
+    return 0 if math.isfinite(m.test_mse) else 1
+
+
+def _list_kinds(as_json: bool) -> int:
+    """`--list`: every registered model kind (the coordinator reads the JSON)."""
+    kinds = describe_kinds()
+    if as_json:
+        print(json.dumps(kinds))
+        return 0
+    for k in kinds:
+        print(f"{k['name']:10s} {k['role']:8s} {k['trainer']:9s} {k['summary']}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    res = benchmark_training(threads=args.threads)
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    ref = res["reference"]
+    for k, s in res["seconds_per_1000_iterations"].items():
+        print(
+            f"{k:8s} {s:6.1f} s / 1000 iterations, paper scale "
+            f"{res['paper_scale_seconds_projected'][k] / 60:.1f} min "
+            f"(nn.GRU: {ref['seconds_per_1000_iterations'][k]:.1f} s, "
+            f"{ref['paper_scale_seconds_projected'][k] / 60:.1f} min)"
+        )
+    return 0
+
+
+def _model_config(args: argparse.Namespace, dataset: Dataset) -> ModelConfig:
+    """The kind's default architecture with the command line's overrides."""
+    cfg = ModelConfig.default(args.kind, len(dataset.robot.joint_names))
+    overrides = {
+        k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k) is not None
+    }
+    if args.memory is not None and get_kind(args.kind).inverse:
+        overrides["memory_s"] = args.memory
+    rate = float(dataset.meta["rate_hz"])
+    return replace(
+        cfg, window=args.window, linear_skip=not args.no_linear_skip, rate_hz=rate, **overrides
+    )
+
+
+def _summary(
+    args: argparse.Namespace, out: Path, m: CheckpointMeta, seconds: float, cpu_seconds: float
+) -> None:
+    """The result: one JSON object (--json) or one line."""
     summary = {
         "kind": args.kind, "checkpoint": str(out), "parameters": m.parameters,
-        "iterations": m.iterations, "seconds": round(result.seconds, 2),
-        "cpu_seconds": round(result.cpu_seconds, 2),
+        "iterations": m.iterations, "seconds": round(seconds, 2),
+        "cpu_seconds": round(cpu_seconds, 2),
         "train_mse": m.train_mse, "test_mse": m.test_mse,
         "baseline_test_mse": m.baseline_test_mse, "test_trajectories": len(m.test_trajectories),
         "dataset_fingerprint": m.dataset_fingerprint,
     }  # fmt: skip
     if args.json:
         print(json.dumps(summary))
-    else:
-        print(
-            f"saved {out}: {m.parameters} parameters, {m.iterations} iterations in "
-            f"{result.seconds:.1f} s; test MSE {m.test_mse:.3e} rad² (output = input: "
-            f"{m.baseline_test_mse:.3e}), train MSE {m.train_mse:.3e} rad²"
-        )
-    return 0 if math.isfinite(m.test_mse) else 1
+        return
+    how = f"{m.iterations} iterations" if m.iterations else "fitted"
+    print(
+        f"saved {out}: {args.kind}, {m.parameters} parameters, {how} in {seconds:.1f} s; "
+        f"test MSE {m.test_mse:.3e} rad² (output = input: {m.baseline_test_mse:.3e}), "
+        f"train MSE {m.train_mse:.3e} rad²"
+    )
 
 
 CHECKPOINT_ROOM = 32 * 1024 * 1024  # a checkpoint (paper size: ~1 MB) and its temporary
@@ -536,30 +565,18 @@ def check_dataset(dataset: Dataset, joint_names: tuple[str, ...]) -> None:
     dataset.verify()
 
 
-def _fit_linear(args: argparse.Namespace, dataset: Dataset) -> int:
-    """`train linear`: the least-squares FIR baseline (no iterations, seconds)."""
-    from services.inference.linear import fit_linear
-
-    t0 = time.monotonic()
-    model, m = fit_linear(dataset, args.window, args.test_fraction, args.seed, args.memory)
-    seconds = time.monotonic() - t0
-    out = args.out or Path("runs/models") / "linear.pt"
-    save_checkpoint(out, model, m)
-    summary = {
-        "kind": "linear", "checkpoint": str(out), "parameters": m.parameters,
-        "iterations": 0, "seconds": round(seconds, 2), "train_mse": m.train_mse,
-        "test_mse": m.test_mse, "baseline_test_mse": m.baseline_test_mse,
-        "test_trajectories": len(m.test_trajectories),
-        "dataset_fingerprint": m.dataset_fingerprint,
-    }  # fmt: skip
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(
-            f"saved {out}: linear FIR, {m.parameters} parameters, least squares in "
-            f"{seconds:.1f} s; test MSE {m.test_mse:.3e} rad² (output = input: "
-            f"{m.baseline_test_mse:.3e}), train MSE {m.train_mse:.3e} rad²"
-        )
+def _fit(args: argparse.Namespace, dataset: Dataset, out: Path) -> int:
+    """A closed-form kind (`linear`: least squares, seconds): its own fit, no iterations."""
+    t0, c0 = time.monotonic(), time.process_time()
+    fit = get_kind(args.kind).fit
+    model, m = fit(dataset, args.window, args.test_fraction, args.seed, args.memory)
+    seconds, cpu_seconds = time.monotonic() - t0, time.process_time() - c0
+    try:
+        save_checkpoint(out, model, m)
+    except DiskFull as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    _summary(args, out, m, seconds, cpu_seconds)
     return 0 if math.isfinite(m.test_mse) else 1
 
 
