@@ -1,14 +1,16 @@
-"""Data commands: collect the training set, train the two models, plot manipulability (Fig. 5).
+"""Data commands: collect the training set, train the models, plot manipulability (Fig. 5).
 
 flextrack collect                   # 100 random + 400 sinusoids + 100 segments, every emulator
 flextrack collect --emulators 2 --random 10 --sinusoid 40 --dataset runs/data/small
 flextrack train forward                         # WORKDIR/models/forward.pt, progress bar
 flextrack train inverse --iterations 2000 --hidden 16
+flextrack train --list                          # the model kinds the inference service has
 flextrack manipulability --out runs/report/fig5_manipulability.png
 
 `collect` resumes: rerun the same command after Ctrl-C or a crash and only the missing
 trajectories are played. `train` runs `python -m services.inference.train` as a child process
-(the coordinator never imports the inference service).
+(the coordinator never imports the inference service; the kinds come from its registry,
+`runs.training.model_kinds`).
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from services.coordinator.cli.output import JSON, console
+from services.coordinator.cli.output import JSON, console, print_json
 from services.coordinator.runs.collect import CollectReport, collect
-from services.coordinator.runs.training import TrainingJob, run_training_job
+from services.coordinator.runs.training import TrainingJob, model_kinds, run_training_job
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.manipulability import plot_manipulability
 from shared.dataset import (
@@ -151,8 +153,11 @@ def _print_collected(report: CollectReport) -> None:
 def train_cmd(
     ctx: typer.Context,
     kind: str = typer.Argument(
-        ..., help="forward (GRU, for ILC), inverse (BiGRU filter) or linear (FIR baseline)"
+        None,
+        help="a model kind: forward (GRU, for ILC), inverse (BiGRU filter), linear (FIR"
+        " baseline), ... (--list)",
     ),
+    list_kinds: bool = typer.Option(False, "--list", help="list the model kinds and exit"),
     dataset: Path = typer.Option(None, "--dataset", help="dataset directory (WORKDIR/data/train)"),
     out: Path = typer.Option(None, "--out", help="checkpoint (WORKDIR/models/<kind>.pt)"),
     iterations: int = typer.Option(10000, "--iterations", help="optimiser steps (paper 10000)"),
@@ -167,6 +172,11 @@ def train_cmd(
     json_out: bool = JSON,
 ) -> None:
     """Train a model in a child process (progress bar with train and test MSE)."""
+    if list_kinds or kind is None:
+        _print_kinds(json_out)
+        if kind is None and not list_kinds:
+            raise typer.Exit(2)
+        return
     run_training(
         ctx.obj,
         kind,
@@ -183,7 +193,23 @@ def train_cmd(
     )
 
 
-TRAINABLE = ("forward", "inverse", "linear")  # linear: least-squares FIR baseline, seconds
+def trainable() -> tuple[str, ...]:
+    """The kinds `train` takes: every kind in the inference service's registry."""
+    return tuple(k["name"] for k in model_kinds())
+
+
+def _print_kinds(json_out: bool) -> None:
+    kinds = model_kinds()
+    if json_out:
+        print_json(list(kinds))
+        return
+    t = Table(title="Model kinds (flextrack train KIND)")
+    for col in ("kind", "role", "trainer", "streamed", "method", "what"):
+        t.add_column(col)
+    for k in kinds:
+        row = (k["role"], k["trainer"], "yes" if k["streamable"] else "no", k["method"])
+        t.add_row(k["name"], *row, k.get("summary", ""))
+    console.print(t)
 
 
 def run_training(
@@ -201,8 +227,9 @@ def run_training(
     json_out: bool = False,
 ) -> None:
     """`python -m services.inference.train ...` as a child process; raises typer.Exit on failure."""
-    if kind not in TRAINABLE:
-        raise typer.BadParameter(f"kind must be one of {', '.join(TRAINABLE)}, got {kind!r}")
+    known = trainable()
+    if kind not in known:
+        raise typer.BadParameter(f"kind must be one of {', '.join(known)}, got {kind!r}")
     job = TrainingJob(
         kind, dataset or default_dataset(ctx_obj), out or ctx_obj.paths.checkpoint(kind),
         iterations, hidden, layers, dropout, linear_skip, seed, threads,

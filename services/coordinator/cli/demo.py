@@ -37,9 +37,10 @@ from services.coordinator.cli.output import console
 from services.coordinator.clients.live import live
 from services.coordinator.results.report import write_report
 from services.coordinator.results.study_store import load_study
-from services.coordinator.runs.training import TrainingJob, train_concurrently
+from services.coordinator.runs.training import TrainingJob, model_kinds, train_concurrently
 from services.coordinator.science.experiments import ExperimentConfig
 from services.coordinator.science.manipulability import plot_manipulability
+from services.coordinator.science.methods import register_model_kinds
 from services.coordinator.science.studies import STUDIES
 from shared.dataset import Dataset, atomic_write
 from shared.robot_description import load_arm
@@ -125,6 +126,7 @@ def demo(
     dataset_dir, models = _prepare(c, fresh)
     t_start = time.perf_counter()
     console.print(f"flextrack demo ({scale_name} scale): {scale}; workdir {c.workdir}")
+    register_model_kinds(model_kinds())  # every inverse kind is a method of the studies
     cfg = ExperimentConfig(gain=gain, robot_ilc_iterations=robot_ilc, limit_iterations=limit)
     services = ["robot_emulator", "inference", "teleop"]
     with live(c, services, emulators=emulators, models_dir=models) as env:
@@ -197,19 +199,24 @@ def _collect(ctx: typer.Context, dataset_dir: Path, scale: Scale, emulators: int
 
 
 def _train_models(c, dataset_dir: Path, dataset_fp: str, scale: Scale) -> None:
-    """Steps 3-5: the linear FIR baseline (seconds), then both GRUs side by side.
+    """Steps 3-5: every model kind of the inference service's registry: the closed-form ones
+    (the linear FIR baseline: seconds) one after the other, then the gradient-trained ones
+    (the two GRUs) side by side.
 
     Training uses one torch thread per model, so forward and inverse train at the same time on
     two cores in about the time of one (`runs/training.py`). Checkpoints already trained on this
     dataset with these iterations are reused.
     """
     paths, state_file = c.paths, c.paths.demo_state
-    t = _step("3/7 fit the linear FIR baseline")
-    if not _reuse(state_file, "linear", dataset_fp, 0, paths.checkpoint("linear")):
-        run_training(c, "linear", dataset=dataset_dir, out=paths.checkpoint("linear"), iterations=0)
-        _mark_trained(state_file, "linear", dataset_fp, 0)
-        console.print(f"fit linear: {time.perf_counter() - t:.1f} s")
-    wanted = {"forward": scale.forward_iterations, "inverse": scale.inverse_iterations}
+    kinds = model_kinds()
+    for kind in (k["name"] for k in kinds if k["trainer"] == "fit"):
+        t = _step(f"3/7 fit {kind}")
+        if not _reuse(state_file, kind, dataset_fp, 0, paths.checkpoint(kind)):
+            run_training(c, kind, dataset=dataset_dir, out=paths.checkpoint(kind), iterations=0)
+            _mark_trained(state_file, kind, dataset_fp, 0)
+            console.print(f"fit {kind}: {time.perf_counter() - t:.1f} s")
+    iterations = {"forward": scale.forward_iterations, "inverse": scale.inverse_iterations}
+    wanted = {k["name"]: iterations[k["role"]] for k in kinds if k["trainer"] == "gradient"}
     jobs = [
         TrainingJob(kind, dataset_dir, paths.checkpoint(kind), iters)
         for kind, iters in wanted.items()
@@ -223,9 +230,8 @@ def _train_models(c, dataset_dir: Path, dataset_fp: str, scale: Scale) -> None:
         job = jobs[0]
         run_training(c, job.kind, dataset=dataset_dir, out=job.out, iterations=job.iterations)
     else:
-        console.print(
-            f"logs: {paths.logs / 'train-forward.log'}, {paths.logs / 'train-inverse.log'}"
-        )
+        logs = ", ".join(str(paths.logs / f"train-{j.kind}.log") for j in jobs)
+        console.print(f"logs: {logs}")
         train_concurrently(jobs, paths.logs, console=console)
     for job in jobs:
         _mark_trained(state_file, job.kind, dataset_fp, job.iterations)

@@ -30,6 +30,7 @@ from services.coordinator.results.report import (
     write_report,
 )
 from services.coordinator.results.study_store import load_study, save_study
+from services.coordinator.runs.training import model_kinds
 from services.coordinator.science import trajectories
 from services.coordinator.science.coupling import coupling_trajectory, peak_deviation, plot_coupling
 from services.coordinator.science.experiments import (
@@ -38,7 +39,12 @@ from services.coordinator.science.experiments import (
     StudyResult,
     run_study,
 )
-from services.coordinator.science.methods import REGISTRY, lockstep_methods, method_title
+from services.coordinator.science.methods import (
+    REGISTRY,
+    lockstep_methods,
+    method_title,
+    register_model_kinds,
+)
 from services.coordinator.science.studies import STUDIES, services_for
 from shared.robot_description import load_arm
 
@@ -137,8 +143,12 @@ def run_named_study(
 
 
 def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> ExperimentConfig:
+    asked = tuple(m.strip() for m in methods.split(",")) if methods else ()
+    if not asked or any(m not in REGISTRY for m in asked):
+        # every method: the inference service's other model kinds are methods too
+        register_model_kinds(model_kinds())
     known = lockstep_methods()
-    chosen = tuple(m.strip() for m in methods.split(",")) if methods else known
+    chosen = asked or known
     unknown = {m for m in chosen if m not in REGISTRY or REGISTRY[m].feedforward is None}
     if unknown:
         raise typer.BadParameter(f"unknown methods {sorted(unknown)}; known: {', '.join(known)}")
@@ -200,13 +210,14 @@ def study(
     robot_ilc: int = ROBOT_ILC,
     limit: int = LIMIT,
     models: Path = MODELS,
+    samples: int = typer.Option(2500, help="lockstep path samples (2500: the paper's)"),
     json_output: bool = JSON,
 ) -> None:
     """Run one of the paper's studies through live services and save it for `report`."""
     known_study(name)
     cfg = _config(gain, methods, robot_ilc, limit)
     with live_with_models(ctx.obj, services_for([name]), models) as (env, provenance):
-        result = run_named_study(ctx.obj, env, name, cfg, provenance)
+        result = run_named_study(ctx.obj, env, name, cfg, provenance, samples)
     print_json(study_table(result)) if json_output else print_study(result)
 
 

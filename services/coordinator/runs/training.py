@@ -1,6 +1,8 @@
 """Training as child processes: one model at a time on the terminal, or several at once.
 
-The coordinator never imports the inference service: it runs `python -m services.inference.train`.
+The coordinator never imports the inference service: it runs `python -m services.inference.train`,
+and learns the model kinds there are (the inference service's one registry) from
+`model_kinds()`, that command's `--list --json`.
 Training uses one torch thread per model (measured as fast as two on this 2-core class of
 machine, `services/inference/train.py`), so two models trained side by side take about as long as
 one: `train_concurrently` does that, draws one progress bar per model from the children's
@@ -9,6 +11,8 @@ one: `train_concurrently` does that, draws one progress bar per model from the c
 
 from __future__ import annotations
 
+import functools
+import json
 import os
 import subprocess
 import sys
@@ -66,6 +70,29 @@ class TrainingJob:
         if not self.linear_skip:
             argv += ["--no-linear-skip"]
         return argv
+
+
+class ModelKindsUnavailable(FlextrackError, RuntimeError):
+    """`python -m services.inference.train --list --json` did not answer with the kinds."""
+
+
+@functools.cache
+def model_kinds() -> tuple[dict, ...]:
+    """Every model kind of the inference service: {name, role ("inverse" | "forward"), trainer
+    ("gradient" | "fit"), streamable, method, title, color, learned, summary}, in registry
+    order. Asked once per process (a child importing torch: ~2-3 s)."""
+    argv = [sys.executable, "-m", "services.inference.train", "--list", "--json"]
+    proc = subprocess.run(
+        argv, cwd=REPO_ROOT, env=_child_env(), capture_output=True, text=True, timeout=120
+    )
+    try:
+        kinds = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        kinds = None
+    if proc.returncode or not isinstance(kinds, list):
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise ModelKindsUnavailable(f"cannot list the model kinds (exit {proc.returncode}): {last}")
+    return tuple(k for k in kinds if isinstance(k, dict) and isinstance(k.get("name"), str))
 
 
 def _child_env() -> dict[str, str]:

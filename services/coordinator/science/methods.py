@@ -19,11 +19,16 @@ report's tables and figures all read this registry.
 
 `learned` marks the methods that use a learned model: the report gives each its gain over
 `linear` in points.
+
+Every other inverse model kind of the inference service's registry (services/inference/
+kinds.py, read through `runs.training.model_kinds`) becomes a method by `register_model_kinds`:
+q_f = that model applied to q_d, under the method name, title and colour its entry gives.
+The paper's kinds above are named by their entries (`method` "linear", "brnn", "rnn_ilc").
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -243,6 +248,23 @@ register(
 )
 register(Method("limit", "Robot ILC limit + feedback", "tab:gray", _limit))
 register(Method("brnn_realtime", "BRNN (real time) + feedback", "tab:green", None, learned=True))
+
+
+def register_model_kinds(kinds: Iterable[dict]) -> list[str]:
+    """A lockstep method for every inverse model kind (a `model_kinds()` entry) that has none
+    yet: q_f = the inference service's model of that kind applied to q_d. The methods added."""
+    added = []
+    for kind in kinds:
+        method = kind.get("method") or kind["name"]
+        if kind.get("role") != "inverse" or method in REGISTRY:
+            continue
+        feedforward = inverse_filter(method, kind["name"])
+        title = kind.get("title") or method
+        color = kind.get("color") or "tab:brown"
+        learned = bool(kind.get("learned", True))
+        register(Method(method, title, color, feedforward, learned=learned, checkpoints=True))
+        added.append(method)
+    return added
 
 
 def is_learned(name: str) -> bool:
