@@ -267,6 +267,7 @@ def report(
 ) -> None:
     """All studies in one report: tables.md, tables.json, figures; prints the tables."""
     names = [known_study(s.strip()) for s in studies.split(",") if s.strip()]
+    register_model_kinds(model_kinds())  # the titles and colours of every kind's method
     paths = ctx.obj.paths
     out = out or paths.report
     done = {n: None if rerun else load_study(paths.studies, n) for n in names}
