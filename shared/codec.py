@@ -34,6 +34,8 @@ from typing import Any, TypeVar
 import msgpack
 import numpy as np
 
+from shared.errors import FlextrackError
+
 T = TypeVar("T")
 
 _REGISTRY: dict[str, type] = {}
@@ -59,7 +61,7 @@ MAX_DEPTH = 16  # nesting levels a message may use (theirs: 5 at most)
 MAX_OBJECTS = 4096  # msgpack objects in one message (the emulator's RobotInfo: ~300)
 
 
-class DecodeError(ValueError):
+class DecodeError(FlextrackError, ValueError):
     """Bytes that are not a valid message of the expected type and version."""
 
 

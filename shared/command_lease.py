@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.keys import check_id
 
 COMMANDER_SERVICE = "commander"  # liveliness: keys.alive(robot, COMMANDER_SERVICE, client)
@@ -55,7 +56,7 @@ REPLAY_WINDOW = 16_384  # signed messages a grant remembers (160 s at 100 Hz): a
 AUTH_HEX = 32  # characters of the HMAC-SHA256 kept in `auth` (128 bits)
 
 
-class NotCommander(ValueError):
+class NotCommander(FlextrackError, ValueError):
     """A command from a client that does not hold the lease; the message says who does."""
 
     def __init__(self, client: str, holder: str, why: str = ""):

@@ -44,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
     FLAG_FEEDFORWARD_LINEAR,
@@ -66,7 +67,7 @@ def feedback_command(q_f_next: np.ndarray, q: np.ndarray, q_d: np.ndarray, k: fl
     return q_f_next - k * (q - q_d)
 
 
-class FeedforwardRejected(ValueError):
+class FeedforwardRejected(FlextrackError, ValueError):
     """A feedforward command that must not reach the buffer (shape, gain, delay, index)."""
 
 

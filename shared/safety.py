@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.messages import FLAG_CLAMPED, FLAG_RATE_LIMITED, FLAG_STALE_DROPPED, FLAG_WATCHDOG_HOLD
 
 # A command's seq may run at most this far past the last one: a client's counter moves by one
@@ -43,7 +44,7 @@ MAX_SEQ_JUMP = 1_000_000
 SEQ_LIMIT = 2**63  # seq is an int64 on the wire and in every log
 
 
-class CommandRejected(ValueError):
+class CommandRejected(FlextrackError, ValueError):
     """A command that must never reach the robot (wrong length, NaN, inf)."""
 
 

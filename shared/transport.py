@@ -272,7 +272,7 @@ class NoReply(FlextrackError, TimeoutError):
     pass
 
 
-class RequestRejected(ValueError):
+class RequestRejected(FlextrackError, ValueError):
     """Raise from a handler to reply_err with code 'bad_request' and this message."""
 
     def __init__(self, message: str, code: str = "bad_request"):

@@ -33,12 +33,13 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from shared.errors import FlextrackError
 from shared.realtime import drop_realtime_priority, normal_priority
 
 log = logging.getLogger("flextrack.inference.worker")
 
 
-class WorkerError(RuntimeError):
+class WorkerError(FlextrackError, RuntimeError):
     """The child refused (`code` "bad_request"/"unknown_model") or failed ("internal")."""
 
     def __init__(self, code: str, message: str):

@@ -21,6 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.robot_description import ArmDescription
 
 STD_ROBOT = "com.robotraconteur.robotics.robot"
@@ -37,7 +38,7 @@ LINK_TIMEOUT_S = 0.5
 STALE_STATE_S = 0.25
 
 
-class ArmConnectionError(RuntimeError):
+class ArmConnectionError(FlextrackError, RuntimeError):
     """Cannot connect, or the robot is not one the bridge may drive."""
 
     exit_code = 2  # a robot that is not the arm (or a bad URL): retrying will not help
@@ -55,7 +56,7 @@ class RobotBusy(ArmConnectionError):
     exit_code = 5
 
 
-class ArmFault(RuntimeError):
+class ArmFault(FlextrackError, RuntimeError):
     """A fault the robot itself reports (e-stop, disabled, error, communication_failure,
     stale state, a mode change): the bridge refuses commands until it clears. Any other
     error from a read is a lost link."""

@@ -34,6 +34,7 @@ import numpy as np
 
 from services.rr_bridge.arm import ArmFault, RobotArm, Sample
 from services.rr_bridge.config import BridgeConfig
+from shared.errors import FlextrackError
 from shared.feedforward_mode import FeedforwardPlayout, LinearFilter
 from shared.messages import (
     FLAG_FEEDFORWARD_LATE,
@@ -58,7 +59,7 @@ FOLLOW_RAD = 0.02  # faulted: the held setpoint is moved to the measured pose th
 RECOVER_EVERY_S = 0.2  # a faulted robot is asked to re-enter position mode this often
 
 
-class MotionFailed(RuntimeError):
+class MotionFailed(FlextrackError, RuntimeError):
     pass
 
 

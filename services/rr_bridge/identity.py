@@ -21,13 +21,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.errors import FlextrackError
 from shared.robot_description import LIMBS, ArmDescription, load_arm
 
 # rad, rad/s: the driver configs and the URDF agree to 1e-11; this only absorbs formatting
 LIMIT_TOLERANCE = 1e-4
 
 
-class ArmMismatch(RuntimeError):
+class ArmMismatch(FlextrackError, RuntimeError):
     """The connected robot is not the arm flextrack's description is for."""
 
 

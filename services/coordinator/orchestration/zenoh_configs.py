@@ -28,12 +28,9 @@ from pathlib import Path
 import zenoh
 
 from shared.access import SERVICE_IDENTITY
+from shared.errors import ConfigError  # the one ConfigError (re-exported here)
 
 OPERATOR = "operator"  # the identity of the coordinator and the CLI
-
-
-class ConfigError(ValueError):
-    """The given config cannot start this process securely (the message says what to pass)."""
 
 
 def _get(config: zenoh.Config, path: str) -> object:
