@@ -327,6 +327,21 @@ def model_gradient(
 # ---------------------------------------------------------------- the loop
 
 
+@dataclass
+class _Iterate:
+    """Where one ILC run is: the input u, its loss L = |w e|^2 / 2, error e, gradient g (exact
+    and LTI adjoints), the Gauss-Newton Jacobian, the LTI impulse response h, the next trial
+    step."""
+
+    u: Tensor
+    L: float
+    e: Tensor
+    g: Tensor | None
+    trial: float
+    jac: WindowJacobian | None = None
+    h: np.ndarray | None = None
+
+
 def run_ilc(
     model: torch.nn.Module,
     q_d: np.ndarray,
@@ -341,29 +356,13 @@ def run_ilc(
     before t = 0; returns the best u found; `progress(k, error_k)` is called for
     k = 0 (initial error) and after every accepted iteration."""
     cfg = config or IlcConfig()
-    T, J = _check_model(model)
     t0 = time.perf_counter()
-    q_d = _as_traj(q_d, J, T, "desired")
-    u_np = q_d.copy() if u0 is None else _as_traj(u0, J, T, "initial")
-    if u_np.shape != q_d.shape:
-        raise ValueError(f"initial {u_np.shape} and desired {q_d.shape} must have the same shape")
-    rest = q_d[0].copy() if rest is None else np.asarray(rest, dtype=np.float64)
-    obj = _Objective(model, q_d, error_weights(len(q_d), T, cfg.start_weight), rest, cfg.chunk)
-    dt = _dtype(model)
-    u = torch.as_tensor(u_np, dtype=dt)
-    jac = None
-    if cfg.adjoint == "exact":
-        L, g, e = obj.gradient(u)
-    else:
-        L, e = obj.error(u)
-        g = None
-        if cfg.adjoint == "lti":
-            h = identify_impulse_response(model, rest)
-    history, steps = [math.sqrt(2 * L)], []
+    obj, it = _start(model, q_d, u0, cfg, rest)
+    history, steps = [math.sqrt(2 * it.L)], []
     if progress:
         progress(0, history[0])
-    trial, reason, converged = cfg.initial_step, "iteration cap", False
-    floor_l2 = cfg.floor * math.sqrt(q_d.size)
+    reason, converged = "iteration cap", False
+    floor_l2 = cfg.floor * math.sqrt(obj.q_d.numel())
     t_iter = time.perf_counter()
     longest = t_iter - t0  # the slowest pass so far: what the next iteration may take
     for k in range(1, cfg.max_iterations + 1):
@@ -374,34 +373,14 @@ def run_ilc(
         if cfg.time_budget_s is not None and spent + longest > cfg.time_budget_s:
             reason = f"{TIME_BUDGET}: {cfg.time_budget_s:g} s used up after {k - 1} iterations"
             break
-        if cfg.adjoint == "gauss-newton":
-            fresh = jac is None
-            if fresh:  # in iteration 1, so that the time budget sees its cost
-                jac = obj.jacobian(u, cfg.jacobian_stride)
-            d, L_lin = _gauss_newton_direction(obj, jac, e, cfg)
-            rel = 1.0 - math.sqrt(L_lin / L) if L > 0 else 0.0
-            if rel < cfg.tolerance:  # the linearised model's prediction: measured within
-                # 0.1 % of the model after the first step, so the forward pass is not spent
-                reason = f"predicted relative decrease {rel:.2e} < tolerance {cfg.tolerance}"
-                converged = True
-                break
-            step = _gauss_newton_step(obj, u, d, L, cfg)
-            if step is None and not fresh:  # u moved away from where J was taken
-                jac = obj.jacobian(u, cfg.jacobian_stride)
-                d = _gauss_newton_direction(obj, jac, e, cfg)[0]
-                step = _gauss_newton_step(obj, u, d, L, cfg)
-        elif cfg.adjoint == "exact":
-            step = _armijo_step(obj, u, g, L, -float((g * g).sum()), trial, cfg)
-        else:  # approximate gradient: the time-reversed LTI adjoint
-            g = torch.as_tensor(lti_adjoint(h, (obj.w * e).double().numpy()), dtype=dt)
-            step = _lti_step(obj, u, g, L, e, h, trial, cfg)
+        step, why = _step(obj, it, cfg)
         if step is None:
-            reason, converged = "no descent along the direction (local minimum)", True
+            reason, converged = why, True
             break
-        alpha, trial, u, L, g_new, e = step
+        alpha, it.trial, it.u, it.L, g_new, it.e = step
         if g_new is not None:
-            g = g_new
-        history.append(math.sqrt(2 * L))
+            it.g = g_new
+        history.append(math.sqrt(2 * it.L))
         steps.append(alpha)
         if progress:
             progress(k, history[-1])
@@ -412,18 +391,62 @@ def run_ilc(
             reason, converged = f"relative decrease {rel:.2e} < tolerance {cfg.tolerance}", True
             break
     return IlcResult(
-        u=u.double().numpy(),
-        error_history=history,
-        step_history=steps,
-        iterations=len(steps),
-        seconds=time.perf_counter() - t0,
-        converged=converged,
-        reason=reason,
-        forward_passes=obj.forward_passes,
-        gradient_passes=obj.gradient_passes,
-        jacobians=obj.jacobians,
-        next_step=trial,
-    )
+        u=it.u.double().numpy(), error_history=history, step_history=steps,
+        iterations=len(steps), seconds=time.perf_counter() - t0, converged=converged,
+        reason=reason, forward_passes=obj.forward_passes, gradient_passes=obj.gradient_passes,
+        jacobians=obj.jacobians, next_step=it.trial,
+    )  # fmt: skip
+
+
+def _start(
+    model: torch.nn.Module,
+    q_d: np.ndarray,
+    u0: np.ndarray | None,
+    cfg: IlcConfig,
+    rest: np.ndarray | None,
+) -> tuple[_Objective, _Iterate]:
+    """The objective and the first iterate (checked inputs, the first error and gradient)."""
+    T, J = _check_model(model)
+    q_d = _as_traj(q_d, J, T, "desired")
+    u_np = q_d.copy() if u0 is None else _as_traj(u0, J, T, "initial")
+    if u_np.shape != q_d.shape:
+        raise ValueError(f"initial {u_np.shape} and desired {q_d.shape} must have the same shape")
+    rest = q_d[0].copy() if rest is None else np.asarray(rest, dtype=np.float64)
+    obj = _Objective(model, q_d, error_weights(len(q_d), T, cfg.start_weight), rest, cfg.chunk)
+    u = torch.as_tensor(u_np, dtype=_dtype(model))
+    if cfg.adjoint == "exact":
+        L, g, e = obj.gradient(u)
+        return obj, _Iterate(u, L, e, g, cfg.initial_step)
+    L, e = obj.error(u)
+    h = identify_impulse_response(model, rest) if cfg.adjoint == "lti" else None
+    return obj, _Iterate(u, L, e, None, cfg.initial_step, h=h)
+
+
+def _step(obj: _Objective, it: _Iterate, cfg: IlcConfig) -> tuple[Step | None, str]:
+    """The next accepted step of the configured adjoint, or (None, why the run converged)."""
+    local_minimum = "no descent along the direction (local minimum)"
+    if cfg.adjoint == "exact":
+        step = _armijo_step(obj, it.u, it.g, it.L, -float((it.g * it.g).sum()), it.trial, cfg)
+        return step, local_minimum
+    if cfg.adjoint != "gauss-newton":  # approximate gradient: the time-reversed LTI adjoint
+        w_e = (obj.w * it.e).double().numpy()
+        g = torch.as_tensor(lti_adjoint(it.h, w_e), dtype=it.u.dtype)
+        it.g = g
+        return _lti_step(obj, it.u, g, it.L, it.e, it.h, it.trial, cfg), local_minimum
+    fresh = it.jac is None
+    if fresh:  # in iteration 1, so that the time budget sees its cost
+        it.jac = obj.jacobian(it.u, cfg.jacobian_stride)
+    d, L_lin = _gauss_newton_direction(obj, it.jac, it.e, cfg)
+    rel = 1.0 - math.sqrt(L_lin / it.L) if it.L > 0 else 0.0
+    if rel < cfg.tolerance:  # the linearised model's prediction: measured within 0.1 % of
+        # the model after the first step, so the forward pass is not spent
+        return None, f"predicted relative decrease {rel:.2e} < tolerance {cfg.tolerance}"
+    step = _gauss_newton_step(obj, it.u, d, it.L, cfg)
+    if step is None and not fresh:  # u moved away from where J was taken
+        it.jac = obj.jacobian(it.u, cfg.jacobian_stride)
+        d = _gauss_newton_direction(obj, it.jac, it.e, cfg)[0]
+        step = _gauss_newton_step(obj, it.u, d, it.L, cfg)
+    return step, local_minimum
 
 
 Step = tuple[float, float, Tensor, float, Tensor | None, Tensor]

@@ -107,7 +107,6 @@ def fit_linear(
     by_id = {t.id: t for t in trajs}
     train_ids, test_ids = split_by_trajectory([t.id for t in trajs], test_fraction, seed)
     J = len(dataset.robot.joint_names)
-    a = window // 2
     config = ModelConfig(
         kind="linear", joints=J, window=window, hidden=1, layers=1, dropout=0.0,
         residual=True, linear_skip=True,
@@ -118,19 +117,8 @@ def fit_linear(
     mean = np.mean(np.concatenate([by_id[i].q for i in train_ids]), axis=0)
     with torch.no_grad():
         model.in_mean.copy_(torch.as_tensor(mean))
-    n_feat = model.fir.in_features + 1
-    XtX = np.zeros((n_feat, n_feat))
-    XtY = np.zeros((n_feat, J))
-    n = 0
-    for i in train_ids:
-        w, y = _windows(by_id[i], config)
-        with torch.no_grad():
-            X = model.features(torch.from_numpy(np.ascontiguousarray(w))).numpy()
-        X = np.concatenate([X, np.ones((len(X), 1))], axis=1)
-        R = y - w[:, a, :J]  # the residual around the centre sample (what the FIR adds)
-        XtX += X.T @ X
-        XtY += X.T @ R
-        n += len(X)
+    XtX, XtY = _normal_equations(model, [by_id[i] for i in train_ids])
+    n_feat = len(XtX)
     lam = RIDGE * np.trace(XtX) / n_feat
     coef = np.linalg.solve(XtX + lam * np.eye(n_feat), XtY)  # (n_feat, J)
     with torch.no_grad():
@@ -139,16 +127,7 @@ def fit_linear(
     model.eval()
 
     def mse(ids: list[str]) -> tuple[float, float]:
-        err = base = 0.0
-        count = 0
-        for i in ids:
-            w, y = _windows(by_id[i], config)
-            with torch.no_grad():
-                pred = model(torch.from_numpy(np.ascontiguousarray(w))).numpy()
-            err += float(((pred - y) ** 2).sum())
-            base += float(((w[:, a, :J] - y) ** 2).sum())
-            count += y.size
-        return err / count, base / count
+        return _mse(model, [by_id[i] for i in ids])
 
     train_mse, _ = mse(train_ids)
     test_mse, baseline = mse(test_ids)
@@ -168,6 +147,41 @@ def fit_linear(
         parameters=model.parameter_count(),
     )
     return model, meta
+
+
+def _normal_equations(
+    model: LinearInverse, trajs: list[TrajectoryData]
+) -> tuple[np.ndarray, np.ndarray]:
+    """X^T X and X^T R over the trajectories' windows (the features and a constant, against
+    the residual of the command around the centre sample), one trajectory at a time."""
+    a, J = model.anchor_index(), model.config.joints
+    n_feat = model.fir.in_features + 1
+    XtX = np.zeros((n_feat, n_feat))
+    XtY = np.zeros((n_feat, J))
+    for tr in trajs:
+        w, y = _windows(tr, model.config)
+        with torch.no_grad():
+            X = model.features(torch.from_numpy(np.ascontiguousarray(w))).numpy()
+        X = np.concatenate([X, np.ones((len(X), 1))], axis=1)
+        R = y - w[:, a, :J]  # the residual around the centre sample (what the FIR adds)
+        XtX += X.T @ X
+        XtY += X.T @ R
+    return XtX, XtY
+
+
+def _mse(model: LinearInverse, trajs: list[TrajectoryData]) -> tuple[float, float]:
+    """(the model's MSE, "output = input"'s MSE), rad^2, over the trajectories' windows."""
+    a, J = model.anchor_index(), model.config.joints
+    err = base = 0.0
+    count = 0
+    for tr in trajs:
+        w, y = _windows(tr, model.config)
+        with torch.no_grad():
+            pred = model(torch.from_numpy(np.ascontiguousarray(w))).numpy()
+        err += float(((pred - y) ** 2).sum())
+        base += float(((w[:, a, :J] - y) ** 2).sum())
+        count += y.size
+    return err / count, base / count
 
 
 def filter_taps(model: LinearInverse) -> dict:
