@@ -372,7 +372,7 @@ def _models(models_dir: Path | None) -> tuple[torch.nn.Module, torch.nn.Module, 
     return loaded["forward"], loaded["inverse"], json.dumps(source)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m services.inference.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     p.add_argument("what", choices=["ilc", "inference", "zenoh", "floor"])
@@ -393,52 +393,71 @@ def main(argv: list[str] | None = None) -> None:
                    help="SCHED_FIFO for this client (0: off)")  # fmt: skip
     p.add_argument("--json", action="store_true")
     add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = _parser()
     args = p.parse_args(argv)
     if not MIN_SAMPLES <= args.samples <= MAX_SAMPLES:
         p.error(f"--samples must be {MIN_SAMPLES}..{MAX_SAMPLES}, got {args.samples}")
     torch.set_num_threads(args.threads)
     apply_realtime_priority(args.rt_priority)  # before the sessions: their threads inherit it
     if args.what == "floor":
-        settings = settings_from_args(args)
-        with (
-            contextlib.closing(open_session(settings)) as a,
-            contextlib.closing(open_session(settings)) as b,
-        ):
-            settle_heap()
-            out = bench_transport_floor(a, b, args.robot, args.samples, args.rate)
+        out = _floor(args)
     elif args.what == "zenoh":
-        session = open_session(settings_from_args(args))
-        settle_heap()  # torch is imported: a full collection mid-stream would be ~0.1 s
-        try:
-            load = IlcLoad(session, args.robot) if args.ilc_load else contextlib.nullcontext()
-            with load:
-                out = bench_stream_zenoh(session, args.robot, args.samples,
-                                         args.streams, args.rate)  # fmt: skip
-            if args.ilc_load:
-                out["ilc_requests_during"] = {"completed": load.done, "refused": load.refused}
-        finally:
-            session.close()
+        out = _zenoh(args)
     else:
-        forward, inverse, source = _models(args.models)
-        q_d = demo_trajectory(args.samples)
-        if args.what == "ilc":
-            fast = bench_ilc(forward, q_d, IlcConfig(adjoint=args.adjoint))
-            top = ("seconds", "cpu_seconds", "error", "iterations", "gradient_passes",
-                   "forward_passes", "jacobians")  # fmt: skip
-            out = {"models": json.loads(source), **{k: fast[k] for k in top}, "ilc": fast}
-            if not args.no_reference:
-                ref = bench_ilc(forward, q_d, REFERENCE_ILC)
-                out["reference"] = {k: ref[k] for k in top} | {"config": asdict(REFERENCE_ILC)}
-                out["reference"]["error_history"] = ref["error_history"]
-                out["error_vs_reference"] = fast["error"] / ref["error"] - 1.0
-        else:
-            out = {
-                "models": json.loads(source),
-                "filter": bench_filter(inverse, q_d),
-                "stream_fast": bench_stream_inprocess(inverse, q_d[:1000]),
-                "stream_torch": bench_stream_inprocess(inverse, q_d[:1000], fast=False),
-            }
+        out = _in_process(args)
     print(json.dumps(out, indent=None if args.json else 2))
+
+
+def _floor(args: argparse.Namespace) -> dict:
+    settings = settings_from_args(args)
+    with (
+        contextlib.closing(open_session(settings)) as a,
+        contextlib.closing(open_session(settings)) as b,
+    ):
+        settle_heap()
+        return bench_transport_floor(a, b, args.robot, args.samples, args.rate)
+
+
+def _zenoh(args: argparse.Namespace) -> dict:
+    session = open_session(settings_from_args(args))
+    settle_heap()  # torch is imported: a full collection mid-stream would be ~0.1 s
+    try:
+        load = IlcLoad(session, args.robot) if args.ilc_load else contextlib.nullcontext()
+        with load:
+            out = bench_stream_zenoh(session, args.robot, args.samples,
+                                     args.streams, args.rate)  # fmt: skip
+        if args.ilc_load:
+            out["ilc_requests_during"] = {"completed": load.done, "refused": load.refused}
+        return out
+    finally:
+        session.close()
+
+
+def _in_process(args: argparse.Namespace) -> dict:
+    """`ilc` (with the exact reference unless --no-reference) or `inference` (filter, stream)."""
+    forward, inverse, source = _models(args.models)
+    q_d = demo_trajectory(args.samples)
+    if args.what != "ilc":
+        return {
+            "models": json.loads(source),
+            "filter": bench_filter(inverse, q_d),
+            "stream_fast": bench_stream_inprocess(inverse, q_d[:1000]),
+            "stream_torch": bench_stream_inprocess(inverse, q_d[:1000], fast=False),
+        }
+    fast = bench_ilc(forward, q_d, IlcConfig(adjoint=args.adjoint))
+    top = ("seconds", "cpu_seconds", "error", "iterations", "gradient_passes",
+           "forward_passes", "jacobians")  # fmt: skip
+    out = {"models": json.loads(source), **{k: fast[k] for k in top}, "ilc": fast}
+    if not args.no_reference:
+        ref = bench_ilc(forward, q_d, REFERENCE_ILC)
+        out["reference"] = {k: ref[k] for k in top} | {"config": asdict(REFERENCE_ILC)}
+        out["reference"]["error_history"] = ref["error_history"]
+        out["error_vs_reference"] = fast["error"] / ref["error"] - 1.0
+    return out
 
 
 if __name__ == "__main__":

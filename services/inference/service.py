@@ -208,22 +208,7 @@ class InferenceService:
         t0 = time.perf_counter()
         m = self._model("forward")
         self._check_length("desired", len(req.desired), m)
-        cap = self.config.max_ilc_iterations
-        if not 0 <= req.max_iterations <= cap:
-            raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
-        if not req.tolerance >= 0:
-            raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
-        if not 0 < req.initial_step <= MAX_INITIAL_STEP:
-            raise RequestRejected(
-                f"initial_step must be in (0, {MAX_INITIAL_STEP:g}], got {req.initial_step}"
-            )
-        work = len(req.desired) * req.max_iterations
-        if work > self.config.max_ilc_work:
-            raise RequestRejected(
-                f"ILC of N={len(req.desired)} x {req.max_iterations} iterations = {work} "
-                f"sample-iterations is over this service's cap of {self.config.max_ilc_work}: "
-                "ask for fewer iterations or a shorter trajectory"
-            )
+        self._check_ilc(req)
         progress_key = None
         if req.request_id:
             try:
@@ -266,6 +251,25 @@ class InferenceService:
         reply = self._reply(res.u, t0, m, res.error_history, stopped)
         reply.next_step = float(res.next_step)
         return reply
+
+    def _check_ilc(self, req: IlcRequest) -> None:
+        """Refuse an ILC request outside this service's bounds (iterations, work, step)."""
+        cap = self.config.max_ilc_iterations
+        if not 0 <= req.max_iterations <= cap:
+            raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
+        if not req.tolerance >= 0:
+            raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
+        if not 0 < req.initial_step <= MAX_INITIAL_STEP:
+            raise RequestRejected(
+                f"initial_step must be in (0, {MAX_INITIAL_STEP:g}], got {req.initial_step}"
+            )
+        work = len(req.desired) * req.max_iterations
+        if work > self.config.max_ilc_work:
+            raise RequestRejected(
+                f"ILC of N={len(req.desired)} x {req.max_iterations} iterations = {work} "
+                f"sample-iterations is over this service's cap of {self.config.max_ilc_work}: "
+                "ask for fewer iterations or a shorter trajectory"
+            )
 
     def handle_gradient(self, req: GradientRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()
