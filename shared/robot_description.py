@@ -297,18 +297,12 @@ def _parse_inertial(link: ET.Element) -> LinkInertial | None:
 
 
 @cache
-def load_arm(urdf_path: str | None = None, limb: str = "left") -> ArmDescription:
-    """Parse the Baxter URDF and extract one arm's chain base -> <limb>_gripper (the left
-    arm by default: the arm the emulator, the models and every study use)."""
-    expected = limb_joints(limb)
-    path = urdf_path or find_baxter_urdf()
-    try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as exc:
-        raise RobotDescriptionError(f"cannot read URDF {path}: {exc}") from exc
+def _chain(
+    root: ET.Element, limb: str, path: str
+) -> tuple[list[ChainJoint], list[tuple[float, float, float, float]]]:
+    """The joints base -> <limb>_gripper in order, and each revolute one's (lower, upper,
+    velocity, effort) limits."""
     joints_by_child = {j.find("child").get("link"): j for j in root.findall("joint")}  # type: ignore[union-attr]
-    links = {link.get("name"): link for link in root.findall("link")}
-
     path_joints: list[ET.Element] = []
     link_name = f"{limb}_gripper"
     while link_name != BASE_LINK:
@@ -318,25 +312,10 @@ def load_arm(urdf_path: str | None = None, limb: str = "left") -> ArmDescription
         path_joints.append(joint)
         link_name = joint.find("parent").get("link")  # type: ignore[union-attr]
     path_joints.reverse()
-
     chain: list[ChainJoint] = []
     limits: list[tuple[float, float, float, float]] = []
     for j in path_joints:
-        origin = j.find("origin")
-        axis = j.find("axis")
-        chain.append(
-            ChainJoint(
-                name=j.get("name", ""),
-                kind=j.get("type", "fixed"),
-                parent=j.find("parent").get("link"),  # type: ignore[union-attr]
-                child=j.find("child").get("link"),  # type: ignore[union-attr]
-                origin=_transform(
-                    _floats(origin.get("xyz") if origin is not None else None, 3),
-                    _floats(origin.get("rpy") if origin is not None else None, 3),
-                ),
-                axis=np.array(_floats(axis.get("xyz") if axis is not None else "0 0 1", 3)),
-            )
-        )
+        chain.append(_chain_joint(j))
         if j.get("type") == "revolute":
             lim = j.find("limit")
             if lim is None:
@@ -344,6 +323,36 @@ def load_arm(urdf_path: str | None = None, limb: str = "left") -> ArmDescription
             limits.append(
                 tuple(float(lim.get(k, "0")) for k in ("lower", "upper", "velocity", "effort"))
             )  # type: ignore[arg-type]
+    return chain, limits
+
+
+def _chain_joint(j: ET.Element) -> ChainJoint:
+    origin = j.find("origin")
+    axis = j.find("axis")
+    return ChainJoint(
+        name=j.get("name", ""),
+        kind=j.get("type", "fixed"),
+        parent=j.find("parent").get("link"),  # type: ignore[union-attr]
+        child=j.find("child").get("link"),  # type: ignore[union-attr]
+        origin=_transform(
+            _floats(origin.get("xyz") if origin is not None else None, 3),
+            _floats(origin.get("rpy") if origin is not None else None, 3),
+        ),
+        axis=np.array(_floats(axis.get("xyz") if axis is not None else "0 0 1", 3)),
+    )
+
+
+def load_arm(urdf_path: str | None = None, limb: str = "left") -> ArmDescription:
+    """Parse the Baxter URDF and extract one arm's chain base -> <limb>_gripper (the left
+    arm by default: the arm the emulator, the models and every study use)."""
+    expected = limb_joints(limb)
+    path = urdf_path or find_baxter_urdf()
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as exc:
+        raise RobotDescriptionError(f"cannot read URDF {path}: {exc}") from exc
+    links = {link.get("name"): link for link in root.findall("link")}
+    chain, limits = _chain(root, limb, path)
     names = tuple(j.name for j in chain if j.kind == "revolute")
     if names != expected:
         raise RobotDescriptionError(f"expected joints {expected}, URDF chain has {names}")

@@ -63,7 +63,7 @@ def connect_with_retries(
             wait = min(2 * wait, 4.0)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m services.rr_bridge",
         description=__doc__,
@@ -110,7 +110,11 @@ def main(argv: list[str] | None = None) -> int:
         help="retry an unreachable robot with backoff for this long, s",
     )  # fmt: skip
     add_zenoh_arguments(parser)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     settings = settings_from_args(args)
     apply_realtime_priority(0)  # normal scheduling, even when started from a FIFO thread
     config = BridgeConfig(

@@ -128,8 +128,13 @@ class StdRobotRRArm:
         self._flags = flags
         self._stale = StaleWatch()  # the robot's own timestamp `ts` (shared/robot_endpoint.py)
         self._seqno_moved = time.monotonic()
+        self.identity = self._identity(desc, reported, limb)
+
+    def _identity(self, desc, reported, limb: str) -> ArmIdentity:
+        """Who answered: the arm's description, the server, the joints this limb serves."""
+        n, conn = len(reported.names), self.conn
         others = np.setdiff1d(np.arange(n), self._index)
-        self.identity = ArmIdentity(
+        identity = ArmIdentity(
             desc, f"{STD_ROBOT}.Robot {reported.source} ({n} joints)",
             {"server": "robotraconteur_standard_robot", "device": reported.source,
              "joint_index": self._index.tolist(), "joints_served": n,
@@ -146,6 +151,7 @@ class StdRobotRRArm:
             "connected to %s (%s, %s limb = joints %s of %d, other joints held: %s)",
             conn.url, reported.source, limb, self._index.tolist(), n, others.tolist(),
         )  # fmt: skip
+        return identity
 
     def _take(self, obj, mode: int, takeover: bool) -> None:
         """A robot found in a command mode: refused (`_Busy`), or halted with `takeover`."""
