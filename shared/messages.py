@@ -378,6 +378,9 @@ class ModelInfo:
     seq: int
     stamp: float
     models: dict = field(default_factory=dict)  # name -> {fingerprint, window, params, test_mse}
+    # the service's request bounds: max_samples, max_ilc_iterations, max_ilc_work,
+    # request_budget_s (a client sizes its requests by them instead of reading its config)
+    limits: dict = field(default_factory=dict)
 
 
 # --- teleop service ------------------------------------------------------------------------

@@ -331,7 +331,14 @@ class InferenceService:
         return self.handle_info(InfoRequest())
 
     def handle_info(self, _req: InfoRequest) -> ModelInfo:
-        return ModelInfo(seq=self.node.next_seq(), stamp=now(), models=self.registry.info())
+        c = self.config
+        limits = {
+            "max_samples": c.max_samples, "max_ilc_iterations": c.max_ilc_iterations,
+            "max_ilc_work": c.max_ilc_work, "request_budget_s": c.request_budget_s,
+        }  # fmt: skip
+        return ModelInfo(
+            seq=self.node.next_seq(), stamp=now(), models=self.registry.info(), limits=limits
+        )
 
     def handle_linear_filter(self, _req: InfoRequest) -> FeedforwardFilter:
         """The loaded linear FIR's taps, for a robot to run when the learned q_f is late."""

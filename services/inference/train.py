@@ -435,6 +435,11 @@ def _parser() -> argparse.ArgumentParser:
         help="progress as `progress IT TOTAL TEST_MSE` lines on stdout instead of a bar",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object with the result")
+    p.add_argument(
+        "--untrained", action="store_true",
+        help="write the kind's default architecture for this arm, untrained (no --dataset): "
+        "what a robustness test serves when accuracy does not matter",
+    )  # fmt: skip
     return p
 
 
@@ -444,6 +449,8 @@ def main(argv: list[str] | None = None) -> int:
         return _list_kinds(args.json)
     if args.kind == "bench":
         return _bench(args)
+    if args.untrained and args.kind is not None:
+        return _untrained(args)
     if args.kind is None or args.dataset is None:
         print("error: KIND and --dataset DIR (written by `flextrack collect`) are required; "
               f"kinds: {', '.join(kind_names())}", file=sys.stderr)  # fmt: skip
@@ -478,6 +485,22 @@ def main(argv: list[str] | None = None) -> int:
     m = result.meta
     _summary(args, out, m, result.seconds, result.cpu_seconds)
     return 0 if math.isfinite(m.test_mse) else 1
+
+
+def _untrained(args: argparse.Namespace) -> int:
+    """`KIND --untrained --out PATH`: the default architecture, its initial weights."""
+    arm = load_arm()
+    torch.manual_seed(args.seed)
+    model = build_model(ModelConfig.default(args.kind, arm.dof))
+    out = args.out or Path("runs/models") / f"{args.kind}.pt"
+    meta = CheckpointMeta(
+        config=model.config, joint_names=tuple(arm.joint_names), arm_fingerprint=arm.fingerprint(),
+        dataset_fingerprint="untrained", train_mse=float("nan"), test_mse=float("nan"),
+        iterations=0, robot_model=arm.robot_model, parameters=model.parameter_count(),
+    )  # fmt: skip
+    save_checkpoint(out, model, meta)
+    print(f"saved {out}: {args.kind}, untrained, {meta.parameters} parameters")
+    return 0
 
 
 def _list_kinds(as_json: bool) -> int:

@@ -81,7 +81,7 @@ def run_campaign(
     workdir.mkdir(parents=True, exist_ok=True)
     arm = load_arm()
     models = workdir / "models"
-    write_models(models, arm.fingerprint(), list(arm.joint_names))
+    write_models(models)
     (models / "empty").mkdir(exist_ok=True)  # a reload from here would unload every model
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     procs = Processes(workdir)

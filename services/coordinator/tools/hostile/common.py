@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from services.coordinator.orchestration.compose_file import REPO_ROOT
 from shared import keys
 from shared.codec import decode
 from shared.messages import JointCommand, JointState
@@ -79,21 +80,17 @@ def session(endpoint: str, config_file: str | None = None) -> zenoh.Session:
     return open_session(ZenohSettings(connect=(endpoint,), config_file=config_file), 60.0)
 
 
-def write_models(directory: Path, fingerprint: str, joint_names: list[str]) -> None:
-    """Random checkpoints of the paper's size (T = 50; 4 forward, 2 inverse GRU layers of 16):
-    the campaign tests robustness, not accuracy, but the time of a request at the caps and the
-    cost of a stream flood depend on the size."""
-    from services.inference.models import CheckpointMeta, ModelConfig, build_model, save_checkpoint
-
+def write_models(directory: Path) -> None:
+    """Untrained checkpoints of the paper's size (the kinds' default architectures: T = 50;
+    4 forward, 2 inverse GRU layers of 16) for this arm, written by the inference service's
+    trainer (`train KIND --untrained`: its interface, not its internals): the campaign tests
+    robustness, not accuracy, but the time of a request at the caps and the cost of a stream
+    flood depend on the size."""
     directory.mkdir(parents=True, exist_ok=True)
-    for kind, layers in (("forward", 4), ("inverse", 2)):
-        model = build_model(ModelConfig(kind, len(joint_names), 50, hidden=16, layers=layers))
-        meta = CheckpointMeta(
-            config=model.config, joint_names=tuple(joint_names), arm_fingerprint=fingerprint,
-            dataset_fingerprint="hostile-campaign", train_mse=0.0, test_mse=0.0, iterations=0,
-            robot_model="random",
-        )  # fmt: skip
-        save_checkpoint(directory / f"{kind}.pt", model, meta)
+    for kind in ("forward", "inverse"):
+        argv = [sys.executable, "-m", "services.inference.train", kind, "--untrained",
+                "--out", str(directory / f"{kind}.pt")]  # fmt: skip
+        subprocess.run(argv, cwd=REPO_ROOT, check=True, capture_output=True, timeout=300)
 
 
 class LimitWatch:

@@ -97,10 +97,8 @@ def _when_free(fn: Callable[[], object], patience_s: float = 180.0) -> tuple[flo
 def phase_at_caps(s: zenoh.Session, arm, counts: Counts, log) -> None:
     """The largest allowed request of each kind: how long it holds its service (at most
     REQUEST_LIMIT_S, as the service's clock says), and whether info answers meanwhile."""
-    from services.inference.service import InferenceConfig
-
-    cfg = InferenceConfig(robot=ROBOT, models_dir=Path())
-    n, J = cfg.max_samples, arm.dof
+    limits = request(s, keys.inference_info(ROBOT), InfoRequest(1, 0.0), ModelInfo, 10.0).limits
+    n, J, work = int(limits["max_samples"]), arm.dof, int(limits["max_ilc_work"])
     q_d = arm.home + 0.2 * np.sin(np.linspace(0, 20, n))[:, None] * np.ones(J)
     tries = {
         "trajectory 10000 rows": _ask(s, keys.robot_trajectory(ROBOT), TrajectoryRequest(
@@ -109,8 +107,8 @@ def phase_at_caps(s: zenoh.Session, arm, counts: Counts, log) -> None:
                               FeedforwardResponse),
         f"gradient N={n}": _ask(s, keys.inference_gradient(ROBOT), GradientRequest(
             1, 0.0, q_d, 0.01 * q_d), FeedforwardResponse),
-        f"ilc N={n} x {cfg.max_ilc_work // n}": _ask(s, keys.inference_ilc(ROBOT), IlcRequest(
-            1, 0.0, q_d, max_iterations=cfg.max_ilc_work // n, tolerance=0.0),
+        f"ilc N={n} x {work // n}": _ask(s, keys.inference_ilc(ROBOT), IlcRequest(
+            1, 0.0, q_d, max_iterations=work // n, tolerance=0.0),
             FeedforwardResponse),
     }  # fmt: skip
     results = {}
