@@ -1,17 +1,42 @@
-"""Layout rules of the code base that a reviewer would otherwise check by hand (issue 17)."""
+"""Layout rules of the code base that a reviewer would otherwise check by hand (issues 17, 28):
+small functions, no service importing another, one error base, for services/ and shared/."""
 
 from __future__ import annotations
 
 import ast
+import builtins
 from collections.abc import Iterator
 from fnmatch import fnmatch
 from pathlib import Path
 
-COORDINATOR = Path(__file__).resolve().parents[1] / "services" / "coordinator"
-MAX_LINES = 60  # no function over ~60 lines in the coordinator: each reads in one screen
+REPO = Path(__file__).resolve().parents[1]
+TREE = ("services", "shared")  # the layout rules hold for every module under these
+MAX_LINES = 60  # no function over ~60 lines: each reads in one screen
 
-# Paths under services/coordinator (fnmatch patterns) exempt from the limit: none today.
-ALLOWED: tuple[str, ...] = ()
+# Functions (path relative to the repo, fnmatch pattern; function name) exempt from the limit,
+# each with its reason:
+ALLOWED: dict[tuple[str, str], str] = {
+    ("services/robot_emulator/physics.py", "integrate_tick"): (
+        "one numba-compiled kernel per 1 kHz physics tick: its ~40 local arrays and scalars "
+        "stay in registers; split, every part would pass them through a call boundary the "
+        "compiler does not always inline"
+    ),
+    ("services/teleop/session.py", "run_as_input"): (
+        "services/teleop is being restructured by the teleop-in-layers work (issue 28's "
+        "second part, another engineer): split there, not under it"
+    ),
+}
+# Exception classes that do not derive from shared.errors.FlextrackError, with the reason:
+NOT_FLEXTRACK: dict[tuple[str, str], str] = {
+    (
+        "services/teleop/config.py",
+        "ConfigError",
+    ): "teleop work in flight: shared.errors.ConfigError",
+    ("services/teleop/inputs.py", "InputUnavailable"): "teleop work in flight",
+    ("services/teleop/session.py", "TeleopRefused"): "teleop work in flight",
+}
+BUILTIN_EXCEPTIONS = {n for n in dir(builtins) if isinstance(getattr(builtins, n), type)
+                      and issubclass(getattr(builtins, n), BaseException)}  # fmt: skip
 
 
 def long_functions(root: Path, max_lines: int = MAX_LINES) -> Iterator[tuple[str, str, int]]:
@@ -26,17 +51,93 @@ def long_functions(root: Path, max_lines: int = MAX_LINES) -> Iterator[tuple[str
                     yield rel, node.name, lines
 
 
-def _allowed(rel: str) -> bool:
-    return any(fnmatch(rel, pattern) for pattern in ALLOWED)
+def _allowed(rel: str, name: str) -> bool:
+    return any(fnmatch(rel, path) and name == fn for path, fn in ALLOWED)
 
 
-def test_no_function_in_the_coordinator_is_over_60_lines() -> None:
+def _modules() -> Iterator[tuple[str, ast.Module]]:
+    for top in TREE:
+        for path in sorted((REPO / top).rglob("*.py")):
+            yield path.relative_to(REPO).as_posix(), ast.parse(path.read_text(), str(path))
+
+
+def test_no_function_in_services_or_shared_is_over_60_lines() -> None:
     offenders = [
-        f"services/coordinator/{rel}: {name} ({lines} lines)"
-        for rel, name, lines in long_functions(COORDINATOR)
-        if not _allowed(rel)
+        f"{top}/{rel}: {name} ({lines} lines)"
+        for top in TREE
+        for rel, name, lines in long_functions(REPO / top)
+        if not _allowed(f"{top}/{rel}", name)
     ]
     assert not offenders, f"split these into steps (max {MAX_LINES} lines): {offenders}"
+
+
+def test_every_exemption_is_still_needed() -> None:
+    """An exemption whose function got short (or moved) goes too."""
+    long = {(f"{top}/{rel}", name) for top in TREE for rel, name, _ in long_functions(REPO / top)}
+    assert set(ALLOWED) <= long, set(ALLOWED) - long
+
+
+def _imported(tree: ast.Module) -> Iterator[str]:
+    """Every module name an `import` or `from ... import` anywhere in the file names."""
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            yield from (a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            yield node.module
+
+
+def test_no_service_imports_another() -> None:
+    """services/<a>/ imports nothing of services/<b>/ (module level or inside a function):
+    they talk over Zenoh, or run each other as processes (`python -m services.b ...`)."""
+    crossings = []
+    for rel, tree in _modules():
+        parts = rel.split("/")
+        own = parts[1] if parts[0] == "services" and len(parts) > 2 else None
+        for name in _imported(tree):
+            other = name.split(".")
+            if other[0] == "services" and len(other) > 1 and other[1] != own:
+                crossings.append(f"{rel} imports {name}")
+    assert not crossings, crossings
+
+
+def _classes() -> list[tuple[str, str, list[str]]]:
+    """(file, name, base names) of every class under services/ and shared/."""
+    found = []
+    for rel, tree in _modules():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                bases = [b.id if isinstance(b, ast.Name) else getattr(b, "attr", "")
+                         for b in node.bases]  # fmt: skip
+                found.append((rel, node.name, bases))
+    return found
+
+
+def test_every_expected_failure_derives_from_flextrack_error() -> None:
+    classes = _classes()
+    bases_of: dict[str, list[list[str]]] = {}
+    for _, name, bases in classes:
+        bases_of.setdefault(name, []).append(bases)
+
+    def reaches(bases: list[str], goal, seen: frozenset = frozenset()) -> bool:
+        """Whether a class with these bases derives from one `goal` accepts (by name)."""
+        for b in bases:
+            if goal(b) or (b not in seen and any(
+                reaches(bb, goal, seen | {b}) for bb in bases_of.get(b, [])
+            )):  # fmt: skip
+                return True
+        return False
+
+    exceptions = [
+        (rel, n, b) for rel, n, b in classes if reaches(b, BUILTIN_EXCEPTIONS.__contains__)
+    ]
+    strays = [f"{rel}: {n}" for rel, n, b in exceptions
+              if n != "FlextrackError" and not reaches(b, "FlextrackError".__eq__)
+              and (rel, n) not in NOT_FLEXTRACK]  # fmt: skip
+    assert len(exceptions) > 20 and not strays, f"derive from FlextrackError: {strays}"
+    config_errors = [rel for rel, n, _ in classes if n == "ConfigError"]
+    assert [r for r in config_errors if (r, "ConfigError") not in NOT_FLEXTRACK] == [
+        "shared/errors.py"
+    ]
 
 
 def test_the_length_check_counts_def_to_last_line(tmp_path: Path) -> None:
@@ -52,4 +153,4 @@ def test_the_length_check_counts_def_to_last_line(tmp_path: Path) -> None:
     (tmp_path / "pkg" / "m.py").write_text("".join(source))
     found = {(rel, name): n for rel, name, n in long_functions(tmp_path)}
     assert found == {("pkg/m.py", "long"): 61, ("pkg/m.py", "outer"): 61}
-    assert not _allowed("cli/demo.py") and not _allowed("tools/conformance.py")
+    assert not _allowed("services/coordinator/cli/demo.py", "demo")
