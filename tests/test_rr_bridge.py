@@ -24,10 +24,11 @@ from services.coordinator.cli.deploy import commands
 from services.coordinator.clients.robot import RobotClient
 from services.coordinator.context import CliContext
 from services.coordinator.tools.conformance import ConformanceConfig, run_conformance
-from services.rr_bridge.arm import ArmConnectionError, connect_arm
+from services.rr_bridge.arm import ArmConnectionError
 from services.rr_bridge.bench import delay_by_xcorr, excitation
 from services.rr_bridge.bridge import Bridge, Motion, slow_path
 from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.connect import connect_arm
 from services.rr_bridge.identity import ArmMismatch, ReportedJoints, match_arm
 from services.rr_bridge.service import BridgeBackend, robot_info
 from shared import keys

@@ -28,9 +28,10 @@ import logging
 import sys
 import time
 
-from services.rr_bridge.arm import ArmConnectionError, RobotArm, RobotUnreachable, connect_arm
+from services.rr_bridge.arm import ArmConnectionError, RobotArm, RobotUnreachable
 from services.rr_bridge.bridge import Bridge, run_loop
 from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.connect import connect_arm
 from services.rr_bridge.service import serve
 from shared import keys
 from shared.codec import encode

@@ -1,6 +1,6 @@
 """The arm behind Robot Raconteur, reduced to what the bridge needs: who it is, read, command.
 
-`connect_arm(url, ...)` connects, picks the adapter from the object it finds and checks the
+`connect.connect_arm(url, ...)` connects, picks the adapter from the object it finds and checks the
 robot is the arm flextrack is for (`identity.match_arm`), or raises `ArmConnectionError`:
 
 - `BaxterRRArm` (`baxter_rr.py`): the paper's bridge, rpiRobotics/baxter_rr_bridge
@@ -157,32 +157,3 @@ class RRConnection:
                 self.obj = None
         finally:
             self._setup.ReleaseNode()
-
-
-def connect_arm(
-    url: str,
-    interface: str = "auto",
-    limb: str = "left",
-    position_mode_speed: float | None = 1.0,
-    restore_position_speed: float = 0.3,
-    set_position_mode: bool = False,
-    timeout: float = 10.0,
-    takeover: bool = False,
-    driver_speed_ratio: float = 0.3,
-) -> RobotArm:
-    """Connect and wrap: "baxter" (baxter_rr_bridge shape), "robot" (standard robot), or
-    "auto" (decided by the object's type). The speed options are baxter_rr_bridge's (see
-    `BaxterRRArm`); the standard robot's speed ratio is never changed. `takeover`: a
-    standard robot left in a command mode by a client that died is halted and taken
-    (without it, RobotBusy says to use --takeover)."""
-    from services.rr_bridge.baxter_rr import BaxterRRArm
-    from services.rr_bridge.std_robot import StdRobotRRArm
-
-    if interface not in ("auto", "baxter", "robot"):
-        raise ValueError(f"interface must be auto, baxter or robot, got {interface!r}")
-    conn = RRConnection(url, timeout)
-    if interface == "auto":
-        interface = "robot" if conn.object_type().startswith(STD_ROBOT + ".") else "baxter"
-    if interface == "robot":
-        return StdRobotRRArm(conn, limb, timeout, takeover, driver_speed_ratio)
-    return BaxterRRArm(conn, limb, position_mode_speed, restore_position_speed, set_position_mode)

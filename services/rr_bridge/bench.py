@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from services.rr_bridge.arm import connect_arm
 from services.rr_bridge.bridge import Bridge, Motion, run_loop
 from services.rr_bridge.config import BridgeConfig
+from services.rr_bridge.connect import connect_arm
 from shared.messages import FLAG_STALE_STATE
 
 FREQUENCIES_HZ = (0.23, 0.51, 0.97, 1.61)  # incommensurate: one clear correlation peak
