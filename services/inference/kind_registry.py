@@ -18,26 +18,22 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
+from torch import nn
 
+from shared.dataset import Dataset
 from shared.errors import ConfigError
-
-if TYPE_CHECKING:
-    from torch import nn
-
-    from services.inference.models import CheckpointMeta, ModelConfig, Normalisation
-    from shared.dataset import Dataset
 
 ROLES = ("inverse", "forward")  # inverse: desired window -> command (filter, stream);
 # forward: command window -> response (ILC, gradient)
 
-Builder = Callable[["ModelConfig", "Normalisation | None"], "nn.Module"]
+# models.py (ModelConfig, Normalisation, CheckpointMeta) imports this module: those types are
+# Any here, so the dependency runs one way.
+Builder = Callable[[Any, Any], nn.Module]  # (ModelConfig, Normalisation | None) -> module
 # a closed-form trainer: (dataset, window, test_fraction, seed, memory_s or None) -> model, meta
-Fitter = Callable[
-    ["Dataset", int, float, int, "tuple[float, ...] | None"], "tuple[nn.Module, CheckpointMeta]"
-]
+Fitter = Callable[[Dataset, int, float, int, tuple[float, ...] | None], tuple[nn.Module, Any]]
 
 
 @dataclass(frozen=True)
@@ -47,7 +43,7 @@ class ModelKind:
 
     name: str
     role: str  # one of ROLES
-    default: Callable[[int], ModelConfig]  # joints -> the default architecture
+    default: Callable[[int], Any]  # joints -> its default architecture (a ModelConfig)
     build: Builder  # (config, normalisation or None) -> module; its .config is `config`
     fit: Fitter | None = None  # closed-form training; None: gradient descent (train.train)
     dtype: torch.dtype = torch.float32  # what the service evaluates it in

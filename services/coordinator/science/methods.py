@@ -30,17 +30,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from services.coordinator.science.registry import Registry
 from services.coordinator.science.robot_ilc import RobotIlcConfig, robot_ilc
+from shared.robot import Robot
 from shared.robot_description import ArmDescription
-
-if TYPE_CHECKING:
-    from services.coordinator.science.experiments import ExperimentConfig
-    from shared.robot import Robot
 
 Progress = Callable[[str], None]
 
@@ -60,6 +57,18 @@ class Inference(Protocol):
     def gradient(self, command: np.ndarray, error: np.ndarray) -> np.ndarray: ...
 
 
+class MethodSettings(Protocol):
+    """What the methods read of a study's settings (science.experiments.ExperimentConfig, which
+    imports this module: a Protocol here keeps the dependency one way)."""
+
+    @property
+    def model_ilc_iterations(self) -> int: ...
+    @property
+    def robot_ilc_iterations(self) -> int: ...
+    @property
+    def limit_iterations(self) -> int: ...
+
+
 def quiet(_: str) -> None:
     """A Progress that says nothing."""
     pass
@@ -73,7 +82,7 @@ class FeedforwardInputs:
     desired: np.ndarray  # q_d, N x J, rad
     robot: Robot
     inference: Inference | None
-    cfg: ExperimentConfig
+    cfg: MethodSettings
     arm: ArmDescription
     log: Progress = quiet
     cache: dict[str, np.ndarray] = field(default_factory=dict)
