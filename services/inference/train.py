@@ -198,8 +198,9 @@ def train(
 ) -> TrainResult:
     """Train one model on `dataset`; returns the model (eval mode) and its checkpoint meta.
 
-    `progress`: True or "bar" draws a rich bar; "lines" prints `progress IT TOTAL TEST_MSE` lines
-    on stdout (a parent that trains several models at once draws one bar for all); False: none.
+    `progress`: "lines" prints `progress IT TOTAL TEST_MSE` lines on stdout (the coordinator
+    draws them as bars, one per model); True a readable line on stderr per evaluation; False
+    nothing.
     """
     torch.set_num_threads(max(1, config.threads))
     retain_freed_memory()
@@ -355,37 +356,32 @@ def _time_training(
 
 
 class _Progress:
-    def __init__(self, mode: bool | str, total: int, kind: str) -> None:
-        self.rich = None
-        self.lines = mode == "lines"
-        self.total = total
-        if mode and not self.lines:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
+    """The trainer's progress, as lines (a bar is the caller's: the coordinator draws these
+    lines with its one progress layout, services/coordinator/runs/progress.py).
 
-            self.rich = Progress(
-                TextColumn(f"train {kind}"), BarColumn(), MofNCompleteColumn(),
-                TextColumn("{task.fields[mse]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-            )  # fmt: skip
-            self.task = self.rich.add_task(kind, total=total, mse="")
-            self.rich.start()
+    "lines": `progress IT TOTAL TEST_MSE` on stdout at every evaluation (the protocol the
+    coordinator reads); True: a readable line on stderr at every evaluation; False: nothing."""
+
+    def __init__(self, mode: bool | str, total: int, kind: str) -> None:
+        self.lines = mode == "lines"
+        self.text = bool(mode) and not self.lines
+        self.total, self.kind = total, kind
+        self.t0 = time.monotonic()
 
     def update(self, it: int, last: tuple[int, float, float] | None) -> None:
-        if self.lines and last and last[0] == it:
+        if not last or last[0] != it:
+            return
+        if self.lines:
             print(f"progress {it} {self.total} {last[2]:.6e}", flush=True)
-        if self.rich is not None and (it % 10 == 0 or (last and last[0] == it)):
-            mse = f"train MSE {last[1]:.3e}  test MSE {last[2]:.3e} rad²" if last else ""
-            self.rich.update(self.task, completed=it, mse=mse)
+        elif self.text:
+            print(
+                f"train {self.kind} {it}/{self.total}: train MSE {last[1]:.3e}, test MSE "
+                f"{last[2]:.3e} rad² ({time.monotonic() - self.t0:.0f} s)",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
 
     def close(self) -> None:
-        if self.rich is not None:
-            self.rich.stop()
+        pass
 
 
 def _memory_arg(text: str) -> tuple[float, ...]:
@@ -428,7 +424,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--reference-gru", action="store_true", help="train with torch's nn.GRU, not fused_gru"
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
         "--progress-lines",
         action="store_true",

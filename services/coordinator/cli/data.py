@@ -234,8 +234,8 @@ def run_training(
         kind, dataset or default_dataset(ctx_obj), out or ctx_obj.paths.checkpoint(kind),
         iterations, hidden, layers, dropout, linear_skip, seed, threads,
     )  # fmt: skip
-    # inherits the terminal: the child's progress bar draws directly
-    rc = run_training_job(job, json_out=json_out)
+    # the child prints progress lines; the bar is drawn here (runs/progress.py)
+    rc = run_training_job(job, json_out=json_out, console=console)
     if rc:
         raise typer.Exit(rc)
 

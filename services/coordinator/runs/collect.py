@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from services.coordinator.runs.progress import progress_bar
 from shared.dataset import Dataset
 from shared.errors import FlextrackError
 from shared.robot import ImplausibleEndpoint, Robot, RobotFaulted, lag_contradiction
@@ -361,20 +362,10 @@ class _Bar:
         self.total = total
         self.rich = None
         if progress is True:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
+            self.rich = progress_bar()
+            self.task = self.rich.add_task(
+                "collect", total=total, completed=done, label="collect", detail=""
             )
-
-            self.rich = Progress(
-                TextColumn("collect"), BarColumn(), MofNCompleteColumn(),
-                TimeElapsedColumn(), TimeRemainingColumn(),
-            )  # fmt: skip
-            self.task = self.rich.add_task("collect", total=total, completed=done)
             self.rich.start()
 
     def update(self, done: int) -> None:

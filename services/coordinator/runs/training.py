@@ -22,16 +22,10 @@ from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import Progress
 
 from services.coordinator.orchestration.compose_file import REPO_ROOT
+from services.coordinator.runs.progress import progress_bar, progress_line
 from shared.errors import FlextrackError
 
 
@@ -100,10 +94,32 @@ def _child_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": path}
 
 
-def run_training_job(job: TrainingJob, json_out: bool = False) -> int:
-    """Run one job with the terminal inherited (the child draws its own bar); its exit code."""
-    argv = [*job.argv(), *(["--json", "--quiet"] if json_out else [])]
-    return subprocess.call(argv, cwd=REPO_ROOT, env=_child_env())
+def run_training_job(job: TrainingJob, json_out: bool = False, console=None) -> int:
+    """Run one job, its exit code. Its stderr goes to the terminal; its progress lines move a
+    bar (runs/progress.py) and its other output is printed (with `json_out`: no bar, the
+    child's one JSON object on stdout)."""
+    if json_out:
+        argv = [*job.argv(), "--json", "--quiet"]
+        return subprocess.call(argv, cwd=REPO_ROOT, env=_child_env())
+    child = subprocess.Popen(
+        [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=_child_env(),
+        stdout=subprocess.PIPE, text=True, bufsize=1,
+    )  # fmt: skip
+    try:
+        with progress_bar(console) as bar:
+            label = f"train {job.kind}"
+            task = bar.add_task(job.kind, total=job.iterations, label=label, detail="")
+            for line in child.stdout:
+                step = progress_line(line)
+                if step is None:
+                    bar.console.print(line.rstrip("\n"), markup=False, highlight=False)
+                else:
+                    bar.update(task, completed=step[0], detail=f"test MSE {step[2]:.3e} rad²")
+        return child.wait()
+    finally:
+        if child.poll() is None:  # Ctrl-C: the child stops too (it writes only at its end)
+            child.terminate()
+            child.wait(timeout=10)
 
 
 def train_concurrently(jobs: list[TrainingJob], log_dir: Path, console=None) -> dict[str, float]:
@@ -113,17 +129,14 @@ def train_concurrently(jobs: list[TrainingJob], log_dir: Path, console=None) -> 
     half-written is left behind).
     """
     log_dir.mkdir(parents=True, exist_ok=True)
-    progress = Progress(
-        TextColumn("train {task.fields[kind]:8s}"), BarColumn(), MofNCompleteColumn(),
-        TextColumn("{task.fields[mse]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-        console=console,
-    )  # fmt: skip
+    progress = progress_bar(console)
     children, readers, tails, seconds = [], [], {}, {}
     t0 = time.perf_counter()
     with progress:
         try:
             for job in jobs:
-                task = progress.add_task(job.kind, total=job.iterations, kind=job.kind, mse="")
+                task = progress.add_task(job.kind, total=job.iterations,
+                                         label=f"train {job.kind:8s}", detail="")  # fmt: skip
                 child = subprocess.Popen(
                     [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=_child_env(),
                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
@@ -162,9 +175,8 @@ def _relay(child: subprocess.Popen, log: Path, progress: Progress, task, tail: d
         for line in child.stdout:
             f.write(line)
             f.flush()
-            parts = line.split()
-            if len(parts) == 4 and parts[0] == "progress":
-                mse = f"test MSE {float(parts[3]):.3e} rad²"
-                progress.update(task, completed=int(parts[1]), mse=mse)
+            step = progress_line(line)
+            if step is not None:
+                progress.update(task, completed=step[0], detail=f"test MSE {step[2]:.3e} rad²")
             elif line.strip():
                 tail.append(line.strip())
