@@ -12,13 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fakes.lockstep import CollectRobot as FakeRobot
 
 from services.coordinator.runs.collect import collect
 from services.inference.models import ModelConfig, build_model, save_checkpoint
 from services.inference.train import check_dataset
 from shared import dataset as dataset_mod
 from shared.dataset import Dataset, DatasetError, DiskFull
-from tests.test_dataset import ARM, FakeRobot, _check_complete, _create
+from tests.test_dataset import ARM, _check_complete, _create
 
 REPO = Path(__file__).resolve().parents[1]
 NAMES = tuple(ARM.joint_names)

@@ -6,14 +6,16 @@ import json
 import threading
 import time
 from dataclasses import asdict
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fakes.lockstep import CollectRobot as FakeRobot
+from fakes.lockstep import first_order_lag
 
 from services.coordinator.runs.collect import Deadline, collect
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from shared.dataset import Dataset, DatasetError, RobotRecord, TrajectoryRecord
+from shared.messages import TrajectoryResponse
 from shared.robot import RobotFaulted
 from shared.robot_description import load_arm
 
@@ -34,43 +36,13 @@ def _create(root):
     return ds, q_d
 
 
-def _response(command: np.ndarray) -> np.ndarray:
-    """A deterministic 'robot': first-order lag of the command (what was played is checkable)."""
-    q = np.empty_like(command)
-    x = command[0].copy()
-    for i, u in enumerate(command):
-        x += 0.2 * (u - x)
-        q[i] = x
-    return q
-
-
-class FakeRobot:
-    """A `shared.robot.Robot` for collect (only run_trajectory): plays trajectories with
-    `_response`, applies the command unchanged; can raise after `fail_after` calls."""
-
-    def __init__(self, robot: str, fail_after: int | None = None, exc: type = RuntimeError):
-        self.robot, self.fail_after, self.exc = robot, fail_after, exc
-        self.calls: list[np.ndarray] = []
-        self.lock = threading.Lock()
-
-    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
-        with self.lock:
-            self.calls.append(command)
-            n = len(self.calls)
-        assert reset and start is not None and np.array_equal(start, command[0])
-        if self.fail_after is not None and n > self.fail_after:
-            raise self.exc(f"{self.robot} broke")
-        flags = np.zeros(len(command), np.int64)
-        return SimpleNamespace(position=_response(command), applied=command, flags=flags)
-
-
 def _check_complete(ds: Dataset, q_d: dict) -> None:
     assert ds.missing() == []
     data = ds.load_arrays()
     assert [d.id for d in data] == [t.id for t in ds.items]  # each exactly once, in order
     for d in data:
         assert np.array_equal(d.q_d, q_d[d.id])
-        assert np.allclose(d.q, _response(q_d[d.id]))
+        assert np.allclose(d.q, first_order_lag(q_d[d.id]))
     files = sorted(p.name for p in (ds.root / "trajectories").iterdir())
     assert files == sorted(f"{t.id}.npz" for t in ds.items)  # no duplicates, no temporaries
 
@@ -186,7 +158,7 @@ class DyingRobot(FakeRobot):
     def announced(self) -> bool:
         return not (self.token_goes and self.dead.is_set())
 
-    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+    def run_trajectory(self, command, start=None, reset=True) -> TrajectoryResponse:
         with self.lock:
             n = len(self.calls) + 1
         if n > self.dies_after:
@@ -203,7 +175,7 @@ def test_dead_endpoint_is_noticed_within_seconds_and_its_trajectory_redone(
     dying = DyingRobot("dying", dies_after=2, token_goes=announced)
 
     class Good(FakeRobot):  # starts once `dying` hangs, so it cannot take all the work first
-        def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+        def run_trajectory(self, command, start=None, reset=True) -> TrajectoryResponse:
             dying.dead.wait(10)
             return super().run_trajectory(command, start, reset)
 
@@ -259,7 +231,7 @@ def test_collect_stores_what_the_robot_applied(tmp_path) -> None:
     """A Robot's TrajectoryResponse goes to disk whole: position, applied and flags."""
 
     class Clamping(FakeRobot):
-        def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+        def run_trajectory(self, command, start=None, reset=True) -> TrajectoryResponse:
             resp = super().run_trajectory(command, start, reset)
             resp.applied = np.clip(command, -0.5, 0.5)  # what a safety filter would send
             resp.flags = (resp.applied != command).any(axis=1).astype(np.int64)

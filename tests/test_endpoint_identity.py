@@ -4,10 +4,11 @@ contradict it (issue 25, client side): collection, studies and `status`."""
 from __future__ import annotations
 
 import dataclasses
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fakes.lockstep import CollectRobot as FakeRobot
+from fakes.lockstep import trajectory_response
 
 from services.coordinator.cli.deploy import service_health
 from services.coordinator.clients.robot import (
@@ -17,11 +18,11 @@ from services.coordinator.clients.robot import (
 )
 from services.coordinator.runs.collect import collect
 from shared import keys
-from shared.messages import InfoRequest, RobotInfo, now
+from shared.messages import InfoRequest, RobotInfo, TrajectoryResponse, now
 from shared.robot import ImplausibleEndpoint, lag_contradiction
 from shared.robot_description import load_arm
 from shared.transport import Node
-from tests.test_dataset import FakeRobot, _check_complete, _create
+from tests.test_dataset import _check_complete, _create
 
 ARM = load_arm()
 
@@ -73,10 +74,9 @@ def test_a_reply_that_echoes_its_command_contradicts_a_lagging_arm() -> None:
 class EchoRobot(FakeRobot):
     """A fake endpoint under a robot id: answers at once with q == q_d."""
 
-    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
+    def run_trajectory(self, command, start=None, reset=True) -> TrajectoryResponse:
         self.calls.append(command)
-        return SimpleNamespace(position=command.copy(), applied=command,
-                               flags=np.zeros(len(command), np.int64))  # fmt: skip
+        return trajectory_response(command, command)
 
 
 def test_collection_records_nothing_from_a_fake_endpoint(tmp_path) -> None:

@@ -3,38 +3,18 @@
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fakes.lockstep import LAG, LagRobot, joint_state
 
 from services.coordinator.results.report import markdown_table, write_report
 from services.coordinator.science.experiments import ExperimentConfig, run_study
 from services.coordinator.science.methods import lockstep_methods
+from shared.messages import FeedforwardResponse, IlcProgress
 from shared.robot_description import load_arm
 
-A = 0.25  # per-tick lag coefficient of the fake plant
-
-
-class LagRobot:
-    """Each joint: y(t+1) = y(t) + A (u(t) - y(t)): lags like the real arm, exactly invertible."""
-
-    def __init__(self) -> None:
-        self.y = np.zeros(7)
-
-    def reset(self, position=None):
-        self.y = np.array(position, float)
-        return SimpleNamespace(position=self.y.copy())
-
-    def step(self, command):
-        self.y = self.y + A * (np.asarray(command) - self.y)
-        return SimpleNamespace(position=self.y.copy())
-
-    def run_trajectory(self, command, start=None, reset=True):
-        if reset:
-            self.reset(start)
-        out = np.array([self.step(u).position for u in command])
-        return SimpleNamespace(position=out)
+A = LAG  # per-tick lag coefficient of the fake plant (fakes.lockstep.LagRobot)
 
 
 class ExactInverse:
@@ -44,13 +24,12 @@ class ExactInverse:
         d = np.diff(desired, axis=0, prepend=desired[:1])
         # "linear": a deliberately partial inverse, so it must rank between baseline and BRNN
         share = 0.5 if model == "linear" else 1.0
-        return SimpleNamespace(
-            feedforward=desired + share * d * (1 / A - 1), model_fingerprint=model
-        )
+        q_f = desired + share * d * (1 / A - 1)
+        return FeedforwardResponse(seq=1, stamp=0.0, feedforward=q_f, model_fingerprint=model)
 
     def ilc(self, desired, initial=None, max_iterations=50, tolerance=1e-4, progress=None):
         if progress:
-            progress(SimpleNamespace(iteration=1, max_iterations=1, error=0.0))
+            progress(IlcProgress(1, 0.0, "fake", iteration=1, max_iterations=1, error=0.0))
         reply = self.filter(desired)
         reply.error_history = [0.0]
         return reply
@@ -178,7 +157,7 @@ class NoisyLagRobot(LagRobot):
 
     def step(self, command):
         state = super().step(command)
-        return SimpleNamespace(position=state.position + self.noise * self.rng.standard_normal(7))
+        return joint_state(state.position + self.noise * self.rng.standard_normal(7), command)
 
 
 def test_noise_floor_and_each_methods_share_of_the_learnable_error(tmp_path) -> None:

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import asdict
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 import typer
+from fakes.lockstep import trajectory_response
 
 from services.coordinator.runs.collect import collect
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
@@ -28,6 +28,7 @@ from services.inference.models import (
 )
 from services.inference.train import TrainConfig, train
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
+from shared.messages import TrajectoryResponse
 from shared.robot_description import load_arm
 
 ARM = load_arm()
@@ -47,9 +48,9 @@ class FakeSeaPlant:
         self.g = np.array([0.0, 3.0, 0.0, 2.0, 0.0, 1.0, 0.0])  # rad/s^2
         self.delay, self.dt, self.substeps = delay, 1.0 / rate_hz / substeps, substeps
 
-    def run_trajectory(self, command, start=None, reset=True) -> SimpleNamespace:
-        """The `shared.robot.Robot` call collect makes: a TrajectoryResponse's position."""
-        return SimpleNamespace(position=self.play(command, start))
+    def run_trajectory(self, command, start=None, reset=True) -> TrajectoryResponse:
+        """The `shared.robot.Robot` call collect makes."""
+        return trajectory_response(self.play(command, start), command)
 
     def play(self, command: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
         start = command[0] if start is None else start

@@ -3,10 +3,9 @@ quantisation, noise, delay and play (no services)."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
+from fakes.lockstep import trajectory_response
 
 from services.coordinator.science.realism import (
     measure_realism,
@@ -51,7 +50,7 @@ class DelayRobot:
             x = np.clip(x, target - self.play / 2, target + self.play / 2)
             y[i] = x
         y = y + self.noise * self.rng.standard_normal(y.shape)
-        return SimpleNamespace(position=np.round(y / STEP) * STEP)
+        return trajectory_response(np.round(y / STEP) * STEP, command)
 
 
 def test_measure_realism_recovers_a_known_robot() -> None:
