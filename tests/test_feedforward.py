@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from inference_fixtures import random_model
-from inference_fixtures import smooth_trajectory as traj
+from fakes.inference import random_model
+from fakes.inference import smooth_trajectory as traj
 
 from services.inference.fast_bigru import FastBiGRUWindow
 from services.inference.feedforward import StreamingFilter, brnn_filter

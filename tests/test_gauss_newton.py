@@ -9,8 +9,8 @@ import copy
 import numpy as np
 import pytest
 import torch
-from inference_fixtures import FirForwardModel, random_model
-from inference_fixtures import smooth_trajectory as traj
+from fakes.inference import FirForwardModel, random_model
+from fakes.inference import smooth_trajectory as traj
 
 from services.inference.gauss_newton import WindowJacobian, solve
 from services.inference.ilc import (

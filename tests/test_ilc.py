@@ -7,8 +7,8 @@ import copy
 import numpy as np
 import pytest
 import torch
-from inference_fixtures import FirForwardModel, fir_plant, fir_response, random_model
-from inference_fixtures import smooth_trajectory as traj
+from fakes.inference import FirForwardModel, fir_plant, fir_response, random_model
+from fakes.inference import smooth_trajectory as traj
 
 from services.inference import ilc
 from services.inference.ilc import (

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from inference_fixtures import random_model
-from inference_fixtures import smooth_trajectory as traj
+from fakes.inference import random_model
+from fakes.inference import smooth_trajectory as traj
 
 from services.coordinator.clients import inference as client_module
 from services.coordinator.clients.inference import InferenceClient

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 import zenoh
+from fakes.inference import random_model, write_checkpoint
+from fakes.inference import smooth_trajectory as traj
 from fakes.node import FakeNode
-from inference_fixtures import random_model, write_checkpoint
-from inference_fixtures import smooth_trajectory as traj
 
 from services.inference.bench import bench_stream_zenoh, bench_transport_floor
 from services.inference.feedforward import brnn_filter

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from inference_fixtures import random_model, smooth_trajectory, write_checkpoint
+from fakes.inference import random_model, smooth_trajectory, write_checkpoint
 
 from services.inference.feedforward import brnn_filter
 from services.inference.worker import ComputeWorker, WorkerError

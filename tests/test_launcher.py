@@ -49,20 +49,20 @@ services:
     x-flextrack:
       args: {--listen: "{endpoint}"}
   robot_emulator:
-    command: ["python", "tests/fake_service.py", "--robot", "baxter",
+    command: ["python", "tests/fakes/service.py", "--robot", "baxter",
               "--service", "robot_emulator", "--models", "/data/models"]
     depends_on: {router: {condition: service_healthy}}
     healthcheck:
       test: ["CMD", "python", "-m", "shared.health", "--alive", "robot_emulator"]
       start_period: 20s
   broken:
-    command: ["python", "tests/fake_service.py", "--service", "broken", "--fail"]
+    command: ["python", "tests/fakes/service.py", "--service", "broken", "--fail"]
     depends_on: [router]
     healthcheck:
       test: ["CMD", "python", "-m", "shared.health", "--alive", "broken"]
       start_period: 20s
   silent:
-    command: ["python", "tests/fake_service.py", "--service", "silent", "--delay", "60"]
+    command: ["python", "tests/fakes/service.py", "--service", "silent", "--delay", "60"]
     depends_on: [router]
     healthcheck:
       test: ["CMD", "python", "-m", "shared.health", "--alive", "silent"]
@@ -373,7 +373,7 @@ def test_a_bridge_stands_in_for_the_emulator(ctx, fake_compose):
         with pytest.raises(ServiceStartError, match="no rr_bridge announced"):
             EmbeddedServices(ctx, ["rr_bridge"], compose=fake_compose).start()
         bridge = subprocess.Popen(
-            [sys.executable, "tests/fake_service.py", "--service", "rr_bridge",
+            [sys.executable, "tests/fakes/service.py", "--service", "rr_bridge",
              "--connect", ctx.settings.router_endpoint],
             cwd=REPO_ROOT,
         )  # fmt: skip
@@ -419,7 +419,7 @@ def test_any_start_order_service_before_router_then_coordinator_waits(ctx, fake_
     endpoint = ctx.settings.router_endpoint
     env = {**os.environ, "FLEXTRACK_ZENOH_WAIT": "30"}
     service = subprocess.Popen(
-        [sys.executable, "tests/fake_service.py", "--service", "robot_emulator",
+        [sys.executable, "tests/fakes/service.py", "--service", "robot_emulator",
          "--connect", endpoint],
         cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from inference_fixtures import write_checkpoint
+from fakes.inference import write_checkpoint
 
 from services.coordinator.clients.live import live
 from services.coordinator.context import CliContext

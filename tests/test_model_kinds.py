@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fakes import toy_kind
+from fakes.inference import smooth_trajectory
 from fakes.node import FakeNode
-from inference_fixtures import smooth_trajectory
 
 from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
 from services.inference.feedforward import brnn_filter

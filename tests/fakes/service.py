@@ -1,6 +1,6 @@
 """A minimal flextrack service for launcher tests: announces liveliness, exits on SIGTERM.
 
-python tests/fake_service.py --robot baxter --service fake [--delay 0.5] [--fail]
+python tests/fakes/service.py --robot baxter --service fake [--delay 0.5] [--fail]
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository
 
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
 
