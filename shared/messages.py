@@ -381,6 +381,8 @@ class ModelInfo:
     # the service's request bounds: max_samples, max_ilc_iterations, max_ilc_work,
     # request_budget_s (a client sizes its requests by them instead of reading its config)
     limits: dict = field(default_factory=dict)
+    kinds: list = field(default_factory=list)  # every model kind it knows: {name, role,
+    # trainer, streamable, method, title, color, ...} (services/inference/kinds.py)
 
 
 # --- teleop service ------------------------------------------------------------------------

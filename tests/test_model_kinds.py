@@ -25,7 +25,7 @@ from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from shared import keys
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
-from shared.messages import FeedforwardSample, FilterRequest, StreamSample
+from shared.messages import FeedforwardSample, FilterRequest, InfoRequest, StreamSample
 from shared.robot_description import load_arm
 from shared.transport import free_port
 
@@ -104,6 +104,10 @@ def test_the_service_loads_filters_and_streams_the_new_kind(trained, toy_registe
     assert registry.info()["toy"]["lookahead"] == 1
     node = FakeNode()
     svc = InferenceService(node, InferenceConfig(robot="kinds", models_dir=trained), registry)
+    info = svc.handle_info(InfoRequest(1, 0.0))  # what the coordinator reads when it connects
+    assert {"name": "toy", "role": "inverse", "method": "toy"}.items() <= next(
+        k for k in info.kinds if k["name"] == "toy"
+    ).items()
     q_d = smooth_trajectory(np.random.default_rng(9), 60)
     want = brnn_filter(registry.get("toy").model, q_d)
     reply = svc.handle_filter(FilterRequest(1, 0.0, q_d, model="toy"))

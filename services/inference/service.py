@@ -29,7 +29,7 @@ import zenoh
 
 from services.inference.feedforward import StreamingFilter
 from services.inference.ilc import TIME_BUDGET, IlcConfig
-from services.inference.kind_registry import get_kind
+from services.inference.kind_registry import describe_kinds, get_kind
 from services.inference.linear import filter_taps
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
@@ -336,8 +336,9 @@ class InferenceService:
             "max_samples": c.max_samples, "max_ilc_iterations": c.max_ilc_iterations,
             "max_ilc_work": c.max_ilc_work, "request_budget_s": c.request_budget_s,
         }  # fmt: skip
+        models, kinds = self.registry.info(), describe_kinds()
         return ModelInfo(
-            seq=self.node.next_seq(), stamp=now(), models=self.registry.info(), limits=limits
+            seq=self.node.next_seq(), stamp=now(), models=models, limits=limits, kinds=kinds
         )
 
     def handle_linear_filter(self, _req: InfoRequest) -> FeedforwardFilter:

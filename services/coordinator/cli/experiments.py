@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,7 @@ def models_dir(ctx: CliContext, override: Path | None = None) -> Path:
 def use_models(env: Live, directory: Path) -> dict:
     """Point the inference service at `directory` and say which checkpoints it loaded."""
     info = env.inference.reload(str(directory))
+    register_model_kinds(info.kinds)  # every inverse kind it has is a method of the studies
     if not info.models:
         raise typer.BadParameter(
             f"no trained models in {directory}: run `flextrack train` or `flextrack demo`"
@@ -143,9 +145,10 @@ def run_named_study(
 
 
 def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> ExperimentConfig:
+    """The study settings; `methods` "" is every lockstep method (`_every_method` adds the
+    inference service's other model kinds once it has answered)."""
     asked = tuple(m.strip() for m in methods.split(",")) if methods else ()
-    if not asked or any(m not in REGISTRY for m in asked):
-        # every method: the inference service's other model kinds are methods too
+    if any(m not in REGISTRY for m in asked):  # another model kind's method? (its registry)
         register_model_kinds(model_kinds())
     known = lockstep_methods()
     chosen = asked or known
@@ -155,6 +158,12 @@ def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> Experiment
     return ExperimentConfig(
         gain=gain, methods=chosen, robot_ilc_iterations=robot_ilc, limit_iterations=limit
     )
+
+
+def _every_method(cfg: ExperimentConfig, methods: str) -> ExperimentConfig:
+    """With no --methods: every lockstep method, the connected inference service's other model
+    kinds' included (registered by `use_models`)."""
+    return cfg if methods else replace(cfg, methods=lockstep_methods())
 
 
 GAIN = typer.Option(
@@ -217,6 +226,7 @@ def study(
     known_study(name)
     cfg = _config(gain, methods, robot_ilc, limit)
     with live_with_models(ctx.obj, services_for([name]), models) as (env, provenance):
+        cfg = _every_method(cfg, methods)
         result = run_named_study(ctx.obj, env, name, cfg, provenance, samples)
     print_json(study_table(result)) if json_output else print_study(result)
 
@@ -240,6 +250,7 @@ def track(
     cfg = _config(gain, methods, robot_ilc, limit)
     learned = any(REGISTRY[m].needs_models for m in cfg.methods)  # only "baseline": no models
     with live_with_models(ctx.obj, services_for([]), models, learned) as (env, provenance):
+        cfg = _every_method(cfg, methods)
         result = run_study(
             trajectory.stem,
             f"Trajectory {trajectory.name}",
@@ -267,14 +278,16 @@ def report(
 ) -> None:
     """All studies in one report: tables.md, tables.json, figures; prints the tables."""
     names = [known_study(s.strip()) for s in studies.split(",") if s.strip()]
-    register_model_kinds(model_kinds())  # the titles and colours of every kind's method
     paths = ctx.obj.paths
     out = out or paths.report
     done = {n: None if rerun else load_study(paths.studies, n) for n in names}
+    if any(m not in REGISTRY for s in done.values() if s is not None for m in s.runs):
+        register_model_kinds(model_kinds())  # the titles and colours of another kind's method
     missing = [n for n, s in done.items() if s is None]
     if missing:
         cfg = _config(gain, "", robot_ilc, limit)
         with live_with_models(ctx.obj, services_for(missing), models) as (env, provenance):
+            cfg = _every_method(cfg, "")
             for n in missing:
                 done[n] = run_named_study(ctx.obj, env, n, cfg, provenance)
     results = [done[n] for n in names]
