@@ -348,6 +348,8 @@ class StreamSample:
     position: np.ndarray = array_field(("J",))
     end: bool = False  # last sample: flush the stream's tail
     reset: bool = False  # start a new stream at this sample
+    model: str = "inverse"  # the streamable model kind that filters it (read when a stream
+    # starts: a stream keeps its model to its end)
 
 
 @message("FeedforwardSample", 1)
@@ -376,6 +378,11 @@ class ModelInfo:
     seq: int
     stamp: float
     models: dict = field(default_factory=dict)  # name -> {fingerprint, window, params, test_mse}
+    # the service's request bounds: max_samples, max_ilc_iterations, max_ilc_work,
+    # request_budget_s (a client sizes its requests by them instead of reading its config)
+    limits: dict = field(default_factory=dict)
+    kinds: list = field(default_factory=list)  # every model kind it knows: {name, role,
+    # trainer, streamable, method, title, color, ...} (services/inference/kinds.py)
 
 
 # --- teleop service ------------------------------------------------------------------------

@@ -29,6 +29,7 @@ import zenoh
 
 from services.inference.feedforward import StreamingFilter
 from services.inference.ilc import TIME_BUDGET, IlcConfig
+from services.inference.kind_registry import describe_kinds, get_kind
 from services.inference.linear import filter_taps
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
@@ -193,11 +194,12 @@ class InferenceService:
     # queryables --------------------------------------------------------------------------
     def handle_filter(self, req: FilterRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()
-        if req.model == "forward":
-            raise RequestRejected(
-                "the filter runs the inverse (BRNN) model; 'forward' is for ILC", "unknown_model"
-            )
         m = self._model(req.model)
+        if not get_kind(m.name).inverse:
+            raise RequestRejected(
+                f"the filter runs an inverse model (BRNN, linear, ...); {m.name!r} is for ILC",
+                "unknown_model",
+            )
         self._check_length("desired", len(req.desired), m)
         q_f = self._compute("filter", {"model": m.name, "desired": req.desired}, t0)
         return self._reply(q_f, t0, m)
@@ -206,22 +208,7 @@ class InferenceService:
         t0 = time.perf_counter()
         m = self._model("forward")
         self._check_length("desired", len(req.desired), m)
-        cap = self.config.max_ilc_iterations
-        if not 0 <= req.max_iterations <= cap:
-            raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
-        if not req.tolerance >= 0:
-            raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
-        if not 0 < req.initial_step <= MAX_INITIAL_STEP:
-            raise RequestRejected(
-                f"initial_step must be in (0, {MAX_INITIAL_STEP:g}], got {req.initial_step}"
-            )
-        work = len(req.desired) * req.max_iterations
-        if work > self.config.max_ilc_work:
-            raise RequestRejected(
-                f"ILC of N={len(req.desired)} x {req.max_iterations} iterations = {work} "
-                f"sample-iterations is over this service's cap of {self.config.max_ilc_work}: "
-                "ask for fewer iterations or a shorter trajectory"
-            )
+        self._check_ilc(req)
         progress_key = None
         if req.request_id:
             try:
@@ -264,6 +251,25 @@ class InferenceService:
         reply = self._reply(res.u, t0, m, res.error_history, stopped)
         reply.next_step = float(res.next_step)
         return reply
+
+    def _check_ilc(self, req: IlcRequest) -> None:
+        """Refuse an ILC request outside this service's bounds (iterations, work, step)."""
+        cap = self.config.max_ilc_iterations
+        if not 0 <= req.max_iterations <= cap:
+            raise RequestRejected(f"max_iterations must be in [0, {cap}], got {req.max_iterations}")
+        if not req.tolerance >= 0:
+            raise RequestRejected(f"tolerance must be >= 0, got {req.tolerance}")
+        if not 0 < req.initial_step <= MAX_INITIAL_STEP:
+            raise RequestRejected(
+                f"initial_step must be in (0, {MAX_INITIAL_STEP:g}], got {req.initial_step}"
+            )
+        work = len(req.desired) * req.max_iterations
+        if work > self.config.max_ilc_work:
+            raise RequestRejected(
+                f"ILC of N={len(req.desired)} x {req.max_iterations} iterations = {work} "
+                f"sample-iterations is over this service's cap of {self.config.max_ilc_work}: "
+                "ask for fewer iterations or a shorter trajectory"
+            )
 
     def handle_gradient(self, req: GradientRequest) -> FeedforwardResponse:
         t0 = time.perf_counter()
@@ -325,7 +331,15 @@ class InferenceService:
         return self.handle_info(InfoRequest())
 
     def handle_info(self, _req: InfoRequest) -> ModelInfo:
-        return ModelInfo(seq=self.node.next_seq(), stamp=now(), models=self.registry.info())
+        c = self.config
+        limits = {
+            "max_samples": c.max_samples, "max_ilc_iterations": c.max_ilc_iterations,
+            "max_ilc_work": c.max_ilc_work, "request_budget_s": c.request_budget_s,
+        }  # fmt: skip
+        models, kinds = self.registry.info(), describe_kinds()
+        return ModelInfo(
+            seq=self.node.next_seq(), stamp=now(), models=models, limits=limits, kinds=kinds
+        )
 
     def handle_linear_filter(self, _req: InfoRequest) -> FeedforwardFilter:
         """The loaded linear FIR's taps, for a robot to run when the learned q_f is late."""
@@ -336,10 +350,17 @@ class InferenceService:
         )  # fmt: skip
 
     # stream ------------------------------------------------------------------------------
-    def _session(self, name: str) -> _Session | None:
+    def _streamable(self, model: str) -> LoadedModel:
+        """The loaded model a stream asks for; ModelUnavailable if it cannot be streamed."""
+        current = self.registry.get(model)
+        if not get_kind(current.name).streamable:
+            raise ModelUnavailable(f"model {model!r} cannot be streamed (not a streamable kind)")
+        return current
+
+    def _session(self, name: str, model: str = "inverse") -> _Session | None:
         s = self._sessions.get(name)
         try:
-            current = self.registry.get("inverse")
+            current = self._streamable(model)
         except ModelUnavailable as exc:
             if name not in self._warned_no_model:
                 log.warning("stream %s: dropping samples: %s", name, exc)
@@ -361,7 +382,7 @@ class InferenceService:
             )
             s = _Session(self._filter(current), current, pub)
             self._sessions[name] = s
-            log.info("stream %s opened (window T=%d)", name, current.window)
+            log.info("stream %s opened (%s, window T=%d)", name, current.name, current.window)
         return s
 
     @staticmethod
@@ -378,7 +399,7 @@ class InferenceService:
         """One q_d(t) of session <key chunk>: publish every q_f it completes."""
         arrival = time.perf_counter()
         name = str(key).split("/")[-2]
-        s = self._session(name)
+        s = self._session(name, msg.model)
         if s is None:
             return
         s.last_seen = time.monotonic()
