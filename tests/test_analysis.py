@@ -20,6 +20,7 @@ def test_twin_variant_rows(tmp_path) -> None:
     assert "| twin |" in markdown({"twin": res})
 
 
+@pytest.mark.slow  # ~10 s of plant runs: analysis code, not the product's
 def test_levers_ilc_targets_and_rest_diagnostic(tmp_path) -> None:
     """analysis/levers.py on a tiny set: the ILC targets' trials converge on the plant, the
     stored pairs are (desired path, input found for it), and the rest diagnostic reports
