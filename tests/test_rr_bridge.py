@@ -670,7 +670,9 @@ DRILL_SIGNALS = {
 
 
 @pytest.mark.integration
-@pytest.mark.parametrize("server", ["std", pytest.param("baxter_rr", marks=pytest.mark.slow)])
+@pytest.mark.slow  # ~8 s each; the emulator's drills (test_conformance) and the bridge's fault
+# matrix (test_fault_clients) stay in the default suite
+@pytest.mark.parametrize("server", ["std", "baxter_rr"])
 def test_bridge_passes_the_fault_drills(faulty, server):
     """Stale state (the standard driver's frozen `ts`; baxter_rr: a frozen server, past the
     call deadline) detected within the bound and cleared; under the e-stop commands refused
