@@ -233,12 +233,7 @@ def watching(settings, out: Path, logs: Path, key: str = "flextrack/**") -> Iter
                 raise RuntimeError(f"flextrack echo {key} exited: {why}")
             yield
         finally:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            _stop_child(proc, 5.0)
 
 
 @contextlib.contextmanager
@@ -264,13 +259,18 @@ def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -
             time.sleep(0.05)
         yield
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        _stop_child(proc, timeout_s)
+
+
+def _stop_child(proc: subprocess.Popen, timeout_s: float) -> None:
+    """SIGTERM (it flushes what it holds), then SIGKILL if it has not exited in `timeout_s`."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 @contextlib.contextmanager
