@@ -80,6 +80,7 @@ class CliContext:
     workdir: Path = Path("runs")  # datasets, models, reports, logs of the embedded services
     embedded: bool = True  # start services when none are running
     plant: str | None = None  # --plant: emulator plant profile for started emulators
+    variant: str | None = None  # --variant: a changed arm (payload-2kg, unit-<seed>, worn)
     record: Path | None = None  # --record FILE.mcap: every flextrack/** stream of the run
     rt_priority: int = 0  # --rt-priority: SCHED_FIFO for the 100 Hz paths of embedded
     # services and of the teleop relay (0: off; shared hosts and CI run without it)

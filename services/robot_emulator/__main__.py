@@ -3,6 +3,7 @@
     python -m services.router &                                  # the hub (tcp/127.0.0.1:7447)
     python -m services.robot_emulator --robot baxter             # baxter plant, seed 0
     python -m services.robot_emulator --robot baxter --plant ideal   # the near-linear plant
+    python -m services.robot_emulator --robot baxter --variant worn   # a changed arm
     python -m services.robot_emulator --robot baxter --gui       # watch it (needs a display)
     python -m services.robot_emulator --robot arm2 --instance b --connect tcp/127.0.0.1:7447 \\
         --seed 3 --noise 5e-4 --payload 1.0 --command-delay 2 --measurement-delay 1
@@ -23,9 +24,10 @@ import argparse
 import logging
 import signal
 
-from services.robot_emulator.config import DEFAULT_PLANT, PLANTS, EmulatorConfig, plant_config
+from services.robot_emulator.config import DEFAULT_PLANT, PLANTS, EmulatorConfig
 from services.robot_emulator.sea_arm import SeaArm
 from services.robot_emulator.service import EmulatorCore, EmulatorService
+from services.robot_emulator.variants import NOMINAL, variant_config, variant_names
 from shared import keys
 from shared.realtime import apply_realtime_priority
 from shared.transport import Node, add_zenoh_arguments, settings_from_args
@@ -44,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--plant", choices=PLANTS, default=DEFAULT_PLANT,
         help="plant profile: baxter (like the real arm) or ideal (near-linear, repeatable)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--variant", default=NOMINAL,
+        help=f"a changed arm on top of the plant (variants.py): {variant_names()}",
     )  # fmt: skip
     parser.add_argument("--gui", action="store_true", help="PyBullet GUI instead of DIRECT")
     # Unset flags keep the plant profile's value.
@@ -78,7 +84,8 @@ _FLAGS = {
 
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     overrides = {f: getattr(args, a) for a, f in _FLAGS.items() if getattr(args, a) is not None}
-    return plant_config(args.plant, robot_id=keys.check_id(args.robot), gui=args.gui, **overrides)
+    robot_id = keys.check_id(args.robot)
+    return variant_config(args.variant, args.plant, robot_id=robot_id, gui=args.gui, **overrides)
 
 
 def emulate_faults(core: EmulatorCore) -> None:

@@ -49,6 +49,9 @@ class EmulatorConfig:
     robot_id: str = "baxter"
     # Plant profile name (reported; `plant_config` builds the profiles).
     plant: str = DEFAULT_PLANT
+    # Changed-arm variant on top of the profile (reported; services/robot_emulator/variants.py
+    # builds them): "nominal", "payload-2kg", "unit-<seed>", "worn".
+    variant: str = "nominal"
     # Physics (servo + spring + link) integration rate, Hz. Chosen: 500 Hz is the minimum
     # servo rate; the stiff terms are integrated implicitly (sea_arm.py), 1000 Hz changes
     # tracking errors by < 1 mrad.
@@ -357,5 +360,5 @@ _PUBLISHED = {
 SOURCES: dict[str, str] = {
     f.name: _PUBLISHED.get(f.name, "chosen: see services/robot_emulator/config.py")
     for f in fields(EmulatorConfig)
-    if f.name not in ("robot_id", "plant", "seed", "gui")
+    if f.name not in ("robot_id", "plant", "variant", "seed", "gui")
 }

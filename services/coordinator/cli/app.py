@@ -73,6 +73,12 @@ def _global(
         help="plant of the emulators this command starts: baxter (default), ideal, "
         "twin (baxter without its run-to-run noise)",
     ),
+    variant: str = typer.Option(
+        None,
+        "--variant",
+        help="a changed arm for the emulators this command starts: payload-2kg, worn, "
+        "unit-<seed> (a second unit)",
+    ),
 ) -> None:
     settings = ZenohSettings.from_env(
         connect=connect, config_file=str(zenoh_config) if zenoh_config else None
@@ -85,6 +91,7 @@ def _global(
         record=record,
         rt_priority=rt_priority,
         plant=plant,
+        variant=variant,
     )
 
 

@@ -324,6 +324,8 @@ class EmbeddedServices:
         )
         if inst.spec.name == EMULATOR and self.ctx.plant:
             _set_flag(argv, "--plant", self.ctx.plant)
+        if inst.spec.name == EMULATOR and self.ctx.variant:
+            _set_flag(argv, "--variant", self.ctx.variant)
         return start_process(
             name=inst.name,
             service=inst.spec.name,
