@@ -46,6 +46,9 @@ class ModelKind:
     default: Callable[[int], Any]  # joints -> its default architecture (a ModelConfig)
     build: Builder  # (config, normalisation or None) -> module; its .config is `config`
     fit: Fitter | None = None  # closed-form training; None: gradient descent (train.train)
+    # closed-form adaptation to new runs, (nominal model, trajectories, prior weight in
+    # samples) -> model (adapt.py); None: fine-tuning by gradient descent from the nominal
+    adapt: Callable[[nn.Module, list, float], nn.Module] | None = None
     dtype: torch.dtype = torch.float32  # what the service evaluates it in
     streamable: bool = False  # the real-time stream may serve it (inverse role only)
     fast: Callable[[nn.Module], Any] | None = None  # the stream's batch-1 evaluator, or None

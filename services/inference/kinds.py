@@ -21,7 +21,7 @@ import torch
 
 from services.inference.fast_bigru import FastBiGRUWindow
 from services.inference.kind_registry import ModelKind, register_kind
-from services.inference.linear import LinearInverse, fit_linear
+from services.inference.linear import LinearInverse, fit_linear, refit_linear
 from services.inference.models import DEFAULT_MEMORY_S, ForwardGRU, InverseBiGRU, ModelConfig
 
 PLUGINS_ENV = "FLEXTRACK_MODEL_KINDS"
@@ -64,7 +64,8 @@ register_kind(
 
 register_kind(
     ModelKind(
-        "linear", "inverse", _linear, LinearInverse, fit=fit_linear, dtype=torch.float64,
+        "linear", "inverse", _linear, LinearInverse, fit=fit_linear, adapt=refit_linear,
+        dtype=torch.float64,
         streamable=True, title="Linear FIR + feedback", color="tab:purple", learned=False,
         summary="least-squares FIR over the BRNN's window: the linear baseline (seconds)",
     )

@@ -149,6 +149,31 @@ def fit_linear(
     return model, meta
 
 
+def refit_linear(
+    nominal: LinearInverse, trajs: list[TrajectoryData], prior_samples: float
+) -> LinearInverse:
+    """Least squares on new trajectories with the nominal fit as the prior (recursive least
+    squares from the nominal coefficients): the nominal taps count as `prior_samples` samples
+    of evidence, each feature scaled by its mean square in the new data, so a direction the
+    new runs excite moves to their fit and one they do not stays nominal. 0: the new data's
+    fit alone."""
+    XtX, XtY = _normal_equations(nominal, trajs)
+    n_rows = sum(len(t.q) for t in trajs)
+    prior = prior_samples * np.maximum(np.diag(XtX) / n_rows, 1e-12)
+    with torch.no_grad():
+        w, b = nominal.fir.weight.double().numpy(), nominal.fir.bias.double().numpy()
+    coef_nominal = np.concatenate([w.T, b[None, :]])
+    lam = RIDGE * np.trace(XtX) / len(XtX)
+    A = XtX + np.diag(prior) + lam * np.eye(len(XtX))
+    coef = np.linalg.solve(A, XtY + prior[:, None] * coef_nominal)
+    model = LinearInverse(nominal.config)
+    with torch.no_grad():
+        model.in_mean.copy_(nominal.in_mean)
+        model.fir.weight.copy_(torch.as_tensor(coef[:-1].T))
+        model.fir.bias.copy_(torch.as_tensor(coef[-1]))
+    return model.eval()
+
+
 def _normal_equations(
     model: LinearInverse, trajs: list[TrajectoryData]
 ) -> tuple[np.ndarray, np.ndarray]:

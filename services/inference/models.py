@@ -402,6 +402,9 @@ class CheckpointMeta:
     test_trajectories: tuple[str, ...] = ()  # held-out trajectory ids (split by trajectory)
     parameters: int = 0  # trainable parameter count
     normalisation: Normalisation | None = None  # filled from the model by save_checkpoint
+    # Set on an adapted model (services/inference/adapt.py): the nominal checkpoint it started
+    # from (path, dataset and test MSE), the method and its chosen setting; str -> str
+    adapted_from: dict = field(default_factory=dict)
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     torch_version: str = str(torch.__version__)
 

@@ -49,6 +49,7 @@ passes ~21 s (forward) / ~44 s (inverse), the final pass ~19 / ~38 s.
 from __future__ import annotations
 
 import argparse
+import copy
 import ctypes
 import json
 import math
@@ -108,6 +109,9 @@ class TrainConfig:
     final_train_windows: int = 20000  # train-set windows for the final train MSE (subset)
     threads: int = 1  # torch CPU threads: 1 measured as fast as 2 here (see module docstring)
     fused: bool = True  # fused_gru kernels; False trains with torch's nn.GRU (the reference)
+    # Keep the weights of the best test-split evaluation, not the last (fine-tuning's early
+    # stop on held-out runs, services/inference/adapt.py)
+    keep_best: bool = False
 
 
 @dataclass
@@ -195,8 +199,12 @@ def train(
     model_config: ModelConfig,
     config: TrainConfig = TrainConfig(),
     progress: bool | str = True,
+    init: torch.nn.Module | None = None,
 ) -> TrainResult:
     """Train one model on `dataset`; returns the model (eval mode) and its checkpoint meta.
+
+    `init`: start from a copy of this trained model (its weights and normalisation) instead of
+    a new one: fine-tuning (services/inference/adapt.py). `init` itself is not changed.
 
     `progress`: "lines" prints `progress IT TOTAL TEST_MSE` lines on stdout (the coordinator
     draws them as bars, one per model); True a readable line on stderr per evaluation; False
@@ -212,9 +220,12 @@ def train(
     train_set = WindowSet([by_id[i] for i in train_ids], model_config)
     test_set = WindowSet([by_id[i] for i in test_ids], model_config)
     gen = torch.Generator().manual_seed(config.seed)
-    model = build_model(model_config)
+    if init is None:
+        model = build_model(model_config)
+        model.fit_normalisation(*train_set.batch(_sample(train_set, 50000, gen)))
+    else:
+        model = copy.deepcopy(init)
     model.fused = config.fused
-    model.fit_normalisation(*train_set.batch(_sample(train_set, 50000, gen)))
     bar = _Progress(progress, config.iterations, model_config.kind)
     t0, c0 = time.monotonic(), time.process_time()
     try:
@@ -263,6 +274,11 @@ def _optimise(
     opt = adam(model, config.lr)
     out_std = model.out_std
     history: list[tuple[int, float, float]] = []
+    best = (  # the starting point counts: fine-tuning may only make the held-out fit worse
+        (evaluate(model, test_set, eval_test), copy.deepcopy(model.state_dict()))
+        if config.keep_best
+        else (math.inf, {})
+    )
     model.train()
     for it in range(1, config.iterations + 1):
         idx = torch.randint(len(train_set), (config.batch_size,), generator=gen)
@@ -274,7 +290,11 @@ def _optimise(
         if it % config.eval_every == 0 or it == config.iterations:
             train_mse = evaluate(model, train_set, eval_train)
             history.append((it, train_mse, evaluate(model, test_set, eval_test)))
+            if config.keep_best and history[-1][2] < best[0]:
+                best = (history[-1][2], copy.deepcopy(model.state_dict()))
         bar.update(it, history[-1] if history else None)
+    if config.keep_best:
+        model.load_state_dict(best[1])
     return history
 
 

@@ -1,0 +1,162 @@
+"""Adapting trained models to a changed arm from a handful of new runs (issue 29).
+
+    adapted = adapt_model(nominal, nominal_meta, new_runs, AdaptConfig())
+    save_checkpoint("runs/models/adapted/worn/inverse.pt", adapted.model, adapted.meta)
+
+A payload, a second unit or a worn gearbox changes the plant the models learned; collecting
+500 trajectories and training again takes an hour. Adapting starts from the nominal models
+and uses the new runs (20 or fewer), holding a fifth of them out to choose how far to move:
+
+- gradient-trained kinds (the GRUs) are fine-tuned: Adam from the nominal weights and
+  normalisation at a lower learning rate, keeping the weights of the best held-out fit
+  (early stopping; the nominal weights themselves when no step helps);
+- closed-form kinds with an `adapt` entry (the linear filter) are re-fitted by recursive least
+  squares from the nominal coefficients (`linear.refit_linear`), the prior's weight chosen on
+  the held-out runs, then re-fitted on every run.
+
+The nominal checkpoints are never written; the adapted model's meta names them
+(`CheckpointMeta.adapted_from`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import torch
+
+from services.inference.kind_registry import get_kind
+from services.inference.models import CheckpointMeta
+from services.inference.splits import split_by_trajectory
+from services.inference.train import TrainConfig, WindowSet, evaluate, train
+from shared.dataset import Dataset, TrajectoryData
+from shared.errors import FlextrackError
+
+
+class AdaptError(FlextrackError, ValueError):
+    """The new runs cannot adapt this model (too few, another robot's)."""
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    """How far adapting may move a model, and how it chooses."""
+
+    iterations: int = 300  # fine-tuning steps at most (the held-out fit picks the best)
+    lr: float = 3e-4  # a third of training's: small steps from a good start
+    eval_every: int = 25  # held-out evaluations (the early-stop grid)
+    holdout_fraction: float = 0.2  # of the new runs, at least one
+    # Candidate weights of the nominal linear fit, in samples of evidence (0: new data only)
+    prior_samples: tuple[float, ...] = (0.0, 1e3, 1e4, 1e5, 1e6)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0 or self.eval_every < 1 or not 0 < self.holdout_fraction < 1:
+            raise ValueError("iterations >= 0, eval_every >= 1, 0 < holdout_fraction < 1")
+
+
+@dataclass
+class Adapted:
+    model: torch.nn.Module
+    meta: CheckpointMeta
+    method: str  # "fine-tune" or "recursive least squares"
+    setting: str  # what the held-out runs chose (iterations, prior weight)
+    holdout_mse: float  # rad^2 on the held-out new runs, adapted
+    nominal_holdout_mse: float  # rad^2 on the same runs, the nominal model
+    seconds: float  # compute, wall time
+
+
+def adapt_model(
+    nominal: torch.nn.Module,
+    meta: CheckpointMeta,
+    dataset: Dataset,
+    config: AdaptConfig = AdaptConfig(),
+    source: str = "",
+) -> Adapted:
+    """The model `nominal` (with its `meta`) adapted to the arm `dataset` was recorded on.
+    `source`: where the nominal checkpoint is (provenance)."""
+    if dataset.robot.joint_names != tuple(meta.joint_names):
+        raise AdaptError(
+            f"the new runs are of joints {dataset.robot.joint_names}, the model's are "
+            f"{tuple(meta.joint_names)}"
+        )
+    trajs = dataset.load_arrays()
+    if len(trajs) < 2:
+        raise AdaptError(f"adapting needs at least 2 new runs (one held out), got {len(trajs)}")
+    t0 = time.monotonic()
+    kind = get_kind(meta.config.kind)
+    if kind.adapt is not None:
+        out = _refit(nominal, meta, trajs, config, kind.adapt)
+    else:
+        out = _fine_tune(nominal, dataset, config)
+    out.seconds = time.monotonic() - t0
+    out.meta = _provenance(out, meta, dataset, source)
+    return out
+
+
+def _holdout(trajs: list[TrajectoryData], config: AdaptConfig) -> tuple[list, list]:
+    ids = [t.id for t in trajs]
+    train_ids, held_ids = split_by_trajectory(ids, config.holdout_fraction, config.seed)
+    by_id = {t.id: t for t in trajs}
+    return [by_id[i] for i in train_ids], [by_id[i] for i in held_ids]
+
+
+def _mse(model: torch.nn.Module, trajs: list[TrajectoryData]) -> float:
+    windows = WindowSet(trajs, model.config)
+    return evaluate(model, windows, torch.arange(len(windows)))
+
+
+def _refit(nominal, meta: CheckpointMeta, trajs: list, config: AdaptConfig, refit) -> Adapted:
+    """Choose the prior's weight on the held-out runs, then re-fit on all of them."""
+    fit_on, held = _holdout(trajs, config)
+    scores = {w: _mse(refit(nominal, fit_on, w), held) for w in config.prior_samples}
+    weight = min(scores, key=scores.get)
+    model = refit(nominal, trajs, weight)
+    meta = dataclasses.replace(
+        meta, train_mse=_mse(model, fit_on), iterations=0,
+        test_trajectories=tuple(t.id for t in held),
+    )  # fmt: skip
+    return Adapted(
+        model, meta, "recursive least squares", f"prior {weight:g} samples", scores[weight],
+        _mse(nominal, held), 0.0,
+    )  # fmt: skip
+
+
+def _fine_tune(nominal, dataset: Dataset, config: AdaptConfig) -> Adapted:
+    """Adam from the nominal weights on the fitting runs, the best held-out state kept."""
+    tc = TrainConfig(
+        iterations=config.iterations, lr=config.lr, test_fraction=config.holdout_fraction,
+        seed=config.seed, eval_every=config.eval_every, eval_windows=1 << 30, keep_best=True,
+        final_train_windows=5000,
+    )  # fmt: skip
+    result = train(dataset, nominal.config, tc, progress=False, init=nominal)
+    history = result.history
+    best_it = min(history, key=lambda h: h[2])[0] if history else 0
+    _, held = _holdout(dataset.load_arrays(), config)
+    nominal_mse = _mse(nominal, held)
+    if not history or min(h[2] for h in history) >= nominal_mse:
+        best_it = 0  # no step beat the start: train kept the nominal weights
+    return Adapted(
+        result.model, result.meta, "fine-tune", f"{best_it} of {config.iterations} steps at "
+        f"lr {config.lr:g}", result.meta.test_mse, nominal_mse, 0.0,
+    )  # fmt: skip
+
+
+def _provenance(
+    out: Adapted, nominal: CheckpointMeta, dataset: Dataset, source: str
+) -> CheckpointMeta:
+    return dataclasses.replace(
+        out.meta,
+        dataset_fingerprint=dataset.fingerprint(),
+        dataset_path=str(dataset.root),
+        test_mse=out.holdout_mse,
+        adapted_from={
+            "checkpoint": source,
+            "dataset_fingerprint": nominal.dataset_fingerprint,
+            "test_mse": repr(nominal.test_mse),
+            "method": out.method,
+            "setting": out.setting,
+            "runs": str(len(dataset.completed())),
+            "nominal_holdout_mse": repr(out.nominal_holdout_mse),
+        },
+    )
