@@ -3,67 +3,31 @@ through the same filter path as the BRNN and survives a checkpoint round trip.""
 
 from __future__ import annotations
 
-from dataclasses import asdict
-
 import numpy as np
 import torch
 
-from services.coordinator.science.trajectories import GeneratorParams, TrainingSetSpec, generate
+from services.coordinator.science.trajectories import TrainingSetSpec, generate
 from services.inference.feedforward import brnn_filter
 from services.inference.linear import filter_taps, fit_linear
-from services.inference.memory import with_memory
 from services.inference.models import load_checkpoint, save_checkpoint
 from services.inference.registry import ModelRegistry
-from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.feedforward_mode import FeedforwardPlayout, LinearFilter
 from shared.messages import FeedforwardCommand, FeedforwardFilter
-from shared.robot_description import load_arm
-
-ARM = load_arm()
-PARAMS = GeneratorParams(n_samples=400, hold_s=0.1, ramp_s=0.5)
-
-
-def _lagged(command: np.ndarray, sag: np.ndarray) -> np.ndarray:
-    """A linear 'robot': second-order lag of the command, a constant sag, one tick delay."""
-    q = np.empty_like(command)
-    v = np.zeros_like(command[0])
-    x = command[0].copy()
-    prev = command[0]
-    for i, u in enumerate(command):
-        v = 0.7 * v + 0.12 * (prev - x)
-        x = x + v
-        q[i] = x + sag
-        prev = u
-    return q
-
-
-def _dataset(root, nonlinear: float = 0.0, slow: float = 0.0) -> Dataset:
-    spec = TrainingSetSpec(n_random=3, n_sinusoid=7, seed=11, params=PARAMS)
-    items = [TrajectoryRecord(i.id, i.kind, i.seed) for i in spec.items()]
-    ds = Dataset.open_or_create(root, RobotRecord.from_arm(ARM), 100.0, asdict(PARAMS), items)
-    sag = np.linspace(-0.01, 0.01, ARM.dof)
-    for item in spec.items():
-        q_d = generate(item, ARM, PARAMS)
-        q = _lagged(q_d, sag)
-        q = q + nonlinear * np.sin(3 * q)  # a nonlinearity a linear filter cannot invert
-        # a slow loop (like Baxter's integral effort): 2 s of the command's past pull the arm
-        q = q + slow * (with_memory(q_d, (2.0,), 100.0)[:, 7:] - q_d)
-        ds.write(item.id, q_d, q)
-    return ds
+from tests.fakes.linear_plant import ARM, PARAMS, lagged, lagged_dataset
 
 
 def test_linear_fit_inverts_a_linear_plant(tmp_path) -> None:
-    _, meta = fit_linear(_dataset(tmp_path / "lin"), window=20)
+    _, meta = fit_linear(lagged_dataset(tmp_path / "lin"), window=20)
     K = len(meta.config.memory_s)  # the slow-past channels the BRNN reads too
     assert K == 3 and meta.parameters == 7 * (20 * 7 + 7 + K * 7) + 7
     # held-out trajectories: nearly exact, far better than "output = input"
     assert meta.test_mse < 1e-3 * meta.baseline_test_mse, (meta.test_mse, meta.baseline_test_mse)
-    _, nonlin = fit_linear(_dataset(tmp_path / "nl", nonlinear=0.05), window=20)
+    _, nonlin = fit_linear(lagged_dataset(tmp_path / "nl", nonlinear=0.05), window=20)
     assert nonlin.test_mse > 10 * meta.test_mse  # what it cannot do is visible in the MSE
 
 
 def test_linear_checkpoint_is_served_like_the_brnn(tmp_path) -> None:
-    ds = _dataset(tmp_path / "lin")
+    ds = lagged_dataset(tmp_path / "lin")
     model, meta = fit_linear(ds, window=20)
     path = save_checkpoint(tmp_path / "models" / "linear.pt", model, meta)
     loaded, meta2 = load_checkpoint(path, expect_arm_fingerprint=ARM.fingerprint())
@@ -78,14 +42,14 @@ def test_linear_checkpoint_is_served_like_the_brnn(tmp_path) -> None:
     assert next(served.parameters()).dtype == torch.float64  # taps kept in double
     np.testing.assert_allclose(brnn_filter(served, q_d), a, atol=1e-12)
     # the filter output inverts the plant: played through it, it reproduces q_d
-    q = _lagged(a, np.linspace(-0.01, 0.01, ARM.dof))
-    assert np.abs(q - q_d)[40:-40].max() < 0.2 * np.abs(_lagged(q_d, 0 * q_d[0]) - q_d).max()
+    q = lagged(a, np.linspace(-0.01, 0.01, ARM.dof))
+    assert np.abs(q - q_d)[40:-40].max() < 0.2 * np.abs(lagged(q_d, 0 * q_d[0]) - q_d).max()
 
 
 def test_memory_lets_the_linear_filter_see_a_slow_loop(tmp_path) -> None:
     """A plant whose response carries 2 s of its command's past: the 0.2 s window alone
     cannot invert it; the same window with the slow-past channels can."""
-    ds = _dataset(tmp_path / "slow", slow=0.3)
+    ds = lagged_dataset(tmp_path / "slow", slow=0.3)
     _, plain = fit_linear(ds, window=20, memory_s=())
     _, memory = fit_linear(ds, window=20)
     assert plain.config.memory_s == () and memory.config.memory_s == (0.5, 1.5, 4.0)
@@ -96,7 +60,7 @@ def test_exported_taps_are_the_same_filter_at_the_robot(tmp_path) -> None:
     """filter_taps folds the fitted FIR (with and without its slow-past channels) into the
     robot's generic LinearFilter: a robot that streams the q_d and lacks every learned q_f
     plays, tick by tick from what it holds, the same q_f as the batch filter."""
-    ds = _dataset(tmp_path / "lin", nonlinear=0.05)
+    ds = lagged_dataset(tmp_path / "lin", nonlinear=0.05)
     q_d = generate(next(iter(TrainingSetSpec(1, 0, seed=5, params=PARAMS).items())), ARM, PARAMS)
     for memory in ((), None):  # None: the default slow-past channels
         model, _ = fit_linear(ds, window=20, memory_s=memory)
