@@ -2,6 +2,8 @@
 
     adapted = adapt_model(nominal, nominal_meta, new_runs, AdaptConfig())
     save_checkpoint("runs/models/adapted/worn/inverse.pt", adapted.model, adapted.meta)
+    python -m services.inference.adapt runs/models/inverse.pt --dataset runs/data/adapt \
+        --out runs/models/adapted/worn/inverse.pt
 
 A payload, a second unit or a worn gearbox changes the plant the models learned; collecting
 500 trajectories and training again takes an hour. Adapting starts from the nominal models
@@ -20,18 +22,28 @@ The nominal checkpoints are never written; the adapted model's meta names them
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
+import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
 from services.inference.kind_registry import get_kind
-from services.inference.models import CheckpointMeta
+from services.inference.models import (
+    CheckpointError,
+    CheckpointMeta,
+    load_checkpoint,
+    save_checkpoint,
+)
 from services.inference.splits import split_by_trajectory
-from services.inference.train import TrainConfig, WindowSet, evaluate, train
-from shared.dataset import Dataset, TrajectoryData
+from services.inference.train import TrainConfig, WindowSet, check_dataset, evaluate, train
+from shared.dataset import Dataset, DatasetError, DiskFull, TrajectoryData
 from shared.errors import FlextrackError
+from shared.robot_description import load_arm
 
 
 class AdaptError(FlextrackError, ValueError):
@@ -160,3 +172,59 @@ def _provenance(
             "nominal_holdout_mse": repr(out.nominal_holdout_mse),
         },
     )
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m services.inference.adapt",
+        description="Adapt a trained checkpoint to the arm a (small) dataset was recorded on.",
+    )
+    p.add_argument("checkpoint", type=Path, help="the nominal model (never written)")
+    p.add_argument("--dataset", type=Path, required=True, help="the new runs (flextrack collect)")
+    p.add_argument("--out", type=Path, required=True, help="the adapted checkpoint")
+    p.add_argument("--iterations", type=int, default=AdaptConfig.iterations)
+    p.add_argument("--lr", type=float, default=AdaptConfig.lr)
+    p.add_argument("--seed", type=int, default=AdaptConfig.seed)
+    p.add_argument("--json", action="store_true", help="print one JSON object with the result")
+    p.add_argument("--progress-lines", action="store_true", help="accepted; adapting is quiet")
+    p.add_argument("--quiet", action="store_true", help="accepted; adapting is quiet")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.out.resolve() == args.checkpoint.resolve():
+        print(
+            "error: --out is the nominal checkpoint; adapting never overwrites it", file=sys.stderr
+        )
+        return 2
+    arm = load_arm()
+    try:
+        nominal, meta = load_checkpoint(args.checkpoint, expect_arm_fingerprint=arm.fingerprint())
+        dataset = Dataset.open(args.dataset, expect_arm_fingerprint=arm.fingerprint())
+        check_dataset(dataset, tuple(arm.joint_names))
+        config = AdaptConfig(iterations=args.iterations, lr=args.lr, seed=args.seed)
+        adapted = adapt_model(nominal, meta, dataset, config, source=str(args.checkpoint))
+        save_checkpoint(args.out, adapted.model, adapted.meta)
+    except (CheckpointError, DatasetError, DiskFull, AdaptError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    summary = {
+        "kind": meta.config.kind, "checkpoint": str(args.out), "nominal": str(args.checkpoint),
+        "method": adapted.method, "setting": adapted.setting, "runs": len(dataset.completed()),
+        "seconds": round(adapted.seconds, 2), "holdout_mse": adapted.holdout_mse,
+        "nominal_holdout_mse": adapted.nominal_holdout_mse,
+    }  # fmt: skip
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(
+            f"saved {args.out}: {meta.config.kind} adapted by {adapted.method} ({adapted.setting}) "
+            f"on {summary['runs']} runs in {adapted.seconds:.1f} s; held-out MSE "
+            f"{adapted.nominal_holdout_mse:.3e} -> {adapted.holdout_mse:.3e} rad²"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
