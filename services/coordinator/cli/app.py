@@ -102,6 +102,7 @@ def _mount(module_app: typer.Typer, target: typer.Typer) -> None:
 
 
 def _register() -> None:
+    from services.coordinator.cli import adapt as cmd_adapt
     from services.coordinator.cli import bench as cmd_bench
     from services.coordinator.cli import data as cmd_data
     from services.coordinator.cli import demo as cmd_demo
@@ -111,6 +112,7 @@ def _register() -> None:
 
     _mount(cmd_demo.commands, app)
     _mount(cmd_data.commands, app)
+    _mount(cmd_adapt.commands, app)
     _mount(cmd_experiments.commands, app)
     _mount(cmd_deploy.commands, app)
     _mount(cmd_realism.commands, app)

@@ -102,18 +102,25 @@ def collect_cmd(
     ),
 ) -> None:
     """Play every trajectory open loop (q_c = q_d) and store (q_d, q); resumable."""
+    root = dataset or default_dataset(ctx.obj)
+    counts = {"n_random": n_random, "n_sinusoid": n_sinusoid, "n_segments": n_segments}
+    collect_set(ctx.obj, root, counts, length, seed, emulators)
+
+
+def collect_set(
+    ctx_obj, root: Path, counts: dict[str, int], length: int, seed: int, emulators: int = 1
+) -> Dataset:
+    """Collect the set's missing trajectories into `root` (resumes); the dataset."""
     from services.coordinator.clients.live import connect_robots
 
     arm = load_arm()
-    root = dataset or default_dataset(ctx.obj)
-    counts = {"n_random": n_random, "n_sinusoid": n_sinusoid, "n_segments": n_segments}
     spec, ds = _training_set(root, arm, counts, length, seed)
     items, params = spec.items(), spec.params
     todo = _left_to_collect(ds, length, len(arm.joint_names))
     if not todo:
-        return
+        return ds
     by_id = {i.id: i for i in items}
-    with connect_robots(ctx.obj, min_count=emulators) as robots:
+    with connect_robots(ctx_obj, min_count=emulators) as robots:
         console.print(f"collecting on {len(robots)} robot(s): {[r.robot for r in robots]}")
         # liveliness of every robot endpoint: a dead one is noticed in seconds (runs.collect)
         watcher = ServiceWatcher(robots[0].session)
@@ -125,6 +132,7 @@ def collect_cmd(
         finally:
             watcher.close()
     _print_collected(report)
+    return ds
 
 
 def _print_collected(report: CollectReport) -> None:

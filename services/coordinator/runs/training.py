@@ -77,7 +77,7 @@ def model_kinds() -> tuple[dict, ...]:
     order. Asked once per process (a child importing torch: ~2-3 s)."""
     argv = [sys.executable, "-m", "services.inference.train", "--list", "--json"]
     proc = subprocess.run(
-        argv, cwd=REPO_ROOT, env=_child_env(), capture_output=True, text=True, timeout=120
+        argv, cwd=REPO_ROOT, env=child_env(), capture_output=True, text=True, timeout=120
     )
     try:
         kinds = json.loads(proc.stdout)
@@ -89,7 +89,8 @@ def model_kinds() -> tuple[dict, ...]:
     return tuple(k for k in kinds if isinstance(k, dict) and isinstance(k.get("name"), str))
 
 
-def _child_env() -> dict[str, str]:
+def child_env() -> dict[str, str]:
+    """The environment of a child of the inference service's family (the repo on its path)."""
     path = os.pathsep.join(filter(None, [str(REPO_ROOT), os.environ.get("PYTHONPATH")]))
     return {**os.environ, "PYTHONPATH": path}
 
@@ -100,9 +101,9 @@ def run_training_job(job: TrainingJob, json_out: bool = False, console=None) -> 
     child's one JSON object on stdout)."""
     if json_out:
         argv = [*job.argv(), "--json", "--quiet"]
-        return subprocess.call(argv, cwd=REPO_ROOT, env=_child_env())
+        return subprocess.call(argv, cwd=REPO_ROOT, env=child_env())
     child = subprocess.Popen(
-        [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=_child_env(),
+        [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=child_env(),
         stdout=subprocess.PIPE, text=True, bufsize=1,
     )  # fmt: skip
     try:
@@ -138,7 +139,7 @@ def train_concurrently(jobs: list[TrainingJob], log_dir: Path, console=None) -> 
                 task = progress.add_task(job.kind, total=job.iterations,
                                          label=f"train {job.kind:8s}", detail="")  # fmt: skip
                 child = subprocess.Popen(
-                    [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=_child_env(),
+                    [*job.argv(), "--progress-lines"], cwd=REPO_ROOT, env=child_env(),
                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                 )  # fmt: skip
                 tails[job.kind] = deque(maxlen=5)
