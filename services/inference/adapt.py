@@ -75,7 +75,8 @@ class Adapted:
     setting: str  # what the held-out runs chose (iterations, prior weight)
     holdout_mse: float  # rad^2 on the held-out new runs, adapted
     nominal_holdout_mse: float  # rad^2 on the same runs, the nominal model
-    seconds: float  # compute, wall time
+    seconds: float  # wall time
+    cpu_seconds: float = 0.0  # CPU time of this process: the compute, steadier on a busy host
 
 
 def adapt_model(
@@ -95,13 +96,13 @@ def adapt_model(
     trajs = dataset.load_arrays()
     if len(trajs) < 2:
         raise AdaptError(f"adapting needs at least 2 new runs (one held out), got {len(trajs)}")
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     kind = get_kind(meta.config.kind)
     if kind.adapt is not None:
         out = _refit(nominal, meta, trajs, config, kind.adapt)
     else:
         out = _fine_tune(nominal, dataset, config)
-    out.seconds = time.monotonic() - t0
+    out.seconds, out.cpu_seconds = time.monotonic() - t0, time.process_time() - c0
     out.meta = _provenance(out, meta, dataset, source)
     return out
 
@@ -138,7 +139,7 @@ def _fine_tune(nominal, dataset: Dataset, config: AdaptConfig) -> Adapted:
     """Adam from the nominal weights on the fitting runs, the best held-out state kept."""
     tc = TrainConfig(
         iterations=config.iterations, lr=config.lr, test_fraction=config.holdout_fraction,
-        seed=config.seed, eval_every=config.eval_every, eval_windows=1 << 30, keep_best=True,
+        seed=config.seed, eval_every=config.eval_every, eval_windows=4096, keep_best=True,
         final_train_windows=5000,
     )  # fmt: skip
     result = train(dataset, nominal.config, tc, progress=False, init=nominal)
@@ -212,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = {
         "kind": meta.config.kind, "checkpoint": str(args.out), "nominal": str(args.checkpoint),
         "method": adapted.method, "setting": adapted.setting, "runs": len(dataset.completed()),
-        "seconds": round(adapted.seconds, 2), "holdout_mse": adapted.holdout_mse,
+        "seconds": round(adapted.seconds, 2), "cpu_seconds": round(adapted.cpu_seconds, 2),
+        "holdout_mse": adapted.holdout_mse,
         "nominal_holdout_mse": adapted.nominal_holdout_mse,
     }  # fmt: skip
     if args.json:

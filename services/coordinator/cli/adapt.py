@@ -49,6 +49,7 @@ def adapt_cmd(
     check: str = typer.Option(",".join(CHECK_PATHS), help="paths to score on ('' for none)"),
     reference: Path = typer.Option(None, help="models trained from scratch on this arm"),
     gain: float = GAIN,
+    samples: int = typer.Option(2500, min=200, max=2500, help="scored paths' samples"),
     json_output: bool = JSON,
 ) -> None:
     """Adapt the models to this arm with a few new runs; score nominal against adapted."""
@@ -62,14 +63,15 @@ def adapt_cmd(
         counts = {"n_random": k, "n_sinusoid": runs - 2 * k, "n_segments": k}
         collect_set(c, data_root, counts, length, seed)
     try:
-        jobs = adapt_jobs(nominal, data_root, out_dir, ["inverse", "linear"])
+        jobs = adapt_jobs(nominal, data_root, out_dir, ["inverse", "linear", "forward"])
     except FileNotFoundError as e:
         raise typer.BadParameter(f"{e}: run `flextrack train` or `flextrack demo` first") from e
     results = [run_adapt_job(job, console if not json_output else None) for job in jobs]
-    compute_s = sum(r["seconds"] for r in results)
-    scores = _score(ctx, nominal, out_dir, reference, check, gain) if check else {}
+    compute_s = sum(r["cpu_seconds"] for r in results)  # CPU: the compute, on a busy host too
+    scores = _score(ctx, nominal, out_dir, reference, check, (gain, samples)) if check else {}
     result = summary(scores, results[0]["runs"], compute_s, "scratch" if reference else None)
-    provenance = {"nominal": str(nominal), "dataset": str(data_root), "models": results}
+    provenance = {"nominal": str(nominal), "dataset": str(data_root), "models": results,
+                  "wall_s": round(sum(r["seconds"] for r in results), 1)}  # fmt: skip
     saved = save_summary(out_dir, result, provenance)
     if json_output:
         print_json({"variants": {set_name: result}, "saved": str(saved)})
@@ -77,7 +79,9 @@ def adapt_cmd(
     _print(result, set_name, saved)
 
 
-def _score(ctx, nominal: Path, out_dir: Path, reference: Path | None, check: str, gain: float):
+def _score(ctx, nominal: Path, out_dir: Path, reference: Path | None, check: str, law: tuple):
+    """Per model set, method and path: the reduction (runs.adaptation.score_models)."""
+    gain, samples = law
     paths = [p.strip() for p in check.split(",") if p.strip()]
     sets = {"nominal": nominal, ADAPTED: out_dir}
     if reference is not None:
@@ -86,7 +90,7 @@ def _score(ctx, nominal: Path, out_dir: Path, reference: Path | None, check: str
         t0 = time.monotonic()
         scores = score_models(
             env.robot, env.inference, sets, paths, lambda d: use_models(env, d), load_arm(),
-            gain, log=console.print,
+            gain, log=console.print, samples=samples,
         )  # fmt: skip
         use_models(env, nominal)  # the service serves what it served before
     console.print(f"scored {len(sets)} model sets on {len(paths)} paths in "
@@ -104,7 +108,7 @@ def _print(result: dict, set_name: str, saved: Path) -> None:
         table.add_row(set_, *(f"{by_method.get(m, float('nan')):.1f}" for m in methods))
     if result["reduction"]:
         console.print(table)
-    line = f"{result['runs']} new runs, {result['compute_s']:.0f} s of adapting"
+    line = f"{result['runs']} new runs, {result['compute_s']:.0f} CPU s of adapting"
     if result.get("recovery_pct") is not None:
         line += (f"; {result['model']} recovers {result['recovery_pct']:.0f} % of the "
                  f"from-scratch models' reduction ({result['gap_closed_pct']:.0f} % of the "

@@ -97,6 +97,7 @@ def score_models(
     arm: ArmDescription,
     gain: float,
     log: Callable[[str], None] = lambda _m: None,
+    samples: int = 2500,
 ) -> dict:
     """Per model set (name -> directory), method and path: the mean l2 reduction (%) of the
     law with that feedforward. `reload(dir)` points the inference service at a directory and
@@ -110,7 +111,7 @@ def score_models(
         for path in paths:
             spec = STUDIES.get_or_fail(path)
             study = run_study(
-                path, spec.title, spec.desired(arm), robot, inference, arm, cfg,
+                path, spec.title, spec.desired(arm, samples), robot, inference, arm, cfg,
                 cartesian=spec.cartesian, log=log,
             )  # fmt: skip
             base = study.runs["baseline"].error.l2
