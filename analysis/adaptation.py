@@ -29,10 +29,10 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
 from analysis.ablation import STUDY_NAMES, Bench
+from services.coordinator.results.adaptation import study_markdown
 from services.coordinator.science import trajectories as tj
+from services.coordinator.science.adaptation import mean_over_paths, recovery
 from services.coordinator.science.metrics import mean_improvement, tracking_error
 from services.coordinator.science.robot_ilc import RobotIlcConfig, robot_ilc
 from services.coordinator.science.studies import STUDIES
@@ -59,6 +59,7 @@ class Setup:
     scratch_iterations: int = 10000  # the paper-scale nominal models' iterations
     scratch_scale: float = 1.0  # of the nominal set's 100 + 400 + 100 trajectories (smoke runs)
     ilc_iterations: int = 8
+    gain: float = 0.4  # the paper's law (analysis/ablation.py GAIN)
 
 
 def collect(bench: Bench, root: Path, spec: tj.TrainingSetSpec) -> Dataset:
@@ -143,38 +144,17 @@ def variant(name: str, setup: Setup, work: Path, arm: ArmDescription) -> dict:
 
 def summarise(res: dict, setup: Setup) -> dict:
     """recovery_pct, gap_closed_pct, runs and compute_s of the best adapted learned model."""
-    red = res["reduction"]
-    n = max(setup.runs)
-
-    def mean(key: str) -> float:
-        return float(np.mean(list(red[key].values())))
-
-    best = max(LEARNED, key=lambda m: mean(f"adapted_{n}_{m}"))
-    adapted, nominal, scratch = (
-        mean(f"{k}_{best}") for k in (f"adapted_{n}", "nominal", "scratch")
-    )
+    red, n = res["reduction"], max(setup.runs)
+    best = max(LEARNED, key=lambda m: mean_over_paths(red[f"adapted_{n}_{m}"]))
+    keys = ("nominal", f"adapted_{n}", "scratch")
+    back = recovery(*(mean_over_paths(red[f"{k}_{best}"]) for k in keys))
     return {
         "model": best,
-        "recovery_pct": 100 * adapted / scratch,
-        "gap_closed_pct": 100 * (adapted - nominal) / (scratch - nominal),
+        "recovery_pct": back.recovery_pct,
+        "gap_closed_pct": back.gap_closed_pct,
         "runs": n,
         "compute_s": sum(res["compute"][f"{n}_{m}"]["seconds"] for m in MODELS),
     }
-
-
-def markdown(results: dict, setup: Setup) -> str:
-    cols = ["nominal"] + [f"adapted_{n}" for n in setup.runs] + ["scratch"]
-    lines = [
-        "| variant | model | " + " | ".join(cols) + " | robot ILC |",
-        "|---" * (len(cols) + 3) + "|",
-    ]
-    for name, res in results.items():
-        red = res["reduction"]
-        for m in MODELS:
-            cells = [" / ".join(f"{v:.1f}" for v in red[f"{c}_{m}"].values()) for c in cols]
-            ilc = " / ".join(f"{v:.1f}" for v in red["ilc"].values())
-            lines.append(f"| {name} | {m} | " + " | ".join(cells) + f" | {ilc} |")
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -208,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             args.json.write_text(
                 json.dumps({"setup": asdict(setup), "variants": results}, indent=2)
             )
-    print(markdown(results, setup))
+    print(study_markdown({"setup": asdict(setup), "variants": results}))
     return 0
 
 

@@ -24,6 +24,7 @@ from rich.table import Table
 from services.coordinator.cli.output import JSON, console, print_json
 from services.coordinator.clients.live import Live, live
 from services.coordinator.context import CliContext
+from services.coordinator.results import adaptation
 from services.coordinator.results.report import (
     gain_over_linear_line,
     markdown_table,
@@ -183,6 +184,17 @@ MODELS = typer.Option(
 )
 
 
+def adaptation_sections(workdir: Path, models: Path) -> list[str]:
+    """The report's adaptation sections: the study (WORKDIR/adaptation/summary.json, from
+    analysis/adaptation.py --json) and the adapted sets beside the models."""
+    study = workdir / "adaptation" / "summary.json"
+    sections = []
+    if study.is_file():
+        sections.append(adaptation.study_markdown(json.loads(study.read_text())))
+    sections.append(adaptation.adapted_sets_markdown(adaptation.adapted_sets(models)))
+    return sections
+
+
 def run_coupling(env: Live, path: Path) -> np.ndarray:
     """Fig. 2 on a live robot; returns each joint's peak deviation (rad)."""
     arm = load_arm()
@@ -302,6 +314,7 @@ def report(
         {"workdir": str(ctx.obj.workdir), "studies": names},
         figures,
         relative=paths.relative,
+        sections=adaptation_sections(paths.root, models_dir(ctx.obj, models)),
     )
     for s in results:
         print_study(s)

@@ -316,11 +316,13 @@ def write_report(
     provenance: dict,
     extra_figures: dict[str, str] | None = None,
     relative: Callable[[Any], Any] = lambda v: v,
+    sections: list[str] | None = None,
 ) -> dict:
     """Write tables.md, tables.json, figures and raw runs; returns the JSON document.
     `extra_figures` (caption -> file name already in out_dir) are linked too (Fig. 2, 5).
     `relative` rewrites the provenance's paths (Workdir.relative: relative to the work
-    directory, so the report names no machine's absolute paths)."""
+    directory, so the report names no machine's absolute paths). `sections`: more markdown
+    at the end (the adaptation sections, results/adaptation.py)."""
     provenance = relative(provenance)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
@@ -343,6 +345,7 @@ def write_report(
         if (out_dir / name).exists():
             md += [f"### {caption}", "", f"![{caption}]({name})", ""]
             doc["figures"][caption] = name
+    md += [s for s in sections or () if s]
     (out_dir / "tables.json").write_text(json.dumps(doc, indent=2))
     (out_dir / "tables.md").write_text("\n".join(md))
     save_runs(studies, out_dir / "runs.npz")
