@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -84,10 +85,21 @@ def new_runs_spec(n: int, seed: int) -> tj.TrainingSetSpec:
 
 def scratch_models(bench: Bench, work: Path, setup: Setup) -> dict:
     """Models trained on the changed arm with the nominal recipe (cached in `work`)."""
-    out: dict = {}
     paths = {m: work / f"scratch-{m}.pt" for m in MODELS}
+    busy = work / "TRAINING"  # another process (--scratch-only) is training them: wait
+    while busy.exists() and not all(p.is_file() for p in paths.values()):
+        time.sleep(30)
     if all(p.is_file() for p in paths.values()):
         return {m: load_checkpoint(p)[0] for m, p in paths.items()}
+    work.mkdir(parents=True, exist_ok=True)
+    busy.write_text(str(os.getpid()))
+    try:
+        return _train_scratch(bench, work, setup, paths)
+    finally:
+        busy.unlink(missing_ok=True)
+
+
+def _train_scratch(bench: Bench, work: Path, setup: Setup, paths: dict) -> dict:
     k = max(1, round(100 * setup.scratch_scale))
     ds = collect(bench, work / "scratch-data", tj.TrainingSetSpec(k, 4 * k, 0, n_segments=k))
     linear, meta = fit_linear(ds)
@@ -124,19 +136,19 @@ def variant(name: str, setup: Setup, work: Path, arm: ArmDescription) -> dict:
         for m, (model, meta) in nominal.items():
             adapted = adapt_model(model, meta, ds, AdaptConfig(), source=f"{setup.nominal}/{m}.pt")
             filters[f"adapted_{n}_{m}"] = adapted.model
-            compute[f"{n}_{m}"] = {"seconds": adapted.seconds, "setting": adapted.setting}
-            print(f"{name} n={n} {m}: {adapted.setting}, {adapted.seconds:.1f} s, held-out MSE "
-                  f"{adapted.nominal_holdout_mse:.3g} -> {adapted.holdout_mse:.3g}",
+            compute[f"{n}_{m}"] = {"seconds": adapted.cpu_seconds, "wall_s": adapted.seconds,
+                                   "setting": adapted.setting}  # fmt: skip
+            print(f"{name} n={n} {m}: {adapted.setting}, {adapted.cpu_seconds:.1f} CPU s, "
+                  f"held-out MSE {adapted.nominal_holdout_mse:.3g} -> {adapted.holdout_mse:.3g}",
                   file=sys.stderr, flush=True)  # fmt: skip
-    for m, model in scratch_models(bench, work / "scratch", setup).items():
-        filters[f"scratch_{m}"] = model
-    out = {"reduction": score(bench, filters, paths, bases), "compute": compute}
     ilc = {}
     for s, q_d in paths.items():
         u = robot_ilc(bench.open_loop, q_d, clamp=bench.clamp,
                       config=RobotIlcConfig(setup.ilc_iterations)).input  # fmt: skip
         ilc[s] = mean_improvement(bases[s], tracking_error(bench.closed_loop(q_d, u), q_d))
-    out["reduction"]["ilc"] = ilc
+    for m, model in scratch_models(bench, work / "scratch", setup).items():
+        filters[f"scratch_{m}"] = model
+    out = {"reduction": score(bench, filters, paths, bases) | {"ilc": ilc}, "compute": compute}
     out |= summarise(out, setup)
     bench.sim.close()
     return out
