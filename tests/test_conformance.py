@@ -113,6 +113,9 @@ def test_emulator_passes_check_robot(router_endpoint, tmp_path):
             assert point in res.output
         assert "FAIL" not in res.output
         assert "feedforward" in res.output and "not offered" not in res.output
+        # the drills were not asked for: they say so instead of passing
+        drills = [line for line in res.output.splitlines() if "not drilled" in line]
+        assert len(drills) == 2 and all("not run" in line for line in drills), res.output
     finally:
         emulator.terminate()
         emulator.wait(10)

@@ -231,7 +231,8 @@ def check_robot(
         for col in ("point", "result", "detail"):
             table.add_column(col)
         for r in results:
-            table.add_row(r.name, "[green]pass" if r.passed else "[red]FAIL", r.detail)
+            verdict = "[yellow]not run" if not r.ran else "[green]pass" if r.passed else "[red]FAIL"
+            table.add_row(r.name, verdict, r.detail)
         console.print(table)
     if not all(r.passed for r in results):
         raise typer.Exit(1)

@@ -1,4 +1,5 @@
-"""Conformance check of a live robot endpoint against docs/protocol.md ("Robot endpoint contract").
+"""Conformance check of a live robot endpoint against docs/protocol.md ("Robot endpoint
+contract").
 
     flextrack check-robot --robot baxter          # pass/fail per point
     flextrack check-robot --robot baxter --json
@@ -6,19 +7,19 @@
 The check moves the arm only a little: joint 0 by `move_rad` around the pose it finds after
 reset, and one over-limit command whose effect the endpoint's rate limit bounds to one tick.
 Points: announced, info, arm, reset, state_rate, command_response, clamp, rate_limit,
-feedforward (optional mode),
-bad_commands, stale_dropped, watchdog, limits, step, trajectory, pose_policy (a reset pose
-outside the limits is refused, not clamped), fault (none reported), lease (one commander at
-a time: a second client, and unsigned commands under the holder's id, are refused and
-flagged while the first holds the lease; the second is accepted once the first has left),
-halt_on_close (a client that closes mid-stream leaves the arm holding where the stream
-left it, the lease free at once), and two drills, run only with `--drill` (a person makes
-the robot fail when asked; without it they pass as "not drilled"): stale (the robot's state
-stops: FLAG_FAULT within `stale_bound_s` of the last fresh state, states still published,
-commands refused, cleared once it flows again) and estop (the e-stop pressed: every state
-faulted and holding, a reset refused with code "fault" and the reason, streamed commands not
-applied; after the release and re-enable the arm holds where it is, or the fault is latched
-until the endpoint restarts, as the bridge's is for an e-stop it cannot see).
+feedforward (optional mode), bad_commands, stale_dropped, watchdog, limits, step,
+trajectory, pose_policy (a reset pose outside the limits is refused, not clamped), fault
+(none reported), lease (one commander at a time: a second client, and unsigned commands
+under the holder's id, are refused and flagged while the first holds the lease; the second
+is accepted once the first has left), halt_on_close (a client that closes mid-stream leaves
+the arm holding where the stream left it, the lease free at once), and two drills, run only
+with `--drill` (a person makes the robot fail when asked; without it they show as "not run",
+not a failure): stale (the robot's state stops: FLAG_FAULT within `stale_bound_s` of the
+last fresh state, states still published, commands refused, cleared once it flows again) and
+estop (the e-stop pressed: every state faulted and holding, a reset refused with code
+"fault" and the reason, streamed commands not applied; after the release and re-enable the
+arm holds where it is, or the fault is latched until the endpoint restarts, as the bridge's
+is for an e-stop it cannot see).
 """
 
 from __future__ import annotations
@@ -88,6 +89,7 @@ class CheckResult:
     passed: bool
     detail: str  # what was measured, or why it failed
     value: float | None = None  # the headline number, if any (e.g. Hz)
+    ran: bool = True  # False: not tested (a drill point without --drill); not a failure
 
 
 def _ok(name: str, passed: bool, detail: str, value: float | None = None) -> CheckResult:
@@ -809,7 +811,7 @@ def _stale_point(
     must fault within `stale_bound_s` of the last fresh state, keep publishing (flagged),
     refuse commands with the reason, and clear once the state flows again ("resume")."""
     if drill is None:
-        return _ok("stale", True, NOT_DRILLED)
+        return CheckResult("stale", True, NOT_DRILLED, ran=False)
     t0 = time.monotonic()
     drill("stale")
     got = _first_fault(rec, J, t0, True, cfg.drill_wait_s)
@@ -851,7 +853,7 @@ def _estop_point(
     "release" (released and re-enabled) the endpoint holds where the arm is (no drive back
     to an old setpoint), or stays faulted until it restarts (a latched fault, said so)."""
     if drill is None:
-        return _ok("estop", True, NOT_DRILLED)
+        return CheckResult("estop", True, NOT_DRILLED, ran=False)
     J = len(info.joint_names)
     t0 = time.monotonic()
     drill("estop")
