@@ -6,8 +6,9 @@ flextrack adapt --dataset runs/data/mine --check ""          # the runs you made
 flextrack adapt --reference runs/scratch/models --json       # recovery vs from-scratch models
 
 The nominal models (WORKDIR/models or --models) are never written: the adapted ones go to
-<models>/adapted/<name>/ with `adapt.json` (what they came from, how they scored). Serve them
-with `flextrack --workdir ... study ... --models <models>/adapted/<name>` or `--use`.
+<models>/adapted/<name>/ with `adapt.json` (what they came from, how they scored). Use them
+like any model directory: `flextrack study sinusoid --models <models>/adapted/<name>`,
+`flextrack teleop --models ...` (the stream serves the adapted BRNN), `flextrack up --models`.
 """
 
 from __future__ import annotations
