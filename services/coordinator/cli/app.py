@@ -30,6 +30,20 @@ bench = typer.Typer(
 app.add_typer(bench, name="bench")
 
 
+PLANT = typer.Option(
+    None,
+    "--plant",
+    help="plant of the emulators this command starts: baxter (default), ideal, "
+    "twin (baxter without its run-to-run noise)",
+)
+VARIANT = typer.Option(
+    None,
+    "--variant",
+    help="a changed arm for the emulators this command starts: payload-2kg, worn, "
+    "unit-<seed> (a second unit)",
+)
+
+
 @app.callback()
 def _global(
     ctx: typer.Context,
@@ -67,18 +81,8 @@ def _global(
         help="SCHED_FIFO priority for the 100 Hz paths of started services and the teleop "
         "relay (0: off)",
     ),
-    plant: str = typer.Option(
-        None,
-        "--plant",
-        help="plant of the emulators this command starts: baxter (default), ideal, "
-        "twin (baxter without its run-to-run noise)",
-    ),
-    variant: str = typer.Option(
-        None,
-        "--variant",
-        help="a changed arm for the emulators this command starts: payload-2kg, worn, "
-        "unit-<seed> (a second unit)",
-    ),
+    plant: str = PLANT,
+    variant: str = VARIANT,
 ) -> None:
     settings = ZenohSettings.from_env(
         connect=connect, config_file=str(zenoh_config) if zenoh_config else None
