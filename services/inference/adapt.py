@@ -54,9 +54,13 @@ class AdaptError(FlextrackError, ValueError):
 class AdaptConfig:
     """How far adapting may move a model, and how it chooses."""
 
-    iterations: int = 300  # fine-tuning steps at most (the held-out fit picks the best)
-    lr: float = 3e-4  # a third of training's: small steps from a good start
-    eval_every: int = 25  # held-out evaluations (the early-stop grid)
+    # Fine-tuning steps at most (the held-out fit picks the best) and Adam's rate. Chosen on
+    # the held-out new runs of payload-2kg (20 runs; never on the scored paths): 600 steps at
+    # 1e-3 reached 5.2e-4 rad^2 (from 1.9e-3), at 3e-4 5.9e-4, 300 at 3e-4 6.8e-4, and the
+    # held-out error was still falling; 800 at 1e-3 fits the 2-minute compute budget.
+    iterations: int = 800
+    lr: float = 1e-3
+    eval_every: int = 50  # held-out evaluations (the early-stop grid)
     holdout_fraction: float = 0.2  # of the new runs, at least one
     # Candidate weights of the nominal linear fit, in samples of evidence (0: new data only)
     prior_samples: tuple[float, ...] = (0.0, 1e3, 1e4, 1e5, 1e6)

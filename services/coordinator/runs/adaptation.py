@@ -44,7 +44,7 @@ class AdaptJob:
     nominal: Path
     dataset: Path
     out: Path
-    iterations: int = 300
+    iterations: int = 800
 
     def argv(self) -> list[str]:
         return [
