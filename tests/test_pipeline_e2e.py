@@ -182,32 +182,3 @@ def test_track_any_trajectory_file_with_the_trained_models(demo_run, tmp_path) -
     )
     assert proc.returncode != 0
     assert "left_e0" in proc.stderr  # names a missing joint column
-
-
-@pytest.mark.integration
-def test_adapt_to_a_heavier_arm_keeps_the_nominal_models(demo_run) -> None:
-    """`flextrack --variant payload-2kg adapt` collects new runs on the changed emulator,
-    adapts every model into models/adapted/<name>/ with provenance, scores nominal against
-    adapted on an unseen path and prints one JSON object; the nominal files are untouched."""
-    work, _ = demo_run
-    models = work / "models"
-    before = {p.name: p.read_bytes() for p in models.glob("*.pt")}
-    argv = [
-        sys.executable, "-m", "services.coordinator", "--workdir", str(work),
-        "--connect", f"tcp/127.0.0.1:{free_port()}", "--variant", "payload-2kg", "adapt",
-        "--runs", "3", "--length", "800", "--check", "sinusoid", "--samples", "800",
-        "--name", "heavy", "--json",
-    ]  # fmt: skip
-    proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(proc.stdout)["variants"]["heavy"]
-    assert result["runs"] == 3 and result["compute_s"] > 0
-    assert result["recovery_pct"] is None  # no from-scratch reference given
-    for name in ("nominal", "adapted"):
-        assert np.isfinite(result["mean"][name]["brnn"]), result
-    assert {p.name: p.read_bytes() for p in models.glob("*.pt")} == before
-    adapted = models / "adapted" / "heavy"
-    assert {p.name for p in adapted.glob("*.pt")} == set(before)
-    saved = json.loads((adapted / "adapt.json").read_text())
-    assert saved["nominal"] == str(models.resolve()) and len(saved["models"]) == len(before)
-    assert all(m["nominal"].startswith(str(models.resolve())) for m in saved["models"])

@@ -50,7 +50,8 @@ def adapt_cmd(
     check: str = typer.Option(",".join(CHECK_PATHS), help="paths to score on ('' for none)"),
     reference: Path = typer.Option(None, help="models trained from scratch on this arm"),
     gain: float = GAIN,
-    samples: int = typer.Option(2500, min=200, max=2500, help="scored paths' samples"),
+    samples: int = typer.Option(2500, min=600, max=2500, help="scored paths' samples"),
+    iterations: int = typer.Option(None, min=0, help="fine-tuning steps at most (default 800)"),
     json_output: bool = JSON,
 ) -> None:
     """Adapt the models to this arm with a few new runs; score nominal against adapted."""
@@ -62,9 +63,9 @@ def adapt_cmd(
     if dataset is None:
         k = max(1, runs // 6)  # the training set's proportions: 1/6 random, 1/6 segments
         counts = {"n_random": k, "n_sinusoid": runs - 2 * k, "n_segments": k}
-        collect_set(c, data_root, counts, length, seed)
+        collect_set(c, data_root, counts, length, seed, bar=not json_output)
     try:
-        jobs = adapt_jobs(nominal, data_root, out_dir, ["inverse", "linear", "forward"])
+        jobs = adapt_jobs(nominal, data_root, out_dir, ["inverse", "linear", "forward"], iterations)
     except FileNotFoundError as e:
         raise typer.BadParameter(f"{e}: run `flextrack train` or `flextrack demo` first") from e
     results = [run_adapt_job(job, console if not json_output else None) for job in jobs]

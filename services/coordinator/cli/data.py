@@ -108,9 +108,16 @@ def collect_cmd(
 
 
 def collect_set(
-    ctx_obj, root: Path, counts: dict[str, int], length: int, seed: int, emulators: int = 1
+    ctx_obj,
+    root: Path,
+    counts: dict[str, int],
+    length: int,
+    seed: int,
+    emulators: int = 1,
+    bar: bool = True,
 ) -> Dataset:
-    """Collect the set's missing trajectories into `root` (resumes); the dataset."""
+    """Collect the set's missing trajectories into `root` (resumes); the dataset. `bar`
+    False: no progress bar (a command printing JSON on stdout)."""
     from services.coordinator.clients.live import connect_robots
 
     arm = load_arm()
@@ -127,7 +134,7 @@ def collect_set(
         try:
             report = collect(
                 ds, lambda tid: tj.generate(by_id[tid], arm, params), robots,
-                alive=_announced(watcher),
+                progress=bar, alive=_announced(watcher),
             )  # fmt: skip
         finally:
             watcher.close()

@@ -54,10 +54,13 @@ class AdaptJob:
         ]  # fmt: skip
 
 
-def adapt_jobs(nominal_dir: Path, dataset: Path, out_dir: Path, kinds: list[str]) -> list:
+def adapt_jobs(
+    nominal_dir: Path, dataset: Path, out_dir: Path, kinds: list[str], iterations: int | None = None
+) -> list:
     """A job per kind with a nominal checkpoint; `FileNotFoundError` when none has."""
+    steps = {} if iterations is None else {"iterations": iterations}
     jobs = [
-        AdaptJob(k, nominal_dir / f"{k}.pt", dataset, out_dir / f"{k}.pt")
+        AdaptJob(k, nominal_dir / f"{k}.pt", dataset, out_dir / f"{k}.pt", **steps)
         for k in kinds
         if (nominal_dir / f"{k}.pt").is_file()
     ]
