@@ -179,7 +179,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("runs/adapt"))
     p.add_argument("--json", type=Path, help="write the results here too")
     p.add_argument("--scratch-only", action="store_true", help="train and cache those only")
+    p.add_argument("--merge", nargs="*", type=Path, help="join these results (one per variant)")
     args = p.parse_args(argv)
+    if args.merge:  # the variants were run as one process each
+        docs = [json.loads(f.read_text()) for f in args.merge]
+        doc = {"setup": docs[0]["setup"], "variants": {}}
+        for d in docs:
+            doc["variants"] |= d["variants"]
+        doc["setup"]["variants"] = list(doc["variants"])
+        if args.json:
+            args.json.write_text(json.dumps(doc, indent=2))
+        print(study_markdown(doc))
+        return 0
     setup = Setup(tuple(args.variants), tuple(args.runs), args.nominal,
                   scratch_iterations=args.scratch_iterations,
                   scratch_scale=args.scratch_scale)  # fmt: skip
