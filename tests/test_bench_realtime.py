@@ -7,14 +7,14 @@ import time
 
 import numpy as np
 
-from services.coordinator.runs.host_stalls import (
-    HostStallProbe,
+from services.coordinator.runs.host_stalls import HostStallProbe
+from services.coordinator.runs.slack import MARGIN_TICKS, MAX_SLACK, MIN_SLACK, choose_slack
+from services.coordinator.science.realtime import (
+    RealtimeRecord,
+    RealtimeRun,
     after_host_stalls,
     attribute_to_host,
 )
-from services.coordinator.runs.slack import MARGIN_TICKS, MAX_SLACK, MIN_SLACK, choose_slack
-from services.coordinator.runs.teleop import RealtimeRun
-from services.coordinator.science.realtime import RealtimeRecord
 from services.coordinator.tools.bench_realtime import analyse, robot_counters, teleop_counters
 from shared.messages import JointState
 from shared.robot import state_losses

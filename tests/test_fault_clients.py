@@ -37,8 +37,9 @@ from services.coordinator.clients.robot import RobotClient
 from services.coordinator.context import CliContext
 from services.coordinator.results.study_store import load_study
 from services.coordinator.runs.collect import collect
-from services.coordinator.runs.teleop import FAULTED, run_baseline_replay
+from services.coordinator.runs.teleop_replay import run_baseline_replay
 from services.coordinator.science.experiments import ExperimentConfig, StudyInterrupted
+from services.coordinator.science.realtime import FAULTED
 from services.coordinator.science.studies import STUDIES, Study
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.messages import FLAG_FAULT, FLAG_WATCHDOG_HOLD

@@ -13,8 +13,10 @@ import pytest
 from fakes.inference import write_checkpoint
 
 from services.coordinator.clients.live import live
+from services.coordinator.clients.teleop import settle, stream_lookahead
 from services.coordinator.context import CliContext
-from services.coordinator.runs.teleop import RT_PRIORITY, run_compensated, settle, stream_lookahead
+from services.coordinator.runs.teleop_compensated import run_compensated
+from services.coordinator.runs.teleop_gate import RT_PRIORITY
 from services.coordinator.science.methods import robot_plant
 from services.coordinator.science.robot_ilc import RobotIlcConfig, robot_ilc
 from services.inference.linear import LinearInverse

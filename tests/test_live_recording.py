@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from services.coordinator.cli import experiments
+from services.coordinator.results.live_teleop import save_live
 from services.coordinator.runs import teleop as teleop_run
-from services.coordinator.runs.teleop import RealtimeRun
-from services.coordinator.science.realtime import RealtimeRecord
+from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
 from shared.robot_description import load_arm
 
 ARM = load_arm()
@@ -35,7 +35,7 @@ def _run(ticks: int, ended: str, lag: float, fallback_at: tuple[int, ...] = ()) 
 
 
 class _Env:
-    """What _record_live touches besides the patched loops."""
+    """What record_live touches besides the patched loops."""
 
     def __init__(self, interrupt_reset: bool):
         self.interrupt_reset = interrupt_reset
@@ -57,9 +57,9 @@ def test_ctrl_c_at_the_baseline_keeps_the_whole_drive(monkeypatch, tmp_path, int
     monkeypatch.setattr(teleop_run, "run_baseline_replay", lambda *a, **k: replay)
     cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
     env = _Env(interrupt_reset)
-    out, runs, meta = experiments._record_live(cli, env, 30.0, True, True, 0.4)
+    out, runs, meta = teleop_run.record_live(cli, env, 30.0, True, True, 0.4)
     assert set(runs) == ({"brnn_realtime"} if interrupt_reset else {"brnn_realtime", "baseline"})
-    experiments._save_live(out, runs, {**meta, "models": {}})
+    save_live(out, runs, {**meta, "models": {}})
 
     table = json.loads(out.with_suffix(".json").read_text())
     md = out.with_suffix(".md").read_text()
@@ -133,13 +133,15 @@ def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_pat
         player.start()
         try:
             experiments.console.print = print_and_interrupt
-            out, runs, meta = experiments._record_live(cli, env, 6.0, True, True, 0.4)
+            out, runs, meta = teleop_run.record_live(
+                cli, env, 6.0, True, True, 0.4, log=experiments.console.print
+            )
         finally:
             experiments.console.print = printed
             stop.set()
             player.join()
             pub.undeclare()
-        experiments._save_live(out, runs, {**meta, "models": {}})
+        save_live(out, runs, {**meta, "models": {}})
     drive_ticks = len(runs["brnn_realtime"].record.actual)
     assert drive_ticks > 400  # ~6 s of the drive
     table = json.loads(out.with_suffix(".json").read_text())
@@ -163,7 +165,7 @@ def test_ctrl_c_while_saving_waits_for_the_save() -> None:
     import time
 
     done = []
-    with experiments.ctrl_c_waits("saving what was recorded"):
+    with teleop_run.ctrl_c_waits("saving what was recorded"):
         os.kill(os.getpid(), signal.SIGINT)
         done.append("saved")
     assert done == ["saved"]

@@ -12,11 +12,11 @@ import pytest
 from services.coordinator.cli.experiments import _config, run_named_study
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import RobotClient
+from services.coordinator.results.live_teleop import save_live
 from services.coordinator.results.study_store import load_study
 from services.coordinator.runs import teleop as teleop_run
-from services.coordinator.runs.teleop import RealtimeRun
 from services.coordinator.science.experiments import StudyInterrupted
-from services.coordinator.science.realtime import RealtimeRecord
+from services.coordinator.science.realtime import FAULTED, RealtimeRecord, RealtimeRun
 from shared.robot_description import load_arm
 from shared.transport import Node
 
@@ -100,7 +100,7 @@ FAULT = "robot 'partial' faulted: robot reports an e-stop (state flags 0x4); it 
 
 
 def _faulted(run: RealtimeRun) -> RealtimeRun:
-    run.ended, run.fault = teleop_run.FAULTED, FAULT
+    run.ended, run.fault = FAULTED, FAULT
     return run
 
 
@@ -164,11 +164,13 @@ def test_a_live_drive_the_robot_faulted_in_is_saved_with_one_line(tmp_path, monk
                                 filter=lambda q, model: SimpleNamespace(feedforward=q))  # fmt: skip
     env = SimpleNamespace(robot=SimpleNamespace(reset=lambda q: None), inference=inference)
     cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
-    out, runs, meta = cli_exp._record_live(cli, env, 60.0, True, True, 0.4)
+    out, runs, meta = teleop_run.record_live(
+        cli, env, 60.0, True, True, 0.4, log=cli_exp.console.print
+    )
     assert replays == ([] if where == "drive" else ["baseline"])
     said = [x for x in lines if FAULT in x]
     assert len(said) == 1 and "\n" not in said[0], lines
-    cli_exp._save_live(out, runs, meta)
+    save_live(out, runs, meta)
     saved = np.load(out.with_suffix(".npz"))
     assert len(saved["actual"]) == (90 if where == "drive" else 120)
     assert out.with_suffix(".md").exists() and out.with_suffix(".json").exists()

@@ -13,17 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.coordinator.cli.experiments import _save_live
+from services.coordinator.clients import robot as robot_client
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import RobotClient
-from services.coordinator.runs import teleop as teleop_run
-from services.coordinator.runs.teleop import (
-    INPUT_GONE_TICKS,
-    LiveGate,
-    run_baseline_replay,
-    run_compensated,
-    settle,
-)
+from services.coordinator.clients.teleop import settle
+from services.coordinator.results.live_teleop import save_live as _save_live
+from services.coordinator.runs import teleop_gate
+from services.coordinator.runs.teleop_compensated import run_compensated
+from services.coordinator.runs.teleop_gate import INPUT_GONE_TICKS, LiveGate
+from services.coordinator.runs.teleop_replay import run_baseline_replay
 from shared import keys
 from shared.codec import encode
 from shared.messages import DesiredSetpoint, Twist, now
@@ -163,14 +161,14 @@ def test_baseline_replay_moves_the_arm_after_the_coordinator_stalls(zenoh_router
             env = Live(node, None, robot, None)  # type: ignore[arg-type]
             ramp = np.clip(np.arange(300) / 150.0, 0.0, 1.0)  # 1.5 s ramp, then 1.5 s still
             q_d = ARM.home + 0.3 * ramp[:, None] * (np.arange(7) == 3)
-            calls, encode = itertools.count(), teleop_run.encode
+            calls, encode = itertools.count(), robot_client.encode
 
             def stalling(msg):  # the coordinator descheduled for 0.1 s at the 20th command
                 if next(calls) == 20:
                     time.sleep(0.1)
                 return encode(msg)
 
-            monkeypatch.setattr(teleop_run, "encode", stalling)
+            monkeypatch.setattr(robot_client, "encode", stalling)
             robot.reset(ARM.home)
             replay = run_baseline_replay(env, q_d, 0.4, 24)
             robot.close()
@@ -212,8 +210,8 @@ def test_teleop_study_compares_runs_on_the_same_q_d_samples():
     """Two runs of one stream that lost different samples (robot ticks skipped on a loaded
     host) are compared sample by sample, not row by row (the walkthrough's table compared
     the baseline against q_d shifted by up to 1.3 s)."""
-    from services.coordinator.runs.teleop import RealtimeRun, teleop_study
-    from services.coordinator.science.realtime import RealtimeRecord
+    from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
+    from services.coordinator.science.teleop import teleop_study
 
     q_d = ARM.home + np.linspace(0, 0.5, 200)[:, None] * (np.arange(7) == 3)
 
@@ -240,8 +238,8 @@ def test_teleop_study_compares_runs_on_the_same_q_d_samples():
 def test_teleop_study_notes_say_which_fallbacks_followed_a_host_stall():
     """The scripted study runs the host stall probe beside its compensated run: its notes
     carry the probe's counts and the fallback ticks that followed a freeze."""
-    from services.coordinator.runs.teleop import RealtimeRun, teleop_study
-    from services.coordinator.science.realtime import RealtimeRecord
+    from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
+    from services.coordinator.science.teleop import teleop_study
 
     q_d = ARM.home + np.zeros((50, 7))
     rec = RealtimeRecord()
@@ -273,7 +271,7 @@ def test_a_faulted_robot_stops_the_run_in_one_line_naming_why() -> None:
 
     info = SimpleNamespace(parameters={"fault": "robot reports an e-stop (state flags 0x4)"})
     robot = SimpleNamespace(robot="baxter", client="me", info=lambda refresh=False: info)
-    teleop_run.check_commander("me", robot, 1, faulted=False)  # healthy: nothing
+    teleop_gate.check_commander("me", robot, 1, faulted=False)  # healthy: nothing
     with pytest.raises(RobotFaulted) as err:
-        teleop_run.check_commander("me", robot, 1, faulted=True)
+        teleop_gate.check_commander("me", robot, 1, faulted=True)
     assert "faulted: robot reports an e-stop" in str(err.value) and "\n" not in str(err.value)

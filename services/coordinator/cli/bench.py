@@ -24,7 +24,7 @@ from services.coordinator.clients.live import live
 from services.coordinator.context import Workdir
 from services.coordinator.runs.collect import collect
 from services.coordinator.runs.host_stalls import HostStallProbe
-from services.coordinator.runs.teleop import DEFAULT_SLACK, RT_PRIORITY
+from services.coordinator.runs.teleop_gate import DEFAULT_SLACK, RT_PRIORITY
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import DEFAULT_GAIN
 from services.coordinator.tools.bench_emulator import (

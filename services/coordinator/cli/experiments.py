@@ -9,11 +9,8 @@ flextrack report --out runs/report              # all studies: tables.md/json + 
 from __future__ import annotations
 
 import json
-import signal
-import threading
-import time
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,13 +22,10 @@ from services.coordinator.cli.output import JSON, console, print_json
 from services.coordinator.clients.live import Live, live
 from services.coordinator.context import CliContext
 from services.coordinator.results import adaptation
-from services.coordinator.results.report import (
-    gain_over_linear_line,
-    markdown_table,
-    study_table,
-    write_report,
-)
+from services.coordinator.results.live_teleop import SavedLive
+from services.coordinator.results.report import gain_over_linear_line, study_table, write_report
 from services.coordinator.results.study_store import load_study, save_study
+from services.coordinator.runs.teleop import live_teleop, run_teleop_study
 from services.coordinator.runs.training import model_kinds
 from services.coordinator.science import trajectories
 from services.coordinator.science.coupling import coupling_trajectory, peak_deviation, plot_coupling
@@ -48,6 +42,7 @@ from services.coordinator.science.methods import (
     register_model_kinds,
 )
 from services.coordinator.science.studies import STUDIES, services_for
+from shared.realtime import realtime_section
 from shared.robot_description import load_arm
 
 commands = typer.Typer()
@@ -126,8 +121,6 @@ def run_named_study(
     spec = STUDIES[known_study(name)]
     try:
         if spec.realtime:
-            from services.coordinator.runs.teleop import run_teleop_study
-
             study = run_teleop_study(ctx, env, cfg.gain, log=console.print,
                                      script_path=teleop_script)  # fmt: skip
         else:
@@ -354,204 +347,39 @@ def teleop(
     FLEXTRACK_WORKDIR; default ./runs), as for every command. To record every Zenoh
     stream too: flextrack --record run.mcap teleop.
     """
-    from shared.realtime import realtime_section
-
-    with ExitStack() as saving:
-        with (
-            realtime_section(ctx.obj.rt_priority),  # before the session: its threads inherit it
-            live_with_models(ctx.obj, services_for(["teleop"]), models) as (env, provenance),
-        ):
-            if script is not None:
-                result = run_named_study(
-                    ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance,
-                    teleop_script=script,
-                )  # fmt: skip
-                print_study(result)
-                return
-            out, runs, meta = _record_live(ctx.obj, env, duration, compensate, baseline, gain)
-            # the services' shutdown and the save: a Ctrl-C now must not lose the drive
-            saving.enter_context(ctrl_c_waits("saving what was recorded"))
-        _save_live(out, runs, {**provenance, **meta})
+    services = _teleop_services(ctx.obj, models)
+    if script is not None:
+        with services as (env, provenance):
+            result = run_named_study(
+                ctx.obj, env, "teleop", _config(gain, "", 0, 0), provenance, teleop_script=script
+            )
+            print_study(result)
+        return
+    saved = live_teleop(ctx.obj, services, duration, compensate, baseline, gain, log=_say)
+    if saved is not None:
+        print_saved_live(saved)
 
 
 @contextmanager
-def ctrl_c_waits(what: str) -> Iterator[None]:
-    """Ctrl-C (SIGINT) during the block says so in one line and is otherwise ignored: `what`
-    finishes first. The handler before it is restored after (main thread only)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGINT, lambda *_: console.print(f"Ctrl-C: {what} first"))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+def _teleop_services(ctx: CliContext, models: Path | None) -> Iterator[tuple[Live, dict]]:
+    """The teleop study's live services, entered at the relay's SCHED_FIFO priority (before
+    the session: its threads inherit it), and the provenance of the models loaded."""
+    with (
+        realtime_section(ctx.rt_priority),
+        live_with_models(ctx, services_for(["teleop"]), models) as pair,
+    ):
+        yield pair
 
 
-def _record_live(
-    cli: CliContext, env: Live, duration: float, compensate: bool, baseline: bool, gain: float
-) -> tuple[Path, dict, dict]:
-    """A person drives, this records (then replays the baseline and, with a linear model,
-    the linear FIR); returns where the recording goes, the runs by method, and their
-    provenance. Ctrl-C during a replay ends the replays and keeps everything recorded."""
-    from services.coordinator.runs.teleop import run_compensated, settle, stream_lookahead
-
-    lookahead = stream_lookahead(env)
-    out = (cli.paths.teleop / f"live-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
-    settle(env, load_arm().home)
-    console.print(
-        f"recording up to {duration:.0f} s into {out.parent}: drive the arm with "
-        "`python -m services.teleop --keyboard` in another terminal (Ctrl-C here ends)"
-    )
-    run = run_compensated(
-        env, None, gain, lookahead, log=console.print, duration_s=duration,
-        use_feedforward=compensate, rt_priority=cli.rt_priority or None,
-    )  # fmt: skip
-    runs = {"brnn_realtime" if compensate else "baseline": run}
-    if run.fault:  # the robot holds the arm: no replays, what was recorded is saved
-        console.print(f"[red]{run.fault}[/]: saving the {len(run.record.command)} ticks "
-                      "recorded; no replays", soft_wrap=True)  # fmt: skip
-    elif compensate and baseline and len(run.record.command) > 1:
-        try:  # from here on a Ctrl-C (anywhere, even in this line) keeps the drive
-            console.print(
-                f"replaying the recorded q_d without compensation (baseline, "
-                f"{len(run.desired_stream) / 100:.0f} s; Ctrl-C skips it)"
-            )
-            if _replay(env, run, runs, gain, lookahead, "baseline"):
-                _replay(env, run, runs, gain, lookahead, "linear")
-        except KeyboardInterrupt:  # between two steps of a replay: keep what we have
-            console.print("replays skipped (Ctrl-C): saving what was recorded")
-    return out, runs, {"gain": gain, "lookahead": lookahead, "source": run.source,
-                       "ended": run.ended}  # fmt: skip
+def _say(text: str) -> None:
+    """One line of the live run, never wrapped at the terminal's width (a log keeps it)."""
+    console.print(text, soft_wrap=True)
 
 
-def _replay(env: Live, run, runs: dict, gain: float, lookahead: int, method: str) -> bool:
-    """Replay the recorded q_d as `method` ("baseline", or "linear" when the inference
-    service has a linear model) into runs[method]; False when Ctrl-C or a robot fault
-    stopped it."""
-    from services.coordinator.runs.teleop import run_baseline_replay
-
-    feedforward = None
-    if method == "linear":
-        if "linear" not in env.inference.info().models:
-            return True
-        console.print("replaying with the linear FIR baseline (Ctrl-C skips it)")
-        feedforward = env.inference.filter(run.desired_stream, model="linear").feedforward
-    env.robot.reset(load_arm().home)
-    replay = run_baseline_replay(
-        env, run.desired_stream, gain, lookahead, feedforward=feedforward,
-        stream_index=run.stream_index,
-    )  # fmt: skip
-    if replay.ended == "Ctrl-C":
-        console.print(f"{method} replay stopped by Ctrl-C: compared over the replayed part")
-    if replay.fault:
-        console.print(f"[red]{replay.fault}[/]: {method} replay ended there (compared over "
-                      "the replayed part); no more replays", soft_wrap=True)  # fmt: skip
-    held = sum(replay.record.fallback) if method == "baseline" else 0
-    if held:
-        console.print(
-            f"[yellow]baseline replay: the robot held the arm on {held} of "
-            f"{len(replay.record.fallback)} ticks (their q_d came too late)[/]"
-        )
-    if len(replay.record.actual):
-        runs[method] = replay
-    return replay.ended != "Ctrl-C" and not replay.fault
-
-
-def coverage_line(runs: dict, main: str, compared: int) -> str:
-    """What the comparison covers, in words: every run's ticks and why it ended."""
-    whole = len(runs[main].record.actual)
-    parts = [
-        f"{name} {len(r.record.actual)} ticks ({r.ended or 'done'})" for name, r in runs.items()
-    ]
-    if compared >= whole:
-        return f"Compared over the whole drive, {whole} ticks: " + ", ".join(parts) + "."
-    return (
-        f"Compared over the {compared} of {whole} ticks every run covers (the rest of the "
-        f"drive has no comparison; its own table is above): " + ", ".join(parts) + "."
-    )
-
-
-def _save_live(out: Path, runs: dict, provenance: dict) -> None:
-    """The raw run (.npz), the table (.md, .json) and the figure (.png): the whole drive
-    always, and the comparison over the ticks every run covers, saying so."""
-    from services.coordinator.runs.teleop import teleop_study
-
-    main_name = "brnn_realtime" if "brnn_realtime" in runs else "baseline"
-    main = runs[main_name]
-    data = main.record.arrays()
-    if len(data["actual"]) < 2:
-        console.print(
-            "nothing recorded: no q_d arrived (is `python -m services.teleop --keyboard` "
-            "running for this robot?)"
-        )
-        return
-    out.parent.mkdir(parents=True, exist_ok=True)
-    raw = {f"{name}_{k}": v for name, r in runs.items() for k, v in r.record.arrays().items()}
-    np.savez_compressed(
-        out.with_suffix(".npz"), **data, **raw, events=np.array(main.record.events, dtype=str)
-    )
-    gain = provenance["gain"]
-    whole = teleop_study({main_name: main}, gain, provenance, f"Live teleoperation, the whole "
-                         f"drive ({method_title(main_name)})")  # fmt: skip
-    compared = whole
-    if len(runs) > 1:
-        title = "Live teleoperation, real-time BRNN vs baseline (Table IV)"
-        compared = teleop_study(runs, gain, provenance, title)
-    line = coverage_line(runs, main_name, len(compared.desired))
-    figure_samples = _live_figure(out.with_suffix(".png"), whole, runs, main_name)
-    text = markdown_table(whole)
-    if compared is not whole:
-        text += "\n" + markdown_table(compared)
-    out.with_suffix(".md").write_text(text + f"\n{line}\n")
-    notes = _notes(compared)
-    table = {
-        **study_table(compared), "notes": notes, "coverage": line,
-        "whole_drive": {**study_table(whole), "notes": _notes(whole)},
-        "figure": {"samples": figure_samples},
-    }  # fmt: skip
-    out.with_suffix(".json").write_text(json.dumps(table, indent=2, default=str))
-    print_study(whole)
-    if compared is not whole:
-        print_study(compared)
-    _saved_line(out, data, provenance, notes, line)
-
-
-def _notes(study: StudyResult) -> dict:
-    """Each run's notes (fallback ticks, latency, lost samples, reference delay), no events."""
-    return {n: {k: v for k, v in r.notes.items() if k != "events"} for n, r in study.runs.items()}
-
-
-def _live_figure(path: Path, whole: StudyResult, runs: dict, main_name: str) -> int:
-    """Fig. 9 of the whole drive: every run at the main run's q_d samples (NaN where it has
-    none), the error panel, the main run's fallback ticks shaded."""
-    from services.coordinator.results.report import plot_live
-
-    main = runs[main_name].record.arrays()
-    n = len(whole.desired)
-    rows = {int(i): r for r, i in enumerate(main["index"][:n])}
-    actual = {}
-    for name, run in runs.items():
-        a = run.record.arrays()
-        q = np.full((n, whole.desired.shape[1]), np.nan)
-        if name == main_name or len(a["index"]) != len(a["actual"]):
-            q[: min(n, len(a["actual"]))] = a["actual"][:n]
-        else:
-            for i, row in zip(a["index"], a["actual"], strict=True):
-                if int(i) in rows:
-                    q[rows[int(i)]] = row
-        actual[name] = q
-    return plot_live(whole.desired, actual, main["fallback"][:n], whole.axes, whole.title, path)
-
-
-def _saved_line(out: Path, data: dict, provenance: dict, notes: dict, coverage: str) -> None:
-    fallback = {n: r.get("fallback_ticks", 0) for n, r in notes.items()}
-    latency = notes.get("brnn_realtime", {}).get("stream_latency_p99_ms")
-    console.print(coverage)
-    console.print(
-        f"{len(data['actual'])} ticks ({provenance.get('ended')}), fallback ticks "
-        f"{fallback}"
-        + ("" if latency is None else f", BRNN stream latency p99 {latency:.0f} ms")
-        + f"; data: {out.with_suffix('.npz')}; figure: {out.with_suffix('.png')}; "
-        f"table: {out.with_suffix('.md')}"
-    )
+def print_saved_live(saved: SavedLive) -> None:
+    """The whole drive's table, the comparison's (when replays ran), and where it all is."""
+    print_study(saved.whole)
+    if saved.compared is not saved.whole:
+        print_study(saved.compared)
+    console.print(saved.coverage)
+    console.print(saved.line)

@@ -10,6 +10,8 @@ tick lost at the same moment as a probe stall is the host's, not flextrack's.
     probe = HostStallProbe.start(seconds=70, priority=21)
     ...                                     # the run to explain
     report = probe.stop()                   # {"late_over_5ms": ..., "max_late_ms": ...}
+
+Which lost ticks of a run followed a stall is science (science/realtime.py attribute_to_host).
 """
 
 from __future__ import annotations
@@ -96,30 +98,3 @@ class HostStallProbe:
         with contextlib.suppress(ValueError, IndexError, KeyError):
             self._result = summarise(json.loads(out.strip().splitlines()[-1]))
         return self._result
-
-
-def after_host_stalls(
-    times: list[float], host: dict | None, window_s: float, min_stalled_ms: float
-) -> int:
-    """How many of `times` (time.time() s) came after the probe lost at least
-    `min_stalled_ms` in the `window_s` before: those are the host's, not the chain's. The sum
-    counts, not the longest stall: in a freeze the VM runs in slivers, which the tiny probe
-    gets first (a cluster of 6-18 ms probe stalls held a 100 Hz loop of ours 66 ms late)."""
-    stalls = (host or {}).get("stalls", [])
-    return sum(
-        sum(ms for t, ms in stalls if 0.0 <= x - t <= window_s) >= min_stalled_ms for x in times
-    )
-
-
-def attribute_to_host(fallback_at: list[float], missed_at: list[float], host: dict | None) -> dict:
-    """A real-time run's fallback ticks and robot missed-tick stretches (when they happened,
-    time.time() s) that followed a host stall. A missed tick needs its loop 10 ms late: 5 ms
-    of probe stalls within 0.1 s count. A fallback needs q_f later than the slack (50 ms at
-    D = 5) somewhere in a chain that started up to ~0.1 s before: only 20 ms of probe stalls
-    within 0.2 s count (that much came 0-3 times a minute here: chance coincidence ~1 %)."""
-    return {
-        "robot_missed_stretches": len(missed_at),
-        "robot_missed_after_host_stall": after_host_stalls(missed_at, host, 0.1, 5.0),
-        "fallback_ticks": len(fallback_at),
-        "fallback_after_host_stall": after_host_stalls(fallback_at, host, 0.2, 20.0),
-    }

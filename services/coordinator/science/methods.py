@@ -17,6 +17,12 @@ report's tables and figures all read this registry.
                        feedforward this robot allows, for reference
 - brnn_realtime:       the BRNN streamed in real time (teleop study only; no lockstep q_f)
 
+`realtime` says how the teleop study (Table IV) runs a method on its one q_d stream
+(`RealtimePlay`): the compensated run streams a model live (brnn_realtime); a replay plays the
+recorded q_d again, q_f = q_d (baseline, twice: the second is the noise floor) or q_f = a
+model of the inference service on the whole recorded stream (linear). Adding a real-time
+method is one entry with its `realtime`: the scripted study and the live session read them.
+
 `learned` marks the methods that use a learned model: the report gives each its gain over
 `linear` in points.
 
@@ -110,6 +116,18 @@ class FeedforwardInputs:
 
 Feedforward = Callable[[FeedforwardInputs], tuple[np.ndarray, dict]]
 
+COMPENSATED, REPLAY = "compensated", "replay"  # the teleop study's two kinds of real-time run
+
+
+@dataclass(frozen=True)
+class RealtimePlay:
+    """How the teleop study runs a method in real time, on the one q_d stream a person (or
+    a script) drives: the compensated run, or a replay of its recorded q_d."""
+
+    run: str  # COMPENSATED: the live run, q_f streamed from `model`; REPLAY: the q_d replayed
+    model: str | None = None  # the inference model giving q_f (None: q_f = q_d, no model)
+    floor: bool = False  # replayed twice: the second replay is the run-to-run noise floor
+
 
 @dataclass(frozen=True)
 class Method:
@@ -120,6 +138,7 @@ class Method:
     default: bool = True  # run by the lockstep studies when --methods is not given
     learned: bool = False  # uses a learned model (the report's gain over `linear`)
     checkpoints: bool | None = None  # needs the inference service's trained models (None: learned)
+    realtime: RealtimePlay | None = None  # its run in the teleop study (None: not in Table IV)
 
     @property
     def needs_models(self) -> bool:
@@ -139,6 +158,21 @@ def lockstep_methods() -> tuple[str, ...]:
 REGISTRY: Registry[Method] = Registry("method", lambda: list(lockstep_methods()))
 register = REGISTRY.register
 get_method = REGISTRY.get_or_fail
+
+
+def realtime_methods(run: str) -> list[Method]:
+    """The methods the teleop study runs as `run` (COMPENSATED, REPLAY), in registry order."""
+    return [m for m in REGISTRY.values() if m.realtime is not None and m.realtime.run == run]
+
+
+def compensated_method() -> Method:
+    """The method of the teleop study's compensated run (the model streamed live)."""
+    return realtime_methods(COMPENSATED)[0]
+
+
+def baseline_replay_method() -> Method:
+    """The replay with q_f = q_d: a live run without compensation is recorded as it."""
+    return next(m for m in realtime_methods(REPLAY) if m.realtime.model is None)
 
 
 def method_title(name: str) -> str:
@@ -223,7 +257,15 @@ def _limit(x: FeedforwardInputs) -> tuple[np.ndarray, dict]:
     return _ilc_on_robot(x, "limit", x.desired, x.cfg.limit_iterations)
 
 
-register(Method("baseline", "Baseline feedback", "tab:red", _baseline))
+register(
+    Method(
+        "baseline",
+        "Baseline feedback",
+        "tab:red",
+        _baseline,
+        realtime=RealtimePlay(REPLAY, floor=True),
+    )
+)
 register(
     Method(
         "linear",
@@ -231,6 +273,7 @@ register(
         "tab:purple",
         inverse_filter("linear", "linear"),
         checkpoints=True,
+        realtime=RealtimePlay(REPLAY, model="linear"),
     )
 )
 register(Method("rnn_ilc", "RNN + ILC + feedback", "tab:blue", _rnn_ilc, learned=True))
@@ -256,7 +299,16 @@ register(
     )
 )
 register(Method("limit", "Robot ILC limit + feedback", "tab:gray", _limit))
-register(Method("brnn_realtime", "BRNN (real time) + feedback", "tab:green", None, learned=True))
+register(
+    Method(
+        "brnn_realtime",
+        "BRNN (real time) + feedback",
+        "tab:green",
+        None,
+        learned=True,
+        realtime=RealtimePlay(COMPENSATED, model="inverse"),
+    )
+)
 
 
 def register_model_kinds(kinds: Iterable[dict]) -> list[str]:

@@ -11,6 +11,10 @@ If q_f(a) has not arrived by the tick's deadline the tick falls back to the base
 (q_f = q_d(a)) and the event is recorded; compensation resumes as soon as samples return.
 The baseline run uses the same delayed reference, so both runs are compared on the same
 signal.
+
+`RealtimeRun` is one such run as the teleop study keeps it (record, q_d stream, timings, why it
+ended); `attribute_to_host` says which of its lost ticks followed a host stall (the probe of
+runs/host_stalls.py measured when the host froze).
 """
 
 from __future__ import annotations
@@ -110,3 +114,69 @@ class CompensatedTracker:
         """The measurement after the last command."""
         if len(self.record.actual) < len(self.record.command):
             self.record.actual.append(np.asarray(measured, float))
+
+
+FAULTED = "robot faulted"  # RealtimeRun.ended of a run the robot's fault ended (`fault`: why)
+
+
+@dataclass
+class RealtimeRun:
+    record: RealtimeRecord
+    desired_stream: np.ndarray  # every q_d the teleop published, in order
+    latency_ms: np.ndarray  # inference stream latency per sample (empty for baseline)
+    mode: str = "coordinator"  # where the law ran: "robot" (feedforward mode) or "coordinator"
+    delay_ticks: int = 0  # reference delay by design: lookahead L + slack D
+    timing: dict = field(default_factory=dict)  # per-index timestamps (time.time(), s)
+    lost: dict = field(default_factory=dict)  # samples lost per hop
+    ended: str = ""  # why the run ended ("script", "duration", "Ctrl-C", "teleop gone", ...)
+    robot_missed_ticks: int = 0  # robot ticks that ran no law (its loop stalled), not losses
+    source: str = ""  # the teleop instance whose q_d was recorded
+    stream_index: np.ndarray | None = None  # the teleop's tick of each desired_stream row
+    host_stalls: dict | None = None  # the host stall probe over the run, when one ran
+    # ticks per feedforward level the robot played (robot mode): the learned q_f, the robot's
+    # linear filter's (the learned one late), none (q_f = q_d, or held without q_d)
+    levels: dict = field(default_factory=dict)
+    fault: str = ""  # the robot's fault, in one line, when one ended the run (ended FAULTED)
+
+    def fallback_at(self) -> list[float]:
+        """When each fallback tick was applied at the robot (robot mode; time.time() s)."""
+        applied = self.timing.get("applied_stamp", {}) if self.mode == "robot" else {}
+        # robot mode: the record has one row per applied index, in index order
+        rows = zip(sorted(applied), self.record.fallback, strict=True) if applied else ()
+        return [applied[n] for n, late in rows if late]
+
+
+def after_host_stalls(
+    times: list[float], host: dict | None, window_s: float, min_stalled_ms: float
+) -> int:
+    """How many of `times` (time.time() s) came after the probe lost at least
+    `min_stalled_ms` in the `window_s` before: those are the host's, not the chain's. The sum
+    counts, not the longest stall: in a freeze the VM runs in slivers, which the tiny probe
+    gets first (a cluster of 6-18 ms probe stalls held a 100 Hz loop of ours 66 ms late)."""
+    stalls = (host or {}).get("stalls", [])
+    return sum(
+        sum(ms for t, ms in stalls if 0.0 <= x - t <= window_s) >= min_stalled_ms for x in times
+    )
+
+
+def attribute_to_host(fallback_at: list[float], missed_at: list[float], host: dict | None) -> dict:
+    """A real-time run's fallback ticks and robot missed-tick stretches (when they happened,
+    time.time() s) that followed a host stall. A missed tick needs its loop 10 ms late: 5 ms
+    of probe stalls within 0.1 s count. A fallback needs q_f later than the slack (50 ms at
+    D = 5) somewhere in a chain that started up to ~0.1 s before: only 20 ms of probe stalls
+    within 0.2 s count (that much came 0-3 times a minute here: chance coincidence ~1 %)."""
+    return {
+        "robot_missed_stretches": len(missed_at),
+        "robot_missed_after_host_stall": after_host_stalls(missed_at, host, 0.1, 5.0),
+        "fallback_ticks": len(fallback_at),
+        "fallback_after_host_stall": after_host_stalls(fallback_at, host, 0.2, 20.0),
+    }
+
+
+def host_attribution(run: RealtimeRun) -> dict | None:
+    """The run's fallback ticks and robot missed ticks that followed a host stall, if the
+    stall probe ran beside it (runs/host_stalls.py)."""
+    if run.host_stalls is None:
+        return None
+    return attribute_to_host(run.fallback_at(), run.timing.get("robot_missed_at", []),
+                             run.host_stalls)  # fmt: skip

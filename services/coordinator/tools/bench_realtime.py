@@ -26,19 +26,15 @@ from collections.abc import Callable
 import numpy as np
 
 from services.coordinator.clients.live import Live
-from services.coordinator.runs.host_stalls import HostStallProbe, attribute_to_host
+from services.coordinator.clients.teleop import settle, stream_lookahead, teleop_info
+from services.coordinator.runs.host_stalls import HostStallProbe
 from services.coordinator.runs.slack import resolve_slack
-from services.coordinator.runs.teleop import (
-    RATE_HZ,
-    RealtimeRun,
-    run_compensated,
-    settle,
-    stream_lookahead,
-    teleop_info,
-    unfaulted,
-)
+from services.coordinator.runs.teleop import unfaulted
+from services.coordinator.runs.teleop_compensated import run_compensated
+from services.coordinator.science.realtime import RealtimeRun, attribute_to_host
 from shared.realtime import normal_priority
 from shared.robot_description import load_arm
+from shared.robot_endpoint import RATE_HZ
 from shared.teleop_script import random_user_script
 
 HOG_CODE = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end:\n    pass\n"

@@ -37,20 +37,16 @@ import numpy as np
 import zenoh
 
 from services.coordinator.clients.live import Live
-from services.coordinator.runs.teleop import (
-    RATE_HZ,
-    _drain,
-    _States,
-    reference_delay_ms,
-    run_compensated,
-    settle,
-    stream_lookahead,
-    unfaulted,
-)
+from services.coordinator.clients.teleop import settle, stream_lookahead
+from services.coordinator.clients.teleop_relay import RobotStates, drain
+from services.coordinator.runs.teleop import unfaulted
+from services.coordinator.runs.teleop_compensated import run_compensated
+from services.coordinator.science.teleop import reference_delay_ms
 from shared import keys
 from shared.codec import decode
 from shared.messages import FLAG_STOPPED, JointState, Twist
 from shared.robot_description import load_arm
+from shared.robot_endpoint import RATE_HZ
 from shared.teleop_script import TwistScript
 
 STOP_SPEED = 0.05  # rad/s: every joint slower than this ...
@@ -125,7 +121,7 @@ class _TwistTimes:
         self._sub = session.declare_subscriber(
             keys.teleop_twist(robot), zenoh.handlers.RingChannel(8192)
         )
-        self._thread = _drain(self._sub, self._on_twist, "bench-twists")
+        self._thread = drain(self._sub, self._on_twist, "bench-twists")
 
     def _on_twist(self, payload: bytes) -> None:
         self.at.setdefault(decode(payload, Twist).seq - 1, time.time())
@@ -164,7 +160,7 @@ def bench_stop(
     lookahead = stream_lookahead(env)
     arm = load_arm()
     settle(env, arm.home)
-    states = _States(env.node.session, env.robot.robot, len(arm.joint_names))
+    states = RobotStates(env.node.session, env.robot.robot, len(arm.joint_names))
     seen = _TwistTimes(env.node.session, env.robot.robot)
     log(f"bench stop: {releases} releases + {spaces} Space presses, {script.duration_s:.0f} s")
     try:
