@@ -21,20 +21,9 @@ ALLOWED: dict[tuple[str, str], str] = {
         "stay in registers; split, every part would pass them through a call boundary the "
         "compiler does not always inline"
     ),
-    ("services/teleop/session.py", "run_as_input"): (
-        "services/teleop is being restructured by the teleop-in-layers work (issue 28's "
-        "second part, another engineer): split there, not under it"
-    ),
 }
 # Exception classes that do not derive from shared.errors.FlextrackError, with the reason:
-NOT_FLEXTRACK: dict[tuple[str, str], str] = {
-    (
-        "services/teleop/config.py",
-        "ConfigError",
-    ): "teleop work in flight: shared.errors.ConfigError",
-    ("services/teleop/inputs.py", "InputUnavailable"): "teleop work in flight",
-    ("services/teleop/session.py", "TeleopRefused"): "teleop work in flight",
-}
+NOT_FLEXTRACK: dict[tuple[str, str], str] = {}
 BUILTIN_EXCEPTIONS = {n for n in dir(builtins) if isinstance(getattr(builtins, n), type)
                       and issubclass(getattr(builtins, n), BaseException)}  # fmt: skip
 

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
-class ConfigError(ValueError):
-    """A TeleopConfig value outside its valid range."""
+from shared.errors import ConfigError  # a TeleopConfig value outside its valid range
 
 
 @dataclass(frozen=True)

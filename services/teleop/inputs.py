@@ -29,6 +29,7 @@ import numpy as np
 from services.teleop.controller import TwistSample
 from services.teleop.jog import JogSample
 from services.teleop.keyboard import KEY_DIRECTIONS, KeyboardState, parse_keys
+from shared.errors import FlextrackError
 from shared.teleop_script import TwistScript
 
 __all__ = ["KEY_DIRECTIONS", "GamepadSource", "InputSource", "KeyboardSource", "KeyboardState"]
@@ -42,7 +43,7 @@ class InputSource(Protocol):
     def close(self) -> None: ...
 
 
-class InputUnavailable(RuntimeError):
+class InputUnavailable(FlextrackError, RuntimeError):
     """An input device or its library is missing; the message says what to install/plug."""
 
 

@@ -40,6 +40,7 @@ from services.teleop.jog import JogSample
 from services.teleop.screen import Monitor, MonitorLogHandler, render
 from shared import keys
 from shared.codec import encode
+from shared.errors import FlextrackError
 from shared.messages import DesiredSetpoint, JointState, Twist, now
 from shared.periodic import run_periodic
 from shared.transport import Node, discover
@@ -50,7 +51,7 @@ LISTEN_S = 0.5  # an input listens this long for another input before it sends: 
 WITHDRAW_S = 1.0  # another input seen within this much of our start: we came second
 
 
-class TeleopRefused(RuntimeError):
+class TeleopRefused(FlextrackError, RuntimeError):
     """This process must not publish for the robot; the message says why and what to do."""
 
 
@@ -132,13 +133,10 @@ def _refuse_second_input(service: str, robot: str) -> TeleopRefused:
     )
 
 
-def run_as_input(
-    node: Node, source: InputSource, service: str, monitor: Monitor | None, rate_hz: float,
-    duration_s: float | None = None,
-) -> int:  # fmt: skip
-    """Publish the local device's twists to the running teleop `service` at rate_hz until
-    quit, stop, or that service leaves. TeleopRefused if it takes no network twists or
-    another input already feeds it."""
+def _connect_input(node: Node, service: str):
+    """The twist publisher, once the running `service` subscribes to it, and the count of
+    other inputs' twists (after LISTEN_S of listening: none yet). TeleopRefused if it never
+    subscribes (it takes no network twists) or another input already feeds it."""
     pub = node.publisher(keys.teleop_twist(node.robot))
     others = OtherInputs()
     node.subscribe(
@@ -157,6 +155,12 @@ def run_as_input(
     time.sleep(LISTEN_S)
     if others.seen:
         raise _refuse_second_input(service, node.robot)
+    return pub, others
+
+
+def _watch_service(node: Node, service: str, monitor: Monitor | None) -> threading.Event:
+    """An event set when `service` leaves; the screen fed with its q_d and the robot's
+    state (with a monitor)."""
     gone = threading.Event()
 
     def on_teleop(inst, present: bool) -> None:
@@ -171,8 +175,15 @@ def run_as_input(
             if msg.source == service else None, dims={"J": 7},
         )  # fmt: skip
         watch_robot(node, monitor)
-    log.info("input for teleop service %s: twists -> %s", service, keys.teleop_twist(node.robot))
+    return gone
 
+
+def _input_tick(
+    node: Node, pub, others: OtherInputs, source: InputSource, service: str,
+    gone: threading.Event,
+) -> Callable[[int, float], bool]:  # fmt: skip
+    """One tick of an input: the device's twist published (a second input that started
+    with this one makes this one yield; a later one is warned about once); True to end."""
     started = time.monotonic()
     warned = False
 
@@ -194,6 +205,20 @@ def run_as_input(
             pub.put(encode(msg))
         return bool(getattr(source, "quit_requested", False)) or gone.is_set()
 
+    return tick
+
+
+def run_as_input(
+    node: Node, source: InputSource, service: str, monitor: Monitor | None, rate_hz: float,
+    duration_s: float | None = None,
+) -> int:  # fmt: skip
+    """Publish the local device's twists to the running teleop `service` at rate_hz until
+    quit, stop, or that service leaves. TeleopRefused if it takes no network twists or
+    another input already feeds it."""
+    pub, others = _connect_input(node, service)
+    gone = _watch_service(node, service, monitor)
+    log.info("input for teleop service %s: twists -> %s", service, keys.teleop_twist(node.robot))
+    tick = _input_tick(node, pub, others, source, service, gone)
     run_periodic(tick, 1.0 / rate_hz, lambda: node.stopping, duration_s, record_work=False)
     if gone.is_set():
         log.warning("teleop service %s stopped: nothing left to drive", service)
