@@ -1,7 +1,8 @@
 """The teleop run's Zenoh: the q_d -> inference stream -> robot relay, and the robot's states.
 
-    teleop/desired --TeleopRelay--> on_desired(q_d)    stream/<id>/desired <-- relay.stream()
-    stream/<id>/feedforward --TeleopRelay--> on_feedforward(q_f)
+    teleop/desired --TeleopRelay--> on_desired(q_d)
+    q_d --InferenceStream.put--> stream/<id>/desired
+    stream/<id>/feedforward --InferenceStream--> on_feedforward(q_f)
     robot/state --RobotStates--> every JointState, with its arrival time
 
 No polling anywhere: each subscriber has a thread blocked on its channel (`drain`) that wakes
@@ -86,10 +87,46 @@ class RobotStates:
         self._thread.join(timeout=1.0)
 
 
+class InferenceStream:
+    """One real-time stream through the inference service: q_d out (`put`, on the stream's
+    keys at real-time priority), each q_f back decoded and handed to `on_feedforward` in
+    the stream's drain thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: str,
+        stream_id: str,
+        joints: int,
+        on_feedforward: Callable[[FeedforwardSample], None],
+        rt_priority: int | None = None,
+        depth: int = RING,
+        name: str = "stream-feedforward",
+    ):
+        self._dims = {"J": joints}
+        self._on_feedforward = on_feedforward
+        rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
+        self._pub = session.declare_publisher(keys.stream_desired(robot, stream_id), **rt)
+        self._sub = session.declare_subscriber(
+            keys.stream_feedforward(robot, stream_id), zenoh.handlers.RingChannel(depth)
+        )
+        self._thread = drain(self._sub, self._feedforward, name, rt_priority)
+
+    def _feedforward(self, payload: bytes) -> None:
+        self._on_feedforward(decode(payload, FeedforwardSample, self._dims))
+
+    def put(self, sample: StreamSample) -> None:
+        self._pub.put(encode(sample))
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._thread.join(timeout=1.0)
+        self._pub.undeclare()
+
+
 class TeleopRelay:
-    """The teleop's q_d in, the inference stream out and its q_f back: each message decoded
-    and handed, with its arrival time (time.time()), to the run's handler in its drain thread.
-    `stream` puts one StreamSample of this relay's stream (its id: `stream_id`)."""
+    """The teleop's q_d in (each decoded and handed to `on_desired` in its drain thread),
+    relayed by the run to an `InferenceStream` (`stream`) whose q_f go to `on_feedforward`."""
 
     def __init__(
         self,
@@ -97,37 +134,26 @@ class TeleopRelay:
         robot: str,
         joints: int,
         stream_id: str,
-        on_desired: Callable[[DesiredSetpoint, float], None],
-        on_feedforward: Callable[[FeedforwardSample, float], None],
+        on_desired: Callable[[DesiredSetpoint], None],
+        on_feedforward: Callable[[FeedforwardSample], None],
         rt_priority: int | None = None,
     ):
         self._dims = {"J": joints}
-        self._on = (on_desired, on_feedforward)
-        rt = {"priority": zenoh.Priority.REAL_TIME, "express": True}
-        self._pub = session.declare_publisher(keys.stream_desired(robot, stream_id), **rt)
-        self._subs = [
-            session.declare_subscriber(key, zenoh.handlers.RingChannel(RING))
-            for key in (keys.teleop_desired(robot), keys.stream_feedforward(robot, stream_id))
-        ]
-        self._threads = [
-            drain(self._subs[0], self._desired, "teleop-desired", rt_priority),
-            drain(self._subs[1], self._feedforward, "teleop-feedforward", rt_priority),
-        ]
+        self._on_desired = on_desired
+        self._stream = InferenceStream(session, robot, stream_id, joints, on_feedforward,
+                                       rt_priority, name="teleop-feedforward")  # fmt: skip
+        self._sub = session.declare_subscriber(
+            keys.teleop_desired(robot), zenoh.handlers.RingChannel(RING)
+        )
+        self._thread = drain(self._sub, self._desired, "teleop-desired", rt_priority)
 
     def _desired(self, payload: bytes) -> None:
-        msg = decode(payload, DesiredSetpoint, self._dims)
-        self._on[0](msg, time.time())
-
-    def _feedforward(self, payload: bytes) -> None:
-        msg = decode(payload, FeedforwardSample, self._dims)
-        self._on[1](msg, time.time())
+        self._on_desired(decode(payload, DesiredSetpoint, self._dims))
 
     def stream(self, sample: StreamSample) -> None:
-        self._pub.put(encode(sample))
+        self._stream.put(sample)
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        for thread in self._threads:
-            thread.join(timeout=1.0)
-        self._pub.undeclare()
+        self._sub.undeclare()
+        self._thread.join(timeout=1.0)
+        self._stream.close()

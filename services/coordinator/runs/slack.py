@@ -17,16 +17,13 @@ and `choose_slack` takes D from a high quantile of the measured round trips, wit
 from __future__ import annotations
 
 import math
-import threading
 import time
 import uuid
 
 import numpy as np
-import zenoh
 
 from services.coordinator.clients.live import Live
-from shared import keys
-from shared.codec import DecodeError, decode, encode
+from services.coordinator.clients.teleop_relay import InferenceStream
 from shared.messages import FeedforwardSample, StreamSample, now
 from shared.periodic import run_periodic
 from shared.robot_description import load_arm
@@ -63,39 +60,24 @@ def probe_round_trips(env: Live, lookahead: int, seconds: float = PROBE_S) -> np
     q_d = arm.home + 0.05 * np.sin(2 * np.pi * 0.3 * t + np.arange(arm.dof))
     sent = np.full(n_samples, np.nan)
     back = np.full(n_samples, np.nan)
-    sub = session.declare_subscriber(
-        keys.stream_feedforward(robot, name), zenoh.handlers.RingChannel(4096)
-    )
 
-    def drain() -> None:
-        for sample in sub:
-            try:
-                ff = decode(sample.payload.to_bytes(), FeedforwardSample, {"J": arm.dof})
-            except DecodeError:
-                continue
-            if 0 <= ff.index < n_samples:
-                back[ff.index] = time.monotonic()
+    def arrived(ff: FeedforwardSample) -> None:
+        if 0 <= ff.index < n_samples:
+            back[ff.index] = time.monotonic()
 
-    thread = threading.Thread(target=drain, name="slack-probe", daemon=True)
-    thread.start()
-    pub = session.declare_publisher(
-        keys.stream_desired(robot, name), priority=zenoh.Priority.REAL_TIME, express=True
-    )
+    stream = InferenceStream(session, robot, name, arm.dof, arrived, depth=4096)
 
     def work(k: int, _now: float) -> bool:
         sent[k] = time.monotonic()
-        pub.put(encode(StreamSample(seq=k, stamp=now(), position=q_d[k], reset=k == 0)))
+        stream.put(StreamSample(seq=k, stamp=now(), position=q_d[k], reset=k == 0))
         return k + 1 >= n_samples
 
     try:
         run_periodic(work, 1.0 / RATE_HZ, lambda: False)
-        end = StreamSample(seq=n_samples, stamp=now(), position=q_d[-1], end=True)
-        pub.put(encode(end))
+        stream.put(StreamSample(seq=n_samples, stamp=now(), position=q_d[-1], end=True))
         time.sleep(0.3)  # the tail's q_f
     finally:
-        pub.undeclare()
-        sub.undeclare()
-        thread.join(timeout=1.0)
+        stream.close()
     # q_f(n) needs q_d(n + lookahead); the stream's tail (after the last q_d) is not timed
     n = n_samples - lookahead
     return back[:n] - sent[lookahead : lookahead + n]

@@ -151,7 +151,8 @@ class CompensatedRun:
         self.desired_stamp[t] = msg.stamp
         return t
 
-    def _on_desired(self, msg: DesiredSetpoint, arrival: float) -> None:
+    def _on_desired(self, msg: DesiredSetpoint) -> None:
+        arrival = time.time()
         with self.lock:
             t = self._take(msg, arrival)
         if t is None:
@@ -172,7 +173,8 @@ class CompensatedRun:
             )
         self.tick.set()
 
-    def _on_feedforward(self, ff: FeedforwardSample, arrival: float) -> None:
+    def _on_feedforward(self, ff: FeedforwardSample) -> None:
+        arrival = time.time()
         with self.lock:
             n = ff.index
             self.feedforward[n] = ff.feedforward
