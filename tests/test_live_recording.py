@@ -92,7 +92,7 @@ def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_pat
     import threading
     import time
 
-    from inference_fixtures import write_checkpoint
+    from fakes.inference import write_checkpoint
 
     from services.coordinator.clients.live import live
     from services.coordinator.context import CliContext
