@@ -40,6 +40,7 @@ from services.coordinator.runs.teleop_gate import (
     LiveGate,
     check_commander,
 )
+from services.coordinator.science.methods import compensated_method
 from services.coordinator.science.realtime import FAULTED, CompensatedTracker, RealtimeRun
 from services.coordinator.science.teleop import feedforward_levels, record_from_states
 from shared.errors import FlextrackError
@@ -267,7 +268,9 @@ def run_compensated(
     robot = robot_mode(env)
     if robot and use_feedforward:
         give_robot_linear_filter(env, log)
-    run = CompensatedRun(env, gain, lookahead, slack, use_feedforward, robot, rt_priority, gate)
+    model = compensated_method().realtime.model  # the model the method streams (registry)
+    run = CompensatedRun(env, gain, lookahead, slack, use_feedforward, robot, rt_priority, gate,
+                         model)  # fmt: skip
     stop, fault = threading.Event(), ""
     player = _start_player(env, script, stop, twists, rt_priority)
     try:
