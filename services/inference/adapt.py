@@ -23,8 +23,10 @@ The nominal checkpoints are never written; the adapted model's meta names them
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -62,8 +64,10 @@ class AdaptConfig:
     lr: float = 1e-3
     eval_every: int = 50  # held-out evaluations (the early-stop grid)
     holdout_fraction: float = 0.2  # of the new runs, at least one
-    # Candidate weights of the nominal linear fit, in samples of evidence (0: new data only)
-    prior_samples: tuple[float, ...] = (0.0, 1e3, 1e4, 1e5, 1e6)
+    # Candidate weights of the nominal linear fit, in samples of evidence (0: new data only).
+    # The nominal fit rests on ~1e6 samples of strongly collinear features: measured on a
+    # second unit's held-out run, the refit reaches the nominal's own error only from 1e8 on
+    prior_samples: tuple[float, ...] = (0.0, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -127,15 +131,17 @@ def _refit(nominal, meta: CheckpointMeta, trajs: list, config: AdaptConfig, refi
     """Choose the prior's weight on the held-out runs, then re-fit on all of them."""
     fit_on, held = _holdout(trajs, config)
     scores = {w: _mse(refit(nominal, fit_on, w), held) for w in config.prior_samples}
+    scores[math.inf] = _mse(nominal, held)  # the nominal fit itself, when nothing beats it
     weight = min(scores, key=scores.get)
-    model = refit(nominal, trajs, weight)
+    model = copy.deepcopy(nominal) if math.isinf(weight) else refit(nominal, trajs, weight)
     meta = dataclasses.replace(
         meta, train_mse=_mse(model, fit_on), iterations=0,
         test_trajectories=tuple(t.id for t in held),
     )  # fmt: skip
     return Adapted(
-        model, meta, "recursive least squares", f"prior {weight:g} samples", scores[weight],
-        _mse(nominal, held), 0.0,
+        model, meta, "recursive least squares",
+        "nominal kept" if math.isinf(weight) else f"prior {weight:g} samples", scores[weight],
+        scores[math.inf], 0.0,
     )  # fmt: skip
 
 
