@@ -401,6 +401,9 @@ class CheckpointMeta:
     baseline_test_mse: float = float("nan")  # rad^2 of "output = input" on the same test set
     test_trajectories: tuple[str, ...] = ()  # held-out trajectory ids (split by trajectory)
     parameters: int = 0  # trainable parameter count
+    # rad^2 per joint on the same test windows (the fit check's promise, fit_check.py); ()
+    # in checkpoints written before it, which then have test_mse for every joint
+    test_mse_per_joint: tuple[float, ...] = ()
     normalisation: Normalisation | None = None  # filled from the model by save_checkpoint
     # Set on an adapted model (services/inference/adapt.py): the nominal checkpoint it started
     # from (path, dataset and test MSE), the method and its chosen setting; str -> str
@@ -475,6 +478,7 @@ def _meta_to_dict(meta: CheckpointMeta) -> dict:
     d = asdict(meta)
     d["joint_names"] = list(meta.joint_names)
     d["test_trajectories"] = list(meta.test_trajectories)
+    d["test_mse_per_joint"] = list(meta.test_mse_per_joint)
     return d
 
 
@@ -485,4 +489,5 @@ def _meta_from_dict(d: dict) -> CheckpointMeta:
     d["normalisation"] = None if n is None else Normalisation(**{k: tuple(v) for k, v in n.items()})
     d["joint_names"] = tuple(d["joint_names"])
     d["test_trajectories"] = tuple(d.get("test_trajectories", ()))
+    d["test_mse_per_joint"] = tuple(float(x) for x in d.get("test_mse_per_joint", ()))
     return CheckpointMeta(**d)

@@ -1,0 +1,170 @@
+"""Does a model still fit the robot? Its prediction error on a run against its test-set promise.
+
+    promise = Promise.of(meta)                             # what it achieved on its test set
+    fit = check_fit(model, promise, command, measured)     # one run: q_c, q (N, J) rad
+    fit.ratio, fit.fits                                    # 3.4, False: "no longer fits"
+
+Every tracked run (a study's methods, `track`, teleop) is a record of the plant's input q_c
+(whatever produced it, feedback included) and its output q, the same pairs the models were
+trained on. The forward model predicts q from q_c, the inverse models (BRNN, linear FIR)
+predict q_c from q; a model that fits the robot predicts the run about as well as it
+predicted its own held-out test trajectories. A changed arm (a payload, another unit, a worn
+gearbox) moves the output by an amount none of the models learned, so their prediction error
+rises above what they promised.
+
+The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
+(the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
+have one figure for all joints, which is then used for every joint); the ratio is the mean of
+the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder, and a
+payload that sags only the shoulder still shows. The first `SKIP_S` of a run are left out:
+the start transient of the reset move is the same on every arm and is in no window the test
+set weighs much. The threshold (`DEFAULT_THRESHOLD`) and the distributions it was chosen from
+are in docs/results/adaptation/fit_check.md.
+
+Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
+models it has loaded (service.py), the coordinator calls that after every tracked run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from services.inference.kind_registry import get_kind
+from services.inference.models import CheckpointMeta, predict_trajectory
+
+# Measured (docs/results/adaptation/fit_check.md): see there for the distributions.
+DEFAULT_THRESHOLD = 2.0
+SKIP_S = 0.5  # s at the start of a run left out of the statistic (the reset's transient)
+MIN_SAMPLES = 200  # a run shorter than this (after the skip) says nothing: 2 s at 100 Hz
+
+
+@dataclass(frozen=True)
+class Promise:
+    """What a model achieved on its own held-out test set, rad^2."""
+
+    test_mse: float  # all joints
+    per_joint: tuple[float, ...] = ()  # per joint, () for checkpoints written before it
+
+    @staticmethod
+    def of(meta: CheckpointMeta) -> Promise:
+        return Promise(float(meta.test_mse), tuple(float(x) for x in meta.test_mse_per_joint))
+
+    def joints(self, n: int) -> np.ndarray:
+        """The promise per joint (n values): the per-joint figures, or the one figure."""
+        if len(self.per_joint) == n:
+            return np.asarray(self.per_joint, float)
+        return np.full(n, float(self.test_mse))
+
+    @property
+    def usable(self) -> bool:
+        vals = [self.test_mse, *self.per_joint]
+        return all(math.isfinite(v) and v > 0 for v in vals)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One model on one run."""
+
+    model: str  # its kind: "forward", "inverse", "linear", ...
+    ratio: float  # mean over joints of run MSE / test MSE
+    threshold: float
+    run_mse: tuple[float, ...]  # per joint, rad^2
+    promise_mse: tuple[float, ...]  # per joint, rad^2
+    samples: int  # samples the statistic was taken over
+
+    @property
+    def fits(self) -> bool:
+        return self.ratio <= self.threshold
+
+    @property
+    def worst_joint(self) -> int:
+        return int(np.argmax(np.asarray(self.run_mse) / np.asarray(self.promise_mse)))
+
+    def to_dict(self) -> dict:
+        return {
+            "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
+            "fits": self.fits, "run_mse": list(self.run_mse),
+            "promise_mse": list(self.promise_mse), "samples": self.samples,
+        }  # fmt: skip
+
+
+def skip_samples(rate_hz: float) -> int:
+    return int(round(SKIP_S * rate_hz))
+
+
+def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray, skip: int = 0):
+    """Per-joint MSE (rad^2) of the model's prediction on one run, rows from `skip` on.
+
+    Forward role: q predicted from q_c; inverse role: q_c predicted from q (rows as in
+    models.forward_windows: response row t is the state one tick after command row t)."""
+    forward = get_kind(model.config.kind).role == "forward"
+    x, target = (command, measured) if forward else (measured, command)
+    dtype = next(model.parameters()).dtype if any(True for _ in model.parameters()) else None
+    xt = torch.as_tensor(np.asarray(x, float), dtype=dtype or torch.float32)
+    with torch.no_grad():
+        pred = predict_trajectory(model, xt).double().numpy()
+    err = (pred - np.asarray(target, float))[skip:]
+    return (err**2).mean(axis=0)
+
+
+def check_fit(
+    model: torch.nn.Module,
+    promise: Promise,
+    command: np.ndarray,
+    measured: np.ndarray,
+    threshold: float = DEFAULT_THRESHOLD,
+    name: str | None = None,
+) -> FitResult:
+    """One model's prediction error on one run (q_c, q: N x J rad) against its promise.
+    ValueError for arrays it cannot judge (shape, non-finite, too short, no promise)."""
+    command, measured = check_run(command, measured, model.config.joints)
+    skip = skip_samples(model.config.rate_hz)
+    if len(command) - skip < MIN_SAMPLES:
+        raise ValueError(
+            f"a run of {len(command)} samples is too short to judge the fit: need "
+            f"{MIN_SAMPLES + skip} ({(MIN_SAMPLES + skip) / model.config.rate_hz:.1f} s)"
+        )
+    if not promise.usable:
+        raise ValueError("the model has no test-set figure to compare with (untrained?)")
+    mse = run_mse(model, command, measured, skip)
+    ref = promise.joints(len(mse))
+    ratio = float(np.mean(mse / ref))
+    return FitResult(
+        name or model.config.kind, ratio, float(threshold),
+        tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command) - skip,
+    )  # fmt: skip
+
+
+def check_run(command, measured, joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both arrays as float (N, joints), same N, finite; ValueError (one line) otherwise."""
+    out = []
+    for what, a in (("command", command), ("measured", measured)):
+        a = np.asarray(a)
+        if a.ndim != 2 or a.shape[1] != joints:
+            raise ValueError(f"{what} must be (N, {joints}), got {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise ValueError(f"{what} must be real numbers, got dtype {a.dtype}")
+        a = a.astype(float)
+        if not np.isfinite(a).all():
+            raise ValueError(f"{what} holds NaN or inf")
+        out.append(a)
+    if len(out[0]) != len(out[1]):
+        raise ValueError(f"command has {len(out[0])} rows, measured {len(out[1])}: not one run")
+    return out[0], out[1]
+
+
+def per_joint_mse(pred: torch.Tensor, target: torch.Tensor) -> tuple[float, ...]:
+    """Per-joint MSE (rad^2) of predictions (M, J) against targets (M, J): the promise."""
+    return tuple(float(v) for v in ((pred - target) ** 2).double().mean(0))
+
+
+def mismatch_line(robot: str, fit: FitResult) -> str:
+    """The one line a tracked run prints when a model no longer fits."""
+    return (
+        f"model {fit.model} no longer fits robot {robot}: prediction error {fit.ratio:.1f}x "
+        f"its test set (threshold {fit.threshold:g}) — run `flextrack adapt`"
+    )
