@@ -97,6 +97,11 @@ def inference_gradient(robot: str) -> str:
     return _k(robot, "inference", "gradient")
 
 
+def inference_fit(robot: str) -> str:
+    """Queryable, FitRequest -> FitReply: do the loaded models still fit a run of this robot?"""
+    return _k(robot, "inference", "fit")
+
+
 def ilc_progress(robot: str, request_id: str) -> str:
     """Pub/sub, inference -> client, per ILC iteration, IlcProgress."""
     return _k(robot, "inference", "ilc", "progress", check_id(request_id, "request id"))

@@ -327,6 +327,35 @@ class GradientRequest:
     error: np.ndarray = array_field(("N", "J"))
 
 
+@message("FitRequest", 1)
+@dataclass
+class FitRequest:
+    """Do the loaded models still fit this robot? One tracked run: the command q_c the robot
+    was sent (feedforward and feedback, whatever produced it) and the measured q, row t of
+    `measured` one tick after row t of `command` (docs/protocol.md). Each model predicts the
+    run (forward: q from q_c; inverse: q_c from q) and its error is compared with what it
+    achieved on its own test set (services/inference/fit_check.py)."""
+
+    seq: int
+    stamp: float
+    command: np.ndarray = array_field(("N", "J"))
+    measured: np.ndarray = array_field(("N", "J"))
+    models: list[str] = field(default_factory=list)  # model kinds to check; []: every loaded
+    threshold: float = 0.0  # ratio above which a model no longer fits; 0: the service's
+
+
+@message("FitReply", 1)
+@dataclass
+class FitReply:
+    seq: int
+    stamp: float
+    # model -> {ratio, threshold, fits, run_mse, promise_mse, samples, fingerprint}: ratio is
+    # the run's prediction MSE over the test set's, the mean over joints (fit_check.py)
+    fits: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)  # model -> why it was not checked
+    seconds: float = 0.0
+
+
 @message("IlcProgress", 1)
 @dataclass
 class IlcProgress:

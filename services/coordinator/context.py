@@ -55,6 +55,10 @@ class Workdir:
         return self.root / "teleop"
 
     @property
+    def fit_status(self) -> Path:  # the latest fit verdict per robot per model (fit check)
+        return self.root / "fit_status.json"
+
+    @property
     def services_state(self) -> Path:  # what `flextrack up` started, for status/down
         return self.root / "services.json"
 

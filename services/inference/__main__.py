@@ -61,6 +61,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    "adjoint")  # fmt: skip
     p.add_argument("--ilc-floor", type=float, default=IlcConfig.floor,
                    help="rad RMS: ILC stops below this model-predicted error")  # fmt: skip
+    p.add_argument("--fit-threshold", type=float, default=d.fit_threshold,
+                   help="a model whose prediction error on a run is over this many times its "
+                   "test set's no longer fits the robot (fit check)")  # fmt: skip
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="SCHED_FIFO priority 1-99 for the stream thread")  # fmt: skip
     add_zenoh_arguments(p)
@@ -93,6 +96,7 @@ def main(argv: list[str] | None = None) -> None:
         request_budget_s=args.request_budget,
         ilc_adjoint=args.ilc_adjoint,
         ilc_floor=args.ilc_floor,
+        fit_threshold=args.fit_threshold,
     )
     worker = ComputeWorker(args.models, arm.fingerprint(), arm.dof, threads=max(1, args.threads))
     # after the worker started (it must not import torch at FIFO), before the session (so

@@ -162,9 +162,19 @@ def per_joint_mse(pred: torch.Tensor, target: torch.Tensor) -> tuple[float, ...]
     return tuple(float(v) for v in ((pred - target) ** 2).double().mean(0))
 
 
-def mismatch_line(robot: str, fit: FitResult) -> str:
-    """The one line a tracked run prints when a model no longer fits."""
-    return (
-        f"model {fit.model} no longer fits robot {robot}: prediction error {fit.ratio:.1f}x "
-        f"its test set (threshold {fit.threshold:g}) — run `flextrack adapt`"
-    )
+def check_models(
+    loaded: dict, command: np.ndarray, measured: np.ndarray, threshold: float
+) -> tuple[dict[str, dict], dict[str, str]]:
+    """Every model of `loaded` (name -> registry.LoadedModel: .model, .meta, .fingerprint) on
+    one run: (name -> FitResult.to_dict() with its fingerprint, name -> why it was skipped).
+    ValueError for a run no model can judge (shape, non-finite, too short)."""
+    fits: dict[str, dict] = {}
+    skipped: dict[str, str] = {}
+    for name, m in loaded.items():
+        promise = Promise.of(m.meta)
+        if not promise.usable:
+            skipped[name] = "no test-set figure in its checkpoint (untrained?)"
+            continue
+        fit = check_fit(m.model, promise, command, measured, threshold, name)
+        fits[name] = fit.to_dict() | {"fingerprint": m.fingerprint}
+    return fits, skipped

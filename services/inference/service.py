@@ -6,6 +6,9 @@ Endpoints (all under flextrack/<robot>/inference/, see shared/keys.py):
                                                      ilc/progress/<request_id>
 - gradient  GradientRequest -> FeedforwardResponse   adjoint of the forward model at `command`
                                                      applied to `error` (feedforward = gradient)
+- fit       FitRequest      -> FitReply              do the loaded models still fit a run of the
+                                                     robot? (fit_check.py: prediction error vs
+                                                     each model's test set)
 - reload    ReloadRequest   -> ModelInfo             reload checkpoints without a restart
 - info      InfoRequest     -> ModelInfo
 - stream/<session>/desired  StreamSample  -> stream/<session>/feedforward  FeedforwardSample
@@ -28,8 +31,9 @@ import numpy as np
 import zenoh
 
 from services.inference.feedforward import StreamingFilter
+from services.inference.fit_check import DEFAULT_THRESHOLD
 from services.inference.ilc import TIME_BUDGET, IlcConfig
-from services.inference.kind_registry import describe_kinds, get_kind
+from services.inference.kind_registry import describe_kinds, get_kind, kind_names
 from services.inference.linear import filter_taps
 from services.inference.registry import LoadedModel, ModelRegistry, ModelUnavailable
 from services.inference.worker import ComputeWorker, LocalCompute, WorkerError
@@ -40,6 +44,8 @@ from shared.messages import (
     FeedforwardResponse,
     FeedforwardSample,
     FilterRequest,
+    FitReply,
+    FitRequest,
     GradientRequest,
     IlcProgress,
     IlcRequest,
@@ -86,6 +92,12 @@ class InferenceConfig:
     # (2500 steps, paper-scale model): Gauss-Newton 0.66 s to error 0.044 rad, 50 exact
     # iterations 23 s to 0.217
     ilc_floor: float = IlcConfig.floor  # rad RMS: ILC stops below this model-predicted error
+    fit_threshold: float = DEFAULT_THRESHOLD  # a model whose prediction error on a run is
+    # over this many times its test set's no longer fits (fit_check.py, the measurement in
+    # docs/results/adaptation/fit_check.md)
+    max_fit_samples: int = 6000  # N cap of a fit check (60 s at 100 Hz; a client sends the
+    # last 60 s of a longer run). Measured: 3 paper-scale models on 6000 samples, see
+    # fit_check.md, well inside request_budget_s
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 
@@ -128,6 +140,7 @@ class InferenceService:
         self.node.serve(keys.inference_filter(r), FilterRequest, self.handle_filter, dims)
         self.node.serve(keys.inference_ilc(r), IlcRequest, self.handle_ilc, dims)
         self.node.serve(keys.inference_gradient(r), GradientRequest, self.handle_gradient, dims)
+        self.node.serve(keys.inference_fit(r), FitRequest, self.handle_fit, dims)
         self.node.serve(keys.inference_reload(r), ReloadRequest, self.handle_reload)
         # info is read-only: a flood of info queries costs a cached reply each (20 ms old at
         # most), and a deep ring keeps a legitimate query behind the flood instead of dropping it
@@ -278,6 +291,38 @@ class InferenceService:
         args = {"model": m.name, "command": req.command, "error": req.error}
         return self._reply(self._compute("gradient", args, t0), t0, m)
 
+    MAX_FIT_MODELS = 16  # model names one fit request may list
+
+    def handle_fit(self, req: FitRequest) -> FitReply:
+        """Each asked (or every loaded) model's prediction error on one run against its test
+        set; a model not loaded is in `skipped` with the reason."""
+        t0 = time.perf_counter()
+        names = self._fit_models(req.models)
+        n, cap = len(req.command), self.config.max_fit_samples
+        if n > cap:
+            raise RequestRejected(
+                f"a fit check takes at most {cap} samples, got {n}: send the last {cap} of the run"
+            )
+        threshold = float(req.threshold) or self.config.fit_threshold
+        if not 1.0 <= threshold <= 1000.0:
+            raise RequestRejected(f"threshold must be in [1, 1000] (0: default), got {threshold}")
+        args = {"models": names, "command": req.command, "measured": req.measured,
+                "threshold": threshold}  # fmt: skip
+        fits, skipped = self._compute("fit", args, t0)
+        return FitReply(seq=self.node.next_seq(), stamp=now(), fits=fits, skipped=skipped,
+                        seconds=time.perf_counter() - t0)  # fmt: skip
+
+    def _fit_models(self, models: list) -> list[str]:
+        if len(models) > self.MAX_FIT_MODELS:
+            raise RequestRejected(f"at most {self.MAX_FIT_MODELS} models per fit check")
+        known = kind_names()
+        for name in models:
+            if not isinstance(name, str) or name not in known:
+                raise RequestRejected(
+                    f"unknown model {name!r}; known models: {list(known)}", "unknown_model"
+                )
+        return list(dict.fromkeys(models))
+
     def reload_directory(self, spec: str) -> Path:
         """Where a ReloadRequest may load from: "" is the start directory, a name is a
         subdirectory of the models root, a path must resolve (symlinks too) inside the root."""
@@ -335,6 +380,7 @@ class InferenceService:
         limits = {
             "max_samples": c.max_samples, "max_ilc_iterations": c.max_ilc_iterations,
             "max_ilc_work": c.max_ilc_work, "request_budget_s": c.request_budget_s,
+            "max_fit_samples": c.max_fit_samples, "fit_threshold": c.fit_threshold,
         }  # fmt: skip
         models, kinds = self.registry.info(), describe_kinds()
         return ModelInfo(

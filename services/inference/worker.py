@@ -60,6 +60,8 @@ def compute(
         if kind == "reload":
             registry.load(Path(a["models_dir"]), strict=True)
             return None
+        if kind == "fit":
+            return _fit(registry, a)
         model = registry.get(a["model"]).model
         if kind == "filter":
             return brnn_filter(model, a["desired"])
@@ -73,6 +75,22 @@ def compute(
         raise WorkerError("unknown_model", str(exc)) from exc
     except ValueError as exc:
         raise WorkerError("bad_request", str(exc)) from exc
+
+
+def _fit(registry: Any, a: dict[str, Any]) -> tuple[dict, dict]:
+    """The fit check (fit_check.py) of the models `a["models"]` names ([]: every loaded one);
+    one that is not loaded is skipped with the reason."""
+    from services.inference.fit_check import check_models
+    from services.inference.registry import ModelUnavailable
+
+    loaded, skipped = {}, {}
+    for name in a["models"] or sorted(registry.info()):
+        try:
+            loaded[name] = registry.get(name)
+        except ModelUnavailable as exc:
+            skipped[name] = str(exc)
+    fits, why = check_models(loaded, a["command"], a["measured"], a["threshold"])
+    return fits, skipped | why
 
 
 def _child(conn: Connection, models_dir: str, fingerprint: str, joints: int, threads: int) -> None:

@@ -37,6 +37,7 @@ from services.coordinator.orchestration.procs import (
     save_state,
     stop_processes,
 )
+from services.coordinator.runs.fit_check import status_rows
 from shared import keys, transport
 from shared.codec import DecodeError
 from shared.health import probe_router
@@ -165,6 +166,23 @@ def status(ctx: typer.Context) -> None:
     for a in announced:
         net.add_row(a.robot, a.service, a.instance, health.get((a.robot, a.service), ""))
     console.print(net)
+    _fit_table(cli)
+
+
+def _fit_table(cli: CliContext) -> None:
+    """The latest fit verdict per robot per model (WORKDIR/fit_status.json), if any."""
+    rows = status_rows(cli.paths.fit_status)
+    if not rows:
+        return
+    table = Table(title=f"model fit, latest tracked run ({cli.paths.fit_status})")
+    for col in ("robot", "model", "verdict", "error vs test set", "threshold", "run", "when"):
+        table.add_column(col)
+    for row in rows:
+        style = "green" if row[2] == "fits" else "red"
+        table.add_row(*row[:2], f"[{style}]{row[2]}[/]", *row[3:])
+    if any(row[2] != "fits" for row in rows):
+        table.caption = "a model that no longer fits: `flextrack adapt` adapts it to this arm"
+    console.print(table)
 
 
 @commands.command()

@@ -25,6 +25,7 @@ from services.coordinator.results import adaptation
 from services.coordinator.results.live_teleop import SavedLive
 from services.coordinator.results.report import gain_over_linear_line, study_table, write_report
 from services.coordinator.results.study_store import load_study, save_study
+from services.coordinator.runs.fit_check import check_study
 from services.coordinator.runs.teleop import live_teleop, run_teleop_study
 from services.coordinator.runs.training import model_kinds
 from services.coordinator.science import trajectories
@@ -129,6 +130,7 @@ def run_named_study(
                 name, spec.title, spec.desired(arm, samples), env.robot, env.inference, arm,
                 cfg, cartesian=spec.cartesian, log=console.print,
             )  # fmt: skip
+            fit_check(ctx, env, study, f"study {name}")
     except StudyInterrupted as exc:  # nothing done is lost: saved under <name>_partial
         exc.study.provenance.update(provenance)
         path = save_study(exc.study, ctx.paths.studies)
@@ -136,6 +138,17 @@ def run_named_study(
     study.provenance.update(provenance)
     save_study(study, ctx.paths.studies)
     return study
+
+
+def fit_check(ctx: CliContext, env: Live, study: StudyResult, source: str) -> None:
+    """Do the models still fit the robot? One line, and WORKDIR/fit_status.json (never fails
+    the study: runs/fit_check.py)."""
+    check_study(env.inference, ctx.robot, study, ctx.paths.fit_status, source, one_line)
+
+
+def one_line(text: str) -> None:
+    """A line on stderr as is: never wrapped at the terminal's width, no markup."""
+    console.print(text, highlight=False, soft_wrap=True, markup=False)
 
 
 def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> ExperimentConfig:
@@ -266,6 +279,7 @@ def track(
             cfg,
             log=console.print,
         )
+        fit_check(ctx.obj, env, result, f"track {trajectory.name}")
     result.provenance.update(provenance, trajectory=str(trajectory))
     print_json(study_table(result)) if json_output else print_study(result)
 

@@ -23,6 +23,8 @@ from shared.messages import (
     FeedforwardFilter,
     FeedforwardResponse,
     FilterRequest,
+    FitReply,
+    FitRequest,
     GradientRequest,
     IlcProgress,
     IlcRequest,
@@ -68,6 +70,26 @@ class InferenceClient:
         return request(
             self.session, keys.inference_filter(self.robot), msg, FeedforwardResponse, self.timeout
         )
+
+    FIT_SAMPLES = 6000  # the service's default max_fit_samples: a longer run sends its tail
+
+    def fit(
+        self,
+        command: np.ndarray,
+        measured: np.ndarray,
+        models: tuple[str, ...] = (),
+        threshold: float = 0.0,
+        timeout: float = 30.0,
+    ) -> FitReply:
+        """Do the loaded models (or `models`) still fit this run (q_c, q: N x J rad)? The
+        last FIT_SAMPLES rows of a longer run are what is checked."""
+        msg = FitRequest(
+            seq=self._next_seq(), stamp=now(),
+            command=np.ascontiguousarray(np.asarray(command, float)[-self.FIT_SAMPLES :]),
+            measured=np.ascontiguousarray(np.asarray(measured, float)[-self.FIT_SAMPLES :]),
+            models=list(models), threshold=float(threshold),
+        )  # fmt: skip
+        return request(self.session, keys.inference_fit(self.robot), msg, FitReply, timeout)
 
     def gradient(self, command: np.ndarray, error: np.ndarray) -> np.ndarray:
         msg = GradientRequest(
