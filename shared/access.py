@@ -63,7 +63,8 @@ ROBOT_QUERIES = [_R["step"], _R["trajectory"], _R["reset"], _R["info"], _R["feed
 INFERENCE_QUERIES = [
     pattern(fn, ANY)
     for fn in (keys.inference_filter, keys.inference_ilc, keys.inference_gradient,
-               keys.inference_reload, keys.inference_info, keys.inference_linear_filter)
+               keys.inference_fit, keys.inference_reload, keys.inference_info,
+               keys.inference_linear_filter)
 ]  # fmt: skip
 STREAM_DESIRED = pattern(keys.stream_desired, ANY, ANY)
 STREAM_FEEDFORWARD = pattern(keys.stream_feedforward, ANY, ANY)

@@ -51,7 +51,14 @@ class Promise:
 
     @staticmethod
     def of(meta: CheckpointMeta) -> Promise:
-        return Promise(float(meta.test_mse), tuple(float(x) for x in meta.test_mse_per_joint))
+        """The checkpoint's figures. Per-joint figures that do not average to its test_mse
+        (a meta whose test_mse was replaced after training, e.g. by an adaptation's
+        held-out figure) keep their shape, scaled to test_mse: test_mse is the promise."""
+        total = float(meta.test_mse)
+        per = np.asarray(meta.test_mse_per_joint, float)
+        if per.size and np.all(np.isfinite(per)) and per.mean() > 0 and math.isfinite(total):
+            per = per * (total / per.mean())
+        return Promise(total, tuple(float(x) for x in per))
 
     def joints(self, n: int) -> np.ndarray:
         """The promise per joint (n values): the per-joint figures, or the one figure."""
@@ -93,7 +100,7 @@ class FitResult:
 
 
 def skip_samples(rate_hz: float) -> int:
-    return int(round(SKIP_S * rate_hz))
+    return round(SKIP_S * rate_hz)
 
 
 def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray, skip: int = 0):

@@ -130,7 +130,8 @@ def fit_linear(
         return _mse(model, [by_id[i] for i in ids])
 
     train_mse, _ = mse(train_ids)
-    test_mse, baseline = mse(test_ids)
+    test_joints, baseline_joints = _joint_mse(model, [by_id[i] for i in test_ids])
+    test_mse, baseline = float(test_joints.mean()), float(baseline_joints.mean())
     meta = CheckpointMeta(
         config=config,
         joint_names=dataset.robot.joint_names,
@@ -144,6 +145,7 @@ def fit_linear(
         dataset_path=str(dataset.root),
         baseline_test_mse=baseline,
         test_trajectories=tuple(test_ids),
+        test_mse_per_joint=tuple(float(v) for v in test_joints),
         parameters=model.parameter_count(),
     )
     return model, meta
@@ -196,16 +198,21 @@ def _normal_equations(
 
 def _mse(model: LinearInverse, trajs: list[TrajectoryData]) -> tuple[float, float]:
     """(the model's MSE, "output = input"'s MSE), rad^2, over the trajectories' windows."""
+    err, base = _joint_mse(model, trajs)
+    return float(err.mean()), float(base.mean())
+
+
+def _joint_mse(model: LinearInverse, trajs: list[TrajectoryData]) -> tuple[np.ndarray, np.ndarray]:
+    """The same per joint, (J,) each: the model's (the fit check's promise) and the baseline's."""
     a, J = model.anchor_index(), model.config.joints
-    err = base = 0.0
-    count = 0
+    err, base, count = np.zeros(J), np.zeros(J), 0
     for tr in trajs:
         w, y = _windows(tr, model.config)
         with torch.no_grad():
             pred = model(torch.from_numpy(np.ascontiguousarray(w))).numpy()
-        err += float(((pred - y) ** 2).sum())
-        base += float(((w[:, a, :J] - y) ** 2).sum())
-        count += y.size
+        err += ((pred - y) ** 2).sum(0)
+        base += ((w[:, a, :J] - y) ** 2).sum(0)
+        count += len(y)
     return err / count, base / count
 
 

@@ -184,14 +184,22 @@ def evaluate(
     model: torch.nn.Module, data: WindowSet, idx: torch.Tensor, chunk: int = EVAL_CHUNK
 ) -> float:
     """MSE (rad^2) of the model in eval mode over the windows idx."""
+    return float(evaluate_joints(model, data, idx, chunk).mean())
+
+
+@torch.no_grad()
+def evaluate_joints(
+    model: torch.nn.Module, data: WindowSet, idx: torch.Tensor, chunk: int = EVAL_CHUNK
+) -> np.ndarray:
+    """MSE (rad^2) per joint of the model in eval mode over the windows idx, (J,)."""
     was_training = model.training
     model.eval()
-    total = 0.0
+    total = torch.zeros(data.y.shape[1], dtype=torch.float64)
     for i in range(0, len(idx), chunk):
         w, y = data.batch(idx[i : i + chunk])
-        total += float(((model(w) - y) ** 2).sum())
+        total += ((model(w) - y) ** 2).sum(0).double()
     model.train(was_training)
-    return total / (len(idx) * data.y.shape[1])
+    return (total / len(idx)).numpy()
 
 
 def train(
@@ -235,7 +243,7 @@ def train(
     seconds, cpu_seconds = time.monotonic() - t0, time.process_time() - c0
     model.eval()
     all_test = torch.arange(len(test_set))
-    test_mse = evaluate(model, test_set, all_test)
+    test_joints = evaluate_joints(model, test_set, all_test)  # the fit check's promise
     train_mse = evaluate(model, train_set, _sample(train_set, config.final_train_windows, gen))
     meta = CheckpointMeta(
         config=model_config,
@@ -243,7 +251,8 @@ def train(
         arm_fingerprint=dataset.robot.arm_fingerprint,
         dataset_fingerprint=dataset.fingerprint(),
         train_mse=train_mse,
-        test_mse=test_mse,
+        test_mse=float(test_joints.mean()),
+        test_mse_per_joint=tuple(float(v) for v in test_joints),
         iterations=config.iterations,
         rate_hz=float(dataset.meta["rate_hz"]),
         robot_model=dataset.robot.robot_model,
