@@ -224,4 +224,3 @@ def test_track_on_a_heavy_payload_emulator_flags_the_model(nominal_models, tmp_p
     status = _flextrack(*common, "status")
     text = status.stdout + status.stderr
     assert "model fit" in text and "no longer fits" in text and f"{verdict['ratio']:.2f}x" in text
-
