@@ -21,7 +21,7 @@ from services.coordinator.runs.fit_check import check_runs, load_status, status_
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
-from services.inference.fit_check import DEFAULT_THRESHOLD, Promise, check_fit, check_run
+from services.inference.fit_check import Promise, check_fit, check_run, threshold_for
 from services.inference.linear import fit_linear
 from services.inference.models import _meta_from_dict, _meta_to_dict, save_checkpoint
 from services.inference.registry import ModelRegistry
@@ -91,7 +91,8 @@ def _ratios(registry: ModelRegistry, **plant) -> dict[str, float]:
 def test_a_payload_arm_trips_the_check_and_the_nominal_arm_does_not(registry) -> None:
     nominal = _ratios(registry)
     heavy = _ratios(registry, payload_kg=2.0)
-    assert max(nominal.values()) < DEFAULT_THRESHOLD < min(heavy.values()), (nominal, heavy)
+    limit = threshold_for("linear")
+    assert max(nominal.values()) < limit < min(heavy.values()), (nominal, heavy)
     assert min(heavy.values()) > 2 * max(nominal.values())
 
 
@@ -216,7 +217,7 @@ def test_track_on_a_heavy_payload_emulator_flags_the_model(nominal_models, tmp_p
         proc.stderr[-3000:]
     )
     ratio = float(line.split("prediction error ")[1].split("x")[0])
-    assert ratio > DEFAULT_THRESHOLD
+    assert ratio > threshold_for("linear")
     saved = json.loads((tmp_path / "work" / "fit_status.json").read_text())
     verdict = saved["robots"]["baxter"]["linear"]
     assert verdict["source"] == "track path.npy" and verdict["fits"] is False

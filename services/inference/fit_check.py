@@ -15,11 +15,11 @@ rises above what they promised.
 The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
 (the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
 have one figure for all joints, which is then used for every joint); the ratio is the mean of
-the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder, and a
-payload that sags only the shoulder still shows. The first `SKIP_S` of a run are left out:
-the start transient of the reset move is the same on every arm and is in no window the test
-set weighs much. The threshold (`DEFAULT_THRESHOLD`) and the distributions it was chosen from
-are in docs/results/adaptation/fit_check.md.
+the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder. The
+thresholds (`THRESHOLDS`, per model kind) and the distributions they were chosen from are in
+docs/results/adaptation/fit_check.md: on the nominal arm the paper-scale studies' runs stay at
+or below 1.15 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
+the highest) and 0.89 (linear); a 2 kg payload and a worn gearbox put every run above them.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -36,10 +36,13 @@ import torch
 from services.inference.kind_registry import get_kind
 from services.inference.models import CheckpointMeta, predict_trajectory
 
-# Measured (docs/results/adaptation/fit_check.md): see there for the distributions.
-DEFAULT_THRESHOLD = 2.0
-SKIP_S = 0.5  # s at the start of a run left out of the statistic (the reset's transient)
-MIN_SAMPLES = 200  # a run shorter than this (after the skip) says nothing: 2 s at 100 Hz
+# Ratio above which a model no longer fits, per kind. Measured (docs/results/adaptation/
+# fit_check.md), paper-scale models, 66 nominal runs of the three lockstep studies (21 over
+# Zenoh, 45 in process on 5 plant seeds): max 1.15 forward, 1.78 inverse, 0.89 linear; one
+# held-out training trajectory alone reaches 1.7-2.8, so no threshold goes much lower.
+THRESHOLDS = {"forward": 1.5, "inverse": 2.0, "linear": 1.5}
+DEFAULT_THRESHOLD = 2.0  # any other kind
+MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
 
 
 @dataclass(frozen=True)
@@ -99,12 +102,13 @@ class FitResult:
         }  # fmt: skip
 
 
-def skip_samples(rate_hz: float) -> int:
-    return round(SKIP_S * rate_hz)
+def threshold_for(kind: str, override: float = 0.0) -> float:
+    """The ratio above which a model of `kind` no longer fits (`override` > 0 wins)."""
+    return float(override) if override > 0 else THRESHOLDS.get(kind, DEFAULT_THRESHOLD)
 
 
-def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray, skip: int = 0):
-    """Per-joint MSE (rad^2) of the model's prediction on one run, rows from `skip` on.
+def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Per-joint MSE (rad^2) of the model's prediction on one run, (J,).
 
     Forward role: q predicted from q_c; inverse role: q_c predicted from q (rows as in
     models.forward_windows: response row t is the state one tick after command row t)."""
@@ -114,8 +118,7 @@ def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray, s
     xt = torch.as_tensor(np.asarray(x, float), dtype=dtype or torch.float32)
     with torch.no_grad():
         pred = predict_trajectory(model, xt).double().numpy()
-    err = (pred - np.asarray(target, float))[skip:]
-    return (err**2).mean(axis=0)
+    return ((pred - np.asarray(target, float)) ** 2).mean(axis=0)
 
 
 def check_fit(
@@ -123,26 +126,26 @@ def check_fit(
     promise: Promise,
     command: np.ndarray,
     measured: np.ndarray,
-    threshold: float = DEFAULT_THRESHOLD,
+    threshold: float = 0.0,
     name: str | None = None,
 ) -> FitResult:
-    """One model's prediction error on one run (q_c, q: N x J rad) against its promise.
-    ValueError for arrays it cannot judge (shape, non-finite, too short, no promise)."""
+    """One model's prediction error on one run (q_c, q: N x J rad) against its promise;
+    `threshold` 0: the kind's (`THRESHOLDS`). ValueError for arrays it cannot judge (shape,
+    non-finite, too short) or a model without a test-set figure."""
     command, measured = check_run(command, measured, model.config.joints)
-    skip = skip_samples(model.config.rate_hz)
-    if len(command) - skip < MIN_SAMPLES:
+    if len(command) < MIN_SAMPLES:
         raise ValueError(
-            f"a run of {len(command)} samples is too short to judge the fit: need "
-            f"{MIN_SAMPLES + skip} ({(MIN_SAMPLES + skip) / model.config.rate_hz:.1f} s)"
+            f"a run of {len(command)} samples is too short to judge the fit: need {MIN_SAMPLES} "
+            f"({MIN_SAMPLES / model.config.rate_hz:.1f} s)"
         )
     if not promise.usable:
         raise ValueError("the model has no test-set figure to compare with (untrained?)")
-    mse = run_mse(model, command, measured, skip)
+    mse = run_mse(model, command, measured)
     ref = promise.joints(len(mse))
-    ratio = float(np.mean(mse / ref))
+    name = name or model.config.kind
     return FitResult(
-        name or model.config.kind, ratio, float(threshold),
-        tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command) - skip,
+        name, float(np.mean(mse / ref)), threshold_for(name, threshold),
+        tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
     )  # fmt: skip
 
 
@@ -170,7 +173,7 @@ def per_joint_mse(pred: torch.Tensor, target: torch.Tensor) -> tuple[float, ...]
 
 
 def check_models(
-    loaded: dict, command: np.ndarray, measured: np.ndarray, threshold: float
+    loaded: dict, command: np.ndarray, measured: np.ndarray, threshold: float = 0.0
 ) -> tuple[dict[str, dict], dict[str, str]]:
     """Every model of `loaded` (name -> registry.LoadedModel: .model, .meta, .fingerprint) on
     one run: (name -> FitResult.to_dict() with its fingerprint, name -> why it was skipped).

@@ -31,7 +31,6 @@ import numpy as np
 import zenoh
 
 from services.inference.feedforward import StreamingFilter
-from services.inference.fit_check import DEFAULT_THRESHOLD
 from services.inference.ilc import TIME_BUDGET, IlcConfig
 from services.inference.kind_registry import describe_kinds, get_kind, kind_names
 from services.inference.linear import filter_taps
@@ -92,9 +91,9 @@ class InferenceConfig:
     # (2500 steps, paper-scale model): Gauss-Newton 0.66 s to error 0.044 rad, 50 exact
     # iterations 23 s to 0.217
     ilc_floor: float = IlcConfig.floor  # rad RMS: ILC stops below this model-predicted error
-    fit_threshold: float = DEFAULT_THRESHOLD  # a model whose prediction error on a run is
-    # over this many times its test set's no longer fits (fit_check.py, the measurement in
-    # docs/results/adaptation/fit_check.md)
+    fit_threshold: float = 0.0  # a model whose prediction error on a run is over this many
+    # times its test set's no longer fits; 0: each kind's own (fit_check.THRESHOLDS, measured
+    # in docs/results/adaptation/fit_check.md)
     max_fit_samples: int = 6000  # N cap of a fit check (60 s at 100 Hz; a client sends the
     # last 60 s of a longer run). Measured: 3 paper-scale models on 6000 samples, see
     # fit_check.md, well inside request_budget_s
@@ -303,8 +302,8 @@ class InferenceService:
             raise RequestRejected(
                 f"a fit check takes at most {cap} samples, got {n}: send the last {cap} of the run"
             )
-        threshold = float(req.threshold) or self.config.fit_threshold
-        if not 1.0 <= threshold <= 1000.0:
+        threshold = float(req.threshold) or self.config.fit_threshold  # 0: per kind
+        if threshold and not 1.0 <= threshold <= 1000.0:
             raise RequestRejected(f"threshold must be in [1, 1000] (0: default), got {threshold}")
         args = {"models": names, "command": req.command, "measured": req.measured,
                 "threshold": threshold}  # fmt: skip
