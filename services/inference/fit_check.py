@@ -188,3 +188,56 @@ def check_models(
         fit = check_fit(m.model, promise, command, measured, threshold, name)
         fits[name] = fit.to_dict() | {"fingerprint": m.fingerprint}
     return fits, skipped
+
+
+def test_set_promise(model: torch.nn.Module, meta: CheckpointMeta, dataset) -> tuple[float, ...]:
+    """Per-joint MSE (rad^2) of the model on its own held-out trajectories of `dataset`
+    (a shared.dataset.Dataset; `meta.test_trajectories`): the per-joint promise of a
+    checkpoint written before training stored it. Same windows as training's test MSE."""
+    ids = list(meta.test_trajectories)
+    if not ids:
+        raise ValueError("the checkpoint names no test trajectories: retrain it")
+    total, count = 0.0, 0
+    for tr in dataset.load_arrays(ids):
+        total = total + run_mse(model, tr.q_d, tr.q) * len(tr.q)
+        count += len(tr.q)
+    return tuple(float(v) for v in total / count)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m services.inference.fit_check CHECKPOINT --dataset DIR [--out FILE]: add the
+    per-joint promise to a checkpoint written before it (its own test trajectories)."""
+    import argparse
+    import copy
+    import dataclasses
+    from pathlib import Path
+
+    from services.inference.models import load_checkpoint, save_checkpoint
+    from shared.dataset import Dataset
+
+    p = argparse.ArgumentParser(
+        prog="python -m services.inference.fit_check", description=main.__doc__
+    )
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--dataset", type=Path, required=True, help="the dataset it was trained on")
+    p.add_argument("--out", type=Path, help="where to write it (default: in place, atomically)")
+    args = p.parse_args(argv)
+    model, meta = load_checkpoint(args.checkpoint)
+    dataset = Dataset.open(args.dataset, expect_arm_fingerprint=meta.arm_fingerprint)
+    if dataset.fingerprint() != meta.dataset_fingerprint:
+        raise SystemExit(
+            f"error: {args.dataset} is not the dataset {args.checkpoint} was trained on"
+        )
+    evaluated = copy.deepcopy(model).to(get_kind(meta.config.kind).dtype)  # as the service runs it
+    per_joint = test_set_promise(evaluated, meta, dataset)
+    meta = dataclasses.replace(meta, test_mse_per_joint=per_joint)
+    out = save_checkpoint(args.out or args.checkpoint, model, meta)
+    print(
+        f"{out}: test MSE per joint {', '.join(f'{v:.3g}' for v in per_joint)} rad^2 "
+        f"(mean {np.mean(per_joint):.4g}; test_mse {meta.test_mse:.4g})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
