@@ -30,7 +30,7 @@ from services.robot_emulator.config import plant_config
 from services.robot_emulator.sea_arm import SeaArm
 from shared.codec import DecodeError, decode, encode
 from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
-from shared.messages import FitReply, FitRequest
+from shared.messages import FitReply, FitRequest, ModelInfo
 from shared.robot_description import load_arm
 from shared.transport import RequestRejected, free_port
 
@@ -161,11 +161,15 @@ class _Inference:
     def __init__(self, ratios: dict[str, float] | Exception) -> None:
         self.ratios = ratios
 
-    def fit(self, command: np.ndarray, measured: np.ndarray) -> FitReply:
+    def info(self) -> ModelInfo:
+        names = ["forward"] if isinstance(self.ratios, Exception) else list(self.ratios)
+        return ModelInfo(1, 0.0, models={m: {} for m in names})
+
+    def fit(self, command: np.ndarray, measured: np.ndarray, models: tuple[str, ...]) -> FitReply:
         if isinstance(self.ratios, Exception):
             raise self.ratios
         fits = {m: {"ratio": r, "threshold": 2.0, "fingerprint": "f" + m}
-                for m, r in self.ratios.items()}  # fmt: skip
+                for m, r in self.ratios.items() if m in models}  # fmt: skip
         return FitReply(1, 0.0, fits=fits)
 
 

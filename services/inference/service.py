@@ -94,9 +94,10 @@ class InferenceConfig:
     fit_threshold: float = 0.0  # a model whose prediction error on a run is over this many
     # times its test set's no longer fits; 0: each kind's own (fit_check.THRESHOLDS, measured
     # in docs/results/adaptation/fit_check.md)
-    max_fit_samples: int = 6000  # N cap of a fit check (60 s at 100 Hz; a client sends the
-    # last 60 s of a longer run). Measured: 3 paper-scale models on 6000 samples, see
-    # fit_check.md, well inside request_budget_s
+    max_fit_samples: int = 3000  # N cap of a fit check (30 s at 100 Hz: a study's 25 s run;
+    # a client sends the tail of a longer run). Measured (1 torch thread, loaded host, speed
+    # index 1.55 s, load 10.9): the three paper-scale models on 2500 samples 3.2 s together,
+    # on 6000 samples 6.5 s: over request_budget_s, so a client asks one model at a time
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 

@@ -71,7 +71,7 @@ class InferenceClient:
             self.session, keys.inference_filter(self.robot), msg, FeedforwardResponse, self.timeout
         )
 
-    FIT_SAMPLES = 6000  # the service's default max_fit_samples: a longer run sends its tail
+    FIT_SAMPLES = 3000  # the service's default max_fit_samples: a longer run sends its tail
 
     def fit(
         self,

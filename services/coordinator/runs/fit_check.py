@@ -35,7 +35,8 @@ Log = Callable[[str], None]
 class FitService(Protocol):
     """What the check needs of the inference client (clients.inference.InferenceClient)."""
 
-    def fit(self, command: np.ndarray, measured: np.ndarray) -> Any: ...
+    def info(self) -> Any: ...
+    def fit(self, command: np.ndarray, measured: np.ndarray, models: tuple[str, ...]) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -107,11 +108,18 @@ def check_runs(
     if inference is None or not runs:
         return None
     replies, errors = [], []
+    try:
+        models = sorted(inference.info().models)
+    except Exception as exc:  # any failure of the check: the run itself stands
+        models, errors = [], [f"info: {type(exc).__name__}: {exc}"]
+    # one model per request: three paper-scale models on a 25 s run take 3.2 s on the loaded
+    # 2-core host, one well inside the service's 5 s request budget
     for name, (command, measured) in runs.items():
-        try:
-            replies.append(inference.fit(command, measured))
-        except Exception as exc:  # any failure of the check: the run itself stands
-            errors.append(f"{name}: {type(exc).__name__}: {exc}")
+        for model in models:
+            try:
+                replies.append(inference.fit(command, measured, models=(model,)))
+            except Exception as exc:
+                errors.append(f"{name}: {type(exc).__name__}: {exc}")
     verdicts = combine(replies, source)
     if not verdicts:
         why = errors[0] if errors else "no model loaded"
