@@ -207,6 +207,7 @@ def _flextrack(*argv: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return proc
 
 
+@pytest.mark.slow  # 44 s on the loaded 2-core host: three services start, torch twice
 @pytest.mark.integration
 def test_track_on_a_heavy_payload_emulator_flags_the_model(nominal_models, tmp_path) -> None:
     """`flextrack --variant payload-2kg track` (embedded router, emulator and inference service

@@ -20,6 +20,7 @@ from fakes.node import FakeNode
 
 from services.inference.bench import bench_stream_zenoh, bench_transport_floor
 from services.inference.feedforward import brnn_filter
+from services.inference.fit_check import Promise, check_fit
 from services.inference.ilc import model_gradient
 from services.inference.linear import LinearInverse
 from services.inference.models import ModelConfig, load_checkpoint
@@ -32,6 +33,8 @@ from shared.messages import (
     FeedforwardResponse,
     FeedforwardSample,
     FilterRequest,
+    FitReply,
+    FitRequest,
     GradientRequest,
     IlcProgress,
     IlcRequest,
@@ -191,6 +194,26 @@ def test_info_filter_and_gradient_match_in_process(net):
               FeedforwardResponse)  # fmt: skip
     np.testing.assert_allclose(rep.feedforward, model_gradient(local(models, "forward"), q_d, err),
                                atol=1e-5)  # fmt: skip
+
+
+@pytest.mark.integration
+def test_the_fit_query_matches_the_check_in_process(net):
+    """Over Zenoh, the fit check of each loaded model is check_fit's; a run too short to judge
+    is refused in one line and the service goes on answering."""
+    session, models, _ = net
+    rng = np.random.default_rng(7)
+    q_c = traj(rng, 300)
+    q = q_c + rng.normal(0.0, 1e-3, q_c.shape)
+    rep = ask(session, keys.inference_fit(ROBOT), FitRequest(1, 0.0, q_c, q), FitReply)
+    assert set(rep.fits) == {"forward", "inverse"} and rep.skipped == {}
+    for name in ("forward", "inverse"):
+        model, meta = load_checkpoint(models / f"{name}.pt", FP)
+        want = check_fit(model, Promise.of(meta), q_c, q)
+        assert rep.fits[name]["ratio"] == pytest.approx(want.ratio, rel=1e-4)
+        assert rep.fits[name]["fits"] is want.fits is False  # random weights: nothing fits
+    with pytest.raises(RemoteError, match="too short"):
+        ask(session, keys.inference_fit(ROBOT), FitRequest(2, 0.0, q_c[:50], q[:50]), FitReply)
+    assert ask(session, keys.inference_info(ROBOT), InfoRequest(), ModelInfo).models
 
 
 @pytest.mark.integration
