@@ -120,7 +120,10 @@ def check_runs(
                 replies.append(inference.fit(command, measured, models=(model,)))
             except Exception as exc:
                 errors.append(f"{name}: {type(exc).__name__}: {exc}")
-    verdicts = combine(replies, source)
+    try:
+        verdicts = combine(replies, source)
+    except (KeyError, TypeError, ValueError) as exc:  # a malformed reply: no verdict
+        verdicts, errors = {}, [*errors, f"reply: {type(exc).__name__}: {exc}"]
     if not verdicts:
         why = errors[0] if errors else "no model loaded"
         log(f"fit check unavailable ({why}); the run is unaffected")
