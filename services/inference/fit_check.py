@@ -114,8 +114,8 @@ def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray) -
     models.forward_windows: response row t is the state one tick after command row t)."""
     forward = get_kind(model.config.kind).role == "forward"
     x, target = (command, measured) if forward else (measured, command)
-    dtype = next(model.parameters()).dtype if any(True for _ in model.parameters()) else None
-    xt = torch.as_tensor(np.asarray(x, float), dtype=dtype or torch.float32)
+    dtype = next(model.parameters(), torch.zeros(0)).dtype  # the dtype the model runs in
+    xt = torch.as_tensor(np.asarray(x, float), dtype=dtype)
     with torch.no_grad():
         pred = predict_trajectory(model, xt).double().numpy()
     return ((pred - np.asarray(target, float)) ** 2).mean(axis=0)
