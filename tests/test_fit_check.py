@@ -126,7 +126,7 @@ def _service(registry: ModelRegistry, **cfg) -> InferenceService:
 
 
 def test_the_fit_query_answers_and_refuses_out_of_bounds_requests(registry) -> None:
-    svc = _service(registry, max_fit_samples=1000)
+    svc = _service(registry, max_fit_samples=1000, max_fit_work=1000)
     q_d = STUDIES.get_or_fail("sinusoid").desired(ARM, SAMPLES)
     with SeaArm(plant_config("baxter", seed=4), ARM) as sim:
         run = _tracked(sim, q_d)
@@ -142,6 +142,9 @@ def test_the_fit_query_answers_and_refuses_out_of_bounds_requests(registry) -> N
         "too short": FitRequest(4, 0.0, run.command[:100], run.actual[:100]),
         "unknown model": FitRequest(5, 0.0, run.command, run.actual, models=["nope"]),
         "at most 16 models": FitRequest(6, 0.0, run.command, run.actual, models=["linear"] * 17),
+        "2 models is over": FitRequest(
+            10, 0.0, run.command, run.actual, models=["linear", "inverse"]
+        ),
         "threshold must be": FitRequest(7, 0.0, run.command, run.actual, threshold=0.5),
     }
     for why, req in bad.items():

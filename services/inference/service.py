@@ -95,9 +95,11 @@ class InferenceConfig:
     # times its test set's no longer fits; 0: each kind's own (fit_check.THRESHOLDS, measured
     # in docs/results/adaptation/fit_check.md)
     max_fit_samples: int = 3000  # N cap of a fit check (30 s at 100 Hz: a study's 25 s run;
-    # a client sends the tail of a longer run). Measured (1 torch thread, loaded host, speed
-    # index 1.55 s, load 10.9): the three paper-scale models on 2500 samples 3.2 s together,
-    # on 6000 samples 6.5 s: over request_budget_s, so a client asks one model at a time
+    # a client sends the tail of a longer run)
+    max_fit_work: int = 6000  # N x models cap of one fit check. Measured (1 torch thread,
+    # loaded host, speed index 1.55 s, load 10.9): the three paper-scale models on 2500
+    # samples 3.2 s together, on 6000 samples 6.5 s; 6000 sample-models ~2.6 s, inside
+    # request_budget_s (the coordinator asks one model at a time)
     session_timeout_s: float = 60.0  # a stream silent this long is forgotten (client gone)
     max_sessions: int = 64  # concurrent stream sessions; more are refused (logged)
 
@@ -303,6 +305,12 @@ class InferenceService:
             raise RequestRejected(
                 f"a fit check takes at most {cap} samples, got {n}: send the last {cap} of the run"
             )
+        work = n * (len(names) or len(self.registry.info()))
+        if work > self.config.max_fit_work:
+            raise RequestRejected(
+                f"a fit check of {n} samples x {work // n} models is over this service's cap "
+                f"of {self.config.max_fit_work} sample-models: ask for fewer models per request"
+            )
         threshold = float(req.threshold) or self.config.fit_threshold  # 0: per kind
         if threshold and not 1.0 <= threshold <= 1000.0:
             raise RequestRejected(f"threshold must be in [1, 1000] (0: default), got {threshold}")
@@ -380,7 +388,8 @@ class InferenceService:
         limits = {
             "max_samples": c.max_samples, "max_ilc_iterations": c.max_ilc_iterations,
             "max_ilc_work": c.max_ilc_work, "request_budget_s": c.request_budget_s,
-            "max_fit_samples": c.max_fit_samples, "fit_threshold": c.fit_threshold,
+            "max_fit_samples": c.max_fit_samples, "max_fit_work": c.max_fit_work,
+            "fit_threshold": c.fit_threshold,
         }  # fmt: skip
         models, kinds = self.registry.info(), describe_kinds()
         return ModelInfo(

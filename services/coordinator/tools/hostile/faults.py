@@ -25,6 +25,8 @@ from shared.dataset import Dataset, RobotRecord, TrajectoryRecord
 from shared.messages import (
     FeedforwardResponse,
     FilterRequest,
+    FitReply,
+    FitRequest,
     GradientRequest,
     IlcRequest,
     InfoRequest,
@@ -99,6 +101,7 @@ def phase_at_caps(s: zenoh.Session, arm, counts: Counts, log) -> None:
     REQUEST_LIMIT_S, as the service's clock says), and whether info answers meanwhile."""
     limits = request(s, keys.inference_info(ROBOT), InfoRequest(1, 0.0), ModelInfo, 10.0).limits
     n, J, work = int(limits["max_samples"]), arm.dof, int(limits["max_ilc_work"])
+    fit_n = min(n, int(limits.get("max_fit_samples", 3000)))
     q_d = arm.home + 0.2 * np.sin(np.linspace(0, 20, n))[:, None] * np.ones(J)
     tries = {
         "trajectory 10000 rows": _ask(s, keys.robot_trajectory(ROBOT), TrajectoryRequest(
@@ -110,6 +113,8 @@ def phase_at_caps(s: zenoh.Session, arm, counts: Counts, log) -> None:
         f"ilc N={n} x {work // n}": _ask(s, keys.inference_ilc(ROBOT), IlcRequest(
             1, 0.0, q_d, max_iterations=work // n, tolerance=0.0),
             FeedforwardResponse),
+        f"fit N={fit_n} forward": _ask(s, keys.inference_fit(ROBOT), FitRequest(
+            1, 0.0, q_d[:fit_n], q_d[:fit_n], models=["forward"]), FitReply),
     }  # fmt: skip
     results = {}
     for name, fn in tries.items():
