@@ -18,8 +18,8 @@ have one figure for all joints, which is then used for every joint); the ratio i
 the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder. The
 thresholds (`THRESHOLDS`, per model kind) and the distributions they were chosen from are in
 docs/results/adaptation/fit_check.md: on the nominal arm the paper-scale studies' runs stay at
-or below 1.15 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
-the highest) and 0.89 (linear); a 2 kg payload and a worn gearbox put every run above them.
+or below 1.08 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
+the highest) and 0.87 (linear); a 2 kg payload and a worn gearbox put every run above them.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -38,7 +38,7 @@ from services.inference.models import CheckpointMeta, predict_trajectory
 
 # Ratio above which a model no longer fits, per kind. Measured (docs/results/adaptation/
 # fit_check.md), paper-scale models, 66 nominal runs of the three lockstep studies (21 over
-# Zenoh, 45 in process on 5 plant seeds): max 1.15 forward, 1.78 inverse, 0.89 linear; one
+# Zenoh, 45 in process on 5 plant seeds): max 1.08 forward, 1.78 inverse, 0.87 linear; one
 # held-out training trajectory alone reaches 1.7-2.8, so no threshold goes much lower.
 THRESHOLDS = {"forward": 1.5, "inverse": 2.0, "linear": 1.5}
 DEFAULT_THRESHOLD = 2.0  # any other kind
