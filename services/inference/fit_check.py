@@ -1,0 +1,243 @@
+"""Does a model still fit the robot? Its prediction error on a run against its test-set promise.
+
+    promise = Promise.of(meta)                             # what it achieved on its test set
+    fit = check_fit(model, promise, command, measured)     # one run: q_c, q (N, J) rad
+    fit.ratio, fit.fits                                    # 3.4, False: "no longer fits"
+
+Every tracked run (a study's methods, `track`, teleop) is a record of the plant's input q_c
+(whatever produced it, feedback included) and its output q, the same pairs the models were
+trained on. The forward model predicts q from q_c, the inverse models (BRNN, linear FIR)
+predict q_c from q; a model that fits the robot predicts the run about as well as it
+predicted its own held-out test trajectories. A changed arm (a payload, another unit, a worn
+gearbox) moves the output by an amount none of the models learned, so their prediction error
+rises above what they promised.
+
+The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
+(the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
+have one figure for all joints, which is then used for every joint); the ratio is the mean of
+the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder. The
+thresholds (`THRESHOLDS`, per model kind) and the distributions they were chosen from are in
+docs/results/adaptation/fit_check.md: on the nominal arm the paper-scale studies' runs stay at
+or below 1.08 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
+the highest) and 0.87 (linear); a 2 kg payload and a worn gearbox put every run above them.
+
+Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
+models it has loaded (service.py), the coordinator calls that after every tracked run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from services.inference.kind_registry import get_kind
+from services.inference.models import CheckpointMeta, predict_trajectory
+
+# Ratio above which a model no longer fits, per kind. Measured (docs/results/adaptation/
+# fit_check.md), paper-scale models, 66 nominal runs of the three lockstep studies (21 over
+# Zenoh, 45 in process on 5 plant seeds): max 1.08 forward, 1.78 inverse, 0.87 linear; one
+# held-out training trajectory alone reaches 1.7-2.8, so no threshold goes much lower.
+THRESHOLDS = {"forward": 1.5, "inverse": 2.0, "linear": 1.5}
+DEFAULT_THRESHOLD = 2.0  # any other kind
+MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
+
+
+@dataclass(frozen=True)
+class Promise:
+    """What a model achieved on its own held-out test set, rad^2."""
+
+    test_mse: float  # all joints
+    per_joint: tuple[float, ...] = ()  # per joint, () for checkpoints written before it
+
+    @staticmethod
+    def of(meta: CheckpointMeta) -> Promise:
+        """The checkpoint's figures. Per-joint figures that do not average to its test_mse
+        (a meta whose test_mse was replaced after training, e.g. by an adaptation's
+        held-out figure) keep their shape, scaled to test_mse: test_mse is the promise."""
+        total = float(meta.test_mse)
+        per = np.asarray(meta.test_mse_per_joint, float)
+        if per.size and np.all(np.isfinite(per)) and per.mean() > 0 and math.isfinite(total):
+            per = per * (total / per.mean())
+        return Promise(total, tuple(float(x) for x in per))
+
+    def joints(self, n: int) -> np.ndarray:
+        """The promise per joint (n values): the per-joint figures, or the one figure."""
+        if len(self.per_joint) == n:
+            return np.asarray(self.per_joint, float)
+        return np.full(n, float(self.test_mse))
+
+    @property
+    def usable(self) -> bool:
+        vals = [self.test_mse, *self.per_joint]
+        return all(math.isfinite(v) and v > 0 for v in vals)
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """One model on one run."""
+
+    model: str  # its kind: "forward", "inverse", "linear", ...
+    ratio: float  # mean over joints of run MSE / test MSE
+    threshold: float
+    run_mse: tuple[float, ...]  # per joint, rad^2
+    promise_mse: tuple[float, ...]  # per joint, rad^2
+    samples: int  # samples the statistic was taken over
+
+    @property
+    def fits(self) -> bool:
+        return self.ratio <= self.threshold
+
+    @property
+    def worst_joint(self) -> int:
+        return int(np.argmax(np.asarray(self.run_mse) / np.asarray(self.promise_mse)))
+
+    def to_dict(self) -> dict:
+        return {
+            "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
+            "fits": self.fits, "run_mse": list(self.run_mse),
+            "promise_mse": list(self.promise_mse), "samples": self.samples,
+        }  # fmt: skip
+
+
+def threshold_for(kind: str, override: float = 0.0) -> float:
+    """The ratio above which a model of `kind` no longer fits (`override` > 0 wins)."""
+    return float(override) if override > 0 else THRESHOLDS.get(kind, DEFAULT_THRESHOLD)
+
+
+def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """Per-joint MSE (rad^2) of the model's prediction on one run, (J,).
+
+    Forward role: q predicted from q_c; inverse role: q_c predicted from q (rows as in
+    models.forward_windows: response row t is the state one tick after command row t)."""
+    forward = get_kind(model.config.kind).role == "forward"
+    x, target = (command, measured) if forward else (measured, command)
+    dtype = next(model.parameters(), torch.zeros(0)).dtype  # the dtype the model runs in
+    xt = torch.as_tensor(np.asarray(x, float), dtype=dtype)
+    with torch.no_grad():
+        pred = predict_trajectory(model, xt).double().numpy()
+    return ((pred - np.asarray(target, float)) ** 2).mean(axis=0)
+
+
+def check_fit(
+    model: torch.nn.Module,
+    promise: Promise,
+    command: np.ndarray,
+    measured: np.ndarray,
+    threshold: float = 0.0,
+    name: str | None = None,
+) -> FitResult:
+    """One model's prediction error on one run (q_c, q: N x J rad) against its promise;
+    `threshold` 0: the kind's (`THRESHOLDS`). ValueError for arrays it cannot judge (shape,
+    non-finite, too short) or a model without a test-set figure."""
+    command, measured = check_run(command, measured, model.config.joints)
+    if len(command) < MIN_SAMPLES:
+        raise ValueError(
+            f"a run of {len(command)} samples is too short to judge the fit: need {MIN_SAMPLES} "
+            f"({MIN_SAMPLES / model.config.rate_hz:.1f} s)"
+        )
+    if not promise.usable:
+        raise ValueError("the model has no test-set figure to compare with (untrained?)")
+    mse = run_mse(model, command, measured)
+    ref = promise.joints(len(mse))
+    name = name or model.config.kind
+    return FitResult(
+        name, float(np.mean(mse / ref)), threshold_for(name, threshold),
+        tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
+    )  # fmt: skip
+
+
+def check_run(command, measured, joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both arrays as float (N, joints), same N, finite; ValueError (one line) otherwise."""
+    out = []
+    for what, a in (("command", command), ("measured", measured)):
+        a = np.asarray(a)
+        if a.ndim != 2 or a.shape[1] != joints:
+            raise ValueError(f"{what} must be (N, {joints}), got {a.shape}")
+        if not np.issubdtype(a.dtype, np.number) or np.iscomplexobj(a):
+            raise ValueError(f"{what} must be real numbers, got dtype {a.dtype}")
+        a = a.astype(float)
+        if not np.isfinite(a).all():
+            raise ValueError(f"{what} holds NaN or inf")
+        out.append(a)
+    if len(out[0]) != len(out[1]):
+        raise ValueError(f"command has {len(out[0])} rows, measured {len(out[1])}: not one run")
+    return out[0], out[1]
+
+
+def per_joint_mse(pred: torch.Tensor, target: torch.Tensor) -> tuple[float, ...]:
+    """Per-joint MSE (rad^2) of predictions (M, J) against targets (M, J): the promise."""
+    return tuple(float(v) for v in ((pred - target) ** 2).double().mean(0))
+
+
+def check_models(
+    loaded: dict, command: np.ndarray, measured: np.ndarray, threshold: float = 0.0
+) -> tuple[dict[str, dict], dict[str, str]]:
+    """Every model of `loaded` (name -> registry.LoadedModel: .model, .meta, .fingerprint) on
+    one run: (name -> FitResult.to_dict() with its fingerprint, name -> why it was skipped).
+    ValueError for a run no model can judge (shape, non-finite, too short)."""
+    fits: dict[str, dict] = {}
+    skipped: dict[str, str] = {}
+    for name, m in loaded.items():
+        promise = Promise.of(m.meta)
+        if not promise.usable:
+            skipped[name] = "no test-set figure in its checkpoint (untrained?)"
+            continue
+        fit = check_fit(m.model, promise, command, measured, threshold, name)
+        fits[name] = fit.to_dict() | {"fingerprint": m.fingerprint}
+    return fits, skipped
+
+
+def test_set_promise(model: torch.nn.Module, meta: CheckpointMeta, dataset) -> tuple[float, ...]:
+    """Per-joint MSE (rad^2) of the model on its own held-out trajectories of `dataset`
+    (a shared.dataset.Dataset; `meta.test_trajectories`): the per-joint promise of a
+    checkpoint written before training stored it. Same windows as training's test MSE."""
+    ids = list(meta.test_trajectories)
+    if not ids:
+        raise ValueError("the checkpoint names no test trajectories: retrain it")
+    total, count = 0.0, 0
+    for tr in dataset.load_arrays(ids):
+        total = total + run_mse(model, tr.q_d, tr.q) * len(tr.q)
+        count += len(tr.q)
+    return tuple(float(v) for v in total / count)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m services.inference.fit_check CHECKPOINT --dataset DIR [--out FILE]: add the
+    per-joint promise to a checkpoint written before it (its own test trajectories)."""
+    import argparse
+    import copy
+    import dataclasses
+    from pathlib import Path
+
+    from services.inference.models import load_checkpoint, save_checkpoint
+    from shared.dataset import Dataset
+
+    p = argparse.ArgumentParser(
+        prog="python -m services.inference.fit_check", description=main.__doc__
+    )
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--dataset", type=Path, required=True, help="the dataset it was trained on")
+    p.add_argument("--out", type=Path, help="where to write it (default: in place, atomically)")
+    args = p.parse_args(argv)
+    model, meta = load_checkpoint(args.checkpoint)
+    dataset = Dataset.open(args.dataset, expect_arm_fingerprint=meta.arm_fingerprint)
+    if dataset.fingerprint() != meta.dataset_fingerprint:
+        raise SystemExit(
+            f"error: {args.dataset} is not the dataset {args.checkpoint} was trained on"
+        )
+    evaluated = copy.deepcopy(model).to(get_kind(meta.config.kind).dtype)  # as the service runs it
+    per_joint = test_set_promise(evaluated, meta, dataset)
+    meta = dataclasses.replace(meta, test_mse_per_joint=per_joint)
+    out = save_checkpoint(args.out or args.checkpoint, model, meta)
+    print(
+        f"{out}: test MSE per joint {', '.join(f'{v:.3g}' for v in per_joint)} rad^2 "
+        f"(mean {np.mean(per_joint):.4g}; test_mse {meta.test_mse:.4g})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
