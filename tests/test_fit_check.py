@@ -233,3 +233,32 @@ def test_track_on_a_heavy_payload_emulator_flags_the_model(nominal_models, tmp_p
     status = _flextrack(*common, "status")
     text = status.stdout + status.stderr
     assert "model fit" in text and "no longer fits" in text and f"{verdict['ratio']:.2f}x" in text
+
+
+def test_a_teleop_drive_is_checked_without_its_held_rows(tmp_path) -> None:
+    """The teleop hook (runs/teleop.py fit_check_drive): the drive's commanded and measured
+    joints, minus the rows where the robot held on a stop, are checked and recorded."""
+    from types import SimpleNamespace
+
+    from services.coordinator.context import CliContext
+    from services.coordinator.runs.teleop import fit_check_drive
+    from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
+
+    seen: list[int] = []
+
+    class Checked(_Inference):
+        def fit(self, command, measured, models):
+            seen.append(len(command))
+            return super().fit(command, measured, models)
+
+    record = RealtimeRecord()
+    for i in range(6):
+        record.command.append(np.full(7, i, float))
+        record.actual.append(np.full(7, i, float))
+        record.stopped.append(i in (2, 3))  # the operator let go for two ticks
+    run = RealtimeRun(record, np.zeros((6, 7)), np.zeros(0))
+    cli, lines = CliContext(workdir=tmp_path), []
+    env = SimpleNamespace(inference=Checked({"inverse": 2.6}))
+    fit_check_drive(cli, env, run, "brnn_realtime", "live teleop", lines.append)
+    assert seen == [4] and "no longer fits robot baxter" in lines[-1] and "live teleop" in lines[-1]
+    assert load_status(cli.paths.fit_status)["baxter"]["inverse"]["fits"] is False

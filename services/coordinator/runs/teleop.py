@@ -35,6 +35,7 @@ from services.coordinator.clients.teleop import (
     stream_lookahead,
 )
 from services.coordinator.results.live_teleop import SavedLive, save_live
+from services.coordinator.runs.fit_check import check_runs
 from services.coordinator.runs.host_stalls import HostStallProbe
 from services.coordinator.runs.slack import resolve_slack
 from services.coordinator.runs.teleop_compensated import run_compensated
@@ -118,6 +119,7 @@ def run_teleop_study(
     if (gone := inference_gone(env)) is not None:
         why = f"the inference service stopped answering during the compensated run ({gone})"
         raise partial_teleop_study(compensated, gain, provenance, why, log)
+    fit_check_drive(ctx, env, compensated, compensated_method().name, "teleop", log)
     try:
         runs = _study_replays(env, compensated, gain, lookahead, slack, log)
     except FlextrackError as exc:
@@ -257,6 +259,19 @@ def live_teleop(
     return saved
 
 
+def fit_check_drive(cli, env: Live, run: RealtimeRun, name: str, source: str, log: Log) -> None:
+    """Do the models still fit the robot, by this drive's commanded and measured joints (the
+    rows where the law ran: a stop's hold is not the plant answering)? One line and
+    WORKDIR/fit_status.json; never fails the drive (runs/fit_check.py)."""
+    robot, paths = getattr(cli, "robot", None), getattr(cli, "paths", None)
+    rec = run.record.arrays()
+    ran = ~rec["stopped"]
+    if robot is None or paths is None or ran.sum() < 2:  # no workdir to record it in
+        return
+    pair = (rec["command"][ran], rec["actual"][ran])
+    check_runs(env.inference, robot, {name: pair}, paths.fit_status, source, log)
+
+
 @contextmanager
 def ctrl_c_waits(what: str, log: Log = print) -> Iterator[None]:
     """Ctrl-C (SIGINT) during the block says so in one line and is otherwise ignored: `what`
@@ -297,6 +312,8 @@ def record_live(
         use_feedforward=compensate, rt_priority=cli.rt_priority or None,
     )  # fmt: skip
     runs = {drive.name: run}
+    if not run.fault:
+        fit_check_drive(cli, env, run, drive.name, "live teleop", log)
     if run.fault:  # the robot holds the arm: no replays, what was recorded is saved
         log(f"{run.fault}: saving the {len(run.record.command)} ticks recorded; no replays")
     elif compensate and baseline and len(run.record.command) > 1:
