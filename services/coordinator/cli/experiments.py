@@ -24,15 +24,15 @@ from services.coordinator.context import CliContext
 from services.coordinator.results import adaptation
 from services.coordinator.results.live_teleop import SavedLive
 from services.coordinator.results.report import gain_over_linear_line, study_table, write_report
-from services.coordinator.results.study_store import load_study, save_study
-from services.coordinator.runs.fit_check import check_study
-from services.coordinator.runs.teleop import live_teleop, run_teleop_study
+from services.coordinator.results.study_store import load_study
+from services.coordinator.runs.studies import fit_check
+from services.coordinator.runs.studies import run_named_study as _run_study
+from services.coordinator.runs.teleop import live_teleop
 from services.coordinator.runs.training import model_kinds
 from services.coordinator.science import trajectories
 from services.coordinator.science.coupling import coupling_trajectory, peak_deviation, plot_coupling
 from services.coordinator.science.experiments import (
     ExperimentConfig,
-    StudyInterrupted,
     StudyResult,
     run_study,
 )
@@ -109,46 +109,15 @@ def print_study(study: StudyResult) -> None:
         console.print(gain)
 
 
-def run_named_study(
-    ctx: CliContext,
-    env: Live,
-    name: str,
-    cfg: ExperimentConfig,
-    provenance: dict,
-    samples: int = 2500,
-    teleop_script: Path | None = None,
-) -> StudyResult:
-    """Run a study and save it under WORKDIR/studies for `report`."""
-    spec = STUDIES[known_study(name)]
-    try:
-        if spec.realtime:
-            study = run_teleop_study(ctx, env, cfg.gain, log=console.print,
-                                     script_path=teleop_script)  # fmt: skip
-        else:
-            arm = load_arm()
-            study = run_study(
-                name, spec.title, spec.desired(arm, samples), env.robot, env.inference, arm,
-                cfg, cartesian=spec.cartesian, log=console.print,
-            )  # fmt: skip
-            fit_check(ctx, env, study, f"study {name}")
-    except StudyInterrupted as exc:  # nothing done is lost: saved under <name>_partial
-        exc.study.provenance.update(provenance)
-        path = save_study(exc.study, ctx.paths.studies)
-        raise StudyInterrupted(f"{exc}; kept in {path}", exc.study) from None
-    study.provenance.update(provenance)
-    save_study(study, ctx.paths.studies)
-    return study
-
-
-def fit_check(ctx: CliContext, env: Live, study: StudyResult, source: str) -> None:
-    """Do the models still fit the robot? One line, and WORKDIR/fit_status.json (never fails
-    the study: runs/fit_check.py)."""
-    check_study(env.inference, ctx.robot, study, ctx.paths.fit_status, source, one_line)
-
-
 def one_line(text: str) -> None:
     """A line on stderr as is: never wrapped at the terminal's width, no markup."""
     console.print(text, highlight=False, soft_wrap=True, markup=False)
+
+
+def run_named_study(ctx: CliContext, env: Live, name: str, *args, **kwargs) -> StudyResult:
+    """runs/studies.py's run, its lines on the terminal (an unknown name: a usage error)."""
+    known_study(name)
+    return _run_study(ctx, env, name, *args, log=console.print, **kwargs)
 
 
 def _config(gain: float, methods: str, robot_ilc: int, limit: int) -> ExperimentConfig:
@@ -279,7 +248,7 @@ def track(
             cfg,
             log=console.print,
         )
-        fit_check(ctx.obj, env, result, f"track {trajectory.name}")
+        fit_check(ctx.obj, env, result, f"track {trajectory.name}", one_line)
     result.provenance.update(provenance, trajectory=str(trajectory))
     print_json(study_table(result)) if json_output else print_study(result)
 
