@@ -1,10 +1,10 @@
 """Measure the fit check (services/inference/fit_check.py) on nominal and changed arms.
 
-    python docs/results/adaptation/measure_fit_check.py --models runs/full/models \
+    python -m analysis.fit_check --models runs/full/models \
         --dataset runs/full/data/train --studies runs/full/studies \
         --json docs/results/adaptation/fit_check.json --md docs/results/adaptation/fit_check.md
 
-Offline, like analysis/ablation.py (and meant to live beside it as analysis/fit_check.py):
+Offline, like analysis/ablation.py:
 the emulator's physics (`SeaArm`) in this process, the coordinator's study paths and control
 law, the paper-scale models. Per plant (nominal on several plant seeds, each changed arm of
 services/robot_emulator/variants.py), every lockstep study path is tracked with three
