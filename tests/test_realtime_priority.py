@@ -41,11 +41,20 @@ from pathlib import Path
 from shared.realtime import try_realtime_priority
 from shared.transport import ZenohSettings, open_session
 assert try_realtime_priority(10)
+import time
 session = open_session(ZenohSettings(connect=(sys.argv[1],)))
-for task in Path("/proc/self/task").iterdir():
-    name = (task / "comm").read_text().strip()
-    if name.startswith(("rx-", "tx-")):
-        print(name, os.sched_getscheduler(int(task.name)) == os.SCHED_FIFO)
+deadline = time.monotonic() + 5  # the link's rx/tx threads start just after the open returns
+while True:
+    found = {}
+    for task in Path("/proc/self/task").iterdir():
+        name = (task / "comm").read_text().strip()
+        if name.startswith(("rx-", "tx-")):
+            found[name] = os.sched_getscheduler(int(task.name)) == os.SCHED_FIFO
+    if found or time.monotonic() > deadline:
+        break
+    time.sleep(0.05)
+for name, fifo in found.items():
+    print(name, fifo)
 session.close()
 """
 

@@ -85,6 +85,7 @@ def network():
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # ~25-50 s; the standby rule is unit-tested in test_teleop_service
 def test_second_teleop_stands_by_and_takes_over_when_the_first_stops(network, tmp_path):
     endpoint, session = network
     first = teleop(endpoint, tmp_path / "first.log", "--instance", "first")
@@ -162,6 +163,7 @@ class Pty:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # ~35-70 s; keys -> twists are unit-tested in test_teleop_keyboard
 def test_keyboard_screen_in_a_pty_feeds_the_running_teleop(network, tmp_path):
     """With a teleop service running (as `flextrack up` starts one), the keyboard teleop
     becomes its input: the screen says so and shows keys, speed, deadman and the arm's

@@ -57,6 +57,7 @@ def test_fused_adam_takes_the_same_steps_as_the_default_adam(kind: str) -> None:
     assert moved > 1e-3  # the steps did change the parameters
 
 
+@pytest.mark.slow  # ~40-90 s of training iterations: a performance property
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mallopt")
 def test_retained_memory_stops_page_faults_of_training_iterations() -> None:
     def faults(retain: bool) -> float:
