@@ -109,7 +109,7 @@ def adapt_model(
     if kind.adapt is not None:
         out = _refit(nominal, meta, trajs, config, kind.adapt)
     else:
-        out = _fine_tune(nominal, dataset, config)
+        out = _fine_tune(nominal, dataset, trajs, config)
     out.seconds, out.cpu_seconds = time.monotonic() - t0, time.process_time() - c0
     out.meta = _provenance(out, meta, dataset, source)
     return out
@@ -145,23 +145,20 @@ def _refit(nominal, meta: CheckpointMeta, trajs: list, config: AdaptConfig, refi
     )  # fmt: skip
 
 
-def _fine_tune(nominal, dataset: Dataset, config: AdaptConfig) -> Adapted:
-    """Adam from the nominal weights on the fitting runs, the best held-out state kept."""
+def _fine_tune(nominal, dataset: Dataset, trajs: list, config: AdaptConfig) -> Adapted:
+    """Adam from the nominal weights on the fitting runs, the best held-out state kept (the
+    nominal weights when no step beat them: `kept_iteration` 0)."""
     tc = TrainConfig(
         iterations=config.iterations, lr=config.lr, test_fraction=config.holdout_fraction,
         seed=config.seed, eval_every=config.eval_every, eval_windows=4096, keep_best=True,
         final_train_windows=5000,
     )  # fmt: skip
     result = train(dataset, nominal.config, tc, progress=False, init=nominal)
-    history = result.history
-    best_it = min(history, key=lambda h: h[2])[0] if history else 0
-    _, held = _holdout(dataset.load_arrays(), config)
-    nominal_mse = _mse(nominal, held)
-    if not history or min(h[2] for h in history) >= nominal_mse:
-        best_it = 0  # no step beat the start: train kept the nominal weights
+    _, held = _holdout(trajs, config)
     return Adapted(
-        result.model, result.meta, "fine-tune", f"{best_it} of {config.iterations} steps at "
-        f"lr {config.lr:g}", result.meta.test_mse, nominal_mse, 0.0,
+        result.model, result.meta, "fine-tune", f"{result.kept_iteration} of "
+        f"{config.iterations} steps at lr {config.lr:g}", result.meta.test_mse,
+        _mse(nominal, held), 0.0,
     )  # fmt: skip
 
 

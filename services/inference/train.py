@@ -121,6 +121,8 @@ class TrainResult:
     history: list[tuple[int, float, float]] = field(default_factory=list)  # (it, train, test)
     seconds: float = 0.0  # wall time of the iterations (with the progress evaluations)
     cpu_seconds: float = 0.0  # CPU time of the same: the steadier figure on a loaded machine
+    # the iteration whose weights the model has (TrainConfig.keep_best: 0 = the start)
+    kept_iteration: int = 0
 
 
 class WindowSet:
@@ -237,7 +239,7 @@ def train(
     bar = _Progress(progress, config.iterations, model_config.kind)
     t0, c0 = time.monotonic(), time.process_time()
     try:
-        history = _optimise(model, train_set, test_set, config, gen, bar)
+        history, kept = _optimise(model, train_set, test_set, config, gen, bar)
     finally:
         bar.close()
     seconds, cpu_seconds = time.monotonic() - t0, time.process_time() - c0
@@ -261,7 +263,7 @@ def train(
         test_trajectories=tuple(test_ids),
         parameters=model.parameter_count(),
     )
-    return TrainResult(model, meta, history, seconds, cpu_seconds)
+    return TrainResult(model, meta, history, seconds, cpu_seconds, kept)
 
 
 def _sample(ws: WindowSet, n: int, gen: torch.Generator) -> torch.Tensor:
@@ -276,17 +278,18 @@ def _optimise(
     config: TrainConfig,
     gen: torch.Generator,
     bar: _Progress,
-) -> list[tuple[int, float, float]]:
-    """The Adam iterations; (iteration, train MSE, test MSE) every `eval_every`."""
+) -> tuple[list[tuple[int, float, float]], int]:
+    """The Adam iterations: (iteration, train MSE, test MSE) every `eval_every`, and the
+    iteration whose weights the model ends with."""
     eval_train = _sample(train_set, config.eval_windows, gen)
     eval_test = _sample(test_set, config.eval_windows, gen)
     opt = adam(model, config.lr)
     out_std = model.out_std
     history: list[tuple[int, float, float]] = []
     best = (  # the starting point counts: fine-tuning may only make the held-out fit worse
-        (evaluate(model, test_set, eval_test), copy.deepcopy(model.state_dict()))
+        (evaluate(model, test_set, eval_test), 0, copy.deepcopy(model.state_dict()))
         if config.keep_best
-        else (math.inf, {})
+        else (math.inf, config.iterations, {})
     )
     model.train()
     for it in range(1, config.iterations + 1):
@@ -300,11 +303,11 @@ def _optimise(
             train_mse = evaluate(model, train_set, eval_train)
             history.append((it, train_mse, evaluate(model, test_set, eval_test)))
             if config.keep_best and history[-1][2] < best[0]:
-                best = (history[-1][2], copy.deepcopy(model.state_dict()))
+                best = (history[-1][2], it, copy.deepcopy(model.state_dict()))
         bar.update(it, history[-1] if history else None)
     if config.keep_best:
-        model.load_state_dict(best[1])
-    return history
+        model.load_state_dict(best[2])
+    return history, best[1]
 
 
 PAPER_TEST_WINDOWS = 100 * 2500  # paper scale: 20 % of 500 trajectories x 2500 samples
