@@ -25,13 +25,13 @@ def test_summary_names_the_best_adapted_learned_method() -> None:
         ADAPTED: {"brnn": {"a": 80.0, "b": 70.0}, "linear": {"a": 90.0, "b": 90.0}},
         "scratch": {"brnn": {"a": 84.0, "b": 76.0}, "linear": {"a": 80.0, "b": 70.0}},
     }
-    out = summary(scores, runs=20, compute_s=61.23, reference="scratch")
+    out = summary(scores, runs=20, compute_s=61.23, reference="scratch", learned={"brnn"})
     assert out["model"] == "brnn"  # the linear filter is the baseline, not a learned model
     assert out["recovery_pct"] == pytest.approx(100 * 75 / 80)
     assert out["gap_closed_pct"] == pytest.approx(100 * 20 / 25)
     assert out["runs"] == 20 and out["compute_s"] == 61.2
     assert mean_over_paths(scores[ADAPTED]["linear"]) == 90.0
-    plain = summary(scores, runs=20, compute_s=1.0, reference=None)
+    plain = summary(scores, runs=20, compute_s=1.0, reference=None, learned={"brnn"})
     assert plain["recovery_pct"] is None and plain["mean"]["nominal"]["brnn"] == 55.0
 
 

@@ -32,6 +32,7 @@ from services.coordinator.runs.adaptation import (
     score_models,
     summary,
 )
+from services.coordinator.runs.training import model_kinds
 from services.coordinator.science.studies import services_for
 from shared.robot_description import load_arm
 
@@ -64,14 +65,21 @@ def adapt_cmd(
         k = max(1, runs // 6)  # the training set's proportions: 1/6 random, 1/6 segments
         counts = {"n_random": k, "n_sinusoid": runs - 2 * k, "n_segments": k}
         collect_set(c, data_root, counts, length, seed, bar=not json_output)
+    kinds = model_kinds()  # the inference service's registry: every kind, its study method
     try:
-        jobs = adapt_jobs(nominal, data_root, out_dir, ["inverse", "linear", "forward"], iterations)
+        jobs = adapt_jobs(nominal, data_root, out_dir, [k["name"] for k in kinds], iterations)
     except FileNotFoundError as e:
         raise typer.BadParameter(f"{e}: run `flextrack train` or `flextrack demo` first") from e
     results = [run_adapt_job(job, console if not json_output else None) for job in jobs]
     compute_s = sum(r["cpu_seconds"] for r in results)  # CPU: the compute, on a busy host too
-    scores = _score(ctx, nominal, out_dir, reference, check, (gain, samples)) if check else {}
-    result = summary(scores, results[0]["runs"], compute_s, "scratch" if reference else None)
+    sets = {"nominal": nominal, ADAPTED: out_dir} | (
+        {"scratch": reference.resolve()} if reference else {}
+    )
+    methods = {k["name"]: k["method"] for k in kinds if k["role"] == "inverse"}
+    scores = _score(ctx, sets, methods, check, gain, samples) if check else {}
+    learned = {k["method"] for k in kinds if k["learned"]}
+    result = summary(scores, results[0]["runs"], compute_s, "scratch" if reference else None,
+                     learned)  # fmt: skip
     provenance = {"nominal": str(nominal), "dataset": str(data_root), "models": results,
                   "wall_s": round(sum(r["seconds"] for r in results), 1)}  # fmt: skip
     saved = save_summary(out_dir, result, provenance)
@@ -81,18 +89,15 @@ def adapt_cmd(
     _print(result, set_name, saved)
 
 
-def _score(ctx, nominal: Path, out_dir: Path, reference: Path | None, check: str, law: tuple):
+def _score(ctx, sets: dict, methods: dict, check: str, gain: float, samples: int) -> dict:
     """Per model set, method and path: the reduction (runs.adaptation.score_models)."""
-    gain, samples = law
     paths = [p.strip() for p in check.split(",") if p.strip()]
-    sets = {"nominal": nominal, ADAPTED: out_dir}
-    if reference is not None:
-        sets["scratch"] = reference.resolve()
+    nominal = sets["nominal"]
     with live_with_models(ctx.obj, services_for([]), nominal) as (env, _):
         t0 = time.monotonic()
         scores = score_models(
-            env.robot, env.inference, sets, paths, lambda d: use_models(env, d), load_arm(),
-            gain, log=console.print, samples=samples,
+            env.robot, env.inference, sets, methods, paths, lambda d: use_models(env, d),
+            load_arm(), gain, log=console.print, samples=samples,
         )  # fmt: skip
         use_models(env, nominal)  # the service serves what it served before
     console.print(f"scored {len(sets)} model sets on {len(paths)} paths in "

@@ -21,19 +21,17 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from services.coordinator.orchestration.compose_file import REPO_ROOT
 from services.coordinator.runs.training import TrainingFailed, child_env
 from services.coordinator.science.adaptation import mean_over_paths, recovery
 from services.coordinator.science.experiments import ExperimentConfig, run_study
+from services.coordinator.science.metrics import mean_improvement
 from services.coordinator.science.studies import STUDIES
 from shared.dataset import atomic_write
 from shared.robot_description import ArmDescription
 
 ADAPTED = "adapted"  # <models>/adapted/<name>/: the adapted models, beside the nominal ones
 CHECK_PATHS = ("sinusoid", "random", "cartesian")  # the studies' paths: in no training set
-CHECK_METHODS = {"inverse": "brnn", "linear": "linear"}  # model kind -> its study method
 
 
 @dataclass(frozen=True)
@@ -95,6 +93,7 @@ def score_models(
     robot,
     inference,
     model_dirs: Mapping[str, Path],
+    kind_methods: Mapping[str, str],
     paths: list[str],
     reload: Callable[[Path], dict],
     arm: ArmDescription,
@@ -103,12 +102,14 @@ def score_models(
     samples: int = 2500,
 ) -> dict:
     """Per model set (name -> directory), method and path: the mean l2 reduction (%) of the
-    law with that feedforward. `reload(dir)` points the inference service at a directory and
-    returns the models it loaded (the CLI's `use_models`)."""
+    law with that feedforward. `kind_methods`: each inverse model kind's study method (the
+    inference service's kind registry, runs.training.model_kinds). `reload(dir)` points the
+    inference service at a directory and returns the models it loaded (the CLI's
+    `use_models`)."""
     out: dict = {}
     for name, directory in model_dirs.items():
         loaded = reload(directory)
-        methods = tuple(m for k, m in CHECK_METHODS.items() if k in loaded.get("models", {}))
+        methods = tuple(m for k, m in kind_methods.items() if k in loaded.get("models", {}))
         cfg = ExperimentConfig(gain=gain, methods=("baseline", *methods), noise_floor=False)
         out[name] = {m: {} for m in methods}
         for path in paths:
@@ -117,21 +118,24 @@ def score_models(
                 path, spec.title, spec.desired(arm, samples), robot, inference, arm, cfg,
                 cartesian=spec.cartesian, log=log,
             )  # fmt: skip
-            base = study.runs["baseline"].error.l2
+            base = study.runs["baseline"].error
             for m in methods:
-                err = study.runs[m].error.l2
-                out[name][m][path] = float(np.mean(100.0 * (base - err) / base))
+                out[name][m][path] = mean_improvement(base, study.runs[m].error)
     return out
 
 
-def summary(scores: dict, runs: int, compute_s: float, reference: str | None) -> dict:
+def summary(
+    scores: dict, runs: int, compute_s: float, reference: str | None, learned: set[str]
+) -> dict:
     """The one-run result: per model set and method the mean reduction, and (with a
-    reference set) the recovery of the best adapted learned method."""
+    reference set) the recovery of the best adapted method of `learned` (the methods of
+    learned kinds; else of any)."""
     means = {s: {m: mean_over_paths(p) for m, p in ms.items()} for s, ms in scores.items()}
     out = {"runs": runs, "compute_s": round(compute_s, 1), "reduction": scores, "mean": means}
-    learned = [m for m in means.get(ADAPTED, {}) if m != "linear"] or list(means.get(ADAPTED, {}))
-    if reference and learned:
-        best = max(learned, key=lambda m: means[ADAPTED][m])
+    adapted = list(means.get(ADAPTED, {}))
+    candidates = [m for m in adapted if m in learned] or adapted
+    if reference and candidates:
+        best = max(candidates, key=lambda m: means[ADAPTED][m])
         back = recovery(means["nominal"][best], means[ADAPTED][best], means[reference][best])
         out |= {"model": best, "recovery_pct": back.recovery_pct,
                 "gap_closed_pct": back.gap_closed_pct, "reference": reference}  # fmt: skip
