@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from services.coordinator.cli import experiments
+from services.coordinator.context import CliContext
 from services.coordinator.results.live_teleop import save_live
 from services.coordinator.runs import teleop as teleop_run
 from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
@@ -55,7 +56,7 @@ def test_ctrl_c_at_the_baseline_keeps_the_whole_drive(monkeypatch, tmp_path, int
     monkeypatch.setattr(teleop_run, "settle", lambda env, q0: None)
     monkeypatch.setattr(teleop_run, "run_compensated", lambda *a, **k: drive)
     monkeypatch.setattr(teleop_run, "run_baseline_replay", lambda *a, **k: replay)
-    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    cli = CliContext(workdir=tmp_path)
     env = _Env(interrupt_reset)
     out, runs, meta = teleop_run.record_live(cli, env, 30.0, True, True, 0.4)
     assert set(runs) == ({"brnn_realtime"} if interrupt_reset else {"brnn_realtime", "baseline"})
@@ -95,7 +96,6 @@ def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_pat
     from fakes.inference import write_checkpoint
 
     from services.coordinator.clients.live import live
-    from services.coordinator.context import CliContext
     from services.inference.models import ModelConfig, build_model
     from shared import keys
     from shared.codec import encode
@@ -108,7 +108,7 @@ def test_a_live_drive_ended_by_ctrl_c_before_the_baseline_is_saved_whole(tmp_pat
     write_checkpoint(models / "inverse.pt", identity, ARM.fingerprint())
     ctx = CliContext(settings=ZenohSettings(connect=(f"tcp/127.0.0.1:{free_port()}",)),
                      workdir=tmp_path)  # fmt: skip
-    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    cli = CliContext(workdir=tmp_path)
     printed = experiments.console.print
 
     def print_and_interrupt(*args, **kwargs) -> None:  # Ctrl-C when the replay is announced

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from services.coordinator.context import CliContext
 from services.coordinator.runs import teleop as teleop_run
 from services.coordinator.science.methods import REGISTRY, REPLAY, Method, RealtimePlay
 from services.coordinator.science.realtime import RealtimeRecord, RealtimeRun
@@ -57,10 +58,10 @@ def _env(models: dict) -> SimpleNamespace:
     return SimpleNamespace(robot=SimpleNamespace(reset=lambda q: None), inference=inference)
 
 
-def test_the_scripted_study_runs_every_realtime_method(toy_method, monkeypatch) -> None:
+def test_the_scripted_study_runs_every_realtime_method(toy_method, monkeypatch, tmp_path) -> None:
     monkeypatch.setattr(teleop_run, "_probed_compensated_run", lambda *a, **k: _run(120))
     lines: list[str] = []
-    ctx = SimpleNamespace(rt_priority=0)
+    ctx = CliContext(workdir=tmp_path)
     study = teleop_run.run_teleop_study(ctx, _env({"toy": {}}), 0.4, lines.append, slack=5)
     # baseline and its floor (q_f = q_d), the toy's replay (its model's q_f); no linear model
     assert toy_method == ["q_d", "q_d", "+1"]
@@ -71,7 +72,7 @@ def test_the_scripted_study_runs_every_realtime_method(toy_method, monkeypatch) 
 
 def test_the_live_session_replays_every_realtime_method(toy_method, monkeypatch, tmp_path) -> None:
     monkeypatch.setattr(teleop_run, "run_compensated", lambda *a, **k: _run(90))
-    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    cli = CliContext(workdir=tmp_path)
     env = _env({"toy": {}, "linear": {}})
     _, runs, _ = teleop_run.record_live(cli, env, 60.0, True, True, 0.4, log=lambda _: None)
     assert toy_method == ["q_d", "+1", "+1"]  # baseline, linear, toy: no floor live

@@ -12,6 +12,7 @@ import pytest
 from services.coordinator.cli.experiments import _config, run_named_study
 from services.coordinator.clients.live import Live
 from services.coordinator.clients.robot import RobotClient
+from services.coordinator.context import CliContext
 from services.coordinator.results.live_teleop import save_live
 from services.coordinator.results.study_store import load_study
 from services.coordinator.runs import teleop as teleop_run
@@ -46,7 +47,7 @@ def test_a_teleop_study_whose_inference_died_saves_the_compensated_run(
     monkeypatch.setattr(teleop_run, "run_baseline_replay", lambda *a, **k: replays.append("x"))
     lines: list[str] = []
     monkeypatch.setattr("services.coordinator.cli.experiments.console.print", lines.append)
-    ctx = SimpleNamespace(paths=SimpleNamespace(studies=tmp_path / "studies"), rt_priority=0)
+    ctx = CliContext(workdir=tmp_path)
     with Node(zenoh_router.settings, robot="partial", service="coordinator") as node:
         env = Live(node, None, RobotClient(node.session, "partial"), None)  # type: ignore[arg-type]
         with pytest.raises(StudyInterrupted) as err:  # nobody serves inference
@@ -125,7 +126,7 @@ def test_a_teleop_study_the_robot_faulted_in_keeps_the_compensated_run(
     monkeypatch.setattr(teleop_run, "_probed_compensated_run", lambda *a, **k: compensated)
     monkeypatch.setattr(teleop_run, "run_baseline_replay", replay)
     monkeypatch.setattr("services.coordinator.cli.experiments.console.print", lambda *a: None)
-    ctx = SimpleNamespace(paths=SimpleNamespace(studies=tmp_path / "studies"), rt_priority=0)
+    ctx = CliContext(workdir=tmp_path)
     with Node(zenoh_router.settings, robot="partial", service="coordinator") as node:
         robot = SimpleNamespace(robot="partial", reset=lambda q: None)
         env = Live(node, None, robot, None)  # type: ignore[arg-type]
@@ -163,7 +164,7 @@ def test_a_live_drive_the_robot_faulted_in_is_saved_with_one_line(tmp_path, monk
     inference = SimpleNamespace(info=lambda: SimpleNamespace(models={"linear": {}}),
                                 filter=lambda q, model: SimpleNamespace(feedforward=q))  # fmt: skip
     env = SimpleNamespace(robot=SimpleNamespace(reset=lambda q: None), inference=inference)
-    cli = SimpleNamespace(paths=SimpleNamespace(teleop=tmp_path / "teleop"), rt_priority=0)
+    cli = CliContext(workdir=tmp_path)
     out, runs, meta = teleop_run.record_live(
         cli, env, 60.0, True, True, 0.4, log=cli_exp.console.print
     )

@@ -263,13 +263,12 @@ def fit_check_drive(cli, env: Live, run: RealtimeRun, name: str, source: str, lo
     """Do the models still fit the robot, by this drive's commanded and measured joints (the
     rows where the law ran: a stop's hold is not the plant answering)? One line and
     WORKDIR/fit_status.json; never fails the drive (runs/fit_check.py)."""
-    robot, paths = getattr(cli, "robot", None), getattr(cli, "paths", None)
     rec = run.record.arrays()
     ran = ~rec["stopped"]
-    if robot is None or paths is None or ran.sum() < 2:  # no workdir to record it in
+    if ran.sum() < 2:
         return
     pair = (rec["command"][ran], rec["actual"][ran])
-    check_runs(env.inference, robot, {name: pair}, paths.fit_status, source, log)
+    check_runs(env.inference, cli.robot, {name: pair}, cli.paths.fit_status, source, log)
 
 
 @contextmanager
