@@ -171,7 +171,8 @@ def test_periodic_loop_is_scheduled_from_t0_and_skips_after_a_stall(caplog) -> N
     assert stats.ticks + stats.skipped <= 21
     t0 = seen[0][1]
     assert all(now >= t0 + k * 0.02 - 1e-3 for k, now in seen), "never early"
-    assert run_periodic(lambda k, now: k == 3, 0.001, lambda: False).ticks == 4
+    # `k >= 3`: a host hiccup that skips tick 3 then fails the count instead of hanging
+    assert run_periodic(lambda k, now: k >= 3, 0.001, lambda: False).ticks == 4
 
 
 def test_failing_input_device_is_a_lost_stream() -> None:
