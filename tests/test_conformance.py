@@ -24,6 +24,8 @@ from services.coordinator.context import CliContext
 from services.coordinator.tools.conformance import (
     ConformanceConfig,
     _check_info,
+    _FeedforwardPlan,
+    _law_violations,
     _numbering_point,
     check_arm,
     run_conformance,
@@ -33,7 +35,8 @@ from services.rr_bridge.bridge import Bridge, run_loop
 from services.rr_bridge.config import BridgeConfig
 from services.rr_bridge.service import robot_info, serve
 from shared.codec import encode
-from shared.messages import JointState
+from shared.feedforward_mode import FeedforwardPlayout
+from shared.messages import FeedforwardCommand, JointState
 from shared.robot_description import load_arm
 from shared.transport import Node, ZenohSettings, open_session, wait_for_service
 
@@ -86,6 +89,51 @@ def test_state_numbering_point_tells_lost_states_from_missed_ticks():
     assert not _numbering_point(shared_counter).passed
     backwards = states([(1, 1), (2, 2), (3, 1), (4, 2)])
     assert not _numbering_point(backwards).passed
+
+
+def _played_stream(plan, late_arrivals=(), missed_ticks=(), gain_error=0.0):
+    """States of a robot running the real FeedforwardPlayout on `plan`'s stream: the
+    commands of `late_arrivals` reach it after their tick, the loop misses `missed_ticks`
+    (the arm moves on the held setpoint, no state); gain_error breaks the robot's law."""
+    playout, J, delay = FeedforwardPlayout(joints=plan.q_d.shape[1]), plan.q_d.shape[1], plan.delay
+    q = applied = plan.q_d[0].copy()
+    states, pending = [], []
+    for tick in range(plan.n_ticks + delay + 2):
+        if tick < plan.n_ticks:
+            ff = None if tick in plan.late else plan.q_f[tick]
+            cmd = FeedforwardCommand(0, 0.0, tick, plan.q_d[tick], ff, plan.gain + gain_error, delay)
+            pending.append((tick + delay + 1 if tick in late_arrivals else tick, cmd))
+        for arrive, cmd in [p for p in pending if p[0] <= tick]:
+            pending.remove((arrive, cmd))
+            playout.submit(cmd)
+        if tick in missed_ticks:
+            q = 0.5 * q + 0.5 * applied
+            continue
+        out = playout.next_command(q, tick / 100.0)
+        applied = applied if out.target is None else out.target
+        states.append(JointState(seq=len(states), stamp=0.0, tick=tick, position=q.copy(),
+                                 velocity=np.zeros(J), applied=applied.copy(), flags=out.flags,
+                                 command_seq=out.index))  # fmt: skip
+        q = 0.5 * q + 0.5 * applied  # reads first, then the arm moves toward the setpoint
+    return states
+
+
+def test_feedforward_law_check_survives_stalls_and_catches_a_wrong_law():
+    """The feedforward point checks q_c(n) = q_f(n) - k (q - q_d(n - 1)) where it knows the
+    robot's q and q_d(n - 1): not across a tick the robot missed, nor after a command that
+    reached it too late (held). A wrong gain is caught even on such a stream."""
+    plan = _FeedforwardPlan.around(ARM.lower / 2 + ARM.upper / 2, 0.1)
+
+    def check(states):
+        played = [(i, s) for i, s in enumerate(states) if 0 <= s.command_seq < plan.n_ticks]
+        return (*_law_violations(states, played, plan), len(played))
+
+    wrong, checked, played = check(_played_stream(plan))
+    assert wrong == [] and checked == played - 1  # all but index 0 (no q_d(-1))
+    wrong, checked, played = check(_played_stream(plan, {21, 22}, missed_ticks={12, 40}))
+    assert wrong == [] and played // 2 <= checked < played - 4
+    wrong, _, _ = check(_played_stream(plan, {21, 22}, missed_ticks={12}, gain_error=0.05))
+    assert len(wrong) > plan.n_ticks // 2
 
 
 @pytest.fixture

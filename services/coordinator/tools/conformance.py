@@ -463,9 +463,10 @@ class _FeedforwardPlan:
         q_d = hold + np.outer(ramp, np.eye(len(hold))[0]) * move_rad / 2
         return _FeedforwardPlan(q_d=q_d, q_f=q_d + 0.2 * (q_d - hold))
 
-    def law(self, n: int, q: np.ndarray) -> np.ndarray:
-        """The q_c(n) the robot must apply at measured q (q_d(n) in place of a withheld q_f)."""
-        q_f = self.q_d[n] if n in self.late else self.q_f[n]
+    def law(self, n: int, q: np.ndarray, baseline: bool = False) -> np.ndarray:
+        """The q_c(n) the robot must apply at measured q (q_d(n) in place of a withheld q_f,
+        or of every q_f with `baseline`)."""
+        q_f = self.q_d[n] if baseline or n in self.late else self.q_f[n]
         return q_f - self.gain * (q - self.q_d[n - 1])
 
 
@@ -495,19 +496,32 @@ def _law_violations(
     states: list[JointState], played: list[tuple[int, JointState]], plan: _FeedforwardPlan
 ) -> tuple[list[int], int]:
     """Indices whose applied q_c breaks the law, and how many could be checked: those with
-    their predecessor's state right before them and no safety flag."""
+    their predecessor's state right before them (no state lost, no tick the robot missed:
+    which q it had is unknown then) and no safety flag. A tick flagged late that the stream
+    did not withhold arrived after its tick (a host stall): the robot must hold its setpoint
+    or play the baseline law; the tick after it is not checked (its q_d(n - 1) never
+    arrived)."""
     wrong, checked = [], 0
     for i, s in played:
         n = s.command_seq
         if n == 0 or i == 0 or s.flags & (FLAG_CLAMPED | FLAG_RATE_LIMITED):
             continue
-        if states[i - 1].command_seq != n - 1:
-            continue  # a tick or a state missing before n: which q the robot had is unknown
-        candidates = (s.position, states[i - 1].position)  # reads first / measures after
-        if not any(np.allclose(s.applied, plan.law(n, q), atol=1e-9) for q in candidates):
+        before = states[i - 1]
+        if before.command_seq != n - 1 or before.tick != s.tick - 1 or _arrived_late(before, plan):
+            continue
+        candidates = (s.position, before.position)  # reads first / measures after
+        expected = [plan.law(n, q) for q in candidates]
+        if _arrived_late(s, plan):
+            expected += [before.applied] + [plan.law(n, q, baseline=True) for q in candidates]
+        if not any(np.allclose(s.applied, q_c, atol=1e-9) for q_c in expected):
             wrong.append(n)
         checked += 1
     return wrong, checked
+
+
+def _arrived_late(state: JointState, plan: _FeedforwardPlan) -> bool:
+    """Flagged late on an index the stream sent with its q_f (it reached the robot late)."""
+    return bool(state.flags & FLAG_FEEDFORWARD_LATE) and state.command_seq not in plan.late
 
 
 def _feedforward_point(
@@ -541,7 +555,7 @@ def _feedforward_point(
     lag_ticks = float(np.median(lag)) if lag else float("nan")
     passed = (
         not wrong
-        and checked > 0
+        and checked >= len(played) // 2  # a robot flagging most ticks late is not checked
         and seen_late <= flagged
         and len(flagged - late) <= 0.2 * len(played)
         and abs(lag_ticks - delay) <= 2.0
