@@ -95,13 +95,14 @@ def _played_stream(plan, late_arrivals=(), missed_ticks=(), gain_error=0.0):
     """States of a robot running the real FeedforwardPlayout on `plan`'s stream: the
     commands of `late_arrivals` reach it after their tick, the loop misses `missed_ticks`
     (the arm moves on the held setpoint, no state); gain_error breaks the robot's law."""
-    playout, J, delay = FeedforwardPlayout(joints=plan.q_d.shape[1]), plan.q_d.shape[1], plan.delay
+    J, delay, gain = plan.q_d.shape[1], plan.delay, plan.gain + gain_error
+    playout = FeedforwardPlayout(joints=J)
     q = applied = plan.q_d[0].copy()
     states, pending = [], []
     for tick in range(plan.n_ticks + delay + 2):
         if tick < plan.n_ticks:
             ff = None if tick in plan.late else plan.q_f[tick]
-            cmd = FeedforwardCommand(0, 0.0, tick, plan.q_d[tick], ff, plan.gain + gain_error, delay)
+            cmd = FeedforwardCommand(0, 0.0, tick, plan.q_d[tick], ff, gain, delay)
             pending.append((tick + delay + 1 if tick in late_arrivals else tick, cmd))
         for arrive, cmd in [p for p in pending if p[0] <= tick]:
             pending.remove((arrive, cmd))
