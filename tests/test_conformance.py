@@ -89,6 +89,13 @@ def test_state_numbering_point_tells_lost_states_from_missed_ticks():
     assert not _numbering_point(shared_counter).passed
     backwards = states([(1, 1), (2, 2), (3, 1), (4, 2)])
     assert not _numbering_point(backwards).passed
+    straggler = states([(9, 13)] + [(k, k - 9) for k in range(10, 160)])  # sent before a reset
+    assert _numbering_point(straggler).passed
+    back_mid_stream = states(
+        [(k, k) for k in range(1, 100)] + [(k, k - 50) for k in range(100, 160)]
+    )
+    point = _numbering_point(back_mid_stream)
+    assert not point.passed and "seq 99 -> 100, tick 99 -> 50" in point.detail
 
 
 def _played_stream(plan, late_arrivals=(), missed_ticks=(), gain_error=0.0):

@@ -306,18 +306,32 @@ def _stream_points(
     return [rate_point, response_point, _numbering_point([st for _, st in states])]
 
 
+RESET_OVERLAP = 5  # states of before a reset that may arrive after its reply
+
+
 def _numbering_point(states: list[JointState]) -> CheckResult:
     """Published states count `seq` up by one and `tick` up with the robot's periods, so a
-    client can tell a lost state (seq gap) from a missed tick (tick gap): docs/protocol.md."""
+    client can tell a lost state (seq gap) from a missed tick (tick gap): docs/protocol.md.
+    The stream starts right after a reset, which restarts the tick: a state published just
+    before it may still arrive first (state and reply travel apart), so the window starts
+    after a tick step back within its first RESET_OVERLAP states."""
+    d_tick = np.diff([s.tick for s in states])
+    back = np.flatnonzero(d_tick[:RESET_OVERLAP] < 0)
+    states = states[back[-1] + 1 :] if back.size else states
     d_seq = np.diff([s.seq for s in states])
     d_tick = np.diff([s.tick for s in states])
-    increasing = bool(len(states) > 2 and np.all(d_seq >= 1) and np.all(d_tick >= d_seq))
+    bad = np.flatnonzero((d_seq < 1) | (d_tick < d_seq))
+    increasing = bool(len(states) > 2 and not bad.size)
     lost, missed, _ = state_losses([(0.0, s) for s in states])
+    where = ""
+    if bad.size:
+        a, b = states[bad[0]], states[bad[0] + 1]
+        where = f" (first at seq {a.seq} -> {b.seq}, tick {a.tick} -> {b.tick}; {bad.size} such)"
     return _ok(
         "state_numbering",
         increasing and lost <= 0.01 * len(states),
         f"seq {'counts up' if increasing else 'does NOT count up'} over {len(states)} states "
-        f"({lost} missing), tick gaps beyond them: {missed}",
+        f"({lost} missing), tick gaps beyond them: {missed}{where}",
         float(lost),
     )
 
