@@ -141,7 +141,7 @@ def test_feedforward_law_check_survives_stalls_and_catches_a_wrong_law():
     wrong, checked, played = check(_played_stream(plan, {21, 22}, missed_ticks={12, 40}))
     assert wrong == [] and played // 2 <= checked < played - 4
     wrong, _, _ = check(_played_stream(plan, {21, 22}, missed_ticks={12}, gain_error=0.05))
-    assert len(wrong) > plan.n_ticks // 2
+    assert len(wrong) > plan.n_ticks // 2 and all(off > 1e-7 for _, off, _ in wrong)
 
 
 @pytest.fixture

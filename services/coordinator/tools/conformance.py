@@ -508,8 +508,9 @@ def _stream_feedforward(
 
 def _law_violations(
     states: list[JointState], played: list[tuple[int, JointState]], plan: _FeedforwardPlan
-) -> tuple[list[int], int]:
-    """Indices whose applied q_c breaks the law, and how many could be checked: those with
+) -> tuple[list[tuple[int, float, int]], int]:
+    """(index, rad off the nearest lawful q_c, flags) of each index whose applied q_c breaks
+    the law, and how many indices could be checked: those with
     their predecessor's state right before them (no state lost, no tick the robot missed:
     which q it had is unknown then) and no safety flag. A tick flagged late that the stream
     did not withhold arrived after its tick (a host stall): the robot must hold its setpoint
@@ -527,10 +528,17 @@ def _law_violations(
         expected = [plan.law(n, q) for q in candidates]
         if _arrived_late(s, plan):
             expected += [before.applied] + [plan.law(n, q, baseline=True) for q in candidates]
-        if not any(np.allclose(s.applied, q_c, atol=1e-9) for q_c in expected):
-            wrong.append(n)
+        off = min(float(np.abs(s.applied - q_c).max()) for q_c in expected)
+        if off > 1e-9:
+            wrong.append((n, off, s.flags))
         checked += 1
     return wrong, checked
+
+
+def _wrong(wrong: list[tuple[int, float, int]]) -> str:
+    return ", ".join(
+        f"{n} ({off * 1e3:.3g} mrad off, flags {flags})" for n, off, flags in wrong[:4]
+    )
 
 
 def _arrived_late(state: JointState, plan: _FeedforwardPlan) -> bool:
@@ -578,7 +586,7 @@ def _feedforward_point(
         "feedforward",
         passed,
         f"{len(played)} of {n_ticks} indices played {lag_ticks:.1f} ticks after sending "
-        f"(delay {delay}); law {'exact' if not wrong else f'WRONG at {wrong[:5]}'} on "
+        f"(delay {delay}); law {'exact' if not wrong else 'WRONG at ' + _wrong(wrong)} on "
         f"{checked}; baseline flags on {sorted(flagged)[:6]} (withheld q_f: {sorted(late)})",
         lag_ticks,
     )
