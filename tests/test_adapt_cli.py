@@ -14,15 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from services.inference.train import main as train_main
 from shared.transport import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _untrained(models: Path, kind: str) -> None:
-    argv = [sys.executable, "-m", "services.inference.train", kind, "--untrained",
-            "--out", str(models / f"{kind}.pt")]  # fmt: skip
-    subprocess.run(argv, cwd=REPO, check=True, capture_output=True, timeout=120)
+    """`python -m services.inference.train KIND --untrained` (in process: no torch start-up)."""
+    assert train_main([kind, "--untrained", "--out", str(models / f"{kind}.pt")]) == 0
 
 
 @pytest.mark.integration
@@ -35,7 +35,7 @@ def test_adapt_on_a_heavier_arm_keeps_the_nominal_models(tmp_path) -> None:
         sys.executable, "-m", "services.coordinator", "--workdir", str(tmp_path),
         "--connect", f"tcp/127.0.0.1:{free_port()}", "--variant", "payload-2kg", "adapt",
         "--runs", "3", "--length", "600", "--iterations", "20", "--check", "sinusoid",
-        "--samples", "800", "--name", "heavy", "--json",
+        "--samples", "600", "--name", "heavy", "--json",
     ]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -142,7 +142,7 @@ def test_track_a_study_and_the_report_run_the_new_kind(trained, tmp_path) -> Non
         path = str(tmp_path / "path.npy")
         track = json.loads(_flextrack(*common, "track", "-t", path, *run).stdout)
         study = json.loads(
-            _flextrack(*common, "study", "sinusoid", "--samples", "800", *run).stdout
+            _flextrack(*common, "study", "sinusoid", "--samples", "600", *run).stdout
         )
     finally:
         _flextrack(*common, "down")

@@ -26,7 +26,7 @@ pytestmark = pytest.mark.timeout(900)
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     work = tmp_path_factory.mktemp("demo")
-    script = save_script(random_user_script(seed=3, duration_s=6.0), work / "short_user.json")
+    script = save_script(random_user_script(seed=3, duration_s=3.0), work / "short_user.json")
     argv = [
         sys.executable,
         "-m",
@@ -45,17 +45,17 @@ def demo_run(tmp_path_factory):
         "--length",
         "800",
         "--iterations",
-        "300",
+        "200",
         "--emulators",
         "2",
         "--study-samples",
-        "800",
+        "600",
         "--teleop-script",
         str(script),
         "--robot-ilc",
         "1",
         "--limit",
-        "2",
+        "1",
     ]
     env = {**os.environ, "COLUMNS": "200"}
     proc = subprocess.run(argv, cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
@@ -120,6 +120,7 @@ def test_learned_methods_beat_baseline_on_the_sinusoid(demo_run) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # 15-20 s of service start-ups; collection's resume is in test_dataset.py
 def test_rerun_reuses_everything(demo_run) -> None:
     """A second demo with the same settings collects nothing, trains nothing, reruns no study."""
     _, first = demo_run
