@@ -4,14 +4,23 @@
         --dataset runs/full/data/train --studies runs/full/studies \
         --json docs/results/adaptation/fit_check.json --md docs/results/adaptation/fit_check.md
 
-Offline, like analysis/ablation.py:
-the emulator's physics (`SeaArm`) in this process, the coordinator's study paths and control
-law, the paper-scale models. Per plant (nominal on several plant seeds, each changed arm of
-services/robot_emulator/variants.py), every lockstep study path is tracked with three
-feedforwards (baseline q_f = q_d, the linear filter, the BRNN), and each model's fit ratio
-on that one 25 s run is recorded with its verdict. `--studies` adds the nominal runs the
-paper-scale studies saved (every method, over Zenoh). Checkpoints without a per-joint promise
-get it from `--dataset` (their own test trajectories), in memory only.
+Offline, like analysis/ablation.py: the emulator's physics (`SeaArm`) in this process, the
+coordinator's study paths and control law, the paper-scale models. Two sets of runs, on
+different paths:
+
+- **calibration** (`--calibrate-seeds`, `--calibrate-set`): nominal plants only, paths of
+  the training generator (its family mix, set seeds no training or adaptation set uses),
+  each tracked with three feedforwards (baseline q_f = q_d, the linear filter, the BRNN).
+  The thresholds (`fit_check.THRESHOLDS`) are chosen from these alone: `MARGIN` x the
+  `QUANTILE` of each model's worst-joint ratio; the script prints what it derives.
+- **evaluation**: per plant (nominal on plant seeds 1-5, each changed arm of
+  services/robot_emulator/variants.py), the three lockstep study paths and the generator
+  paths of another set seed (`--eval-set`), the same three feedforwards; `--studies` adds the
+  nominal runs the paper-scale studies saved (every method, over Zenoh). Every run is judged
+  with the thresholds in the code.
+
+Checkpoints without a per-joint promise get it from `--dataset` (their own test
+trajectories), in memory only.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
 from services.inference.feedforward import brnn_filter
@@ -38,6 +48,7 @@ from shared.robot_description import load_arm
 KINDS = ("forward", "inverse", "linear")
 STUDY_NAMES = ("sinusoid", "random", "cartesian")
 ARM = load_arm()
+QUANTILE, MARGIN = 0.95, 1.1  # how THRESHOLDS are chosen from the calibration runs
 
 
 def load_models(directory: Path, dataset: Path | None) -> dict:
@@ -56,6 +67,9 @@ def judge(models: dict, command: np.ndarray, measured: np.ndarray) -> dict:
     fits = {k: check_fit(m, p, command, measured, name=k) for k, (m, p) in models.items()}
     return {
         "ratio": {k: round(f.ratio, 4) for k, f in fits.items()},
+        "joint": {k: ARM.joint_names[f.worst_joint] for k, f in fits.items()},
+        "mean_ratio": {k: round(f.mean_ratio, 4) for k, f in fits.items()},
+        "joint_ratios": {k: [round(float(x), 3) for x in f.joint_ratios] for k, f in fits.items()},
         "flagged": {k: not f.fits for k, f in fits.items()},
     }
 
@@ -64,11 +78,24 @@ def clamp(u: np.ndarray) -> np.ndarray:
     return np.clip(u, ARM.lower, ARM.upper)
 
 
-def plant_runs(models: dict, variant: str, seed: int, samples: int) -> list[dict]:
+def generator_paths(set_seed: int, n: int, samples: int) -> dict[str, np.ndarray]:
+    """`n` paths of the training generator in its family mix (4 sinusoid : 1 random :
+    1 segments, as the paper-scale set's 400 / 100 / 100), from set seed `set_seed`."""
+    n_random = n_segments = max(1, n // 6)
+    spec = tj.TrainingSetSpec(n_random=n_random, n_sinusoid=n - 2 * n_random,
+                              n_segments=n_segments, seed=set_seed,
+                              params=tj.GeneratorParams(n_samples=samples))  # fmt: skip
+    return {f"set{set_seed}/{i.id}": tj.generate(i, ARM, spec.params) for i in spec.items()}
+
+
+def study_paths(samples: int) -> dict[str, np.ndarray]:
+    return {s: STUDIES.get_or_fail(s).desired(ARM, samples) for s in STUDY_NAMES}
+
+
+def plant_runs(models: dict, variant: str, seed: int, paths: dict, role: str) -> list[dict]:
     rows = []
     with SeaArm(variant_config(variant, seed=seed), ARM) as sim:
-        for study in STUDY_NAMES:
-            q_d = STUDIES.get_or_fail(study).desired(ARM, samples)
+        for name, q_d in paths.items():
             feedforwards = {
                 "baseline": q_d,
                 "linear": brnn_filter(models["linear"][0], q_d),
@@ -79,9 +106,14 @@ def plant_runs(models: dict, variant: str, seed: int, samples: int) -> list[dict
                 step = lambda c: sim.tick(clamp(c))[0]  # noqa: E731
                 run = track(step, q_d, clamp(q_f), 0.4, initial=sim.true_state[0])
                 verdict = judge(models, run.command, run.actual)
-                where = {"variant": variant, "seed": seed, "study": study, "method": method}
+                where = {"role": role, "variant": variant, "seed": seed, "path": name,
+                         "kind": _kind(name), "method": method}  # fmt: skip
                 rows.append(where | verdict)
     return rows
+
+
+def _kind(path: str) -> str:
+    return "study" if path in STUDY_NAMES else "generator"
 
 
 def saved_runs(models: dict, directory: Path) -> list[dict]:
@@ -91,29 +123,50 @@ def saved_runs(models: dict, directory: Path) -> list[dict]:
         data = np.load(directory / f"{study}.npz")
         for method in sorted({k.split("/")[0] for k in data.files if "/" in k}):
             verdict = judge(models, data[f"{method}/command"], data[f"{method}/actual"])
-            rows.append({"variant": "nominal (paper-scale studies, Zenoh)", "seed": None,
-                         "study": study, "method": method, **verdict})  # fmt: skip
+            rows.append({"role": "evaluation", "variant": "nominal (paper-scale studies, Zenoh)",
+                         "seed": None, "path": study, "kind": "study", "method": method,
+                         **verdict})  # fmt: skip
     return rows
+
+
+def calibrated_thresholds(rows: list[dict]) -> dict:
+    """Per kind: the calibration runs' worst-joint ratio quantiles and MARGIN x QUANTILE."""
+    out = {}
+    for k in KINDS:
+        x = np.array([r["ratio"][k] for r in rows if r["role"] == "calibration"])
+        if x.size:
+            q = {f"q{int(100 * p)}": _round(np.quantile(x, p)) for p in (0.5, 0.9, 0.95, 0.98)}
+            out[k] = {"runs": int(x.size), **q, "max": _round(x.max()),
+                      "derived": _round(MARGIN * np.quantile(x, QUANTILE))}  # fmt: skip
+    return out
 
 
 def summary(rows: list[dict]) -> dict:
     out: dict = {}
-    for variant in dict.fromkeys(r["variant"] for r in rows):
-        mine = [r for r in rows if r["variant"] == variant]
+    for key in dict.fromkeys((r["role"], r["variant"]) for r in rows):
+        mine = [r for r in rows if (r["role"], r["variant"]) == key]
         entry = {
+            "role": key[0],
             "runs": len(mine),
             "seeds": sorted({r["seed"] for r in mine if r["seed"] is not None}),
         }
         for k in KINDS:
             x = np.array([r["ratio"][k] for r in mine])
             stats = (x.min(), np.median(x), x.max(), _pct([r["flagged"][k] for r in mine]))
-            names = ("min", "median", "max", "flagged_pct")
-            entry[k] = dict(zip(names, map(_round, stats), strict=True))
+            entry[k] = dict(zip(("min", "median", "max", "flagged_pct"), map(_round, stats),
+                                strict=True))  # fmt: skip
+            joints = [r["joint"][k] for r in mine]
+            entry[k]["worst_joint_mode"] = max(set(joints), key=joints.count)
         entry["any_model_flagged_pct"] = _pct([any(r["flagged"].values()) for r in mine])
-        by_study = {s: [any(r["flagged"].values()) for r in mine if r["study"] == s]
-                    for s in STUDY_NAMES}  # fmt: skip
-        entry["by_study_any_flagged_pct"] = {s: _pct(v) for s, v in by_study.items() if v}
-        out[variant] = entry
+        by_path = {}
+        for p in dict.fromkeys(r["path"] for r in mine):
+            by_path[p] = _pct([any(r["flagged"].values()) for r in mine if r["path"] == p])
+        entry["by_path_any_flagged_pct"] = by_path
+        for kind in ("study", "generator"):
+            flags = [any(r["flagged"].values()) for r in mine if r["kind"] == kind]
+            if flags:
+                entry[f"{kind}_paths_any_flagged_pct"] = _pct(flags)
+        out[f"{key[1]} [{key[0]}]"] = entry
     return out
 
 
@@ -127,27 +180,38 @@ def _pct(flags: list[bool]) -> float:
 
 def markdown(summ: dict) -> str:
     head = "| plant | runs | " + " | ".join(f"{k} min / median / max (flagged)" for k in KINDS)
-    lines = [head + " | any model flagged | by study (sinusoid, random, cartesian) |",
-             "|---|---|" + "---|" * (len(KINDS) + 2)]  # fmt: skip
-    for variant, e in summ.items():
+    lines = [head + " | any model flagged: study paths / generator paths |",
+             "|---|---|" + "---|" * (len(KINDS) + 1)]  # fmt: skip
+    for name, e in summ.items():
         cells = [
             f"{e[k]['min']:.2f} / {e[k]['median']:.2f} / {e[k]['max']:.2f} "
             f"({e[k]['flagged_pct']:.0f} %)"
             for k in KINDS
         ]
-        by = ", ".join(f"{v:.0f} %" for v in e["by_study_any_flagged_pct"].values())
-        any_flagged = f"{e['any_model_flagged_pct']:.0f} %"
-        lines.append(f"| {variant} | {e['runs']} | " + " | ".join([*cells, any_flagged, by]) + " |")
+        by = " / ".join(
+            f"{e[f'{kind}_paths_any_flagged_pct']:.0f} %"
+            if f"{kind}_paths_any_flagged_pct" in e else "-"
+            for kind in ("study", "generator")
+        )  # fmt: skip
+        lines.append(f"| {name} | {e['runs']} | " + " | ".join([*cells, by]) + " |")
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--models", type=Path, required=True, help="forward.pt, inverse.pt, linear.pt")
     p.add_argument("--dataset", type=Path, help="their training data (per-joint promise)")
     p.add_argument("--studies", type=Path, help="saved paper-scale studies (nominal, Zenoh)")
+    p.add_argument("--calibrate-seeds", type=int, nargs="*", default=[6, 7],
+                   help="nominal plant seeds of the calibration runs")  # fmt: skip
+    p.add_argument("--calibrate-set", type=int, default=20, help="first generator set seed "
+                   "of the calibration paths (one set per plant seed)")  # fmt: skip
+    p.add_argument("--calibrate-paths", type=int, default=30, help="paths per calibration seed")
+    p.add_argument("--eval-set", type=int, default=30, help="generator set seed of the "
+                   "evaluation's generator paths")  # fmt: skip
+    p.add_argument("--eval-paths", type=int, default=6)
     p.add_argument("--nominal-seeds", type=int, nargs="*", default=[1, 2, 3, 4, 5])
     p.add_argument(
         "--variants",
@@ -157,25 +221,46 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--json", type=Path)
     p.add_argument("--md", type=Path, help="write the summary table here")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     models = load_models(args.models, args.dataset)
     rows = saved_runs(models, args.studies) if args.studies else []
-    plants = [("nominal", s) for s in args.nominal_seeds]
+    evaluation = study_paths(args.samples) | generator_paths(
+        args.eval_set, args.eval_paths, args.samples
+    )
+    plants = [
+        (
+            "calibration",
+            "nominal",
+            s,
+            generator_paths(args.calibrate_set + i, args.calibrate_paths, args.samples),
+        )
+        for i, s in enumerate(args.calibrate_seeds)
+    ]
+    plants += [("evaluation", "nominal", s, evaluation) for s in args.nominal_seeds]
     for spec in args.variants:
         name, seeds = spec.split(":")
-        plants += [(name, int(s)) for s in seeds.split(",")]
+        plants += [("evaluation", name, int(s), evaluation) for s in seeds.split(",")]
     t0 = time.monotonic()
-    for variant, seed in plants:
-        rows += plant_runs(models, variant, seed, args.samples)
-        print(f"{variant} seed {seed}: {time.monotonic() - t0:.0f} s", flush=True)
+    for role, variant, seed, paths in plants:
+        rows += plant_runs(models, variant, seed, paths, role)
+        print(f"{role} {variant} seed {seed}: {time.monotonic() - t0:.0f} s", flush=True)
         result = {
+            "statistic": "worst-joint",
             "thresholds": THRESHOLDS,
+            "calibration": calibrated_thresholds(rows),
+            "rule": f"{MARGIN} x the q{int(100 * QUANTILE)} of the calibration runs",
             "samples": args.samples,
+            "seconds": round(time.monotonic() - t0, 1),
             "summary": summary(rows),
             "runs": rows,
         }
         if args.json:  # after every plant: a long run loses nothing when stopped
             args.json.write_text(json.dumps(result, indent=1))
+    print(json.dumps(calibrated_thresholds(rows), indent=1))
     table = markdown(summary(rows))
     print(table)
     if args.md:

@@ -349,8 +349,10 @@ class FitRequest:
 class FitReply:
     seq: int
     stamp: float
-    # model -> {ratio, threshold, fits, run_mse, promise_mse, samples, fingerprint}: ratio is
-    # the run's prediction MSE over the test set's, the mean over joints (fit_check.py)
+    # model -> {ratio, threshold, fits, statistic, worst_joint, joint, mean_ratio, run_mse,
+    # promise_mse, samples, fingerprint}: ratio is the run's prediction MSE over the test set's
+    # of the worst joint (statistic "worst-joint", fit_check.py; entries without `statistic`
+    # came from a service before it: their ratio is the mean over joints)
     fits: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)  # model -> why it was not checked
     seconds: float = 0.0

@@ -14,12 +14,15 @@ rises above what they promised.
 
 The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
 (the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
-have one figure for all joints, which is then used for every joint); the ratio is the mean of
-the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder. The
-thresholds (`THRESHOLDS`, per model kind) and the distributions they were chosen from are in
-docs/results/adaptation/fit_check.md: on the nominal arm the paper-scale studies' runs stay at
-or below 1.08 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
-the highest) and 0.87 (linear); a 2 kg payload and a worn gearbox put every run above them.
+have one figure for all joints, which is then used for every joint); the ratio is the
+*worst joint's* (`worst_joint_ratio`), so a change that moves one wrist is not averaged away
+by six joints that did not change. The thresholds (`THRESHOLDS`, per model kind) were chosen
+from nominal runs only, on paths the evaluation does not use (docs/results/adaptation/
+fit_check.md): 1.1 x the 95th percentile of 270 nominal tracked runs of 66 paths of the
+training generator (7 plant seeds, three feedforwards each). The model's error is strongly
+path-dependent (a fast generator path reaches 8x the test MSE on one joint of the nominal
+arm), so those thresholds are far above the paper-scale studies' nominal runs, and a change
+as small as a second unit within its manufacturing spread mostly stays below them.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -36,12 +39,14 @@ import torch
 from services.inference.kind_registry import get_kind
 from services.inference.models import CheckpointMeta, predict_trajectory
 
-# Ratio above which a model no longer fits, per kind. Measured (docs/results/adaptation/
-# fit_check.md), paper-scale models, 66 nominal runs of the three lockstep studies (21 over
-# Zenoh, 45 in process on 5 plant seeds): max 1.08 forward, 1.78 inverse, 0.87 linear; one
-# held-out training trajectory alone reaches 1.7-2.8, so no threshold goes much lower.
-THRESHOLDS = {"forward": 1.5, "inverse": 2.0, "linear": 1.5}
-DEFAULT_THRESHOLD = 2.0  # any other kind
+# Worst-joint ratio above which a model no longer fits, per kind. Chosen from nominal runs
+# only (docs/results/adaptation/fit_check.md, analysis/fit_check.py --calibrate): 1.1 x the
+# 95th percentile of the worst-joint ratio of 270 nominal tracked runs of 66 training-generator
+# paths (plant seeds 1-7; the study paths are not among them). About 4 % of such nominal runs
+# (fast paths near the generator's velocity cap) trip it; none of the study paths' nominal runs.
+THRESHOLDS = {"forward": 4.3, "inverse": 3.0, "linear": 4.4}
+DEFAULT_THRESHOLD = 4.0  # any other kind
+STATISTIC = "worst-joint"  # what FitResult.ratio is, in every FitReply entry
 MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
 
 
@@ -80,7 +85,7 @@ class FitResult:
     """One model on one run."""
 
     model: str  # its kind: "forward", "inverse", "linear", ...
-    ratio: float  # mean over joints of run MSE / test MSE
+    ratio: float  # the worst joint's run MSE / test MSE (`worst_joint_ratio`)
     threshold: float
     run_mse: tuple[float, ...]  # per joint, rad^2
     promise_mse: tuple[float, ...]  # per joint, rad^2
@@ -91,15 +96,37 @@ class FitResult:
         return self.ratio <= self.threshold
 
     @property
-    def worst_joint(self) -> int:
-        return int(np.argmax(np.asarray(self.run_mse) / np.asarray(self.promise_mse)))
+    def joint_ratios(self) -> np.ndarray:
+        """Per joint, run MSE / test MSE."""
+        return np.asarray(self.run_mse) / np.asarray(self.promise_mse)
 
-    def to_dict(self) -> dict:
+    @property
+    def worst_joint(self) -> int:
+        """Index of the joint whose ratio is the figure."""
+        return int(np.argmax(self.joint_ratios))
+
+    @property
+    def mean_ratio(self) -> float:
+        """The mean over joints (the statistic before the worst joint): for context only."""
+        return float(np.mean(self.joint_ratios))
+
+    def to_dict(self, joint_names: tuple[str, ...] = ()) -> dict:
+        """The FitReply entry; `joint` names the worst joint when `joint_names` are given."""
+        j = self.worst_joint
+        joint = joint_names[j] if j < len(joint_names) else str(j)
         return {
             "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
-            "fits": self.fits, "run_mse": list(self.run_mse),
+            "fits": self.fits, "statistic": STATISTIC, "worst_joint": j, "joint": joint,
+            "mean_ratio": self.mean_ratio, "run_mse": list(self.run_mse),
             "promise_mse": list(self.promise_mse), "samples": self.samples,
         }  # fmt: skip
+
+
+def worst_joint_ratio(run_mse: np.ndarray, promise: np.ndarray) -> tuple[float, int]:
+    """The statistic: (max over joints of run MSE_j / promise_j, that joint's index)."""
+    ratios = np.asarray(run_mse, float) / np.asarray(promise, float)
+    j = int(np.argmax(ratios))
+    return float(ratios[j]), j
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
@@ -143,8 +170,9 @@ def check_fit(
     mse = run_mse(model, command, measured)
     ref = promise.joints(len(mse))
     name = name or model.config.kind
+    ratio, _ = worst_joint_ratio(mse, ref)
     return FitResult(
-        name, float(np.mean(mse / ref)), threshold_for(name, threshold),
+        name, ratio, threshold_for(name, threshold),
         tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
     )  # fmt: skip
 
@@ -186,7 +214,7 @@ def check_models(
             skipped[name] = "no test-set figure in its checkpoint (untrained?)"
             continue
         fit = check_fit(m.model, promise, command, measured, threshold, name)
-        fits[name] = fit.to_dict() | {"fingerprint": m.fingerprint}
+        fits[name] = fit.to_dict(tuple(m.meta.joint_names)) | {"fingerprint": m.fingerprint}
     return fits, skipped
 
 

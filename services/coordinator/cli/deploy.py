@@ -175,11 +175,13 @@ def _fit_table(cli: CliContext) -> None:
     if not rows:
         return
     table = Table(title=f"model fit, latest tracked run ({cli.paths.fit_status})")
-    for col in ("robot", "model", "verdict", "error vs test set", "threshold", "run", "when"):
+    cols = ("robot", "model", "verdict", "error vs test set", "worst joint", "threshold", "run",
+            "when")  # fmt: skip
+    for col in cols:
         table.add_column(col)
-    for row in rows:
-        style = "green" if row[2] == "fits" else "red"
-        table.add_row(*row[:2], f"[{style}]{row[2]}[/]", *row[3:])
+    for robot, model, verdict, ratio, threshold, source, when, joint in rows:
+        style = "green" if verdict == "fits" else "red"
+        table.add_row(robot, model, f"[{style}]{verdict}[/]", ratio, joint, threshold, source, when)
     if any(row[2] != "fits" for row in rows):
         table.caption = "a model that no longer fits: `flextrack adapt` adapts it to this arm"
     console.print(table)

@@ -5,8 +5,9 @@
 
 Each run (the command q_c sent and the q measured) goes to the inference service's fit
 check (services/inference/fit_check.py), which compares every loaded model's prediction error
-on it with what the model achieved on its own test set. Per model, the verdict of a set of
-runs (a study's methods) is the median ratio over them. A model that no longer fits gets one
+on it with what the model achieved on its own test set, on the joint where it is worst. Per
+model, the verdict of a set of runs (a study's methods) is the median ratio over them, and
+the joint named is the worst joint of the run at that median. A model that no longer fits gets one
 line (with the figure and what to do); when all fit, one line says so. The latest verdict per
 robot per model is kept in WORKDIR/fit_status.json (atomic write) for `flextrack status`.
 
@@ -44,13 +45,15 @@ class Verdict:
     """One model's fit to one robot, from the runs of one tracked command."""
 
     model: str
-    ratio: float  # median over the runs of (prediction MSE on the run / on its test set)
+    ratio: float  # median over the runs of the worst joint's (prediction MSE on the run /
+    # on its test set)
     threshold: float  # above it the model no longer fits
     runs: int  # runs checked
     over: int  # of them over the threshold
     fingerprint: str  # which checkpoint was judged
     source: str  # what ran: "study sinusoid", "track my.csv", "teleop"
     when: str  # UTC, ISO 8601
+    joint: str = ""  # the worst joint of the median run ("" from a service before it)
 
     @property
     def fits(self) -> bool:
@@ -68,19 +71,28 @@ def combine(replies: list[Any], source: str) -> dict[str, Verdict]:
     for name, fits in sorted(per_model.items()):
         threshold = float(fits[-1]["threshold"])
         ratios = [float(f["ratio"]) for f in fits]
+        median = statistics.median(ratios)
+        at = min(fits, key=lambda f: abs(float(f["ratio"]) - median))  # the run at the median
         out[name] = Verdict(
-            name, statistics.median(ratios), threshold, len(ratios),
-            sum(r > threshold for r in ratios), str(fits[-1].get("fingerprint", "")), source, when,
+            name, median, threshold, len(ratios), sum(r > threshold for r in ratios),
+            str(fits[-1].get("fingerprint", "")), source, when, _joint(at),
         )  # fmt: skip
     return out
 
 
+def _joint(fit: Mapping) -> str:
+    """The worst joint's name of one FitReply entry, bounded; "" when it has none."""
+    joint = fit.get("joint", "")
+    return joint[:32] if isinstance(joint, str) and joint.isprintable() else ""
+
+
 def mismatch_line(robot: str, v: Verdict) -> str:
     """The one line of a model that no longer fits."""
+    where = f" on joint {v.joint}" if v.joint else ""
     return (
         f"model {v.model} no longer fits robot {robot}: prediction error {v.ratio:.1f}x its "
-        f"test set (threshold {v.threshold:g}; {v.source}, {v.over} of {v.runs} runs over) "
-        "— run `flextrack adapt`"
+        f"test set{where} (worst joint; threshold {v.threshold:g}; {v.source}, {v.over} of "
+        f"{v.runs} runs over) — run `flextrack adapt`"
     )
 
 
@@ -89,10 +101,13 @@ def summary_lines(robot: str, verdicts: Mapping[str, Verdict]) -> list[str]:
     bad = [mismatch_line(robot, v) for v in verdicts.values() if not v.fits]
     if bad or not verdicts:
         return bad
-    ratios = ", ".join(f"{v.model} {v.ratio:.2f}x" for v in verdicts.values())
-    threshold = max(v.threshold for v in verdicts.values())
-    return [f"fit check: the models fit robot {robot} ({ratios} their test-set error; "
-            f"threshold {threshold:g})"]  # fmt: skip
+    ratios = ", ".join(
+        f"{v.model} {v.ratio:.2f}x" + (f" ({v.joint})" if v.joint else "")
+        for v in verdicts.values()
+    )
+    limits = ", ".join(f"{v.threshold:g}" for v in verdicts.values())
+    return [f"fit check: the models fit robot {robot} ({ratios} their test-set error on the "
+            f"worst joint; thresholds {limits})"]  # fmt: skip
 
 
 def check_runs(
@@ -168,7 +183,7 @@ def record(path: Path, robot: str, verdicts: Mapping[str, Verdict]) -> None:
 
 
 def status_rows(path: Path) -> list[tuple[str, ...]]:
-    """(robot, model, verdict, ratio, threshold, source, when) per saved verdict."""
+    """(robot, model, verdict, ratio, threshold, source, when, joint) per saved verdict."""
     rows = []
     for robot, models in sorted(load_status(path).items()):
         for name, v in sorted(models.items()):
@@ -178,5 +193,6 @@ def status_rows(path: Path) -> list[tuple[str, ...]]:
                 continue
             verdict = "fits" if ratio <= threshold else "no longer fits"
             rows.append((robot, name, verdict, f"{ratio:.2f}x", f"{threshold:g}",
-                         str(v.get("source", "")), str(v.get("when", ""))))  # fmt: skip
+                         str(v.get("source", "")), str(v.get("when", "")),
+                         _joint(v)))  # fmt: skip
     return rows
