@@ -11,8 +11,9 @@ different paths:
 - **calibration** (`--calibrate-seeds`, `--calibrate-set`): nominal plants only, paths of
   the training generator (its family mix, set seeds no training or adaptation set uses),
   each tracked with three feedforwards (baseline q_f = q_d, the linear filter, the BRNN).
-  The thresholds (`fit_check.THRESHOLDS`) are chosen from these alone: `MARGIN` x the
-  `QUANTILE` of each model's worst-joint ratio; the script prints what it derives.
+  The constants of the statistic are chosen from these alone (`calibrated_constants`, printed
+  and saved): per kind, `fit_check.SPEED_SLOPE` the least-squares slope of log(worst-joint
+  ratio) on the run's speed, `fit_check.THRESHOLDS` `MARGIN` x the highest figure.
 - **evaluation**: per plant (nominal on plant seeds 1-5, each changed arm of
   services/robot_emulator/variants.py), the three lockstep study paths and the generator
   paths of another set seed (`--eval-set`), the same three feedforwards; `--studies` adds the
@@ -20,7 +21,8 @@ different paths:
   with the thresholds in the code.
 
 Checkpoints without a per-joint promise get it from `--dataset` (their own test
-trajectories), in memory only.
+trajectories), in memory only. `--rejudge FILE` recomputes the figures and verdicts of a saved
+measurement with the constants now in the code (after they were set from its calibration).
 """
 
 from __future__ import annotations
@@ -37,7 +39,17 @@ from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
 from services.inference.feedforward import brnn_filter
-from services.inference.fit_check import THRESHOLDS, Promise, check_fit, test_set_promise
+from services.inference.fit_check import (
+    DIFFICULTY_BOUNDS,
+    REFERENCE_SPEED,
+    SPEED_SLOPE,
+    THRESHOLDS,
+    Promise,
+    check_fit,
+    difficulty,
+    test_set_promise,
+    threshold_for,
+)
 from services.inference.kind_registry import get_kind
 from services.inference.models import load_checkpoint
 from services.robot_emulator.sea_arm import SeaArm
@@ -48,7 +60,7 @@ from shared.robot_description import load_arm
 KINDS = ("forward", "inverse", "linear")
 STUDY_NAMES = ("sinusoid", "random", "cartesian")
 ARM = load_arm()
-QUANTILE, MARGIN = 0.95, 1.1  # how THRESHOLDS are chosen from the calibration runs
+MARGIN = 1.1  # THRESHOLDS: this times the highest figure of the calibration runs
 
 
 def load_models(directory: Path, dataset: Path | None) -> dict:
@@ -67,6 +79,8 @@ def judge(models: dict, command: np.ndarray, measured: np.ndarray) -> dict:
     fits = {k: check_fit(m, p, command, measured, name=k) for k, (m, p) in models.items()}
     return {
         "ratio": {k: round(f.ratio, 4) for k, f in fits.items()},
+        "worst_ratio": {k: round(f.worst_ratio, 4) for k, f in fits.items()},
+        "speed": round(fits["forward"].speed, 5),
         "joint": {k: ARM.joint_names[f.worst_joint] for k, f in fits.items()},
         "mean_ratio": {k: round(f.mean_ratio, 4) for k, f in fits.items()},
         "joint_ratios": {k: [round(float(x), 3) for x in f.joint_ratios] for k, f in fits.items()},
@@ -129,16 +143,34 @@ def saved_runs(models: dict, directory: Path) -> list[dict]:
     return rows
 
 
-def calibrated_thresholds(rows: list[dict]) -> dict:
-    """Per kind: the calibration runs' worst-joint ratio quantiles and MARGIN x QUANTILE."""
+def calibrated_constants(rows: list[dict]) -> dict:
+    """Per kind, from the calibration runs only: the speed slope, the figures' spread under
+    it, and the threshold it gives (MARGIN x the highest figure)."""
     out = {}
     for k in KINDS:
-        x = np.array([r["ratio"][k] for r in rows if r["role"] == "calibration"])
-        if x.size:
-            q = {f"q{int(100 * p)}": _round(np.quantile(x, p)) for p in (0.5, 0.9, 0.95, 0.98)}
-            out[k] = {"runs": int(x.size), **q, "max": _round(x.max()),
-                      "derived": _round(MARGIN * np.quantile(x, QUANTILE))}  # fmt: skip
+        cal = [r for r in rows if r["role"] == "calibration"]
+        if len(cal) < 3:
+            continue
+        v = np.array([r["speed"] for r in cal])
+        y = np.log([r["worst_ratio"][k] for r in cal])
+        slope = float(np.polyfit(v, y, 1)[0])
+        d = np.clip(np.exp(slope * (v - REFERENCE_SPEED)), *DIFFICULTY_BOUNDS)
+        figure = np.exp(y) / d
+        out[k] = {"runs": len(cal), "speed_slope": _round(slope),
+                  "figure_q50": _round(np.median(figure)), "figure_q95":
+                  _round(np.quantile(figure, 0.95)), "figure_max": _round(figure.max()),
+                  "threshold": _round(MARGIN * figure.max()),
+                  "raw_worst_ratio_max": _round(np.exp(y).max())}  # fmt: skip
     return out
+
+
+def rejudge(rows: list[dict]) -> list[dict]:
+    """The saved runs' figures and verdicts under the constants now in the code."""
+    for r in rows:
+        for k in KINDS:
+            r["ratio"][k] = round(r["worst_ratio"][k] / difficulty(k, r["speed"]), 4)
+            r["flagged"][k] = r["ratio"][k] > threshold_for(k)
+    return rows
 
 
 def summary(rows: list[dict]) -> dict:
@@ -201,7 +233,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--models", type=Path, required=True, help="forward.pt, inverse.pt, linear.pt")
+    p.add_argument("--models", type=Path, help="forward.pt, inverse.pt, linear.pt")
+    p.add_argument("--rejudge", type=Path, help="a saved --json: recompute its verdicts")
     p.add_argument("--dataset", type=Path, help="their training data (per-joint promise)")
     p.add_argument("--studies", type=Path, help="saved paper-scale studies (nominal, Zenoh)")
     p.add_argument("--calibrate-seeds", type=int, nargs="*", default=[6, 7],
@@ -224,8 +257,37 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def result(rows: list[dict], samples: int, seconds: float) -> dict:
+    return {
+        "statistic": "worst-joint/speed",
+        "thresholds": THRESHOLDS,
+        "speed_slope": SPEED_SLOPE,
+        "reference_speed": REFERENCE_SPEED,
+        "calibration": calibrated_constants(rows),
+        "rule": f"threshold {MARGIN} x the highest figure of the calibration runs",
+        "samples": samples,
+        "seconds": round(seconds, 1),
+        "summary": summary(rows),
+        "runs": rows,
+    }
+
+
+def finish(rows: list[dict], args: argparse.Namespace, seconds: float) -> None:
+    if args.json:
+        args.json.write_text(json.dumps(result(rows, args.samples, seconds), indent=1))
+    print(json.dumps(calibrated_constants(rows), indent=1))
+    table = markdown(summary(rows))
+    print(table)
+    if args.md:
+        args.md.write_text(table + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.rejudge:
+        saved = json.loads(args.rejudge.read_text())
+        finish(rejudge(saved["runs"]), args, saved.get("seconds", 0.0))
+        return 0
     models = load_models(args.models, args.dataset)
     rows = saved_runs(models, args.studies) if args.studies else []
     evaluation = study_paths(args.samples) | generator_paths(
@@ -248,23 +310,9 @@ def main(argv: list[str] | None = None) -> int:
     for role, variant, seed, paths in plants:
         rows += plant_runs(models, variant, seed, paths, role)
         print(f"{role} {variant} seed {seed}: {time.monotonic() - t0:.0f} s", flush=True)
-        result = {
-            "statistic": "worst-joint",
-            "thresholds": THRESHOLDS,
-            "calibration": calibrated_thresholds(rows),
-            "rule": f"{MARGIN} x the q{int(100 * QUANTILE)} of the calibration runs",
-            "samples": args.samples,
-            "seconds": round(time.monotonic() - t0, 1),
-            "summary": summary(rows),
-            "runs": rows,
-        }
         if args.json:  # after every plant: a long run loses nothing when stopped
-            args.json.write_text(json.dumps(result, indent=1))
-    print(json.dumps(calibrated_thresholds(rows), indent=1))
-    table = markdown(summary(rows))
-    print(table)
-    if args.md:
-        args.md.write_text(table + "\n")
+            args.json.write_text(json.dumps(result(rows, args.samples, 0.0), indent=1))
+    finish(rows, args, time.monotonic() - t0)
     return 0
 
 

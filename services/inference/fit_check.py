@@ -12,17 +12,23 @@ predicted its own held-out test trajectories. A changed arm (a payload, another 
 gearbox) moves the output by an amount none of the models learned, so their prediction error
 rises above what they promised.
 
-The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
-(the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
-have one figure for all joints, which is then used for every joint); the ratio is the
-*worst joint's* (`worst_joint_ratio`), so a change that moves one wrist is not averaged away
-by six joints that did not change. The thresholds (`THRESHOLDS`, per model kind) were chosen
-from nominal runs only, on paths the evaluation does not use (docs/results/adaptation/
-fit_check.md): 1.1 x the 95th percentile of 270 nominal tracked runs of 66 paths of the
-training generator (7 plant seeds, three feedforwards each). The model's error is strongly
-path-dependent (a fast generator path reaches 8x the test MSE on one joint of the nominal
-arm), so those thresholds are far above the paper-scale studies' nominal runs, and a change
-as small as a second unit within its manufacturing spread mostly stays below them.
+The statistic, in three steps (`fit_figure`):
+1. per joint, the run's prediction MSE over the model's test MSE of that joint (the
+   per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
+   have one figure for all joints, used for every joint);
+2. the *worst joint's* ratio, so a change that moves one wrist is not averaged away by six
+   joints that did not change (the joint is reported with the figure);
+3. divided by the path's difficulty: the model's error grows with how fast the arm moves
+   (on the nominal arm a fast path of the training generator reaches 5-8x the test MSE on
+   its worst joint, the slow study paths 1-2x), so the figure is over what a nominal run of
+   that speed reaches: `difficulty = exp(SPEED_SLOPE[kind] * (speed - REFERENCE_SPEED))`,
+   speed the run's rms joint speed (rad/s, mean over joints), bounded to `DIFFICULTY_BOUNDS`.
+
+The slopes and thresholds (`SPEED_SLOPE`, `THRESHOLDS`, per model kind) were chosen from
+nominal runs only, on paths the evaluation does not use: tracked runs of the training
+generator's paths on the nominal arm (analysis/fit_check.py; the slope is the least-squares
+fit of log worst-joint ratio on speed, the threshold 1.1 x the highest figure of those runs).
+The distributions and what they detect are in docs/results/adaptation/fit_check.md.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -39,14 +45,19 @@ import torch
 from services.inference.kind_registry import get_kind
 from services.inference.models import CheckpointMeta, predict_trajectory
 
-# Worst-joint ratio above which a model no longer fits, per kind. Chosen from nominal runs
-# only (docs/results/adaptation/fit_check.md, analysis/fit_check.py --calibrate): 1.1 x the
-# 95th percentile of the worst-joint ratio of 270 nominal tracked runs of 66 training-generator
-# paths (plant seeds 1-7; the study paths are not among them). About 4 % of such nominal runs
-# (fast paths near the generator's velocity cap) trip it; none of the study paths' nominal runs.
+# Figure (worst-joint ratio over the path's difficulty) above which a model no longer fits,
+# per kind, and how fast the nominal error grows with the run's speed (per rad/s). Chosen
+# from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py): on
+# the calibration runs (nominal arm, training-generator paths the evaluation does not use),
+# SPEED_SLOPE is the least-squares slope of log(worst-joint ratio) on speed and the
+# threshold 1.1 x their highest figure.
 THRESHOLDS = {"forward": 4.3, "inverse": 3.0, "linear": 4.4}
+SPEED_SLOPE = {"forward": 1.5, "inverse": 0.7, "linear": 1.6}
+REFERENCE_SPEED = 0.25  # rad/s at which the difficulty is 1 (about the test set's speed)
+DIFFICULTY_BOUNDS = (0.25, 4.0)  # a still or a very fast run is judged within these
+SPEED_LAG = 10  # ticks the speed is measured over (0.1 s: sensor noise averages out)
 DEFAULT_THRESHOLD = 4.0  # any other kind
-STATISTIC = "worst-joint"  # what FitResult.ratio is, in every FitReply entry
+STATISTIC = "worst-joint/speed"  # what FitResult.ratio is, in every FitReply entry
 MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
 
 
@@ -85,11 +96,13 @@ class FitResult:
     """One model on one run."""
 
     model: str  # its kind: "forward", "inverse", "linear", ...
-    ratio: float  # the worst joint's run MSE / test MSE (`worst_joint_ratio`)
+    ratio: float  # the figure: worst joint's run MSE / test MSE over the difficulty
     threshold: float
     run_mse: tuple[float, ...]  # per joint, rad^2
     promise_mse: tuple[float, ...]  # per joint, rad^2
     samples: int  # samples the statistic was taken over
+    speed: float = 0.0  # rad/s, the run's rms joint speed (`run_speed`)
+    difficulty: float = 1.0  # what a nominal run of that speed reaches, x the reference
 
     @property
     def fits(self) -> bool:
@@ -106,6 +119,11 @@ class FitResult:
         return int(np.argmax(self.joint_ratios))
 
     @property
+    def worst_ratio(self) -> float:
+        """The worst joint's run MSE / test MSE, before the difficulty."""
+        return float(np.max(self.joint_ratios))
+
+    @property
     def mean_ratio(self) -> float:
         """The mean over joints (the statistic before the worst joint): for context only."""
         return float(np.mean(self.joint_ratios))
@@ -117,16 +135,40 @@ class FitResult:
         return {
             "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
             "fits": self.fits, "statistic": STATISTIC, "worst_joint": j, "joint": joint,
+            "worst_ratio": self.worst_ratio, "speed": self.speed, "difficulty": self.difficulty,
             "mean_ratio": self.mean_ratio, "run_mse": list(self.run_mse),
             "promise_mse": list(self.promise_mse), "samples": self.samples,
         }  # fmt: skip
 
 
 def worst_joint_ratio(run_mse: np.ndarray, promise: np.ndarray) -> tuple[float, int]:
-    """The statistic: (max over joints of run MSE_j / promise_j, that joint's index)."""
+    """(max over joints of run MSE_j / promise_j, that joint's index)."""
     ratios = np.asarray(run_mse, float) / np.asarray(promise, float)
     j = int(np.argmax(ratios))
     return float(ratios[j]), j
+
+
+def run_speed(measured: np.ndarray, rate_hz: float) -> float:
+    """The run's rms joint speed, rad/s: per joint over `SPEED_LAG`-tick differences of q,
+    then the mean over joints."""
+    q = np.asarray(measured, float)
+    lag = min(SPEED_LAG, len(q) - 1)
+    if lag < 1:
+        return 0.0
+    v = (q[lag:] - q[:-lag]) * (rate_hz / lag)
+    return float(np.sqrt((v**2).mean(axis=0)).mean())
+
+
+def difficulty(kind: str, speed: float) -> float:
+    """How much higher a nominal run of `speed` (rad/s) lifts a `kind` model's worst-joint
+    ratio than a run at `REFERENCE_SPEED`; 1 for a kind without a measured slope."""
+    d = math.exp(SPEED_SLOPE.get(kind, 0.0) * (float(speed) - REFERENCE_SPEED))
+    return float(np.clip(d, *DIFFICULTY_BOUNDS))
+
+
+def fit_figure(kind: str, run_mse: np.ndarray, promise: np.ndarray, speed: float) -> float:
+    """The statistic: the worst joint's run MSE / test MSE over the path's difficulty."""
+    return worst_joint_ratio(run_mse, promise)[0] / difficulty(kind, speed)
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
@@ -170,10 +212,12 @@ def check_fit(
     mse = run_mse(model, command, measured)
     ref = promise.joints(len(mse))
     name = name or model.config.kind
-    ratio, _ = worst_joint_ratio(mse, ref)
+    kind = model.config.kind
+    speed = run_speed(measured, model.config.rate_hz)
     return FitResult(
-        name, ratio, threshold_for(name, threshold),
+        name, fit_figure(kind, mse, ref, speed), threshold_for(name, threshold),
         tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
+        speed, difficulty(kind, speed),
     )  # fmt: skip
 
 
