@@ -15,15 +15,31 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from fakes.node import FakeNode
 
 from services.coordinator.runs.fit_check import check_runs, load_status, status_rows
 from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
-from services.inference.fit_check import Promise, check_fit, check_run, threshold_for
+from services.inference.fit_check import (
+    DIFFICULTY_BOUNDS,
+    REFERENCE_SPEED,
+    SPEED_SLOPE,
+    Promise,
+    check_fit,
+    check_run,
+    difficulty,
+    run_speed,
+    threshold_for,
+)
 from services.inference.linear import fit_linear
-from services.inference.models import _meta_from_dict, _meta_to_dict, save_checkpoint
+from services.inference.models import (
+    ModelConfig,
+    _meta_from_dict,
+    _meta_to_dict,
+    save_checkpoint,
+)
 from services.inference.registry import ModelRegistry
 from services.inference.service import InferenceConfig, InferenceService
 from services.robot_emulator.config import plant_config
@@ -108,6 +124,71 @@ def test_the_promise_is_per_joint_and_old_checkpoints_have_one_figure(registry) 
     assert not Promise(float("nan")).usable
 
 
+class _EchoForward(torch.nn.Module):
+    """A forward model whose prediction is the command itself (no parameters): on a run whose
+    measured q is the command plus a constant offset per joint its MSE is offset^2, exactly."""
+
+    config = ModelConfig("forward", 7, 2, hidden=1, layers=1, dropout=0.0, memory_s=())
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return window[:, -1, :]
+
+
+def _run(ratios: np.ndarray, promise: np.ndarray, amplitude: float = 0.3, hz: float = 0.2):
+    """(q_c, q) of 25 s: every joint a sine, q = q_c + offsets whose MSE is ratios x promise."""
+    t = np.arange(2500)[:, None] / 100.0
+    command = amplitude * np.sin(2 * np.pi * hz * t + np.arange(7))
+    return command, command + np.sqrt(np.asarray(ratios) * promise)
+
+
+PROMISE = np.array([1.0, 2.0, 3.0, 3.0, 2.0, 2.0, 1.0]) * 1e-4
+
+
+def test_the_figure_is_the_worst_joint_over_the_paths_difficulty() -> None:
+    promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
+    nominal = np.full(7, 0.8)  # every joint a little inside its promise
+    changed = nominal.copy()
+    changed[4] = 2.5 * threshold_for("forward")  # one wrist far worse, the rest as nominal
+    fits = {}
+    for name, ratios in (("nominal", nominal), ("changed", changed)):
+        fit = check_fit(model, promise, *_run(ratios, PROMISE))
+        np.testing.assert_allclose(fit.joint_ratios, ratios, rtol=1e-6)
+        assert fit.ratio == pytest.approx(ratios.max() / fit.difficulty, rel=1e-6)
+        assert fit.mean_ratio == pytest.approx(ratios.mean(), rel=1e-6)
+        fits[name] = fit
+    assert fits["nominal"].fits and not fits["changed"].fits
+    bad = fits["changed"]
+    assert bad.worst_joint == 4 and bad.mean_ratio < bad.threshold  # the mean: averaged away
+    entry = bad.to_dict(tuple(ARM.joint_names))
+    assert entry["joint"] == ARM.joint_names[4] and entry["worst_joint"] == 4
+    assert entry["statistic"] == "worst-joint/speed" and entry["fits"] is False
+
+
+def test_a_faster_path_is_allowed_more_error() -> None:
+    promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
+    ratios = np.full(7, 3.0)
+    slow = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.1, hz=0.1))
+    fast = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.6, hz=0.4))
+    assert slow.worst_ratio == pytest.approx(fast.worst_ratio, rel=1e-6)
+    assert slow.speed < REFERENCE_SPEED < fast.speed
+    assert slow.difficulty < 1.0 < fast.difficulty and slow.ratio > fast.ratio
+    expect = np.exp(SPEED_SLOPE["forward"] * (fast.speed - REFERENCE_SPEED))
+    assert fast.difficulty == pytest.approx(min(expect, DIFFICULTY_BOUNDS[1]))
+    assert difficulty("forward", 1e3) == DIFFICULTY_BOUNDS[1]  # bounded both ways
+    assert difficulty("forward", -1e3) == DIFFICULTY_BOUNDS[0]
+    assert difficulty("some-other-kind", 2.0) == 1.0  # no measured slope: no allowance
+
+
+def test_the_run_speed_is_the_rms_joint_speed() -> None:
+    t = np.arange(5000)[:, None] / 100.0
+    q = 0.5 * np.sin(2 * np.pi * 0.1 * t) * np.ones((1, 7))  # rms speed 0.5 w / sqrt(2)
+    rms = 0.5 * 2 * np.pi * 0.1 / np.sqrt(2)
+    assert run_speed(q, 100.0) == pytest.approx(rms, rel=0.01)
+    assert run_speed(np.zeros((300, 7)), 100.0) == 0.0
+    noisy = q + np.random.default_rng(0).normal(0, 5e-4, q.shape)  # the sensor's noise
+    assert run_speed(noisy, 100.0) == pytest.approx(rms, rel=0.03)
+
+
 def test_runs_it_cannot_judge_are_refused_in_one_line() -> None:
     good = np.zeros((300, 7))
     with pytest.raises(ValueError, match=r"\(N, 7\)"):
@@ -171,7 +252,7 @@ class _Inference:
     def fit(self, command: np.ndarray, measured: np.ndarray, models: tuple[str, ...]) -> FitReply:
         if isinstance(self.ratios, Exception):
             raise self.ratios
-        fits = {m: {"ratio": r, "threshold": 2.0, "fingerprint": "f" + m}
+        fits = {m: {"ratio": r, "threshold": 2.0, "fingerprint": "f" + m, "joint": "left_w0"}
                 for m, r in self.ratios.items() if m in models}  # fmt: skip
         return FitReply(1, 0.0, fits=fits)
 
@@ -183,15 +264,17 @@ def test_the_coordinator_prints_one_line_and_keeps_the_latest_verdict(tmp_path) 
                      "study sinusoid", lines.append)  # fmt: skip
     assert not got["inverse"].fits and got["linear"].fits and got["inverse"].runs == 2
     assert lines == [
-        "model inverse no longer fits robot baxter: prediction error 3.4x its test set "
-        "(threshold 2; study sinusoid, 2 of 2 runs over) — run `flextrack adapt`"
+        "model inverse no longer fits robot baxter: prediction error 3.4x its test set on "
+        "joint left_w0 (worst joint; threshold 2; study sinusoid, 2 of 2 runs over) — run "
+        "`flextrack adapt`"
     ]
     check_runs(_Inference({"linear": 0.5}), "baxter-2", runs, path, "track a.npy", lines.append)
-    assert lines[-1].startswith("fit check: the models fit robot baxter-2 (linear 0.50x")
+    assert lines[-1].startswith("fit check: the models fit robot baxter-2 (linear 0.50x (left_w0)")
     status = load_status(path)
     assert set(status) == {"baxter", "baxter-2"} and status["baxter"]["inverse"]["fits"] is False
     rows = status_rows(path)
     assert rows[0][:5] == ("baxter", "inverse", "no longer fits", "3.40x", "2")
+    assert rows[0][7] == "left_w0"  # the worst joint
     # a check that fails says so and leaves the run (and the saved verdicts) alone
     err = TimeoutError("no reply from flextrack/baxter/inference/fit")
     assert check_runs(_Inference(err), "baxter", runs, path, "track b.npy", lines.append) is None

@@ -62,9 +62,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--ilc-floor", type=float, default=IlcConfig.floor,
                    help="rad RMS: ILC stops below this model-predicted error")  # fmt: skip
     p.add_argument("--fit-threshold", type=float, default=d.fit_threshold,
-                   help="a model whose prediction error on a run is over this many times its "
-                   "test set's no longer fits the robot (fit check; default 0: each model "
-                   "kind's measured threshold, services/inference/fit_check.py)")  # fmt: skip
+                   help="a model whose fit figure on a run (its worst joint's prediction "
+                   "error over its test set's, over the path's difficulty) is over this no "
+                   "longer fits the robot (default 0: each model kind's measured threshold, "
+                   "services/inference/fit_check.py)")  # fmt: skip
     p.add_argument("--rt-priority", type=int, metavar="N",
                    help="SCHED_FIFO priority 1-99 for the stream thread")  # fmt: skip
     add_zenoh_arguments(p)

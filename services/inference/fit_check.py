@@ -162,8 +162,9 @@ def run_speed(measured: np.ndarray, rate_hz: float) -> float:
 def difficulty(kind: str, speed: float) -> float:
     """How much higher a nominal run of `speed` (rad/s) lifts a `kind` model's worst-joint
     ratio than a run at `REFERENCE_SPEED`; 1 for a kind without a measured slope."""
-    d = math.exp(SPEED_SLOPE.get(kind, 0.0) * (float(speed) - REFERENCE_SPEED))
-    return float(np.clip(d, *DIFFICULTY_BOUNDS))
+    lo, hi = (math.log(b) for b in DIFFICULTY_BOUNDS)
+    exponent = SPEED_SLOPE.get(kind, 0.0) * (float(speed) - REFERENCE_SPEED)
+    return math.exp(min(max(exponent, lo), hi))
 
 
 def fit_figure(kind: str, run_mse: np.ndarray, promise: np.ndarray, speed: float) -> float:
