@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -254,11 +255,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--samples", type=int, default=2500)
     p.add_argument("--json", type=Path)
     p.add_argument("--md", type=Path, help="write the summary table here")
+    p.add_argument("--note", default="", help="saved with the result (e.g. the speed index)")
     return p.parse_args(argv)
 
 
-def result(rows: list[dict], samples: int, seconds: float) -> dict:
+def result(rows: list[dict], samples: int, seconds: float, measured: dict) -> dict:
     return {
+        "measured": measured,
         "statistic": "worst-joint/speed",
         "thresholds": THRESHOLDS,
         "speed_slope": SPEED_SLOPE,
@@ -272,9 +275,22 @@ def result(rows: list[dict], samples: int, seconds: float) -> dict:
     }
 
 
-def finish(rows: list[dict], args: argparse.Namespace, seconds: float) -> None:
+def dump(res: dict) -> str:
+    """The result as JSON: indented, but one line per run (hundreds of runs)."""
+    head = json.dumps({k: v for k, v in res.items() if k != "runs"}, indent=1)
+    runs = ",\n".join("  " + json.dumps(r, separators=(",", ":")) for r in res["runs"])
+    return head[:-2] + ',\n "runs": [\n' + runs + "\n ]\n}\n"
+
+
+def host_state() -> dict:
+    """When, and how loaded the host was (1-minute load average)."""
+    return {"utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "load_1min": round(os.getloadavg()[0], 2)}  # fmt: skip
+
+
+def finish(rows: list[dict], args: argparse.Namespace, seconds: float, measured: dict) -> None:
     if args.json:
-        args.json.write_text(json.dumps(result(rows, args.samples, seconds), indent=1))
+        args.json.write_text(dump(result(rows, args.samples, seconds, measured)))
     print(json.dumps(calibrated_constants(rows), indent=1))
     table = markdown(summary(rows))
     print(table)
@@ -286,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.rejudge:
         saved = json.loads(args.rejudge.read_text())
-        finish(rejudge(saved["runs"]), args, saved.get("seconds", 0.0))
+        measured = saved.get("measured") or {"note": args.note}
+        finish(rejudge(saved["runs"]), args, saved.get("seconds", 0.0), measured)
         return 0
     models = load_models(args.models, args.dataset)
     rows = saved_runs(models, args.studies) if args.studies else []
@@ -306,13 +323,13 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.variants:
         name, seeds = spec.split(":")
         plants += [("evaluation", name, int(s), evaluation) for s in seeds.split(",")]
-    t0 = time.monotonic()
+    t0, measured = time.monotonic(), {"start": host_state(), "note": args.note}
     for role, variant, seed, paths in plants:
         rows += plant_runs(models, variant, seed, paths, role)
         print(f"{role} {variant} seed {seed}: {time.monotonic() - t0:.0f} s", flush=True)
         if args.json:  # after every plant: a long run loses nothing when stopped
-            args.json.write_text(json.dumps(result(rows, args.samples, 0.0), indent=1))
-    finish(rows, args, time.monotonic() - t0)
+            args.json.write_text(dump(result(rows, args.samples, 0.0, measured)))
+    finish(rows, args, time.monotonic() - t0, measured | {"end": host_state()})
     return 0
 
 

@@ -19,10 +19,11 @@ The statistic, in three steps (`fit_figure`):
 2. the *worst joint's* ratio, so a change that moves one wrist is not averaged away by six
    joints that did not change (the joint is reported with the figure);
 3. divided by the path's difficulty: the model's error grows with how fast the arm moves
-   (on the nominal arm a fast path of the training generator reaches 5-8x the test MSE on
-   its worst joint, the slow study paths 1-2x), so the figure is over what a nominal run of
-   that speed reaches: `difficulty = exp(SPEED_SLOPE[kind] * (speed - REFERENCE_SPEED))`,
-   speed the run's rms joint speed (rad/s, mean over joints), bounded to `DIFFICULTY_BOUNDS`.
+   (on the nominal arm the forward model's worst joint reaches 3.9x its test MSE on a fast
+   path of the training generator, at most 1.6x on the slower study paths), so the figure
+   is over what a nominal run of that speed reaches:
+   `difficulty = exp(SPEED_SLOPE[kind] * (speed - REFERENCE_SPEED))`, speed the run's rms
+   joint speed (rad/s, mean over joints), bounded to `DIFFICULTY_BOUNDS`.
 
 The slopes and thresholds (`SPEED_SLOPE`, `THRESHOLDS`, per model kind) were chosen from
 nominal runs only, on paths the evaluation does not use: tracked runs of the training
@@ -50,10 +51,14 @@ from services.inference.models import CheckpointMeta, predict_trajectory
 # from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py): on
 # the calibration runs (nominal arm, training-generator paths the evaluation does not use),
 # SPEED_SLOPE is the least-squares slope of log(worst-joint ratio) on speed and the
-# threshold 1.1 x their highest figure.
-THRESHOLDS = {"forward": 4.3, "inverse": 3.0, "linear": 4.4}
-SPEED_SLOPE = {"forward": 1.5, "inverse": 0.7, "linear": 1.6}
-REFERENCE_SPEED = 0.25  # rad/s at which the difficulty is 1 (about the test set's speed)
+# threshold 1.1 x their highest figure (rounded up to 0.1). Measured 2026-12-20: 180 runs of
+# 60 paths on plant seeds 6 and 7 (highest figures 3.27 / 3.97 / 3.60); on the evaluation's
+# nominal runs (study paths and other generator paths, seeds 1-5, and the 21 saved
+# paper-scale study runs) the highest is 3.73 (the BRNN on the Cartesian square).
+THRESHOLDS = {"forward": 3.6, "inverse": 4.4, "linear": 4.0}
+SPEED_SLOPE = {"forward": 1.08, "inverse": 0.22, "linear": 1.49}
+REFERENCE_SPEED = 0.25  # rad/s at which the difficulty is 1 (the study paths run at
+# 0.23-0.38 rad/s, the training generator's paths at 0.12-0.56, median 0.42)
 DIFFICULTY_BOUNDS = (0.25, 4.0)  # a still or a very fast run is judged within these
 SPEED_LAG = 10  # ticks the speed is measured over (0.1 s: sensor noise averages out)
 DEFAULT_THRESHOLD = 4.0  # any other kind
