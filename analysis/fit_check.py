@@ -12,8 +12,9 @@ different paths:
   the training generator (its family mix, set seeds no training or adaptation set uses),
   each tracked with three feedforwards (baseline q_f = q_d, the linear filter, the BRNN).
   The constants of the statistic are chosen from these alone (`calibrated_constants`, printed
-  and saved): per kind, `fit_check.SPEED_SLOPE` the least-squares slope of log(worst-joint
-  ratio) on the run's speed, `fit_check.THRESHOLDS` `MARGIN` x the highest figure.
+  and saved, then copied into `fit_check.CALIBRATION`): per kind and joint, the least-squares
+  slope of log(ratio_j) on the run's speed and the highest ratio_j under it (one for all
+  joints where `CALIBRATION` has one).
 - **evaluation**: per plant (nominal on plant seeds 1-5, each changed arm of
   services/robot_emulator/variants.py), the three lockstep study paths and the generator
   paths of another set seed (`--eval-set`), the same three feedforwards; `--studies` adds the
@@ -41,13 +42,15 @@ from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
 from services.inference.feedforward import brnn_filter
 from services.inference.fit_check import (
+    CALIBRATION,
     DIFFICULTY_BOUNDS,
+    MARGIN,
     REFERENCE_SPEED,
-    SPEED_SLOPE,
     THRESHOLDS,
     Promise,
+    allowance,
     check_fit,
-    difficulty,
+    fit_figure,
     test_set_promise,
     threshold_for,
 )
@@ -61,7 +64,6 @@ from shared.robot_description import load_arm
 KINDS = ("forward", "inverse", "linear")
 STUDY_NAMES = ("sinusoid", "random", "cartesian")
 ARM = load_arm()
-MARGIN = 1.1  # THRESHOLDS: this times the highest figure of the calibration runs
 
 
 def load_models(directory: Path, dataset: Path | None) -> dict:
@@ -145,22 +147,22 @@ def saved_runs(models: dict, directory: Path) -> list[dict]:
 
 
 def calibrated_constants(rows: list[dict]) -> dict:
-    """Per kind, from the calibration runs only: the speed slope, the figures' spread under
-    it, and the threshold it gives (MARGIN x the highest figure)."""
+    """Per kind, from the calibration runs only: per joint (or, where `CALIBRATION` has one
+    value, for all joints) the slope of log ratio on speed and the highest ratio under it."""
+    cal = [r for r in rows if r["role"] == "calibration"]
+    if len(cal) < 3:
+        return {}
+    v = np.array([r["speed"] for r in cal])
+    lo, hi = np.log(DIFFICULTY_BOUNDS)
     out = {}
     for k in KINDS:
-        cal = [r for r in rows if r["role"] == "calibration"]
-        if len(cal) < 3:
-            continue
-        v = np.array([r["speed"] for r in cal])
-        y = np.log([r["worst_ratio"][k] for r in cal])
-        slope = float(np.polyfit(v, y, 1)[0])
-        d = np.clip(np.exp(slope * (v - REFERENCE_SPEED)), *DIFFICULTY_BOUNDS)
-        figure = np.exp(y) / d
-        out[k] = {"runs": len(cal), "speed_slope": _round(slope),
-                  "figure_q50": _round(np.median(figure)), "figure_q95":
-                  _round(np.quantile(figure, 0.95)), "figure_max": _round(figure.max()),
-                  "threshold": _round(MARGIN * figure.max()),
+        y = np.log([r["joint_ratios"][k] for r in cal])  # (runs, joints)
+        if len(CALIBRATION[k].spread) == 1:
+            y = y.max(axis=1, keepdims=True)
+        slope = np.array([np.polyfit(v, y[:, j], 1)[0] for j in range(y.shape[1])])
+        spread = np.exp((y - np.clip(np.outer(v - REFERENCE_SPEED, slope), lo, hi)).max(0))
+        out[k] = {"runs": len(cal), "slope": [round(float(x), 2) for x in slope],
+                  "spread": [float(np.ceil(100 * x) / 100) for x in spread],
                   "raw_worst_ratio_max": _round(np.exp(y).max())}  # fmt: skip
     return out
 
@@ -169,7 +171,10 @@ def rejudge(rows: list[dict]) -> list[dict]:
     """The saved runs' figures and verdicts under the constants now in the code."""
     for r in rows:
         for k in KINDS:
-            r["ratio"][k] = round(r["worst_ratio"][k] / difficulty(k, r["speed"]), 4)
+            ratios = np.asarray(r["joint_ratios"][k])
+            j = int(np.argmax(ratios / allowance(k, r["speed"], len(ratios))))
+            r["ratio"][k] = round(fit_figure(k, ratios, r["speed"]), 4)
+            r["worst_ratio"][k], r["joint"][k] = float(ratios[j]), ARM.joint_names[j]
             r["flagged"][k] = r["ratio"][k] > threshold_for(k)
     return rows
 
@@ -262,12 +267,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def result(rows: list[dict], samples: int, seconds: float, measured: dict) -> dict:
     return {
         "measured": measured,
-        "statistic": "worst-joint/speed",
+        "statistic": "worst-joint/allowance",
         "thresholds": THRESHOLDS,
-        "speed_slope": SPEED_SLOPE,
+        "calibration_in_code": {
+            k: {"slope": c.slope, "spread": c.spread} for k, c in CALIBRATION.items()
+        },
         "reference_speed": REFERENCE_SPEED,
         "calibration": calibrated_constants(rows),
-        "rule": f"threshold {MARGIN} x the highest figure of the calibration runs",
+        "rule": f"figure 1 = the highest calibration run; no longer fits above {MARGIN}",
         "samples": samples,
         "seconds": round(seconds, 1),
         "summary": summary(rows),

@@ -23,13 +23,14 @@ from services.coordinator.science import trajectories as tj
 from services.coordinator.science.control import track
 from services.coordinator.science.studies import STUDIES
 from services.inference.fit_check import (
+    CALIBRATION,
     DIFFICULTY_BOUNDS,
     REFERENCE_SPEED,
-    SPEED_SLOPE,
+    Calibration,
     Promise,
+    allowance,
     check_fit,
     check_run,
-    difficulty,
     run_speed,
     threshold_for,
 )
@@ -144,39 +145,48 @@ def _run(ratios: np.ndarray, promise: np.ndarray, amplitude: float = 0.3, hz: fl
 PROMISE = np.array([1.0, 2.0, 3.0, 3.0, 2.0, 2.0, 1.0]) * 1e-4
 
 
-def test_the_figure_is_the_worst_joint_over_the_paths_difficulty() -> None:
+def test_the_figure_is_the_worst_joint_over_its_allowance() -> None:
     promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
-    nominal = np.full(7, 0.8)  # every joint a little inside its promise
+    command, _ = _run(np.ones(7), PROMISE)
+    allowed = allowance("forward", run_speed(command, 100.0), 7)
+    nominal = 0.8 * allowed  # every joint inside what nominal runs of this speed reach
     changed = nominal.copy()
-    changed[4] = 2.5 * threshold_for("forward")  # one wrist far worse, the rest as nominal
+    changed[4] = 2.0 * allowed[4]  # one wrist twice over, the rest as nominal
     fits = {}
     for name, ratios in (("nominal", nominal), ("changed", changed)):
         fit = check_fit(model, promise, *_run(ratios, PROMISE))
         np.testing.assert_allclose(fit.joint_ratios, ratios, rtol=1e-6)
-        assert fit.ratio == pytest.approx(ratios.max() / fit.difficulty, rel=1e-6)
-        assert fit.mean_ratio == pytest.approx(ratios.mean(), rel=1e-6)
+        np.testing.assert_allclose(fit.allowance, allowed, rtol=1e-6)
+        assert fit.ratio == pytest.approx(np.max(ratios / allowed), rel=1e-6)
         fits[name] = fit
-    assert fits["nominal"].fits and not fits["changed"].fits
+    assert fits["nominal"].fits and fits["nominal"].ratio == pytest.approx(0.8)
     bad = fits["changed"]
-    assert bad.worst_joint == 4 and bad.mean_ratio < bad.threshold  # the mean: averaged away
+    assert not bad.fits and bad.ratio == pytest.approx(2.0) and bad.worst_joint == 4
+    assert np.mean(bad.joint_ratios / allowed) < bad.threshold  # the mean: averaged away
+    assert bad.worst_ratio == pytest.approx(changed[4])
     entry = bad.to_dict(tuple(ARM.joint_names))
     assert entry["joint"] == ARM.joint_names[4] and entry["worst_joint"] == 4
-    assert entry["statistic"] == "worst-joint/speed" and entry["fits"] is False
+    assert entry["statistic"] == "worst-joint/allowance" and entry["fits"] is False
 
 
-def test_a_faster_path_is_allowed_more_error() -> None:
+def test_a_faster_path_is_allowed_more_error_and_the_allowance_is_bounded() -> None:
+    cal = Calibration((2.0, 0.0), (1.5, 3.0))  # two joints: one speed-dependent, one not
+    at_ref = cal.allowance(REFERENCE_SPEED, 2)
+    np.testing.assert_allclose(at_ref, [1.5, 3.0])
+    fast, slow = cal.allowance(REFERENCE_SPEED + 0.3, 2), cal.allowance(0.0, 2)
+    assert fast[0] == pytest.approx(1.5 * np.exp(0.6)) and fast[1] == 3.0
+    assert slow[0] < at_ref[0] < fast[0]
+    lo, hi = DIFFICULTY_BOUNDS
+    np.testing.assert_allclose(cal.allowance(1e6, 2), [1.5 * hi, 3.0])  # bounded both ways
+    np.testing.assert_allclose(cal.allowance(-1e6, 2), [1.5 * lo, 3.0])
+    other_arm = np.full(5, 3.0 * np.exp(2.0 * (0.3 - REFERENCE_SPEED)))  # the most lenient
+    np.testing.assert_allclose(cal.allowance(0.3, 5), other_arm)
+    assert set(CALIBRATION) == {"forward", "inverse", "linear"}
     promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
     ratios = np.full(7, 3.0)
     slow = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.1, hz=0.1))
-    fast = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.6, hz=0.4))
-    assert slow.worst_ratio == pytest.approx(fast.worst_ratio, rel=1e-6)
-    assert slow.speed < REFERENCE_SPEED < fast.speed
-    assert slow.difficulty < 1.0 < fast.difficulty and slow.ratio > fast.ratio
-    expect = np.exp(SPEED_SLOPE["forward"] * (fast.speed - REFERENCE_SPEED))
-    assert fast.difficulty == pytest.approx(min(expect, DIFFICULTY_BOUNDS[1]))
-    assert difficulty("forward", 1e3) == DIFFICULTY_BOUNDS[1]  # bounded both ways
-    assert difficulty("forward", -1e3) == DIFFICULTY_BOUNDS[0]
-    assert difficulty("some-other-kind", 2.0) == 1.0  # no measured slope: no allowance
+    quick = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.6, hz=0.4))
+    assert slow.speed < REFERENCE_SPEED < quick.speed and slow.ratio > quick.ratio
 
 
 def test_the_run_speed_is_the_rms_joint_speed() -> None:
@@ -264,9 +274,9 @@ def test_the_coordinator_prints_one_line_and_keeps_the_latest_verdict(tmp_path) 
                      "study sinusoid", lines.append)  # fmt: skip
     assert not got["inverse"].fits and got["linear"].fits and got["inverse"].runs == 2
     assert lines == [
-        "model inverse no longer fits robot baxter: prediction error 3.4x its test set on "
-        "joint left_w0 (worst joint; threshold 2; study sinusoid, 2 of 2 runs over) — run "
-        "`flextrack adapt`"
+        "model inverse no longer fits robot baxter: its prediction error on joint left_w0 is "
+        "3.4x the most nominal runs of that speed reach (threshold 2; study sinusoid, 2 of 2 "
+        "runs over) — run `flextrack adapt`"
     ]
     check_runs(_Inference({"linear": 0.5}), "baxter-2", runs, path, "track a.npy", lines.append)
     assert lines[-1].startswith("fit check: the models fit robot baxter-2 (linear 0.50x (left_w0)")
@@ -304,10 +314,9 @@ def test_track_on_a_heavy_payload_emulator_flags_the_model(nominal_models, tmp_p
     proc = _flextrack(*common, "--variant", "payload-2kg", "track", "-t", str(path),
                       "--methods", "baseline", "--models", str(nominal_models))  # fmt: skip
     line = next((x for x in proc.stderr.splitlines() if "no longer fits" in x), "")
-    assert line.startswith("model linear no longer fits robot baxter: prediction error "), (
-        proc.stderr[-3000:]
-    )
-    ratio = float(line.split("prediction error ")[1].split("x")[0])
+    head = "model linear no longer fits robot baxter: its prediction error on joint "
+    assert line.startswith(head), proc.stderr[-3000:]
+    ratio = float(line.split(" is ")[1].split("x")[0])
     assert ratio > threshold_for("linear")
     saved = json.loads((tmp_path / "work" / "fit_status.json").read_text())
     verdict = saved["robots"]["baxter"]["linear"]

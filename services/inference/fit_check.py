@@ -12,24 +12,30 @@ predicted its own held-out test trajectories. A changed arm (a payload, another 
 gearbox) moves the output by an amount none of the models learned, so their prediction error
 rises above what they promised.
 
-The statistic, in three steps (`fit_figure`):
-1. per joint, the run's prediction MSE over the model's test MSE of that joint (the
-   per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
-   have one figure for all joints, used for every joint);
-2. the *worst joint's* ratio, so a change that moves one wrist is not averaged away by six
-   joints that did not change (the joint is reported with the figure);
-3. divided by the path's difficulty: the model's error grows with how fast the arm moves
-   (on the nominal arm the forward model's worst joint reaches 3.9x its test MSE on a fast
-   path of the training generator, at most 1.6x on the slower study paths), so the figure
-   is over what a nominal run of that speed reaches:
-   `difficulty = exp(SPEED_SLOPE[kind] * (speed - REFERENCE_SPEED))`, speed the run's rms
-   joint speed (rad/s, mean over joints), bounded to `DIFFICULTY_BOUNDS`.
+The statistic (`fit_figure`), per joint j:
 
-The slopes and thresholds (`SPEED_SLOPE`, `THRESHOLDS`, per model kind) were chosen from
-nominal runs only, on paths the evaluation does not use: tracked runs of the training
-generator's paths on the nominal arm (analysis/fit_check.py; the slope is the least-squares
-fit of log worst-joint ratio on speed, the threshold 1.1 x the highest figure of those runs).
-The distributions and what they detect are in docs/results/adaptation/fit_check.md.
+    ratio_j     = the run's prediction MSE_j / the model's test MSE_j   (the promise)
+    allowance_j = spread_j * exp(slope_j * (speed - REFERENCE_SPEED))   (bounded)
+    figure      = max over j of ratio_j / allowance_j                    (the worst joint)
+
+- the promise is per joint (`CheckpointMeta.test_mse_per_joint`; checkpoints written before
+  it have one figure for all joints, used for every joint);
+- the allowance is what the nominal arm's runs reach on that joint at that speed: the
+  model's error grows with how fast the arm moves (on the nominal arm the forward model's
+  worst joint reaches 3.9x its test MSE on a fast path of the training generator, at most
+  1.6x on the slower study paths) and differs by joint; speed is the run's rms joint speed
+  (rad/s, mean over joints, `run_speed`);
+- the worst joint decides, so a change that moves one wrist is not averaged away by six
+  joints that did not change; the joint is reported with the figure.
+
+A figure of 1 is the most any nominal calibration run reached on any joint; a model no longer
+fits above `MARGIN` (1.1). The constants (`CALIBRATION`, per model kind: `slope_j` the
+least-squares slope of log ratio_j on speed, `spread_j` the highest ratio_j / exp(slope_j *
+(speed - REFERENCE_SPEED))) were chosen from nominal runs only, on paths the evaluation does
+not use: tracked runs of training-generator paths on the nominal arm (analysis/fit_check.py).
+The BRNN keeps one slope and spread for all joints: per joint its calibration did not carry
+over from the generator's paths to the study paths (22 % of nominal study runs over). The
+distributions and what they detect are in docs/results/adaptation/fit_check.md.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -46,23 +52,54 @@ import torch
 from services.inference.kind_registry import get_kind
 from services.inference.models import CheckpointMeta, predict_trajectory
 
-# Figure (worst-joint ratio over the path's difficulty) above which a model no longer fits,
-# per kind, and how fast the nominal error grows with the run's speed (per rad/s). Chosen
-# from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py): on
-# the calibration runs (nominal arm, training-generator paths the evaluation does not use),
-# SPEED_SLOPE is the least-squares slope of log(worst-joint ratio) on speed and the
-# threshold 1.1 x their highest figure (rounded up to 0.1). Measured 2026-12-20: 180 runs of
-# 60 paths on plant seeds 6 and 7 (highest figures 3.27 / 3.97 / 3.60); on the evaluation's
-# nominal runs (study paths and other generator paths, seeds 1-5, and the 21 saved
-# paper-scale study runs) the highest is 3.73 (the BRNN on the Cartesian square).
-THRESHOLDS = {"forward": 3.6, "inverse": 4.4, "linear": 4.0}
-SPEED_SLOPE = {"forward": 1.08, "inverse": 0.22, "linear": 1.49}
-REFERENCE_SPEED = 0.25  # rad/s at which the difficulty is 1 (the study paths run at
+
+@dataclass(frozen=True)
+class Calibration:
+    """Per joint, what the nominal arm's runs reach: ratio_j ~ spread_j * exp(slope_j * (speed
+    - REFERENCE_SPEED)) at most. One value (any length-1 tuple) serves every joint."""
+
+    slope: tuple[float, ...]  # per rad/s of run speed
+    spread: tuple[float, ...]  # the highest calibration ratio at REFERENCE_SPEED
+
+    def allowance(self, speed: float, joints: int) -> np.ndarray:
+        """Per joint, the ratio a nominal run of `speed` (rad/s) may reach, (joints,)."""
+        slope, spread = (_per_joint(v, joints) for v in (self.slope, self.spread))
+        lo, hi = np.log(DIFFICULTY_BOUNDS)
+        return spread * np.exp(np.clip(slope * (float(speed) - REFERENCE_SPEED), lo, hi))
+
+
+def _per_joint(values: tuple[float, ...], joints: int) -> np.ndarray:
+    """The values for `joints` joints: as they are, one for all, or (another arm's count)
+    the most lenient for all."""
+    v = np.asarray(values, float)
+    return v if v.size == joints else np.full(joints, v.max())
+
+
+# Chosen from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py):
+# 180 tracked runs (three feedforwards) of 60 training-generator paths on nominal plant seeds
+# 6 and 7, no study path among them; measured 2026-12-20 with the paper-scale models. Joints in
+# ARM order (s0, s1, e0, e1, w0, w1, w2). On the evaluation's nominal runs (the study paths
+# and other generator paths on plant seeds 1-5, the 21 saved paper-scale study runs) the
+# highest figure is 0.92 / 0.94 / 1.00.
+CALIBRATION = {
+    "forward": Calibration(
+        (3.28, 3.02, 1.52, 1.1, 1.72, 1.86, -0.49), (1.52, 1.83, 2.48, 3.26, 2.32, 2.06, 2.75)
+    ),
+    "inverse": Calibration((0.22,), (3.98,)),
+    "linear": Calibration(
+        (3.72, 2.9, 2.15, 1.59, 1.69, 2.42, -0.68), (1.57, 2.15, 1.94, 3.18, 2.06, 2.41, 2.84)
+    ),
+}
+UNCALIBRATED = Calibration((0.0,), (4.0,))  # any other kind: about the calibrated kinds'
+# highest worst-joint ratio, at any speed
+MARGIN = 1.1  # a model no longer fits when its figure is over this
+THRESHOLDS = {kind: MARGIN for kind in CALIBRATION}
+DEFAULT_THRESHOLD = MARGIN
+REFERENCE_SPEED = 0.25  # rad/s at which the allowance is the spread (the study paths run at
 # 0.23-0.38 rad/s, the training generator's paths at 0.12-0.56, median 0.42)
 DIFFICULTY_BOUNDS = (0.25, 4.0)  # a still or a very fast run is judged within these
 SPEED_LAG = 10  # ticks the speed is measured over (0.1 s: sensor noise averages out)
-DEFAULT_THRESHOLD = 4.0  # any other kind
-STATISTIC = "worst-joint/speed"  # what FitResult.ratio is, in every FitReply entry
+STATISTIC = "worst-joint/allowance"  # what FitResult.ratio is, in every FitReply entry
 MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
 
 
@@ -101,13 +138,14 @@ class FitResult:
     """One model on one run."""
 
     model: str  # its kind: "forward", "inverse", "linear", ...
-    ratio: float  # the figure: worst joint's run MSE / test MSE over the difficulty
+    ratio: float  # the figure: max over joints of (run MSE / test MSE) / allowance
     threshold: float
     run_mse: tuple[float, ...]  # per joint, rad^2
     promise_mse: tuple[float, ...]  # per joint, rad^2
     samples: int  # samples the statistic was taken over
     speed: float = 0.0  # rad/s, the run's rms joint speed (`run_speed`)
-    difficulty: float = 1.0  # what a nominal run of that speed reaches, x the reference
+    allowance: tuple[float, ...] = ()  # per joint, the ratio a nominal run of that speed
+    # may reach (`Calibration.allowance`); () is 1 for every joint
 
     @property
     def fits(self) -> bool:
@@ -120,13 +158,14 @@ class FitResult:
 
     @property
     def worst_joint(self) -> int:
-        """Index of the joint whose ratio is the figure."""
-        return int(np.argmax(self.joint_ratios))
+        """Index of the joint that decides the figure."""
+        allowance = np.asarray(self.allowance or np.ones(len(self.run_mse)))
+        return int(np.argmax(self.joint_ratios / allowance))
 
     @property
     def worst_ratio(self) -> float:
-        """The worst joint's run MSE / test MSE, before the difficulty."""
-        return float(np.max(self.joint_ratios))
+        """That joint's run MSE / test MSE, before its allowance."""
+        return float(self.joint_ratios[self.worst_joint])
 
     @property
     def mean_ratio(self) -> float:
@@ -140,17 +179,11 @@ class FitResult:
         return {
             "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
             "fits": self.fits, "statistic": STATISTIC, "worst_joint": j, "joint": joint,
-            "worst_ratio": self.worst_ratio, "speed": self.speed, "difficulty": self.difficulty,
+            "worst_ratio": self.worst_ratio, "speed": self.speed,
+            "allowance": list(self.allowance),
             "mean_ratio": self.mean_ratio, "run_mse": list(self.run_mse),
             "promise_mse": list(self.promise_mse), "samples": self.samples,
         }  # fmt: skip
-
-
-def worst_joint_ratio(run_mse: np.ndarray, promise: np.ndarray) -> tuple[float, int]:
-    """(max over joints of run MSE_j / promise_j, that joint's index)."""
-    ratios = np.asarray(run_mse, float) / np.asarray(promise, float)
-    j = int(np.argmax(ratios))
-    return float(ratios[j]), j
 
 
 def run_speed(measured: np.ndarray, rate_hz: float) -> float:
@@ -164,17 +197,15 @@ def run_speed(measured: np.ndarray, rate_hz: float) -> float:
     return float(np.sqrt((v**2).mean(axis=0)).mean())
 
 
-def difficulty(kind: str, speed: float) -> float:
-    """How much higher a nominal run of `speed` (rad/s) lifts a `kind` model's worst-joint
-    ratio than a run at `REFERENCE_SPEED`; 1 for a kind without a measured slope."""
-    lo, hi = (math.log(b) for b in DIFFICULTY_BOUNDS)
-    exponent = SPEED_SLOPE.get(kind, 0.0) * (float(speed) - REFERENCE_SPEED)
-    return math.exp(min(max(exponent, lo), hi))
+def allowance(kind: str, speed: float, joints: int) -> np.ndarray:
+    """Per joint, the ratio a nominal run of `speed` (rad/s) may reach for a `kind` model."""
+    return CALIBRATION.get(kind, UNCALIBRATED).allowance(speed, joints)
 
 
-def fit_figure(kind: str, run_mse: np.ndarray, promise: np.ndarray, speed: float) -> float:
-    """The statistic: the worst joint's run MSE / test MSE over the path's difficulty."""
-    return worst_joint_ratio(run_mse, promise)[0] / difficulty(kind, speed)
+def fit_figure(kind: str, joint_ratios: np.ndarray, speed: float) -> float:
+    """The statistic: max over joints of (run MSE_j / test MSE_j) / allowance_j."""
+    ratios = np.asarray(joint_ratios, float)
+    return float(np.max(ratios / allowance(kind, speed, len(ratios))))
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
@@ -220,10 +251,11 @@ def check_fit(
     name = name or model.config.kind
     kind = model.config.kind
     speed = run_speed(measured, model.config.rate_hz)
+    allowed = allowance(kind, speed, len(mse))
     return FitResult(
-        name, fit_figure(kind, mse, ref, speed), threshold_for(name, threshold),
+        name, fit_figure(kind, mse / ref, speed), threshold_for(name, threshold),
         tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
-        speed, difficulty(kind, speed),
+        speed, tuple(float(v) for v in allowed),
     )  # fmt: skip
 
 

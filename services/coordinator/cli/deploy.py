@@ -175,7 +175,7 @@ def _fit_table(cli: CliContext) -> None:
     if not rows:
         return
     table = Table(title=f"model fit, latest tracked run ({cli.paths.fit_status})")
-    cols = ("robot", "model", "verdict", "error vs test set", "worst joint", "threshold", "run",
+    cols = ("robot", "model", "verdict", "error vs nominal", "worst joint", "threshold", "run",
             "when")  # fmt: skip
     for col in cols:
         table.add_column(col)

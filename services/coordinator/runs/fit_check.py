@@ -5,10 +5,11 @@
 
 Each run (the command q_c sent and the q measured) goes to the inference service's fit
 check (services/inference/fit_check.py), which compares every loaded model's prediction error
-on it with what the model achieved on its own test set, on the joint where it is worst. Per
-model, the verdict of a set of runs (a study's methods) is the median ratio over them, and
-the joint named is the worst joint of the run at that median. A model that no longer fits gets one
-line (with the figure and what to do); when all fit, one line says so. The latest verdict per
+on it with what the model achieved on its own test set and with what nominal runs of that
+speed reach, on the joint where it is worst. Per model, the verdict of a set of runs (a
+study's methods) is the median figure over them, and the joint named is the worst joint of
+the run at that median. A model that no longer fits gets one line (with the figure, the
+joint and what to do); when all fit, one line says so. The latest verdict per
 robot per model is kept in WORKDIR/fit_status.json (atomic write) for `flextrack status`.
 
 A check that fails (no inference service, a timeout, a refused run) says so in one line and
@@ -45,8 +46,8 @@ class Verdict:
     """One model's fit to one robot, from the runs of one tracked command."""
 
     model: str
-    ratio: float  # median over the runs of the worst joint's (prediction MSE on the run /
-    # on its test set)
+    ratio: float  # median over the runs of the fit figure (services/inference/fit_check.py:
+    # the worst joint's prediction error over what nominal runs of that speed reach)
     threshold: float  # above it the model no longer fits
     runs: int  # runs checked
     over: int  # of them over the threshold
@@ -88,11 +89,11 @@ def _joint(fit: Mapping) -> str:
 
 def mismatch_line(robot: str, v: Verdict) -> str:
     """The one line of a model that no longer fits."""
-    where = f" on joint {v.joint}" if v.joint else ""
+    where = f" on joint {v.joint}" if v.joint else " on its worst joint"
     return (
-        f"model {v.model} no longer fits robot {robot}: prediction error {v.ratio:.1f}x its "
-        f"test set{where} (worst joint; threshold {v.threshold:g}; {v.source}, {v.over} of "
-        f"{v.runs} runs over) — run `flextrack adapt`"
+        f"model {v.model} no longer fits robot {robot}: its prediction error{where} is "
+        f"{v.ratio:.1f}x the most nominal runs of that speed reach (threshold {v.threshold:g}; "
+        f"{v.source}, {v.over} of {v.runs} runs over) — run `flextrack adapt`"
     )
 
 
@@ -106,8 +107,8 @@ def summary_lines(robot: str, verdicts: Mapping[str, Verdict]) -> list[str]:
         for v in verdicts.values()
     )
     limits = ", ".join(f"{v.threshold:g}" for v in verdicts.values())
-    return [f"fit check: the models fit robot {robot} ({ratios} their test-set error on the "
-            f"worst joint; thresholds {limits})"]  # fmt: skip
+    return [f"fit check: the models fit robot {robot} ({ratios} of what nominal runs reach on "
+            f"the worst joint; thresholds {limits})"]  # fmt: skip
 
 
 def check_runs(
