@@ -12,9 +12,8 @@ different paths:
   the training generator (its family mix, set seeds no training or adaptation set uses),
   each tracked with three feedforwards (baseline q_f = q_d, the linear filter, the BRNN).
   The constants of the statistic are chosen from these alone (`calibrated_constants`, printed
-  and saved, then copied into `fit_check.CALIBRATION`): per kind and joint, the least-squares
-  slope of log(ratio_j) on the run's speed and the highest ratio_j under it (one for all
-  joints where `CALIBRATION` has one).
+  and saved, then copied into `fit_check.CALIBRATION`): per kind, the least-squares slope of
+  log(worst-joint ratio) on the run's speed and the highest worst-joint ratio under it.
 - **evaluation**: per plant (nominal on plant seeds 1-5, each changed arm of
   services/robot_emulator/variants.py), the three lockstep study paths and the generator
   paths of another set seed (`--eval-set`), the same three feedforwards; `--studies` adds the
@@ -48,7 +47,6 @@ from services.inference.fit_check import (
     REFERENCE_SPEED,
     THRESHOLDS,
     Promise,
-    allowance,
     check_fit,
     fit_figure,
     test_set_promise,
@@ -147,8 +145,8 @@ def saved_runs(models: dict, directory: Path) -> list[dict]:
 
 
 def calibrated_constants(rows: list[dict]) -> dict:
-    """Per kind, from the calibration runs only: per joint (or, where `CALIBRATION` has one
-    value, for all joints) the slope of log ratio on speed and the highest ratio under it."""
+    """Per kind, from the calibration runs only: the slope of log worst-joint ratio on speed
+    and the highest worst-joint ratio under it (`fit_check.Calibration`)."""
     cal = [r for r in rows if r["role"] == "calibration"]
     if len(cal) < 3:
         return {}
@@ -156,13 +154,11 @@ def calibrated_constants(rows: list[dict]) -> dict:
     lo, hi = np.log(DIFFICULTY_BOUNDS)
     out = {}
     for k in KINDS:
-        y = np.log([r["joint_ratios"][k] for r in cal])  # (runs, joints)
-        if len(CALIBRATION[k].spread) == 1:
-            y = y.max(axis=1, keepdims=True)
-        slope = np.array([np.polyfit(v, y[:, j], 1)[0] for j in range(y.shape[1])])
-        spread = np.exp((y - np.clip(np.outer(v - REFERENCE_SPEED, slope), lo, hi)).max(0))
-        out[k] = {"runs": len(cal), "slope": [round(float(x), 2) for x in slope],
-                  "spread": [float(np.ceil(100 * x) / 100) for x in spread],
+        y = np.log([max(r["joint_ratios"][k]) for r in cal])
+        slope = float(np.polyfit(v, y, 1)[0])
+        spread = float(np.exp((y - np.clip(slope * (v - REFERENCE_SPEED), lo, hi)).max()))
+        out[k] = {"runs": len(cal), "slope": round(slope, 2),
+                  "spread": float(np.ceil(100 * spread) / 100),
                   "raw_worst_ratio_max": _round(np.exp(y).max())}  # fmt: skip
     return out
 
@@ -172,9 +168,9 @@ def rejudge(rows: list[dict]) -> list[dict]:
     for r in rows:
         for k in KINDS:
             ratios = np.asarray(r["joint_ratios"][k])
-            j = int(np.argmax(ratios / allowance(k, r["speed"], len(ratios))))
             r["ratio"][k] = round(fit_figure(k, ratios, r["speed"]), 4)
-            r["worst_ratio"][k], r["joint"][k] = float(ratios[j]), ARM.joint_names[j]
+            r["worst_ratio"][k] = float(ratios.max())
+            r["joint"][k] = ARM.joint_names[int(np.argmax(ratios))]
             r["flagged"][k] = r["ratio"][k] > threshold_for(k)
     return rows
 

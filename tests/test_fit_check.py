@@ -148,21 +148,21 @@ PROMISE = np.array([1.0, 2.0, 3.0, 3.0, 2.0, 2.0, 1.0]) * 1e-4
 def test_the_figure_is_the_worst_joint_over_its_allowance() -> None:
     promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
     command, _ = _run(np.ones(7), PROMISE)
-    allowed = allowance("forward", run_speed(command, 100.0), 7)
-    nominal = 0.8 * allowed  # every joint inside what nominal runs of this speed reach
+    allowed = allowance("forward", run_speed(command, 100.0))
+    nominal = np.full(7, 0.8 * allowed)  # every joint inside what nominal runs reach
     changed = nominal.copy()
-    changed[4] = 2.0 * allowed[4]  # one wrist twice over, the rest as nominal
+    changed[4] = 2.0 * allowed  # one wrist twice over, the rest as nominal
     fits = {}
     for name, ratios in (("nominal", nominal), ("changed", changed)):
         fit = check_fit(model, promise, *_run(ratios, PROMISE))
         np.testing.assert_allclose(fit.joint_ratios, ratios, rtol=1e-6)
-        np.testing.assert_allclose(fit.allowance, allowed, rtol=1e-6)
-        assert fit.ratio == pytest.approx(np.max(ratios / allowed), rel=1e-6)
+        assert fit.allowance == pytest.approx(allowed)
+        assert fit.ratio == pytest.approx(ratios.max() / allowed, rel=1e-6)
         fits[name] = fit
     assert fits["nominal"].fits and fits["nominal"].ratio == pytest.approx(0.8)
     bad = fits["changed"]
     assert not bad.fits and bad.ratio == pytest.approx(2.0) and bad.worst_joint == 4
-    assert np.mean(bad.joint_ratios / allowed) < bad.threshold  # the mean: averaged away
+    assert bad.mean_ratio / allowed < bad.threshold  # the mean over joints: averaged away
     assert bad.worst_ratio == pytest.approx(changed[4])
     entry = bad.to_dict(tuple(ARM.joint_names))
     assert entry["joint"] == ARM.joint_names[4] and entry["worst_joint"] == 4
@@ -170,22 +170,20 @@ def test_the_figure_is_the_worst_joint_over_its_allowance() -> None:
 
 
 def test_a_faster_path_is_allowed_more_error_and_the_allowance_is_bounded() -> None:
-    cal = Calibration((2.0, 0.0), (1.5, 3.0))  # two joints: one speed-dependent, one not
-    at_ref = cal.allowance(REFERENCE_SPEED, 2)
-    np.testing.assert_allclose(at_ref, [1.5, 3.0])
-    fast, slow = cal.allowance(REFERENCE_SPEED + 0.3, 2), cal.allowance(0.0, 2)
-    assert fast[0] == pytest.approx(1.5 * np.exp(0.6)) and fast[1] == 3.0
-    assert slow[0] < at_ref[0] < fast[0]
+    cal = Calibration(2.0, 1.5)
+    assert cal.allowance(REFERENCE_SPEED) == pytest.approx(1.5)
+    assert cal.allowance(REFERENCE_SPEED + 0.3) == pytest.approx(1.5 * np.exp(0.6))
+    assert cal.allowance(0.0) < 1.5 < cal.allowance(0.5)
     lo, hi = DIFFICULTY_BOUNDS
-    np.testing.assert_allclose(cal.allowance(1e6, 2), [1.5 * hi, 3.0])  # bounded both ways
-    np.testing.assert_allclose(cal.allowance(-1e6, 2), [1.5 * lo, 3.0])
-    other_arm = np.full(5, 3.0 * np.exp(2.0 * (0.3 - REFERENCE_SPEED)))  # the most lenient
-    np.testing.assert_allclose(cal.allowance(0.3, 5), other_arm)
+    assert cal.allowance(1e6) == pytest.approx(1.5 * hi)  # bounded both ways
+    assert cal.allowance(-1e6) == pytest.approx(1.5 * lo)
     assert set(CALIBRATION) == {"forward", "inverse", "linear"}
+    assert allowance("some-other-kind", 0.1) == allowance("some-other-kind", 2.0)
     promise, model = Promise(float(PROMISE.mean()), tuple(PROMISE)), _EchoForward()
     ratios = np.full(7, 3.0)
     slow = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.1, hz=0.1))
     quick = check_fit(model, promise, *_run(ratios, PROMISE, amplitude=0.6, hz=0.4))
+    assert slow.worst_ratio == pytest.approx(quick.worst_ratio, rel=1e-6)
     assert slow.speed < REFERENCE_SPEED < quick.speed and slow.ratio > quick.ratio
 
 

@@ -12,30 +12,29 @@ predicted its own held-out test trajectories. A changed arm (a payload, another 
 gearbox) moves the output by an amount none of the models learned, so their prediction error
 rises above what they promised.
 
-The statistic (`fit_figure`), per joint j:
+The statistic (`fit_figure`):
 
-    ratio_j     = the run's prediction MSE_j / the model's test MSE_j   (the promise)
-    allowance_j = spread_j * exp(slope_j * (speed - REFERENCE_SPEED))   (bounded)
-    figure      = max over j of ratio_j / allowance_j                    (the worst joint)
+    ratio_j   = the run's prediction MSE_j / the model's test MSE_j   (the promise, per joint)
+    allowance = spread * exp(slope * (speed - REFERENCE_SPEED))       (bounded, per kind)
+    figure    = max over joints of ratio_j, / allowance
 
 - the promise is per joint (`CheckpointMeta.test_mse_per_joint`; checkpoints written before
   it have one figure for all joints, used for every joint);
-- the allowance is what the nominal arm's runs reach on that joint at that speed: the
-  model's error grows with how fast the arm moves (on the nominal arm the forward model's
-  worst joint reaches 3.9x its test MSE on a fast path of the training generator, at most
-  1.6x on the slower study paths) and differs by joint; speed is the run's rms joint speed
-  (rad/s, mean over joints, `run_speed`);
 - the worst joint decides, so a change that moves one wrist is not averaged away by six
-  joints that did not change; the joint is reported with the figure.
+  joints that did not change; the joint is reported with the figure;
+- the allowance is what the nominal arm's runs reach at that speed: the models' error grows
+  with how fast the arm moves (on the nominal arm the forward model's worst joint reaches
+  3.9x its test MSE on a fast path of the training generator, at most 1.6x on the slower
+  study paths); speed is the run's rms joint speed (rad/s, mean over joints, `run_speed`).
 
-A figure of 1 is the most any nominal calibration run reached on any joint; a model no longer
-fits above `MARGIN` (1.1). The constants (`CALIBRATION`, per model kind: `slope_j` the
-least-squares slope of log ratio_j on speed, `spread_j` the highest ratio_j / exp(slope_j *
-(speed - REFERENCE_SPEED))) were chosen from nominal runs only, on paths the evaluation does
-not use: tracked runs of training-generator paths on the nominal arm (analysis/fit_check.py).
-The BRNN keeps one slope and spread for all joints: per joint its calibration did not carry
-over from the generator's paths to the study paths (22 % of nominal study runs over). The
-distributions and what they detect are in docs/results/adaptation/fit_check.md.
+A figure of 1 is the most any nominal calibration run reached; a model no longer fits above
+`MARGIN` (1.1). The constants (`CALIBRATION`, per model kind: the least-squares slope of log
+worst-joint ratio on speed, and the highest worst-joint ratio under it) were chosen from
+nominal runs only, on paths the evaluation does not use: tracked runs of training-generator
+paths on the nominal arm (analysis/fit_check.py). A slope and spread per joint fit those runs
+more tightly but did not carry over to fresh paths (39 % of the nominal runs of new generator
+paths over); the distributions and what they detect are in
+docs/results/adaptation/fit_check.md.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -55,43 +54,29 @@ from services.inference.models import CheckpointMeta, predict_trajectory
 
 @dataclass(frozen=True)
 class Calibration:
-    """Per joint, what the nominal arm's runs reach: ratio_j ~ spread_j * exp(slope_j * (speed
-    - REFERENCE_SPEED)) at most. One value (any length-1 tuple) serves every joint."""
+    """What the nominal arm's runs reach on a model's worst joint at a given speed: at most
+    spread * exp(slope * (speed - REFERENCE_SPEED)) times the model's test MSE."""
 
-    slope: tuple[float, ...]  # per rad/s of run speed
-    spread: tuple[float, ...]  # the highest calibration ratio at REFERENCE_SPEED
+    slope: float  # per rad/s of run speed
+    spread: float  # the highest worst-joint ratio of the calibration runs, at REFERENCE_SPEED
 
-    def allowance(self, speed: float, joints: int) -> np.ndarray:
-        """Per joint, the ratio a nominal run of `speed` (rad/s) may reach, (joints,)."""
-        slope, spread = (_per_joint(v, joints) for v in (self.slope, self.spread))
-        lo, hi = np.log(DIFFICULTY_BOUNDS)
-        return spread * np.exp(np.clip(slope * (float(speed) - REFERENCE_SPEED), lo, hi))
-
-
-def _per_joint(values: tuple[float, ...], joints: int) -> np.ndarray:
-    """The values for `joints` joints: as they are, one for all, or (another arm's count)
-    the most lenient for all."""
-    v = np.asarray(values, float)
-    return v if v.size == joints else np.full(joints, v.max())
+    def allowance(self, speed: float) -> float:
+        """The worst-joint ratio a nominal run of `speed` (rad/s) may reach."""
+        lo, hi = (math.log(b) for b in DIFFICULTY_BOUNDS)
+        exponent = self.slope * (float(speed) - REFERENCE_SPEED)
+        return self.spread * math.exp(min(max(exponent, lo), hi))
 
 
 # Chosen from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py):
 # 180 tracked runs (three feedforwards) of 60 training-generator paths on nominal plant seeds
-# 6 and 7, no study path among them; measured 2026-12-20 with the paper-scale models. Joints in
-# ARM order (s0, s1, e0, e1, w0, w1, w2). On the evaluation's nominal runs (the study paths
-# and other generator paths on plant seeds 1-5, the 21 saved paper-scale study runs) the
-# highest figure is 0.92 / 0.94 / 1.00.
+# 6 and 7, no study path among them; measured 2026-12-20 with the paper-scale models.
 CALIBRATION = {
-    "forward": Calibration(
-        (3.28, 3.02, 1.52, 1.1, 1.72, 1.86, -0.49), (1.52, 1.83, 2.48, 3.26, 2.32, 2.06, 2.75)
-    ),
-    "inverse": Calibration((0.22,), (3.98,)),
-    "linear": Calibration(
-        (3.72, 2.9, 2.15, 1.59, 1.69, 2.42, -0.68), (1.57, 2.15, 1.94, 3.18, 2.06, 2.41, 2.84)
-    ),
+    "forward": Calibration(1.08, 3.28),
+    "inverse": Calibration(0.22, 3.98),
+    "linear": Calibration(1.49, 3.61),
 }
-UNCALIBRATED = Calibration((0.0,), (4.0,))  # any other kind: about the calibrated kinds'
-# highest worst-joint ratio, at any speed
+UNCALIBRATED = Calibration(0.0, 4.0)  # any other kind: about the calibrated kinds' highest
+# worst-joint ratio, at any speed
 MARGIN = 1.1  # a model no longer fits when its figure is over this
 THRESHOLDS = {kind: MARGIN for kind in CALIBRATION}
 DEFAULT_THRESHOLD = MARGIN
@@ -144,8 +129,7 @@ class FitResult:
     promise_mse: tuple[float, ...]  # per joint, rad^2
     samples: int  # samples the statistic was taken over
     speed: float = 0.0  # rad/s, the run's rms joint speed (`run_speed`)
-    allowance: tuple[float, ...] = ()  # per joint, the ratio a nominal run of that speed
-    # may reach (`Calibration.allowance`); () is 1 for every joint
+    allowance: float = 1.0  # the worst-joint ratio a nominal run of that speed may reach
 
     @property
     def fits(self) -> bool:
@@ -158,14 +142,13 @@ class FitResult:
 
     @property
     def worst_joint(self) -> int:
-        """Index of the joint that decides the figure."""
-        allowance = np.asarray(self.allowance or np.ones(len(self.run_mse)))
-        return int(np.argmax(self.joint_ratios / allowance))
+        """Index of the joint whose ratio is the figure's."""
+        return int(np.argmax(self.joint_ratios))
 
     @property
     def worst_ratio(self) -> float:
-        """That joint's run MSE / test MSE, before its allowance."""
-        return float(self.joint_ratios[self.worst_joint])
+        """That joint's run MSE / test MSE, before the allowance."""
+        return float(np.max(self.joint_ratios))
 
     @property
     def mean_ratio(self) -> float:
@@ -179,8 +162,7 @@ class FitResult:
         return {
             "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
             "fits": self.fits, "statistic": STATISTIC, "worst_joint": j, "joint": joint,
-            "worst_ratio": self.worst_ratio, "speed": self.speed,
-            "allowance": list(self.allowance),
+            "worst_ratio": self.worst_ratio, "speed": self.speed, "allowance": self.allowance,
             "mean_ratio": self.mean_ratio, "run_mse": list(self.run_mse),
             "promise_mse": list(self.promise_mse), "samples": self.samples,
         }  # fmt: skip
@@ -197,15 +179,14 @@ def run_speed(measured: np.ndarray, rate_hz: float) -> float:
     return float(np.sqrt((v**2).mean(axis=0)).mean())
 
 
-def allowance(kind: str, speed: float, joints: int) -> np.ndarray:
-    """Per joint, the ratio a nominal run of `speed` (rad/s) may reach for a `kind` model."""
-    return CALIBRATION.get(kind, UNCALIBRATED).allowance(speed, joints)
+def allowance(kind: str, speed: float) -> float:
+    """The worst-joint ratio a nominal run of `speed` (rad/s) may reach for a `kind` model."""
+    return CALIBRATION.get(kind, UNCALIBRATED).allowance(speed)
 
 
 def fit_figure(kind: str, joint_ratios: np.ndarray, speed: float) -> float:
-    """The statistic: max over joints of (run MSE_j / test MSE_j) / allowance_j."""
-    ratios = np.asarray(joint_ratios, float)
-    return float(np.max(ratios / allowance(kind, speed, len(ratios))))
+    """The statistic: max over joints of (run MSE_j / test MSE_j), over the allowance."""
+    return float(np.max(np.asarray(joint_ratios, float))) / allowance(kind, speed)
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
@@ -251,11 +232,10 @@ def check_fit(
     name = name or model.config.kind
     kind = model.config.kind
     speed = run_speed(measured, model.config.rate_hz)
-    allowed = allowance(kind, speed, len(mse))
     return FitResult(
         name, fit_figure(kind, mse / ref, speed), threshold_for(name, threshold),
         tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
-        speed, tuple(float(v) for v in allowed),
+        speed, allowance(kind, speed),
     )  # fmt: skip
 
 
