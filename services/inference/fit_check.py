@@ -12,14 +12,29 @@ predicted its own held-out test trajectories. A changed arm (a payload, another 
 gearbox) moves the output by an amount none of the models learned, so their prediction error
 rises above what they promised.
 
-The statistic: per joint, the run's prediction MSE over the model's test MSE of that joint
-(the per-joint promise, `CheckpointMeta.test_mse_per_joint`; checkpoints written before it
-have one figure for all joints, which is then used for every joint); the ratio is the mean of
-the per-joint ratios, so a wrist that moves a few mrad counts as much as a shoulder. The
-thresholds (`THRESHOLDS`, per model kind) and the distributions they were chosen from are in
-docs/results/adaptation/fit_check.md: on the nominal arm the paper-scale studies' runs stay at
-or below 1.08 (forward), 1.78 (inverse, the BRNN: its error on the slow Cartesian square is
-the highest) and 0.87 (linear); a 2 kg payload and a worn gearbox put every run above them.
+The statistic (`fit_figure`):
+
+    ratio_j   = the run's prediction MSE_j / the model's test MSE_j   (the promise, per joint)
+    allowance = spread * exp(slope * (speed - REFERENCE_SPEED))       (bounded, per kind)
+    figure    = max over joints of ratio_j, / allowance
+
+- the promise is per joint (`CheckpointMeta.test_mse_per_joint`; checkpoints written before
+  it have one figure for all joints, used for every joint);
+- the worst joint decides, so a change that moves one wrist is not averaged away by six
+  joints that did not change; the joint is reported with the figure;
+- the allowance is what the nominal arm's runs reach at that speed: the models' error grows
+  with how fast the arm moves (on the nominal arm the forward model's worst joint reaches
+  3.9x its test MSE on a fast path of the training generator, at most 1.6x on the slower
+  study paths); speed is the run's rms joint speed (rad/s, mean over joints, `run_speed`).
+
+A figure of 1 is the most any nominal calibration run reached; a model no longer fits above
+`MARGIN` (1.1). The constants (`CALIBRATION`, per model kind: the least-squares slope of log
+worst-joint ratio on speed, and the highest worst-joint ratio under it) were chosen from
+nominal runs only, on paths the evaluation does not use: tracked runs of training-generator
+paths on the nominal arm (analysis/fit_check.py). A slope and spread per joint fit those runs
+more tightly but did not carry over to fresh paths (39 % of the nominal runs of new generator
+paths over); the distributions and what they detect are in
+docs/results/adaptation/fit_check.md.
 
 Plain numpy/torch: no Zenoh, no service; the inference service's `fit` query runs it on the
 models it has loaded (service.py), the coordinator calls that after every tracked run.
@@ -36,12 +51,40 @@ import torch
 from services.inference.kind_registry import get_kind
 from services.inference.models import CheckpointMeta, predict_trajectory
 
-# Ratio above which a model no longer fits, per kind. Measured (docs/results/adaptation/
-# fit_check.md), paper-scale models, 66 nominal runs of the three lockstep studies (21 over
-# Zenoh, 45 in process on 5 plant seeds): max 1.08 forward, 1.78 inverse, 0.87 linear; one
-# held-out training trajectory alone reaches 1.7-2.8, so no threshold goes much lower.
-THRESHOLDS = {"forward": 1.5, "inverse": 2.0, "linear": 1.5}
-DEFAULT_THRESHOLD = 2.0  # any other kind
+
+@dataclass(frozen=True)
+class Calibration:
+    """What the nominal arm's runs reach on a model's worst joint at a given speed: at most
+    spread * exp(slope * (speed - REFERENCE_SPEED)) times the model's test MSE."""
+
+    slope: float  # per rad/s of run speed
+    spread: float  # the highest worst-joint ratio of the calibration runs, at REFERENCE_SPEED
+
+    def allowance(self, speed: float) -> float:
+        """The worst-joint ratio a nominal run of `speed` (rad/s) may reach."""
+        lo, hi = (math.log(b) for b in DIFFICULTY_BOUNDS)
+        exponent = self.slope * (float(speed) - REFERENCE_SPEED)
+        return self.spread * math.exp(min(max(exponent, lo), hi))
+
+
+# Chosen from nominal runs only (docs/results/adaptation/fit_check.md, analysis/fit_check.py):
+# 180 tracked runs (three feedforwards) of 60 training-generator paths on nominal plant seeds
+# 6 and 7, no study path among them; measured 2026-12-20 with the paper-scale models.
+CALIBRATION = {
+    "forward": Calibration(1.08, 3.28),
+    "inverse": Calibration(0.22, 3.98),
+    "linear": Calibration(1.49, 3.61),
+}
+UNCALIBRATED = Calibration(0.0, 4.0)  # any other kind: about the calibrated kinds' highest
+# worst-joint ratio, at any speed
+MARGIN = 1.1  # a model no longer fits when its figure is over this
+THRESHOLDS = {kind: MARGIN for kind in CALIBRATION}
+DEFAULT_THRESHOLD = MARGIN
+REFERENCE_SPEED = 0.25  # rad/s at which the allowance is the spread (the study paths run at
+# 0.23-0.38 rad/s, the training generator's paths at 0.12-0.56, median 0.42)
+DIFFICULTY_BOUNDS = (0.25, 4.0)  # a still or a very fast run is judged within these
+SPEED_LAG = 10  # ticks the speed is measured over (0.1 s: sensor noise averages out)
+STATISTIC = "worst-joint/allowance"  # what FitResult.ratio is, in every FitReply entry
 MIN_SAMPLES = 200  # a run shorter than this says nothing: 2 s at 100 Hz
 
 
@@ -80,26 +123,70 @@ class FitResult:
     """One model on one run."""
 
     model: str  # its kind: "forward", "inverse", "linear", ...
-    ratio: float  # mean over joints of run MSE / test MSE
+    ratio: float  # the figure: max over joints of (run MSE / test MSE) / allowance
     threshold: float
     run_mse: tuple[float, ...]  # per joint, rad^2
     promise_mse: tuple[float, ...]  # per joint, rad^2
     samples: int  # samples the statistic was taken over
+    speed: float = 0.0  # rad/s, the run's rms joint speed (`run_speed`)
+    allowance: float = 1.0  # the worst-joint ratio a nominal run of that speed may reach
 
     @property
     def fits(self) -> bool:
         return self.ratio <= self.threshold
 
     @property
-    def worst_joint(self) -> int:
-        return int(np.argmax(np.asarray(self.run_mse) / np.asarray(self.promise_mse)))
+    def joint_ratios(self) -> np.ndarray:
+        """Per joint, run MSE / test MSE."""
+        return np.asarray(self.run_mse) / np.asarray(self.promise_mse)
 
-    def to_dict(self) -> dict:
+    @property
+    def worst_joint(self) -> int:
+        """Index of the joint whose ratio is the figure's."""
+        return int(np.argmax(self.joint_ratios))
+
+    @property
+    def worst_ratio(self) -> float:
+        """That joint's run MSE / test MSE, before the allowance."""
+        return float(np.max(self.joint_ratios))
+
+    @property
+    def mean_ratio(self) -> float:
+        """The mean over joints (the statistic before the worst joint): for context only."""
+        return float(np.mean(self.joint_ratios))
+
+    def to_dict(self, joint_names: tuple[str, ...] = ()) -> dict:
+        """The FitReply entry; `joint` names the worst joint when `joint_names` are given."""
+        j = self.worst_joint
+        joint = joint_names[j] if j < len(joint_names) else str(j)
         return {
             "model": self.model, "ratio": self.ratio, "threshold": self.threshold,
-            "fits": self.fits, "run_mse": list(self.run_mse),
+            "fits": self.fits, "statistic": STATISTIC, "worst_joint": j, "joint": joint,
+            "worst_ratio": self.worst_ratio, "speed": self.speed, "allowance": self.allowance,
+            "mean_ratio": self.mean_ratio, "run_mse": list(self.run_mse),
             "promise_mse": list(self.promise_mse), "samples": self.samples,
         }  # fmt: skip
+
+
+def run_speed(measured: np.ndarray, rate_hz: float) -> float:
+    """The run's rms joint speed, rad/s: per joint over `SPEED_LAG`-tick differences of q,
+    then the mean over joints."""
+    q = np.asarray(measured, float)
+    lag = min(SPEED_LAG, len(q) - 1)
+    if lag < 1:
+        return 0.0
+    v = (q[lag:] - q[:-lag]) * (rate_hz / lag)
+    return float(np.sqrt((v**2).mean(axis=0)).mean())
+
+
+def allowance(kind: str, speed: float) -> float:
+    """The worst-joint ratio a nominal run of `speed` (rad/s) may reach for a `kind` model."""
+    return CALIBRATION.get(kind, UNCALIBRATED).allowance(speed)
+
+
+def fit_figure(kind: str, joint_ratios: np.ndarray, speed: float) -> float:
+    """The statistic: max over joints of (run MSE_j / test MSE_j), over the allowance."""
+    return float(np.max(np.asarray(joint_ratios, float))) / allowance(kind, speed)
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
@@ -143,9 +230,12 @@ def check_fit(
     mse = run_mse(model, command, measured)
     ref = promise.joints(len(mse))
     name = name or model.config.kind
+    kind = model.config.kind
+    speed = run_speed(measured, model.config.rate_hz)
     return FitResult(
-        name, float(np.mean(mse / ref)), threshold_for(name, threshold),
+        name, fit_figure(kind, mse / ref, speed), threshold_for(name, threshold),
         tuple(float(v) for v in mse), tuple(float(v) for v in ref), len(command),
+        speed, allowance(kind, speed),
     )  # fmt: skip
 
 
@@ -186,7 +276,7 @@ def check_models(
             skipped[name] = "no test-set figure in its checkpoint (untrained?)"
             continue
         fit = check_fit(m.model, promise, command, measured, threshold, name)
-        fits[name] = fit.to_dict() | {"fingerprint": m.fingerprint}
+        fits[name] = fit.to_dict(tuple(m.meta.joint_names)) | {"fingerprint": m.fingerprint}
     return fits, skipped
 
 
