@@ -85,3 +85,38 @@ def test_adaptation_refuses_one_run(tmp_path) -> None:
     nominal, meta = fit_linear(lagged_dataset(tmp_path / "nominal", n=6), window=10)
     with pytest.raises(AdaptError, match="at least 2 new runs"):
         adapt_model(nominal, meta, lagged_dataset(tmp_path / "one", n=1))
+
+
+def test_adapt_jobs_run_two_at_a_time_in_order_and_a_failure_starts_no_more(monkeypatch):
+    """`flextrack adapt` runs its children two at a time (results in job order); the first
+    failure is raised and no job queued behind it starts."""
+    import threading
+    import time
+    from pathlib import Path
+
+    from services.coordinator.runs import adaptation
+    from services.coordinator.runs.training import TrainingFailed
+
+    running, peak, started = [0], [0], []
+    lock = threading.Lock()
+
+    def fake_job(job, _console=None):
+        with lock:
+            started.append(job.kind)
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.0 if job.kind == "bad" else 0.2)
+        with lock:
+            running[0] -= 1
+        if job.kind == "bad":
+            raise TrainingFailed("adapting bad failed (exit 1): boom", 1)
+        return {"kind": job.kind}
+
+    monkeypatch.setattr(adaptation, "run_adapt_job", fake_job)
+    job = lambda k: adaptation.AdaptJob(k, Path(f"{k}.pt"), Path("d"), Path(f"o/{k}.pt"))  # noqa: E731
+    out = adaptation.run_adapt_jobs([job(k) for k in ("forward", "inverse", "linear")])
+    assert [r["kind"] for r in out] == ["forward", "inverse", "linear"] and peak[0] == 2
+    started.clear()
+    with pytest.raises(TrainingFailed, match="boom"):
+        adaptation.run_adapt_jobs([job(k) for k in ("bad", "inverse", "a", "b", "c")])
+    assert len(started) <= 3  # the two running when it failed, at most one more

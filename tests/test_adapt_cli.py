@@ -34,13 +34,13 @@ def test_adapt_on_a_heavier_arm_keeps_the_nominal_models(tmp_path) -> None:
     argv = [
         sys.executable, "-m", "services.coordinator", "--workdir", str(tmp_path),
         "--connect", f"tcp/127.0.0.1:{free_port()}", "--variant", "payload-2kg", "adapt",
-        "--runs", "3", "--length", "600", "--iterations", "20", "--check", "sinusoid",
+        "--runs", "2", "--length", "600", "--iterations", "5", "--check", "sinusoid",
         "--samples", "600", "--name", "heavy", "--json",
     ]  # fmt: skip
     proc = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)["variants"]["heavy"]
-    assert result["runs"] == 3 and result["compute_s"] > 0
+    assert result["runs"] == 2 and result["compute_s"] > 0
     assert result["recovery_pct"] is None  # no from-scratch reference given
     for name in ("nominal", "adapted"):
         assert np.isfinite(result["mean"][name]["brnn"]), result

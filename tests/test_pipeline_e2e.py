@@ -142,6 +142,8 @@ def test_rerun_reuses_everything(demo_run) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # 17 s of embedded start-ups; track on a file runs in test_model_kinds.py, the
+# file checks in test_trajectories.py
 def test_track_any_trajectory_file_with_the_trained_models(demo_run, tmp_path) -> None:
     """`flextrack track` on a user CSV prints the table as one JSON object; a bad file is
     refused with a message naming the problem."""

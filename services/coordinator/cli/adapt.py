@@ -27,7 +27,7 @@ from services.coordinator.runs.adaptation import (
     ADAPTED,
     CHECK_PATHS,
     adapt_jobs,
-    run_adapt_job,
+    run_adapt_jobs,
     save_summary,
     score_models,
     summary,
@@ -70,7 +70,9 @@ def adapt_cmd(
         jobs = adapt_jobs(nominal, data_root, out_dir, [k["name"] for k in kinds], iterations)
     except FileNotFoundError as e:
         raise typer.BadParameter(f"{e}: run `flextrack train` or `flextrack demo` first") from e
-    results = [run_adapt_job(job, console if not json_output else None) for job in jobs]
+    started = time.monotonic()
+    results = run_adapt_jobs(jobs, console if not json_output else None)
+    wall_s = time.monotonic() - started  # the children run two at a time
     compute_s = sum(r["cpu_seconds"] for r in results)  # CPU: the compute, on a busy host too
     sets = {"nominal": nominal, ADAPTED: out_dir} | (
         {"scratch": reference.resolve()} if reference else {}
@@ -81,7 +83,7 @@ def adapt_cmd(
     result = summary(scores, results[0]["runs"], compute_s, "scratch" if reference else None,
                      learned)  # fmt: skip
     provenance = {"nominal": str(nominal), "dataset": str(data_root), "models": results,
-                  "wall_s": round(sum(r["seconds"] for r in results), 1)}  # fmt: skip
+                  "wall_s": round(wall_s, 1)}  # fmt: skip
     saved = save_summary(out_dir, result, provenance)
     if json_output:
         print_json({"variants": {set_name: result}, "saved": str(saved)})

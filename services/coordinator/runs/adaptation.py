@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,6 +88,18 @@ def run_adapt_job(job: AdaptJob, console=None, timeout_s: float = 1800.0) -> dic
             f" -> {result['holdout_mse']:.3e} rad²; saved {result['checkpoint']}"
         )
     return result
+
+
+def run_adapt_jobs(jobs: list[AdaptJob], console=None, workers: int = 2) -> list[dict]:
+    """Every job, `workers` children at a time (each runs one torch thread: on a 2-core host
+    the BRNN's fine-tuning and the other kinds' share the wall time); results in job order.
+    The first failure is raised (TrainingFailed) once the children already running end."""
+    pool = ThreadPoolExecutor(max_workers=max(1, workers), thread_name_prefix="adapt")
+    try:
+        futures = [pool.submit(run_adapt_job, job, console) for job in jobs]
+        return [f.result() for f in futures]
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # a failure starts no further child
 
 
 def score_models(
