@@ -26,6 +26,8 @@ def _untrained(models: Path, kind: str) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # ~30 s of services, adapting children and scoring; the adapting itself is
+# in test_adapt.py (default suite)
 def test_adapt_on_a_heavier_arm_keeps_the_nominal_models(tmp_path) -> None:
     models = tmp_path / "models"
     for kind in ("inverse", "linear", "forward"):

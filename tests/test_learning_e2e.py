@@ -85,7 +85,7 @@ def trained(tmp_path_factory):
     q_d = {i.id: generate(i, ARM, params) for i in spec.items()}
     report = collect(ds, q_d, [FakeSeaPlant(), FakeSeaPlant()], progress=False)
     assert report.remaining == 0 and not report.failures
-    tc = TrainConfig(iterations=200, eval_every=100, eval_windows=1024, threads=1, seed=0)
+    tc = TrainConfig(iterations=150, eval_every=75, eval_windows=1024, threads=1, seed=0)
     models = {}
     for kind, hidden in (("forward", 16), ("inverse", 16)):
         cfg = dataclasses.replace(ModelConfig.default(kind), hidden=hidden)
@@ -127,7 +127,7 @@ def test_checkpoint_traces_back_to_the_data(trained) -> None:
     ds, models, _ = trained
     for _kind, (_model, meta) in models.items():
         assert meta.dataset_fingerprint == ds.fingerprint()
-        assert meta.arm_fingerprint == ARM.fingerprint() and meta.iterations == 200
+        assert meta.arm_fingerprint == ARM.fingerprint() and meta.iterations == 150
         assert len(meta.test_trajectories) == 2  # 20 % of 12, whole trajectories
         assert meta.parameters > 0 and meta.joint_names == ARM.joint_names
 
