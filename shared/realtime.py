@@ -34,6 +34,7 @@ import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 log = logging.getLogger("flextrack.realtime")
 
@@ -123,12 +124,18 @@ def apply_realtime_priority(priority: int | None) -> bool:
     return False
 
 
-def background_priority() -> None:
-    """This process at nice 19, the lowest CPU share that is never starved (SCHED_IDLE could
-    starve it on a saturated host, so a recorder would never start or finish its file). For
-    observers such as the recorder child: they then yield the CPU to the 100 Hz paths."""
-    with contextlib.suppress(OSError):
-        os.nice(19 - os.nice(0))
+def background_priority(pid: int) -> None:
+    """Process `pid` (a child of ours) at nice 19, every thread of it, the lowest CPU share
+    that is never starved (SCHED_IDLE could starve it on a saturated host, so a recorder would
+    never start or finish its file). For observers such as the recorder child: called once it
+    has started (its imports at normal priority, a start within seconds on a loaded host),
+    they then yield the CPU to the 100 Hz paths. Linux niceness is per thread, hence each
+    task; a thread started later inherits it."""
+    tasks = Path(f"/proc/{pid}/task")
+    tids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [pid]
+    for tid in tids:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, tid, 19)
 
 
 @contextlib.contextmanager

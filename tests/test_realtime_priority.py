@@ -13,6 +13,7 @@ import pytest
 
 from shared.realtime import (
     apply_realtime_priority,
+    background_priority,
     normal_priority,
     realtime_section,
     running_realtime,
@@ -82,3 +83,24 @@ def test_a_process_that_did_not_ask_drops_an_inherited_fifo(fifo) -> None:
     assert apply_realtime_priority(0) is False
     assert not running_realtime()
     assert apply_realtime_priority(10) is True and running_realtime()
+
+
+def test_background_priority_lowers_every_thread_of_a_started_child() -> None:
+    """The recorder child starts at normal priority and is lowered to nice 19 once running:
+    every thread it already has (Linux niceness is per thread), not only its main one."""
+    code = (
+        "import threading, time\n"
+        "threading.Thread(target=time.sleep, args=(10,), daemon=True).start()\n"
+        "print('started', flush=True)\n"
+        "time.sleep(10)\n"
+    )
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "started"
+        tasks = sorted(Path(f"/proc/{child.pid}/task").iterdir())
+        assert len(tasks) >= 2
+        background_priority(child.pid)
+        assert all(os.getpriority(os.PRIO_PROCESS, int(t.name)) == 19 for t in tasks)
+    finally:
+        child.kill()
+        child.wait(5)

@@ -280,7 +280,9 @@ def test_scripted_session_end_to_end(network, tmp_path: Path) -> None:
     assert len(msgs) > 0.5 * script.duration_s / DT, f"{len(msgs)} setpoints\n{log.read_text()}"
     seqs = np.array([m.seq for m in msgs])
     assert np.all(np.diff(seqs) > 0), "in order"
-    assert seqs[0] <= 5 and seqs[-1] >= script.duration_s / DT - 1, "ticks span the script"
+    # the first ticks may beat the subscription's route through the router, and the loop may
+    # skip the last ones on a loaded host: a quarter second at the start, 5 ticks at the end
+    assert seqs[0] <= 25 and seqs[-1] >= script.duration_s / DT - 5, "ticks span the script"
     assert np.mean(np.diff(seqs) == 1) > 0.8, "one setpoint per tick"
     stamps = np.array([m.stamp for m in msgs])
     assert 0.007 < np.median(np.diff(stamps)) < 0.013, "published at 100 Hz"

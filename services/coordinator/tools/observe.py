@@ -240,8 +240,8 @@ def watching(settings, out: Path, logs: Path, key: str = "flextrack/**") -> Iter
 def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -> Iterator[None]:
     """`flextrack record --out FILE` as a child process around the block: its own session,
     queue and interpreter (a recorder in the caller's process competes for its GIL with the
-    100 Hz relay), at nice 19 (on a saturated host it yields the CPU to the 100 Hz paths and
-    writes the file from its queue).
+    100 Hz relay), at nice 19 once it is recording (on a saturated host it yields the CPU to
+    the 100 Hz paths and writes the file from its queue; its start-up is not starved).
     Starts recording before the block (it waits for the child's line), and stops it with
     SIGTERM after, so the file is complete."""
     argv = cli_argv(settings, "record", "--out", str(Path(out).resolve()))
@@ -249,7 +249,6 @@ def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -
     with open(log, "wb") as sink:
         proc = subprocess.Popen(
             argv, stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            preexec_fn=background_priority,  # the child alone
         )  # fmt: skip
     try:
         deadline = time.monotonic() + timeout_s
@@ -257,6 +256,7 @@ def recording_process(settings, out: Path, log: Path, timeout_s: float = 30.0) -
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"the recorder did not start: {log.read_text()[-500:]}")
             time.sleep(0.05)
+        background_priority(proc.pid)
         yield
     finally:
         _stop_child(proc, timeout_s)
