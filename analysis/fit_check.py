@@ -45,7 +45,6 @@ from services.inference.fit_check import (
     DIFFICULTY_BOUNDS,
     MARGIN,
     REFERENCE_SPEED,
-    THRESHOLDS,
     Promise,
     check_fit,
     fit_figure,
@@ -264,7 +263,7 @@ def result(rows: list[dict], samples: int, seconds: float, measured: dict) -> di
     return {
         "measured": measured,
         "statistic": "worst-joint/allowance",
-        "thresholds": THRESHOLDS,
+        "thresholds": {kind: threshold_for(kind) for kind in CALIBRATION},
         "calibration_in_code": {
             k: {"slope": c.slope, "spread": c.spread} for k, c in CALIBRATION.items()
         },

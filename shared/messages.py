@@ -350,10 +350,11 @@ class FitReply:
     seq: int
     stamp: float
     # model -> {ratio, threshold, fits, statistic, worst_joint, joint, worst_ratio, speed,
-    # difficulty, mean_ratio, run_mse, promise_mse, samples, fingerprint}: ratio is the worst
-    # joint's prediction MSE over its test set's, over the path's difficulty (statistic
-    # "worst-joint/speed", fit_check.py); an entry without `statistic` came from a service
-    # before it (ratio: the mean over joints), the coordinator reads it the same way
+    # allowance, mean_ratio, run_mse, promise_mse, samples, fingerprint}: ratio is the worst
+    # joint's prediction MSE over its test set's, over the allowance for the run's speed
+    # (statistic "worst-joint/allowance", fit_check.py); an entry without `statistic` came
+    # from a service before it (ratio: the mean over joints), the coordinator reads it the
+    # same way
     fits: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)  # model -> why it was not checked
     seconds: float = 0.0

@@ -131,8 +131,9 @@ def background_priority(pid: int) -> None:
     has started (its imports at normal priority, a start within seconds on a loaded host),
     they then yield the CPU to the 100 Hz paths. Linux niceness is per thread, hence each
     task; a thread started later inherits it."""
-    tasks = Path(f"/proc/{pid}/task")
-    tids = [int(t.name) for t in tasks.iterdir()] if tasks.is_dir() else [pid]
+    tids = [pid]
+    with contextlib.suppress(OSError):  # no /proc, or the child has already exited
+        tids = [int(t.name) for t in Path(f"/proc/{pid}/task").iterdir()]
     for tid in tids:
         with contextlib.suppress(OSError):
             os.setpriority(os.PRIO_PROCESS, tid, 19)

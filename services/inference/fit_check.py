@@ -77,9 +77,7 @@ CALIBRATION = {
 }
 UNCALIBRATED = Calibration(0.0, 4.0)  # any other kind: about the calibrated kinds' highest
 # worst-joint ratio, at any speed
-MARGIN = 1.1  # a model no longer fits when its figure is over this
-THRESHOLDS = {kind: MARGIN for kind in CALIBRATION}
-DEFAULT_THRESHOLD = MARGIN
+MARGIN = 1.1  # a model of any kind no longer fits when its figure is over this
 REFERENCE_SPEED = 0.25  # rad/s at which the allowance is the spread (the study paths run at
 # 0.23-0.38 rad/s, the training generator's paths at 0.12-0.56, median 0.42)
 DIFFICULTY_BOUNDS = (0.25, 4.0)  # a still or a very fast run is judged within these
@@ -190,8 +188,9 @@ def fit_figure(kind: str, joint_ratios: np.ndarray, speed: float) -> float:
 
 
 def threshold_for(kind: str, override: float = 0.0) -> float:
-    """The ratio above which a model of `kind` no longer fits (`override` > 0 wins)."""
-    return float(override) if override > 0 else THRESHOLDS.get(kind, DEFAULT_THRESHOLD)
+    """The figure above which a model of `kind` no longer fits: MARGIN for every kind (the
+    allowance is what differs by kind); `override` > 0 wins."""
+    return float(override) if override > 0 else MARGIN
 
 
 def run_mse(model: torch.nn.Module, command: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -217,7 +216,7 @@ def check_fit(
     name: str | None = None,
 ) -> FitResult:
     """One model's prediction error on one run (q_c, q: N x J rad) against its promise;
-    `threshold` 0: the kind's (`THRESHOLDS`). ValueError for arrays it cannot judge (shape,
+    `threshold` 0: `MARGIN`. ValueError for arrays it cannot judge (shape,
     non-finite, too short) or a model without a test-set figure."""
     command, measured = check_run(command, measured, model.config.joints)
     if len(command) < MIN_SAMPLES:

@@ -92,8 +92,8 @@ class InferenceConfig:
     # iterations 23 s to 0.217
     ilc_floor: float = IlcConfig.floor  # rad RMS: ILC stops below this model-predicted error
     fit_threshold: float = 0.0  # a model whose fit figure on a run (worst joint's prediction
-    # error over its test set's, over the path's difficulty) is over this no longer fits; 0:
-    # each kind's own (fit_check.THRESHOLDS, measured in docs/results/adaptation/fit_check.md)
+    # error over its test set's, over the allowance for the run's speed) is over this no
+    # longer fits; 0: fit_check.MARGIN (docs/results/adaptation/fit_check.md)
     max_fit_samples: int = 3000  # N cap of a fit check (30 s at 100 Hz: a study's 25 s run;
     # a client sends the tail of a longer run)
     max_fit_work: int = 6000  # N x models cap of one fit check. Measured (1 torch thread,

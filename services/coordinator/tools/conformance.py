@@ -306,7 +306,7 @@ def _stream_points(
     return [rate_point, response_point, _numbering_point([st for _, st in states])]
 
 
-RESET_OVERLAP = 5  # states of before a reset that may arrive after its reply
+RESET_OVERLAP = 5  # states from before a reset that may arrive after its reply
 
 
 def _numbering_point(states: list[JointState]) -> CheckResult:
@@ -315,8 +315,7 @@ def _numbering_point(states: list[JointState]) -> CheckResult:
     The stream starts right after a reset, which restarts the tick: a state published just
     before it may still arrive first (state and reply travel apart), so the window starts
     after a tick step back within its first RESET_OVERLAP states."""
-    d_tick = np.diff([s.tick for s in states])
-    back = np.flatnonzero(d_tick[:RESET_OVERLAP] < 0)
+    back = np.flatnonzero(np.diff([s.tick for s in states[: RESET_OVERLAP + 1]]) < 0)
     states = states[back[-1] + 1 :] if back.size else states
     d_seq = np.diff([s.seq for s in states])
     d_tick = np.diff([s.tick for s in states])
@@ -510,9 +509,9 @@ def _law_violations(
     states: list[JointState], played: list[tuple[int, JointState]], plan: _FeedforwardPlan
 ) -> tuple[list[tuple[int, float, int]], int]:
     """(index, rad off the nearest lawful q_c, flags) of each index whose applied q_c breaks
-    the law, and how many indices could be checked: those with
-    their predecessor's state right before them (no state lost, no tick the robot missed:
-    which q it had is unknown then) and no safety flag. A tick flagged late that the stream
+    the law, and how many indices could be checked: those with their predecessor's state
+    right before them (no state lost, no tick the robot missed: which q it had is unknown
+    then) and no safety flag. A tick flagged late that the stream
     did not withhold arrived after its tick (a host stall): the robot must hold its setpoint
     or play the baseline law; the tick after it is not checked (its q_d(n - 1) never
     arrived)."""
